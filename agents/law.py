@@ -1,0 +1,315 @@
+"""The distributed cooperative law: Eqs. (17), (22), (27), (31) and the formation variant.
+
+All four printed laws are one law with parameters. For robot ``i``
+
+.. math::
+    u_{i1} = -\\sum_j a_{ij}(z_{i1} - z_{j1}(t-\\tau_{ij})) - p_i z_{i1} + \\omega,
+
+    u_{i2} = -\\sum_j a_{ij}(z_{i4} - z_{j4}(t-\\tau_{ij})) - q_i z_{i4}
+             - \\gamma_1\\dot\\omega z_{i2} - \\gamma_1\\omega u_{i1} z_{i4}
+             + \\gamma_1^2\\omega^2 u_{i1} z_{i2},
+
+    u_{i3} = -\\sum_j a_{ij}(z_{i5} - z_{j5}(t-\\tau_{ij})) - k_i z_{i5}
+             - \\gamma_2\\dot\\omega z_{i3} - \\gamma_2\\omega u_{i1} z_{i5}
+             + \\gamma_2^2\\omega^2 u_{i1} z_{i3}
+
+* (17): no pinning (``p = q = k = 0``), no delay; Theorem 1 under Assumption 1.
+* (22): pinning gains, no delay; Theorem 2 under Assumption 1.
+* (27): no pinning, delays ``tau_ij = tau_i`` (per receiver); Theorem 3 under Assumption 2.
+* (31): pinning and delays; Theorem 4 under Assumption 2.
+* Section 4: any of them applied to the barred coordinates (34) of formation offsets;
+  the law itself is unchanged, only the transform sees the offsets.
+
+A per-link delay matrix ``tau_ij`` generalises the paper's ``tau_i``; the Lyapunov-Krasovskii
+functional of Theorem 3 with ``int_{t - tau_ij}^t`` carries over unchanged on a
+bidirectional graph.
+
+The consensus term enters only through the in-degree ``d_i = sum_j a_ij`` and the delayed
+neighbour sum ``S_i = sum_j a_ij z_j(t - tau_ij)``, so the same function serves a
+centralized solver (``S = A @ Z`` without delay) and a networked agent (``S`` from received
+messages).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from agents.chained import Transform, omega, omega_dot
+from net.graph import (
+    has_spanning_tree,
+    is_balanced,
+    is_bidirectional,
+    is_strongly_connected,
+    laplacian,
+    left_eigenvector,
+    validate_adjacency,
+)
+
+__all__ = [
+    "EQUATIONS",
+    "AssumptionError",
+    "Law",
+    "control_input",
+    "consensus_components",
+]
+
+Array = NDArray[np.float64]
+
+#: The components of ``z`` the law drives to consensus directly (0-based: z1, z4, z5).
+consensus_components: tuple[int, int, int] = (0, 3, 4)
+
+
+@dataclass(frozen=True)
+class _Theorem:
+    theorem: str
+    assumption: int
+    pinning: bool
+    delays: bool
+
+
+#: What each printed law is: its theorem, the graph assumption, pinning and delays.
+EQUATIONS: dict[int, _Theorem] = {
+    17: _Theorem("Theorem 1", 1, pinning=False, delays=False),
+    22: _Theorem("Theorem 2", 1, pinning=True, delays=False),
+    27: _Theorem("Theorem 3", 2, pinning=False, delays=True),
+    31: _Theorem("Theorem 4", 2, pinning=True, delays=True),
+}
+
+
+class AssumptionError(ValueError):
+    """A configuration breaks the assumption of the theorem its law relies on."""
+
+
+def control_input(
+    t: ArrayLike,
+    z: ArrayLike,
+    neighbour_sum: ArrayLike,
+    degree: ArrayLike,
+    p: ArrayLike,
+    q: ArrayLike,
+    k: ArrayLike,
+    tf: Transform,
+) -> Array:
+    """The distributed law (17)/(22)/(27)/(31) for one robot or a fleet (broadcasts).
+
+    Parameters
+    ----------
+    t : float
+        Time, s.
+    z : array_like, shape (..., 5)
+        The robot's own (possibly barred) chained-form state at ``t``.
+    neighbour_sum : array_like, shape (..., 5)
+        ``S_i = sum_j a_ij z_j(t - tau_ij)`` over the neighbours' (delayed) states.
+    degree : array_like, shape (...)
+        In-degree ``d_i = sum_j a_ij``.
+    p, q, k : array_like, shape (...)
+        Pinning gains of (22)/(31); zero for (17)/(27).
+    tf : Transform
+        Transformation constants (``rho``, ``gamma1``, ``gamma2``).
+
+    Returns
+    -------
+    ndarray, shape (..., 3)
+        ``u = (u1, u2, u3)``.
+    """
+    z = np.asarray(z, dtype=float)
+    S = np.asarray(neighbour_sum, dtype=float)
+    d = np.asarray(degree, dtype=float)
+    w, wd = omega(t, tf.rho), omega_dot(t, tf.rho)
+    g1, g2 = tf.gamma1, tf.gamma2
+    z1, z2, z3, z4, z5 = (z[..., c] for c in range(5))
+    u = np.empty(z.shape[:-1] + (3,))
+    u1 = -(d * z1 - S[..., 0]) - np.asarray(p) * z1 + w
+    u[..., 0] = u1
+    # The cancelling terms of Remark 5 make dz4/dt, dz5/dt of (4) the consensus term alone.
+    u[..., 1] = (
+        -(d * z4 - S[..., 3]) - np.asarray(q) * z4
+        - g1 * wd * z2 - g1 * w * u1 * z4 + g1**2 * w**2 * u1 * z2
+    )
+    u[..., 2] = (
+        -(d * z5 - S[..., 4]) - np.asarray(k) * z5
+        - g2 * wd * z3 - g2 * w * u1 * z5 + g2**2 * w**2 * u1 * z3
+    )
+    return u
+
+
+def _as_vector(value: ArrayLike | None, n: int, name: str) -> Array:
+    if value is None:
+        return np.zeros(n)
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 0:
+        arr = np.full(n, float(arr))
+    if arr.shape != (n,):
+        raise ValueError(f"{name} must have one entry per robot ({n}), got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} has a non-finite entry")
+    return arr
+
+
+@dataclass(frozen=True)
+class Law:
+    """One distributed law: graph, delays, pinning gains and formation offsets.
+
+    Attributes
+    ----------
+    equation : int
+        Which printed law this is: 17, 22, 27 or 31 (see :data:`EQUATIONS`).
+    adjacency : ndarray, shape (N, N)
+        Weights ``a_ij`` (robot ``i`` hears robot ``j``).
+    tau : ndarray, shape (N, N)
+        Per-link constant delays ``tau_ij`` in s (zero where there is no link).
+    p, q, k : ndarray, shape (N,)
+        Pinning gains on ``z1``, ``z4``, ``z5``.
+    offsets : ndarray, shape (N, 2) or None
+        Formation offsets ``(p_ix, p_iy)`` in m (Section 4); ``None`` for consensus.
+    """
+
+    equation: int
+    adjacency: Array
+    tau: Array = field(default=None)  # type: ignore[assignment]
+    p: Array = field(default=None)  # type: ignore[assignment]
+    q: Array = field(default=None)  # type: ignore[assignment]
+    k: Array = field(default=None)  # type: ignore[assignment]
+    offsets: Array | None = None
+
+    def __post_init__(self) -> None:
+        if self.equation not in EQUATIONS:
+            raise ValueError(
+                f"law.equation = {self.equation!r}: must be one of {sorted(EQUATIONS)} "
+                "(the paper's Eqs. 17, 22, 27, 31)"
+            )
+        A = validate_adjacency(self.adjacency)
+        n = A.shape[0]
+        object.__setattr__(self, "adjacency", A)
+        tau = np.zeros((n, n)) if self.tau is None else np.asarray(self.tau, dtype=float)
+        if tau.shape != (n, n) or not np.all(np.isfinite(tau)) or np.any(tau < 0):
+            raise ValueError(f"delay matrix must be {n} x {n}, finite and >= 0 (s)")
+        object.__setattr__(self, "tau", np.where(A > 0, tau, 0.0))
+        for name in ("p", "q", "k"):
+            vec = _as_vector(getattr(self, name), n, f"law.{name}")
+            if np.any(vec < 0):
+                raise ValueError(f"law.{name} has a negative gain; Theorems 2 and 4 need >= 0")
+            object.__setattr__(self, name, vec)
+        if self.offsets is not None:
+            off = np.asarray(self.offsets, dtype=float)
+            if off.shape != (n, 2) or not np.all(np.isfinite(off)):
+                raise ValueError(f"formation.offsets_m must be {n} pairs [p_x, p_y], got {off.shape}")
+            object.__setattr__(self, "offsets", off)
+
+    @property
+    def n(self) -> int:
+        """Number of robots N."""
+        return int(self.adjacency.shape[0])
+
+    @property
+    def degree(self) -> Array:
+        """In-degrees ``d_i = sum_j a_ij``."""
+        return self.adjacency.sum(axis=1)
+
+    @property
+    def has_delay(self) -> bool:
+        """True if any link has a positive delay."""
+        return bool(np.any(self.tau > 0))
+
+    @property
+    def theorem(self) -> str:
+        """The theorem of the paper this law relies on."""
+        return EQUATIONS[self.equation].theorem
+
+    def violations(self) -> list[str]:
+        """Every way this configuration breaks its theorem's assumptions (empty if none)."""
+        spec = EQUATIONS[self.equation]
+        A = self.adjacency
+        where = f"law ({self.equation}) relies on {spec.theorem}"
+        out: list[str] = []
+        if spec.assumption == 1:
+            if not has_spanning_tree(A):
+                out.append(f"{where}, Assumption 1: graph.adjacency has no directed spanning tree")
+            if not is_balanced(A):
+                rows, cols = A.sum(axis=1), A.sum(axis=0)
+                out.append(
+                    f"{where}, Assumption 1: graph.adjacency is not balanced (in-degrees "
+                    f"{np.round(rows, 6).tolist()} != out-degrees {np.round(cols, 6).tolist()})"
+                )
+        else:
+            if not is_bidirectional(A):
+                i, j = np.argwhere(~np.isclose(A, A.T, rtol=0, atol=1e-12))[0]
+                out.append(
+                    f"{where}, Assumption 2: graph.adjacency is not bidirectional "
+                    f"(a_{i + 1}{j + 1} = {A[i, j]} but a_{j + 1}{i + 1} = {A[j, i]})"
+                )
+            if not is_strongly_connected(A):
+                out.append(f"{where}, Assumption 2: graph.adjacency is not strongly connected")
+        if spec.pinning:
+            for name in ("p", "q", "k"):
+                if not np.sum(getattr(self, name)) > 0:
+                    out.append(
+                        f"{where}: sum of law.{name} must be > 0 (at least one robot pinned); "
+                        f"got all zero"
+                    )
+        else:
+            for name in ("p", "q", "k"):
+                if np.any(getattr(self, name) != 0):
+                    out.append(
+                        f"law ({self.equation}) has no pinning gains but law.{name} is non-zero; "
+                        f"use law {self.equation + 5} (pinning) or set law.{name} to zero"
+                    )
+        if not spec.delays and self.has_delay:
+            out.append(
+                f"{where}, which assumes no communication delay, but delays are configured; "
+                f"use law {27 if self.equation == 17 else 31} for delayed links"
+            )
+        return out
+
+    def require_assumptions(self) -> None:
+        """Raise :class:`AssumptionError` listing every violated assumption."""
+        problems = self.violations()
+        if problems:
+            raise AssumptionError(
+                "; ".join(problems)
+                + ". To run it anyway, set law.enforce_assumptions = false "
+                "(or pass --allow-unproven)."
+            )
+
+    def neighbour_sum(self, Z: ArrayLike) -> Array:
+        """``S = A Z``: the undelayed neighbour sums for a fleet state ``Z`` of shape (N, 5)."""
+        return self.adjacency @ np.asarray(Z, dtype=float)
+
+    def fleet_input(self, t: float, Z: ArrayLike, S: ArrayLike, tf: Transform) -> Array:
+        """The law for every robot: ``u`` of shape (N, 3) from ``Z`` (N, 5) and sums ``S`` (N, 5)."""
+        return control_input(t, Z, S, self.degree, self.p, self.q, self.k, tf)
+
+    def predicted_consensus(self, Z0: ArrayLike) -> Array | None:
+        """Limits of ``z1, z4, z5`` the theorems predict, or ``None`` where they predict none.
+
+        * (22), (31): zero (Theorems 2 and 4);
+        * (17): ``c = w^T Z_q(0)``, Eq. (20), ``w`` the left eigenvector of Lemma 1;
+        * (27) on a balanced graph with a constant history ``z_j(s) = z_j(0)``, ``s <= 0``:
+          ``sum_i z_i(t) + sum_ij a_ij int_{t - tau_ij}^t z_j`` is invariant along (28), so
+          ``c = sum_j (1 + sum_i a_ij tau_ij) z_j(0) / (N + sum_ij a_ij tau_ij)``
+          (reduces to Eq. 20 with ``w = 1/N`` when the delays vanish).
+
+        Returns
+        -------
+        ndarray of shape (3,) for ``(c1, c4, c5)``, or ``None``.
+        """
+        Z0 = np.asarray(Z0, dtype=float)[:, list(consensus_components)]
+        spec = EQUATIONS[self.equation]
+        if spec.pinning:
+            return np.zeros(3)
+        A = self.adjacency
+        if not self.has_delay:
+            if not has_spanning_tree(A):
+                return None
+            return left_eigenvector(A) @ Z0
+        if not (is_balanced(A) and is_strongly_connected(A)):
+            return None
+        weight = 1.0 + (A * self.tau).sum(axis=0)
+        return weight @ Z0 / weight.sum()
+
+    def laplacian(self) -> Array:
+        """The Laplacian ``L = D - A`` of this law's graph."""
+        return laplacian(self.adjacency)

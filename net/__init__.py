@@ -1,0 +1,1 @@
+"""Communication graph theory (``net.graph``) and the network emulator process."""

@@ -1,0 +1,149 @@
+"""The run directory schema shared by the reference solver and the networked recorder.
+
+``DIR/trajectory.npz`` (uniform time grid, robots in order 1..N):
+
+========== ============ =====================================================
+key        shape        meaning
+========== ============ =====================================================
+t          (T,)         time, s
+z          (T, N, 5)    chained-form state (barred, Eq. 34, for a formation)
+q          (T, N, 5)    plant state (x m, y m, theta rad, beta1 rad, beta2 rad)
+nu         (T, N, 3)    wheel inputs (nu1, nu2, nu3), rad/s
+u          (T, N, 3)    chained-form inputs of the law
+margin     (T, N, 2)    ``|sin(beta2-beta1)|`` and ``|sin beta1 sin beta2|``
+robots     (N,)         robot numbers 1..N
+========== ============ =====================================================
+
+``DIR/summary.json``: the resolved config and the figures of :func:`summarize`.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.chained import singular_margins
+from agents.law import consensus_components
+from nhfleet.scenario import Scenario
+
+__all__ = ["SCHEMA_VERSION", "summarize", "write_run", "read_trajectory", "read_summary"]
+
+Array = NDArray[np.float64]
+
+#: Version of the run directory schema; bumped on any incompatible change.
+SCHEMA_VERSION = 1
+
+
+def _finite_max(a: Array, axis: Any = None) -> Array:
+    return np.nanmax(np.where(np.isfinite(a), np.abs(a), np.inf), axis=axis)
+
+
+def summarize(
+    scenario: Scenario, t: Array, z: Array, q: Array, nu: Array
+) -> dict[str, Any]:
+    """Figures of merit of a run: consensus, distance to zero, margins, actuator demand.
+
+    Returns a JSON-ready mapping with ``final_spread`` and ``final_abs_max`` per ``z``
+    component at the last sample, ``consensus`` (predicted vs reached ``c1, c4, c5``),
+    ``singular_margin`` minima over the run, and ``peak_abs_nu`` per robot and component.
+    """
+    zf = z[-1]
+    margins = np.stack(singular_margins(q), axis=-1)  # (T, N, 2)
+    out: dict[str, Any] = {
+        "t_end_s": float(t[-1]),
+        "samples": int(t.size),
+        "final_spread": {f"z{c + 1}": float(np.ptp(zf[:, c])) for c in range(5)},
+        "final_abs_max": {f"z{c + 1}": float(np.max(np.abs(zf[:, c]))) for c in range(5)},
+    }
+    predicted = scenario.law.predicted_consensus(scenario.z0)
+    reached = zf[:, list(consensus_components)].mean(axis=0)
+    names = [f"c{c + 1}" for c in consensus_components]
+    out["consensus"] = {
+        "predicted": None if predicted is None else dict(zip(names, predicted.tolist(), strict=True)),
+        "reached_mean": dict(zip(names, reached.tolist(), strict=True)),
+        "abs_error": None
+        if predicted is None
+        else dict(zip(names, np.abs(reached - predicted).tolist(), strict=True)),
+    }
+    sm: dict[str, Any] = {}
+    for k, key in enumerate(("sin_beta2_minus_beta1", "sin_beta1_sin_beta2")):
+        m = margins[..., k]
+        ti, ri = np.unravel_index(np.nanargmin(m), m.shape)
+        sm[key] = {"min": float(m[ti, ri]), "t_s": float(t[ti]), "robot": int(ri) + 1}
+    out["singular_margin"] = sm
+    out["peak_abs_nu"] = {
+        str(i + 1): {
+            f"nu{c + 1}": float(_finite_max(nu[:, i, c])) for c in range(3)
+        }
+        | {"norm": float(_finite_max(np.linalg.norm(nu[:, i, :], axis=-1)))}
+        for i in range(nu.shape[1])
+    }
+    if scenario.offsets is not None:
+        err = np.linalg.norm(q[-1, :, :2] - scenario.offsets, axis=-1)
+        out["formation"] = {
+            "offsets_m": scenario.offsets.tolist(),
+            "final_position_m": q[-1, :, :2].tolist(),
+            "final_distance_to_offset_m": err.tolist(),
+        }
+    return out
+
+
+def write_run(
+    out_dir: str | Path,
+    scenario: Scenario,
+    t: Array,
+    z: Array,
+    q: Array,
+    nu: Array,
+    u: Array | None = None,
+    extra_summary: dict[str, Any] | None = None,
+    extra_arrays: dict[str, Array] | None = None,
+) -> dict[str, Any]:
+    """Write ``trajectory.npz`` and ``summary.json`` into ``out_dir``; return the summary."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    arrays: dict[str, Array] = {
+        "t": np.asarray(t, dtype=float),
+        "z": np.asarray(z, dtype=float),
+        "q": np.asarray(q, dtype=float),
+        "nu": np.asarray(nu, dtype=float),
+        "margin": np.stack(singular_margins(q), axis=-1),
+        "robots": np.arange(1, scenario.n + 1),
+    }
+    if u is not None:
+        arrays["u"] = np.asarray(u, dtype=float)
+    arrays.update(extra_arrays or {})
+    np.savez_compressed(out / "trajectory.npz", **arrays)
+    summary = {
+        "schema_version": SCHEMA_VERSION,
+        "scenario": scenario.name,
+        "source": scenario.source,
+        "config": scenario.raw,
+        **summarize(scenario, arrays["t"], arrays["z"], arrays["q"], arrays["nu"]),
+        **(extra_summary or {}),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default))
+    return summary
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def read_trajectory(run_dir: str | Path) -> dict[str, Array]:
+    """Load every array of ``run_dir/trajectory.npz``."""
+    with np.load(Path(run_dir) / "trajectory.npz") as data:
+        return {k: data[k] for k in data.files}
+
+
+def read_summary(run_dir: str | Path) -> dict[str, Any]:
+    """Load ``run_dir/summary.json``."""
+    return json.loads((Path(run_dir) / "summary.json").read_text())
