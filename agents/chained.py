@@ -65,7 +65,9 @@ class Transform:
         for name in ("l_r", "rho", "gamma1", "gamma2"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"Transform.{name} must be a positive finite number, got {value!r}")
+                raise ValueError(
+                    f"Transform.{name} must be a positive finite number, got {value!r}"
+                )
 
 
 class SingularStateError(ValueError):
@@ -105,7 +107,8 @@ def q_to_z(
         z_2 = \bar x\cos\theta + \bar y\sin\theta,\quad
         z_3 = \bar x\sin\theta - \bar y\cos\theta,
 
-        z_4 = -z_3 - 2 l_r \frac{\sin\beta_1\sin\beta_2}{\sin(\beta_2-\beta_1)} + \gamma_1\omega z_2,
+        z_4 = -z_3 - 2 l_r \frac{\sin\beta_1\sin\beta_2}{\sin(\beta_2-\beta_1)}
+              + \gamma_1\omega z_2,
         \quad
         z_5 = z_2 - l_r \frac{\sin(\beta_1+\beta_2)}{\sin(\beta_2-\beta_1)} + \gamma_2\omega z_3
 
@@ -142,7 +145,8 @@ def q_to_z(
     z[..., 1] = x * c + y * s
     z[..., 2] = x * s - y * c
     with np.errstate(divide="ignore", invalid="ignore"):
-        z[..., 3] = -z[..., 2] - 2 * tf.l_r * np.sin(b1) * np.sin(b2) / s21 + tf.gamma1 * w * z[..., 1]
+        A = np.sin(b1) * np.sin(b2) / s21
+        z[..., 3] = -z[..., 2] - 2 * tf.l_r * A + tf.gamma1 * w * z[..., 1]
         z[..., 4] = z[..., 1] - tf.l_r * np.sin(b1 + b2) / s21 + tf.gamma2 * w * z[..., 2]
     return z
 
@@ -299,9 +303,11 @@ def chained_rhs(z: ArrayLike, u: ArrayLike, t: ArrayLike, tf: Transform) -> Arra
 
         \dot z_3 = -\gamma_2 z_3\omega^2 + \omega z_5 + (u_1-\omega)(z_5 - \gamma_2\omega z_3),
 
-        \dot z_4 = u_2 + \gamma_1\dot\omega z_2 + \gamma_1\omega u_1 z_4 - \gamma_1^2\omega^2 u_1 z_2,
+        \dot z_4 = u_2 + \gamma_1\dot\omega z_2 + \gamma_1\omega u_1 z_4
+                   - \gamma_1^2\omega^2 u_1 z_2,
 
-        \dot z_5 = u_3 + \gamma_2\dot\omega z_3 + \gamma_2\omega u_1 z_5 - \gamma_2^2\omega^2 u_1 z_3
+        \dot z_5 = u_3 + \gamma_2\dot\omega z_3 + \gamma_2\omega u_1 z_5
+                   - \gamma_2^2\omega^2 u_1 z_3
     """
     z = np.asarray(z, dtype=float)
     u = np.asarray(u, dtype=float)

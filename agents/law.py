@@ -196,7 +196,9 @@ class Law:
         if self.offsets is not None:
             off = np.asarray(self.offsets, dtype=float)
             if off.shape != (n, 2) or not np.all(np.isfinite(off)):
-                raise ValueError(f"formation.offsets_m must be {n} pairs [p_x, p_y], got {off.shape}")
+                raise ValueError(
+                    f"formation.offsets_m must be {n} pairs [p_x, p_y], got {off.shape}"
+                )
             object.__setattr__(self, "offsets", off)
 
     @property
@@ -279,7 +281,7 @@ class Law:
         return self.adjacency @ np.asarray(Z, dtype=float)
 
     def fleet_input(self, t: float, Z: ArrayLike, S: ArrayLike, tf: Transform) -> Array:
-        """The law for every robot: ``u`` of shape (N, 3) from ``Z`` (N, 5) and sums ``S`` (N, 5)."""
+        """The law for every robot: ``u`` (N, 3) from states ``Z`` (N, 5) and sums ``S`` (N, 5)."""
         return control_input(t, Z, S, self.degree, self.p, self.q, self.k, tf)
 
     def predicted_consensus(self, Z0: ArrayLike) -> Array | None:

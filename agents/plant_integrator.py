@@ -86,7 +86,7 @@ class PlantState:
         return chart_to_q(self.x if x is None else x.reshape(-1, 5), self.chart, self.k)
 
     def z(self, t: float, tf: Transform, offsets: Array | None, x: Array | None = None) -> Array:
-        """Chained-form states (N, 5), computed without dividing by ``sin(b2 - b1)`` in the AB chart."""
+        """Chained-form states (N, 5); no division by ``sin(b2 - b1)`` in the AB chart."""
         return chart_to_z(self.x if x is None else x.reshape(-1, 5), self.chart, self.k, t, tf,
                           offsets)
 
@@ -111,7 +111,7 @@ def _ab_of_beta(b1: Array, b2: Array) -> tuple[Array, Array]:
 
 
 def chart_to_q(x: Array, chart: NDArray[np.bool_], k: Array) -> Array:
-    """Plant states from chart states; in the AB chart ``tan b1 = 2A/(1+B)``, ``tan b2 = 2A/(B-1)``."""
+    """Plant states from chart states (AB chart: ``tan b1 = 2A/(1+B)``, ``tan b2 = 2A/(B-1)``)."""
     q = x.copy()
     if np.any(chart):
         A, B = x[chart, 3], x[chart, 4]
@@ -224,7 +224,7 @@ def integrate_plant(
         chart, k = st.chart.copy(), st.k.copy()
         probe = PlantState(st.x, chart, k)
 
-        def rhs(tt: float, xx: Array, chart=chart, k=k) -> Array:
+        def rhs(tt: float, xx: Array, chart=chart, k=k, probe=probe) -> Array:
             probe.x = xx.reshape(n, 5)
             U = u_of(tt, probe)
             z = probe.z(tt, tf, offsets)

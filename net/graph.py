@@ -63,7 +63,7 @@ def laplacian(A: ArrayLike) -> Array:
 
 
 def edges(A: ArrayLike) -> list[tuple[int, int]]:
-    """Directed links ``(j, i)``, sender ``j`` to receiver ``i``, 0-based, for every ``a_ij > 0``."""
+    """Directed links ``(j, i)`` (sender ``j``, receiver ``i``, 0-based) for every ``a_ij > 0``."""
     A = np.asarray(A)
     return [(int(j), int(i)) for i, j in np.argwhere(A > 0)]
 

@@ -144,7 +144,9 @@ def solve_reference(
             sol = solve_ivp(rhs, (a, b), x, method="DOP853", rtol=rtol, atol=atol,
                             dense_output=True)
             if not sol.success:
-                raise RuntimeError(f"reference solver failed on [{a:.3f}, {b:.3f}] s: {sol.message}")
+                raise RuntimeError(
+                    f"reference solver failed on [{a:.3f}, {b:.3f}] s: {sol.message}"
+                )
             nfev += sol.nfev
             history.add(a, lambda s, f=sol.sol: f(s).reshape(n, 5))
             x = sol.y[:, -1]

@@ -42,6 +42,10 @@ def _finite_max(a: Array, axis: Any = None) -> Array:
     return np.nanmax(np.where(np.isfinite(a), np.abs(a), np.inf), axis=axis)
 
 
+def _named(names: list[str], values: Array) -> dict[str, float]:
+    return dict(zip(names, np.asarray(values).tolist(), strict=True))
+
+
 def summarize(
     scenario: Scenario, t: Array, z: Array, q: Array, nu: Array
 ) -> dict[str, Any]:
@@ -63,11 +67,9 @@ def summarize(
     reached = zf[:, list(consensus_components)].mean(axis=0)
     names = [f"c{c + 1}" for c in consensus_components]
     out["consensus"] = {
-        "predicted": None if predicted is None else dict(zip(names, predicted.tolist(), strict=True)),
-        "reached_mean": dict(zip(names, reached.tolist(), strict=True)),
-        "abs_error": None
-        if predicted is None
-        else dict(zip(names, np.abs(reached - predicted).tolist(), strict=True)),
+        "predicted": None if predicted is None else _named(names, predicted),
+        "reached_mean": _named(names, reached),
+        "abs_error": None if predicted is None else _named(names, np.abs(reached - predicted)),
     }
     sm: dict[str, Any] = {}
     for k, key in enumerate(("sin_beta2_minus_beta1", "sin_beta1_sin_beta2")):

@@ -114,7 +114,7 @@ class Scenario:
 
     def time_grid(self) -> Array:
         """The uniform output grid ``0, dt, ..., duration``."""
-        steps = int(round(self.duration / self.output_dt))
+        steps = round(self.duration / self.output_dt)
         return np.linspace(0.0, steps * self.output_dt, steps + 1)
 
 
@@ -177,7 +177,10 @@ def _gains(r: _Reader, name: str, n: int) -> Array:
     if name not in law:
         return np.zeros(n)
     value = law[name]
-    arr = np.full(n, float(value)) if isinstance(value, int | float) else r.matrix("law", name, (n,))
+    if isinstance(value, int | float):
+        arr = np.full(n, float(value))
+    else:
+        arr = r.matrix("law", name, (n,))
     if np.any(arr < 0):
         raise r.error(f"[law] {name}", "gains must be >= 0 (Theorems 2 and 4)")
     return arr

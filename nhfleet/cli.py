@@ -1,0 +1,137 @@
+"""The ``nhfleet`` command line.
+
+Sub-commands::
+
+    nhfleet reference CONFIG --out DIR [--model z|plant] [--allow-unproven]
+    nhfleet report DIR
+    nhfleet check CONFIG
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Sequence
+
+__all__ = ["main", "build_parser", "register"]
+
+#: Extra sub-commands registered by other modules: name -> (add_arguments, run).
+_EXTRA: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None],
+                        Callable[[argparse.Namespace], int]]] = {}
+
+
+def register(
+    name: str,
+    help_text: str,
+    add_arguments: Callable[[argparse.ArgumentParser], None],
+    run: Callable[[argparse.Namespace], int],
+) -> None:
+    """Register a sub-command (used by the runtime modules)."""
+    _EXTRA[name] = (help_text, add_arguments, run)
+
+
+def _cmd_reference(args: argparse.Namespace) -> int:
+    from nhfleet.reference import solve_reference
+    from nhfleet.runfiles import write_run
+    from nhfleet.scenario import load_scenario
+
+    scenario = load_scenario(args.config, allow_unproven=args.allow_unproven)
+    res = solve_reference(scenario, model=args.model, rtol=args.rtol, atol=args.atol)
+    summary = write_run(
+        args.out, scenario, res.t, res.z, res.q, res.nu, res.u,
+        extra_summary={"producer": {"kind": "reference", "model": res.model, "nfev": res.nfev,
+                                    "rtol": args.rtol, "atol": args.atol}},
+    )
+    print(f"wrote {args.out}/trajectory.npz and summary.json "
+          f"({res.t.size} samples, {scenario.n} robots, model {res.model})")
+    print("final spread: " + ", ".join(f"{k} {v:.2e}" for k, v in summary["final_spread"].items()))
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from nhfleet.report import write_report
+
+    path = write_report(args.run_dir)
+    print(f"wrote {path}")
+    return 0
+
+
+def _cmd_check(args: argparse.Namespace) -> int:
+    from nhfleet.scenario import load_scenario
+
+    scenario = load_scenario(args.config, allow_unproven=args.allow_unproven)
+    law = scenario.law
+    print(json.dumps({
+        "scenario": scenario.name,
+        "robots": scenario.n,
+        "law": law.equation,
+        "theorem": law.theorem,
+        "assumption_violations": law.violations(),
+        "predicted_consensus": None if (c := law.predicted_consensus(scenario.z0)) is None
+        else c.tolist(),
+    }, indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``nhfleet``."""
+    parser = argparse.ArgumentParser(
+        prog="nhfleet",
+        description="Distributed cooperative control of type (1,2) nonholonomic robots.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("reference", help="centralized reference solution of a scenario")
+    p.add_argument("config", help="scenario TOML file")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--model", choices=("z", "plant"), default="z",
+                   help="integrate the transformed system (4) or the real plants (2)")
+    p.add_argument("--rtol", type=float, default=1e-11, help="relative tolerance")
+    p.add_argument("--atol", type=float, default=1e-12, help="absolute tolerance")
+    p.add_argument("--allow-unproven", action="store_true",
+                   help="run even if the graph or gains break the law's theorem")
+    p.set_defaults(func=_cmd_reference)
+
+    p = sub.add_parser("report", help="figures and report.md of a run directory")
+    p.add_argument("run_dir", help="directory with trajectory.npz and summary.json")
+    p.set_defaults(func=_cmd_report)
+
+    p = sub.add_parser("check", help="validate a scenario and print its theorem check")
+    p.add_argument("config")
+    p.add_argument("--allow-unproven", action="store_true")
+    p.set_defaults(func=_cmd_check)
+
+    _load_runtime_commands()
+    for name, (help_text, add_arguments, run) in _EXTRA.items():
+        p = sub.add_parser(name, help=help_text)
+        add_arguments(p)
+        p.set_defaults(func=run)
+    return parser
+
+
+def _load_runtime_commands() -> None:
+    """Import the runtime's CLI module, which registers its sub-commands, if it is present."""
+    try:
+        import nhfleet.runtime_cli  # noqa: F401
+    except ModuleNotFoundError as exc:
+        if exc.name != "nhfleet.runtime_cli":
+            raise
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``nhfleet`` console script."""
+    from nhfleet.scenario import ConfigError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ConfigError as exc:
+        print(f"nhfleet: config error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
