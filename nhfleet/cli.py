@@ -121,6 +121,7 @@ def _load_runtime_commands() -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``nhfleet`` console script."""
+    from agents.chained import SingularStateError
     from nhfleet.scenario import ConfigError
 
     args = build_parser().parse_args(argv)
@@ -129,6 +130,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"nhfleet: config error: {exc}", file=sys.stderr)
         return 2
+    except SingularStateError as exc:
+        print(f"nhfleet: singular state: {exc}", file=sys.stderr)
+        return 3
     except KeyboardInterrupt:
         return 130
 
