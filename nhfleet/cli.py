@@ -102,6 +102,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--allow-unproven", action="store_true")
     p.set_defaults(func=_cmd_check)
 
+    from nhfleet import bench
+
+    p = sub.add_parser("bench", help="time and compare the reference solver's models")
+    bench.add_arguments(p)
+    p.set_defaults(func=bench.main)
+
     _load_runtime_commands()
     for name, (help_text, add_arguments, run) in _EXTRA.items():
         p = sub.add_parser(name, help=help_text)

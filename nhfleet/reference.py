@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 from scipy.integrate import solve_ivp
 
 from agents.chained import chained_rhs, u_to_nu, z_to_q
-from agents.plant_integrator import ChartSegment, PlantState, integrate_plant
+from agents.plant_integrator import DEFAULT_DELTA, ChartSegment, PlantState, integrate_plant
 from nhfleet.scenario import Scenario
 
 __all__ = ["Model", "ReferenceResult", "solve_reference", "breakpoints", "BREAKPOINT_ORDER"]
@@ -103,6 +103,7 @@ def solve_reference(
     model: Model = "z",
     rtol: float = 1e-11,
     atol: float = 1e-12,
+    chart_delta: float = DEFAULT_DELTA,
 ) -> ReferenceResult:
     """Integrate the scenario's closed loop accurately; see the module docstring.
 
@@ -114,6 +115,9 @@ def solve_reference(
         Integrate the transformed system (4) or the real plants (2).
     rtol, atol : float
         Tolerances of the adaptive solver.
+    chart_delta : float
+        Margin below which a plant leaves the ``beta`` chart near the blow-up point
+        (:mod:`agents.plant_integrator`); 0 keeps every robot in the ``beta`` chart.
     """
     if model not in ("z", "plant"):
         raise ValueError(f"model must be 'z' or 'plant', got {model!r}")
@@ -165,7 +169,7 @@ def solve_reference(
 
         for a, b in itertools.pairwise(cuts):
             state, used = integrate_plant(state, a, b, u_of, tf, offsets, rtol=rtol, atol=atol,
-                                          on_segment=keep)
+                                          delta=chart_delta, on_segment=keep)
             nfev += used
         starts = [seg.t0 for seg in segments]
         states = [segments[max(0, bisect.bisect_right(starts, s) - 1)].state(s) if s > 0
