@@ -1,0 +1,158 @@
+"""Zenoh sessions, message queues and process life cycle shared by the runtime processes.
+
+* :func:`zenoh_config` builds a session configuration with explicit endpoints; multicast
+  scouting is off whenever an endpoint is given (a fleet never discovers strangers).
+* :class:`MessageQueue` is the hand-off from Zenoh callbacks: the callback only appends
+  ``(key, bytes, wall time)`` to a queue, never blocks, and the process's own thread
+  decodes and acts (blocking or Zenoh calls inside a callback back-pressure the session).
+* :class:`StopFlag` turns SIGINT/SIGTERM, a ``stop`` message and the death of the launching
+  parent (``NHFLEET_PARENT_PID``) into one event a main loop polls.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import threading
+import time
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import zenoh
+
+__all__ = [
+    "DEFAULT_ROUTER_ENDPOINT",
+    "PARENT_ENV",
+    "zenoh_config",
+    "MessageQueue",
+    "StopFlag",
+    "state_publisher_options",
+    "put_options",
+]
+
+#: Where the embedded router listens unless told otherwise.
+DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
+#: Environment variable naming the launcher's pid; a child exits when that parent dies.
+PARENT_ENV = "NHFLEET_PARENT_PID"
+
+
+def zenoh_config(
+    mode: str,
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    config_file: str | None = None,
+    multicast: bool = False,
+) -> zenoh.Config:
+    """A Zenoh configuration.
+
+    Parameters
+    ----------
+    mode : {"client", "peer", "router"}
+        Session mode. Agents, emulator and recorder are clients of a router (peers would
+        gossip into a full mesh and bypass it).
+    connect, listen : sequence of str
+        Endpoints such as ``tcp/127.0.0.1:7447``.
+    config_file : str, optional
+        A Zenoh JSON5 configuration file to start from (TLS, authentication, ...);
+        ``mode`` and the endpoints given here override its values.
+    multicast : bool
+        Keep multicast scouting on (off by default: endpoints are explicit).
+    """
+    if mode not in ("client", "peer", "router"):
+        raise ValueError(f"zenoh mode must be client, peer or router, got {mode!r}")
+    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if not multicast:
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    if mode == "peer":
+        conf.insert_json5("scouting/gossip/enabled", "false")
+    return conf
+
+
+def state_publisher_options() -> dict[str, Any]:
+    """Publisher options of every state and delivery message: reliable and blocking.
+
+    The Zenoh default (``DROP``) silently loses bursts; loss must come only from the
+    network emulator.
+    """
+    return {
+        "congestion_control": zenoh.CongestionControl.BLOCK,
+        "reliability": zenoh.Reliability.RELIABLE,
+    }
+
+
+def put_options() -> dict[str, Any]:
+    """Options of a one-off ``session.put`` of a control or status message: blocking."""
+    return {"congestion_control": zenoh.CongestionControl.BLOCK}
+
+
+class MessageQueue:
+    """A never-blocking sink for Zenoh samples, drained by the owning thread."""
+
+    def __init__(self) -> None:
+        self._q: queue.SimpleQueue[tuple[str, bytes, float]] = queue.SimpleQueue()
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        """Zenoh callback: copy the key and payload out and return at once."""
+        self._q.put((str(sample.key_expr), sample.payload.to_bytes(), time.time()))
+
+    def get(self, timeout: float | None = None) -> tuple[str, bytes, float] | None:
+        """Next ``(key, payload, wall time of arrival)``, or None after ``timeout`` s."""
+        try:
+            if timeout is None:
+                return self._q.get()
+            if timeout <= 0:
+                return self._q.get_nowait()
+            return self._q.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def drain(self) -> Iterable[tuple[str, bytes, float]]:
+        """Every queued item, without waiting."""
+        while True:
+            try:
+                yield self._q.get_nowait()
+            except queue.Empty:
+                return
+
+
+class StopFlag:
+    """One event set by SIGINT/SIGTERM, by :meth:`set`, or when the launching parent dies."""
+
+    def __init__(self, install_signals: bool = True, watch_parent: bool = True) -> None:
+        self.event = threading.Event()
+        self.reason = ""
+        if install_signals and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGINT, self._on_signal)
+            signal.signal(signal.SIGTERM, self._on_signal)
+        parent = os.environ.get(PARENT_ENV)
+        if watch_parent and parent and parent.isdigit():
+            threading.Thread(target=self._watch, args=(int(parent),), daemon=True,
+                             name="parent-watch").start()
+
+    def _on_signal(self, signum: int, frame: Any) -> None:
+        self.set(signal.Signals(signum).name)
+
+    def _watch(self, parent: int) -> None:
+        while not self.event.wait(0.5):
+            if os.getppid() != parent:
+                self.set("parent process exited")
+                return
+
+    def set(self, reason: str = "stop requested") -> None:
+        """Request a stop (first reason wins)."""
+        if not self.event.is_set():
+            self.reason = reason
+        self.event.set()
+
+    def is_set(self) -> bool:
+        return self.event.is_set()
+
+    def wait(self, timeout: float) -> bool:
+        return self.event.wait(timeout)

@@ -1,0 +1,245 @@
+"""The key space and wire format of a networked fleet: the public contract.
+
+Every process of a fleet (agents, network emulator, recorder, launcher, and any outside
+tool) talks through the keys below, under one key prefix per fleet, so that two fleets
+share one router without crosstalk. Robots are numbered 1..N, as in the paper.
+
+=====================================  =============  ===============================
+key                                    put by         payload ``kind``
+=====================================  =============  ===============================
+``<prefix>/robot/<i>/state``           agent i        ``init`` then ``state``
+``<prefix>/robot/<i>/inbox/<j>``       emulator       ``delivery`` (what i hears of j)
+``<prefix>/robot/<i>/clock``           emulator       ``start``, ``go``, ``grant``, ``stop``
+``<prefix>/robot/<i>/status``          agent i        ``status``
+``<prefix>/emulator/stats``            emulator       ``netstats``
+``<prefix>/emulator/status``           emulator       ``status``
+``<prefix>/recorder/status``           recorder       ``status``
+``<prefix>/control/stop``              launcher/user  ``stop``
+=====================================  =============  ===============================
+
+Liveliness tokens (not payloads): ``<prefix>/robot/<i>/alive``, ``<prefix>/emulator/alive``,
+``<prefix>/recorder/alive``.
+
+Every payload is a msgpack map with string keys, ``v`` (:data:`WIRE_VERSION`) and
+``kind``; floats are IEEE doubles, vectors are arrays of floats. See ``docs/wire.md``.
+:func:`decode` never raises: a malformed or foreign payload gives a
+:class:`WireError` that the caller counts and drops.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+
+__all__ = [
+    "WIRE_VERSION",
+    "DEFAULT_PREFIX_ROOT",
+    "WireError",
+    "Keys",
+    "encode",
+    "decode",
+    "decode_kind",
+    "validate_prefix",
+    "parse_robot_key",
+]
+
+#: Version of the payload schema (the ``v`` field of every message).
+WIRE_VERSION = 1
+#: First chunk of the default prefix: ``nhfleet/<scenario name>``.
+DEFAULT_PREFIX_ROOT = "nhfleet"
+
+_PREFIX_RE = re.compile(r"^[A-Za-z0-9_.\-]+(/[A-Za-z0-9_.\-]+)*$")
+
+#: Fields each kind must carry, with their expected type: "int", "float", "str", "bool",
+#: a vector length (``5`` means a list of 5 numbers), or "map".
+_REQUIRED: dict[str, dict[str, Any]] = {
+    "init": {"robot": "int", "seq": "int", "t": "float", "z": 5, "q": 5},
+    "state": {"robot": "int", "seq": "int", "t": "float", "z": 5, "q": 5, "zdot": 5, "u": 3,
+              "nu": 3},
+    "delivery": {"robot": "int", "to": "int", "seq": "int", "t": "float", "td": "float",
+                 "z": 5, "zdot": 5, "hist": "bool"},
+    "start": {"robot": "int", "clock": "str"},
+    "go": {"robot": "int", "clock": "str", "t0_wall": "float", "time_scale": "float"},
+    "grant": {"robot": "int", "t": "float", "expect": "map"},
+    "stop": {},
+    "status": {"state": "str"},
+    "netstats": {"final": "bool"},
+}
+
+
+class WireError(ValueError):
+    """A payload that is not a valid message of this schema."""
+
+
+def validate_prefix(prefix: str) -> str:
+    """Return ``prefix`` if it is a usable key prefix (no wildcards, no empty chunks)."""
+    if not isinstance(prefix, str) or not _PREFIX_RE.match(prefix):
+        raise ValueError(
+            f"key prefix {prefix!r} must be chunks of letters, digits, '_', '-', '.' "
+            "separated by '/', without wildcards or a trailing '/'"
+        )
+    return prefix
+
+
+@dataclass(frozen=True)
+class Keys:
+    """The key expressions of one fleet under ``prefix``."""
+
+    prefix: str
+
+    def __post_init__(self) -> None:
+        validate_prefix(self.prefix)
+
+    def state(self, i: int) -> str:
+        """Robot ``i``'s published state."""
+        return f"{self.prefix}/robot/{int(i)}/state"
+
+    def inbox(self, i: int, j: int) -> str:
+        """What the emulator delivers to robot ``i`` of robot ``j``'s state."""
+        return f"{self.prefix}/robot/{int(i)}/inbox/{int(j)}"
+
+    def inbox_all(self, i: int) -> str:
+        """Every inbox of robot ``i``."""
+        return f"{self.prefix}/robot/{int(i)}/inbox/*"
+
+    def clock(self, i: int) -> str:
+        """Clock and control messages to robot ``i``."""
+        return f"{self.prefix}/robot/{int(i)}/clock"
+
+    def status(self, i: int) -> str:
+        """Robot ``i``'s status reports."""
+        return f"{self.prefix}/robot/{int(i)}/status"
+
+    def alive(self, i: int) -> str:
+        """Robot ``i``'s liveliness token."""
+        return f"{self.prefix}/robot/{int(i)}/alive"
+
+    @property
+    def all_states(self) -> str:
+        return f"{self.prefix}/robot/*/state"
+
+    @property
+    def all_status(self) -> str:
+        return f"{self.prefix}/robot/*/status"
+
+    @property
+    def all_robot_alive(self) -> str:
+        return f"{self.prefix}/robot/*/alive"
+
+    @property
+    def emulator_stats(self) -> str:
+        return f"{self.prefix}/emulator/stats"
+
+    @property
+    def emulator_status(self) -> str:
+        return f"{self.prefix}/emulator/status"
+
+    @property
+    def emulator_alive(self) -> str:
+        return f"{self.prefix}/emulator/alive"
+
+    @property
+    def recorder_status(self) -> str:
+        return f"{self.prefix}/recorder/status"
+
+    @property
+    def recorder_alive(self) -> str:
+        return f"{self.prefix}/recorder/alive"
+
+    @property
+    def control_stop(self) -> str:
+        return f"{self.prefix}/control/stop"
+
+    @property
+    def everything(self) -> str:
+        return f"{self.prefix}/**"
+
+
+def parse_robot_key(prefix: str, key: str) -> tuple[int, str, int | None] | None:
+    """Split ``<prefix>/robot/<i>/<what>[/<j>]`` into ``(i, what, j)``; None if not one."""
+    head = f"{prefix}/robot/"
+    if not key.startswith(head):
+        return None
+    parts = key[len(head):].split("/")
+    try:
+        i = int(parts[0])
+    except (ValueError, IndexError):
+        return None
+    if len(parts) == 2:
+        return i, parts[1], None
+    if len(parts) == 3:
+        try:
+            return i, parts[1], int(parts[2])
+        except ValueError:
+            return None
+    return None
+
+
+def encode(kind: str, **fields: Any) -> bytes:
+    """Pack a message of ``kind`` (adds ``v`` and ``kind``); floats stay doubles."""
+    return msgpack.packb({"v": WIRE_VERSION, "kind": kind, **fields}, use_bin_type=True)
+
+
+def _check(kind: str, msg: dict[str, Any]) -> None:
+    for name, want in _REQUIRED[kind].items():
+        if name not in msg:
+            raise WireError(f"{kind} message without field {name!r}")
+        value = msg[name]
+        if want == "int":
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif want == "float":
+            ok = isinstance(value, int | float) and not isinstance(value, bool) and (
+                math.isfinite(value)
+            )
+        elif want == "str":
+            ok = isinstance(value, str)
+        elif want == "bool":
+            ok = isinstance(value, bool)
+        elif want == "map":
+            ok = isinstance(value, dict)
+        else:
+            ok = isinstance(value, list | tuple) and len(value) == want and all(
+                isinstance(x, int | float) and not isinstance(x, bool) for x in value
+            )
+        if not ok:
+            raise WireError(f"{kind} message field {name!r} is malformed: {value!r:.80}")
+
+
+def decode(payload: bytes | bytearray | memoryview, kinds: tuple[str, ...] | None = None
+           ) -> dict[str, Any] | WireError:
+    """Unpack and check a payload; return the map, or the :class:`WireError` (never raise).
+
+    Parameters
+    ----------
+    payload : bytes
+        The raw Zenoh payload.
+    kinds : tuple of str, optional
+        Kinds the caller accepts; anything else is a foreign message.
+    """
+    try:
+        msg = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=False)
+    except Exception as exc:  # any decoding failure is a malformed payload
+        return WireError(f"not msgpack: {type(exc).__name__}")
+    if not isinstance(msg, dict):
+        return WireError(f"not a msgpack map but {type(msg).__name__}")
+    if msg.get("v") != WIRE_VERSION:
+        return WireError(f"foreign schema version v={msg.get('v')!r} (expected {WIRE_VERSION})")
+    kind = msg.get("kind")
+    if kind not in _REQUIRED:
+        return WireError(f"unknown kind {kind!r}")
+    if kinds is not None and kind not in kinds:
+        return WireError(f"unexpected kind {kind!r} here (expected one of {kinds})")
+    try:
+        _check(kind, msg)
+    except WireError as exc:
+        return exc
+    return msg
+
+
+def decode_kind(payload: bytes, kind: str) -> dict[str, Any] | WireError:
+    """:func:`decode` accepting one kind only."""
+    return decode(payload, (kind,))

@@ -1,0 +1,310 @@
+"""The launcher: ``nhfleet run CONFIG --out DIR [--clock lockstep|realtime] [--time-scale S]
+[--hold zoh|foh] [--period SECONDS]``.
+
+Starts the fleet as separate OS processes, each a fresh interpreter (``subprocess``; a
+Zenoh session opened before a ``fork`` would hang the child): the Zenoh router (unless
+``--no-router``: then every process connects to ``--connect``), the network emulator, the
+recorder and one agent per robot. While the run goes on it prints the simulated time, the
+consensus spread, the message counts and the drops. At the end, on Ctrl-C, or when a
+process fails, it stops them all in order (agents, emulator, recorder, router), so the
+recording is flushed and no process is left behind; ``DIR`` then holds the run
+(``trajectory.npz``, ``summary.json``) and ``DIR/logs/*.log``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from net.session import DEFAULT_ROUTER_ENDPOINT, PARENT_ENV, MessageQueue, zenoh_config
+from net.wire import Keys, WireError, decode, parse_robot_key
+from nhfleet.runfiles import read_summary
+from nhfleet.runtime_config import add_run_arguments, resolve_run, run_arguments_of
+
+__all__ = ["Child", "Fleet", "add_arguments", "run", "main", "client_endpoint"]
+
+
+def client_endpoint(listen: str) -> str:
+    """The endpoint a local client uses to reach a router listening on ``listen``."""
+    for wild in ("0.0.0.0", "[::]"):
+        listen = listen.replace(f"/{wild}:", "/127.0.0.1:")
+    return listen
+
+
+def _tcp_address(endpoint: str) -> tuple[str, int] | None:
+    proto, _, rest = endpoint.partition("/")
+    if proto not in ("tcp", "tls") or ":" not in rest:
+        return None
+    host, _, port = rest.split("#")[0].rpartition(":")
+    try:
+        return host.strip("[]"), int(port)
+    except ValueError:
+        return None
+
+
+@dataclass
+class Child:
+    """One started process."""
+
+    name: str
+    proc: subprocess.Popen[bytes]
+    log: IO[bytes]
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def signal(self, sig: int) -> None:
+        if self.alive():
+            try:
+                self.proc.send_signal(sig)
+            except ProcessLookupError:
+                pass
+
+    def wait(self, timeout: float) -> int | None:
+        try:
+            return self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return None
+
+
+class Fleet:
+    """The processes of one run and their orderly shutdown."""
+
+    def __init__(self, out: Path) -> None:
+        self.out = out
+        self.logs = out / "logs"
+        self.logs.mkdir(parents=True, exist_ok=True)
+        self.children: dict[str, Child] = {}
+
+    def start(self, name: str, argv: list[str]) -> Child:
+        env = dict(os.environ)
+        env[PARENT_ENV] = str(os.getpid())
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        log = open(self.logs / f"{name}.log", "wb")  # closed in Fleet.stop_all
+        proc = subprocess.Popen([sys.executable, *argv], stdout=log, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, env=env, start_new_session=True)
+        child = Child(name, proc, log)
+        self.children[name] = child
+        return child
+
+    def group(self, prefix: str) -> list[Child]:
+        return [c for n, c in self.children.items() if n.startswith(prefix)]
+
+    def stop_group(self, children: list[Child], grace: float) -> None:
+        """SIGTERM, wait up to ``grace`` s, then SIGKILL."""
+        for c in children:
+            c.signal(signal.SIGTERM)
+        deadline = time.time() + grace
+        for c in children:
+            if c.wait(max(0.0, deadline - time.time())) is None:
+                c.signal(signal.SIGKILL)
+                c.wait(2.0)
+
+    def stop_all(self, recorder_grace: float = 10.0) -> None:
+        """Agents, then the emulator (final statistics), the recorder (flush), the router."""
+        self.stop_group(self.group("agent-"), 5.0)
+        self.stop_group(self.group("emulator"), 5.0)
+        rec = self.group("recorder")
+        for c in rec:  # let it write on its own first: it has everything it will get
+            c.wait(1.0)
+        self.stop_group(rec, recorder_grace)
+        self.stop_group(self.group("router"), 5.0)
+        for c in self.children.values():
+            c.log.close()
+
+    def failed(self) -> list[tuple[str, int]]:
+        return [(n, c.proc.returncode) for n, c in self.children.items()
+                if c.proc.poll() is not None and c.proc.returncode not in (0,)]
+
+
+def _wait_for_router(endpoint: str, router: Child | None, timeout: float = 15.0) -> None:
+    addr = _tcp_address(endpoint)
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if router is not None and not router.alive():
+            raise RuntimeError(
+                f"the router exited at start (code {router.proc.returncode}); is {endpoint} "
+                "already in use? Use --listen with another endpoint, or --no-router to join "
+                f"the router there; see {router.log.name}")
+        if addr is None:
+            time.sleep(0.5)
+            return
+        try:
+            with socket.create_connection(addr, timeout=0.5):
+                return
+        except OSError:
+            time.sleep(0.05)
+    raise RuntimeError(f"no router reachable at {endpoint} after {timeout:.0f} s")
+
+
+class _Progress:
+    """What the launcher shows while the run goes on (its own Zenoh client)."""
+
+    def __init__(self, n: int, keys: Keys, prefix: str) -> None:
+        self.n, self.keys, self.prefix = n, keys, prefix
+        self.z = np.full((n, 5), np.nan)
+        self.t = np.full(n, -1.0)
+        self.states = 0
+        self.stats: dict[str, Any] = {}
+        self.q = MessageQueue()
+
+    def pump(self) -> None:
+        for key, payload, _ in self.q.drain():
+            if key == self.keys.emulator_stats:
+                msg = decode(payload, ("netstats",))
+                if not isinstance(msg, WireError):
+                    self.stats = msg
+                continue
+            parsed = parse_robot_key(self.prefix, key)
+            if parsed is None or parsed[1] != "state":
+                continue
+            msg = decode(payload, ("state",))
+            if isinstance(msg, WireError) or not 1 <= parsed[0] <= self.n:
+                continue
+            self.states += 1
+            i = parsed[0] - 1
+            self.z[i] = msg["z"]
+            self.t[i] = msg["t"]
+
+    def line(self, duration: float, wall: float) -> str:
+        t = float(self.t.min()) if np.all(self.t >= 0) else 0.0
+        spread = float(np.nanmax(np.ptp(self.z, axis=0))) if np.all(np.isfinite(self.z)) else (
+            float("nan"))
+        tot = self.stats.get("totals", {})
+        return (f"t = {t:7.2f} / {duration:.2f} s | spread {spread:9.3e} | states "
+                f"{self.states} | delivered {tot.get('delivered', 0)} | dropped "
+                f"{tot.get('dropped', 0)} | wall {wall:6.1f} s")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``nhfleet run``."""
+    add_run_arguments(parser)
+    parser.add_argument("--out", required=True, metavar="DIR", help="run directory to write")
+    parser.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                        help="where the embedded router listens (default: [runtime] listen, "
+                        f"else {DEFAULT_ROUTER_ENDPOINT})")
+    parser.add_argument("--no-router", action="store_true",
+                        help="start no router: connect every process to --connect")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    parser.add_argument("--progress-interval", type=float, default=1.0, metavar="SECONDS",
+                        help="wall seconds between progress lines")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the fleet; return 0 if the recording is complete."""
+    import zenoh
+
+    scenario, rc = resolve_run(args)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in ("trajectory.npz", "summary.json"):
+        (out / stale).unlink(missing_ok=True)
+    if args.no_router:
+        connect = list(rc.connect)
+    else:
+        listen = list(args.listen or rc.listen)
+        connect = list(args.connect) if args.connect else [client_endpoint(e) for e in listen]
+    child_args = argparse.Namespace(**vars(args))
+    child_args.connect = connect
+    child_args.prefix = rc.prefix
+    common = run_arguments_of(child_args)
+    fleet = Fleet(out)
+    say = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
+    wall0 = time.time()
+    interrupted = False
+    code = 1
+    try:
+        router = None
+        if not args.no_router:
+            rargs = ["-m", "net.router"]
+            for e in listen:
+                rargs += ["--listen", e]
+            if rc.zenoh_config:
+                rargs += ["--zenoh-config", rc.zenoh_config]
+            router = fleet.start("router", rargs)
+        _wait_for_router(connect[0], router)
+        say(f"nhfleet run: {scenario.name}, {scenario.n} robots, {rc.clock} clock, "
+            f"{rc.hold} hold, period {rc.period_s} s, prefix {rc.prefix}, via {connect[0]}")
+        fleet.start("emulator", ["-m", "net.emulator", *common])
+        fleet.start("recorder", ["-m", "nhfleet.recorder", *common, "--out", str(out)])
+        for i in range(1, scenario.n + 1):
+            fleet.start(f"agent-{i}", ["-m", "agents.process", *common, "--robot", str(i)])
+        keys = Keys(rc.prefix)
+        progress = _Progress(scenario.n, keys, rc.prefix)
+        conf = zenoh_config("client", connect, config_file=rc.zenoh_config)
+        with zenoh.open(conf) as session:
+            subs = [session.declare_subscriber(keys.all_states, progress.q),
+                    session.declare_subscriber(keys.emulator_stats, progress.q)]
+            recorder = fleet.children["recorder"]
+            next_line = time.time()
+            while recorder.alive():
+                recorder.wait(0.1)
+                progress.pump()
+                if time.time() >= next_line:
+                    say(progress.line(scenario.duration, time.time() - wall0))
+                    next_line = time.time() + args.progress_interval
+                bad = [(n, c) for n, c in fleet.failed() if n != "recorder"]
+                if bad:
+                    say(f"nhfleet run: {bad[0][0]} exited with code {bad[0][1]}; stopping "
+                        f"(see {fleet.logs / (bad[0][0] + '.log')})")
+                    break
+            progress.pump()
+            for s in subs:
+                s.undeclare()
+        code = 0 if recorder.proc.poll() == 0 else 1
+    except KeyboardInterrupt:
+        interrupted = True
+        say("nhfleet run: interrupted; stopping every process and flushing the recording")
+    except RuntimeError as exc:
+        print(f"nhfleet run: {exc}", file=sys.stderr, flush=True)
+    finally:
+        try:
+            fleet.stop_all()
+        except KeyboardInterrupt:
+            for c in fleet.children.values():
+                c.signal(signal.SIGKILL)
+    summary_path = out / "summary.json"
+    if summary_path.exists():
+        s = read_summary(out)
+        rec = s.get("recording", {})
+        tot = (s.get("network") or {}).get("totals", {})
+        say(f"wrote {out}/trajectory.npz and summary.json: {rec.get('samples_received')} of "
+            f"{rec.get('samples_expected')} samples ({rec.get('reason')}); delivered "
+            f"{tot.get('delivered')}, dropped {tot.get('dropped')}; wall "
+            f"{time.time() - wall0:.1f} s")
+        say("final spread: " + ", ".join(f"{k} {v:.2e}" for k, v in s["final_spread"].items()))
+        if not rec.get("complete"):
+            code = code or 1
+    else:
+        print(f"nhfleet run: no recording was written; see {fleet.logs}", file=sys.stderr)
+        code = code or 1
+    return 130 if interrupted else code
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``python -m nhfleet.launcher``."""
+    from nhfleet.scenario import ConfigError
+
+    parser = argparse.ArgumentParser(prog="python -m nhfleet.launcher",
+                                     description="Run a networked fleet.")
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except ConfigError as exc:
+        print(f"nhfleet run: config error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

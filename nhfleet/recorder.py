@@ -1,0 +1,298 @@
+"""The recorder: ``python -m nhfleet.recorder CONFIG --out DIR``.
+
+It subscribes to every robot's state (``<prefix>/robot/*/state``), the robots' and the
+emulator's status and the emulator's statistics, and writes ``DIR/trajectory.npz`` and
+``DIR/summary.json`` with the schema of the reference solver (:func:`nhfleet.runfiles.write_run`):
+``t`` on the uniform grid of the control period (thinned to the scenario's ``output_dt_s``
+when that is a whole number of periods), ``z``, ``q``, ``nu``, ``u`` per robot 1..N.
+
+No sample is lost silently: each sample is filed by its sequence number; a missing one is
+left as NaN, marked in the extra array ``received`` (T, N) and listed, per robot, as the
+ranges of missing sequence numbers in ``summary.json`` (``recording.gaps``). The summary also
+holds the emulator's final network statistics (``network``), the robots' last status
+(``agents``) and the runtime configuration (``runtime``).
+
+It writes when every robot's last sample and the emulator's final statistics are in, or
+on SIGINT/SIGTERM, a ``stop`` message or the launcher's exit (then ``recording.complete``
+is false).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from net.session import MessageQueue, StopFlag, zenoh_config
+from net.wire import Keys, WireError, decode, parse_robot_key
+from nhfleet.runfiles import SCHEMA_VERSION, write_run
+from nhfleet.runtime_config import RuntimeConfig, add_run_arguments, resolve_run
+from nhfleet.scenario import ConfigError, Scenario
+
+__all__ = ["Recording", "gap_ranges", "add_arguments", "run", "main"]
+
+#: How long the recorder waits for the emulator's final statistics after the last sample.
+STATS_TIMEOUT_S = 10.0
+
+
+def gap_ranges(received: np.ndarray) -> list[list[int]]:
+    """Ranges ``[first, last]`` of missing sequence numbers in a boolean mask."""
+    out: list[list[int]] = []
+    missing = np.flatnonzero(~received)
+    if missing.size == 0:
+        return out
+    start = prev = int(missing[0])
+    for m in missing[1:]:
+        m = int(m)
+        if m != prev + 1:
+            out.append([start, prev])
+            start = m
+        prev = m
+    out.append([start, prev])
+    return out
+
+
+class Recording:
+    """Samples of a run filed by robot and sequence number."""
+
+    def __init__(self, scenario: Scenario, rc: RuntimeConfig) -> None:
+        self.sc, self.rc = scenario, rc
+        self.n = scenario.n
+        self.K = rc.steps(scenario.duration)
+        T, n = self.K + 1, self.n
+        self.z = np.full((T, n, 5), np.nan)
+        self.q = np.full((T, n, 5), np.nan)
+        self.u = np.full((T, n, 3), np.nan)
+        self.nu = np.full((T, n, 3), np.nan)
+        self.tw = np.full((T, n), np.nan)
+        self.received = np.zeros((T, n), dtype=bool)
+        self.saturated = np.zeros((T, n), dtype=bool)
+        self.duplicates = 0
+        self.out_of_range = 0
+        self.malformed = 0
+        self.malformed_examples: list[str] = []
+        self.netstats: dict[str, Any] | None = None
+        self.agent_status: dict[str, Any] = {}
+        self.emulator_status: dict[str, Any] | None = None
+        self.inits = 0
+        self.messages = 0
+
+    def _bad(self, what: str) -> None:
+        self.malformed += 1
+        if len(self.malformed_examples) < 10:
+            self.malformed_examples.append(what)
+
+    def handle(self, keys: Keys, key: str, payload: bytes) -> None:
+        """File one message (never raises on a bad payload)."""
+        if key == keys.emulator_stats:
+            msg = decode(payload, ("netstats",))
+            if isinstance(msg, WireError):
+                self._bad(f"{key}: {msg}")
+            elif msg["final"] or self.netstats is None or not self.netstats.get("final"):
+                self.netstats = msg
+            return
+        if key == keys.emulator_status:
+            msg = decode(payload, ("status",))
+            if not isinstance(msg, WireError):
+                self.emulator_status = msg
+            return
+        parsed = parse_robot_key(self.rc.prefix, key)
+        if parsed is None or parsed[2] is not None:
+            return
+        robot, what, _ = parsed
+        if what == "status":
+            msg = decode(payload, ("status",))
+            if isinstance(msg, WireError):
+                self._bad(f"{key}: {msg}")
+            else:
+                self.agent_status[str(robot)] = msg
+            return
+        if what != "state":
+            return
+        msg = decode(payload, ("init", "state"))
+        if isinstance(msg, WireError):
+            self._bad(f"{key}: {msg}")
+            return
+        if msg["robot"] != robot or not 1 <= robot <= self.n:
+            self._bad(f"{key}: robot field {msg['robot']} does not match the key")
+            return
+        if msg["kind"] == "init":
+            self.inits += 1
+            return
+        k, i = int(msg["seq"]), robot - 1
+        if not 0 <= k <= self.K:
+            self.out_of_range += 1
+            return
+        if self.received[k, i]:
+            self.duplicates += 1
+            return
+        self.messages += 1
+        self.received[k, i] = True
+        self.z[k, i] = msg["z"]
+        self.q[k, i] = msg["q"]
+        self.u[k, i] = msg["u"]
+        self.nu[k, i] = msg["nu"]
+        tw = msg.get("tw")
+        self.tw[k, i] = tw if isinstance(tw, float) else np.nan
+        self.saturated[k, i] = bool(msg.get("saturated", False))
+
+    @property
+    def last_in(self) -> bool:
+        """Every robot's last sample has arrived."""
+        return bool(self.received[self.K].all())
+
+    def progress(self) -> float:
+        """Simulated time up to which every robot has reported, s."""
+        done = self.received.all(axis=1)
+        k = int(np.argmin(done)) if not done.all() else self.K + 1
+        return (k - 1) * self.rc.period_s
+
+    def write(self, out_dir: str | Path, complete: bool, reason: str) -> dict[str, Any]:
+        """Write the run directory; return its summary."""
+        h, K = self.rc.period_s, self.K
+        m = round(self.sc.output_dt / h)
+        if m < 1 or abs(m * h - self.sc.output_dt) > 1e-9 or K % m:
+            m = 1
+        rows = np.arange(0, K + 1, m)
+        t = rows * h
+        gaps = {str(i + 1): gap_ranges(self.received[:, i]) for i in range(self.n)}
+        recording = {
+            "complete": complete,
+            "reason": reason,
+            "period_s": h,
+            "recorded_every_periods": m,
+            "samples_expected": int((K + 1) * self.n),
+            "samples_received": int(self.received.sum()),
+            "missing_samples": int((~self.received).sum()),
+            "gaps": {k: v for k, v in gaps.items() if v},
+            "duplicates": self.duplicates,
+            "out_of_range": self.out_of_range,
+            "malformed": self.malformed,
+            "malformed_examples": self.malformed_examples,
+            "init_samples": self.inits,
+            "saturated_samples": int(self.saturated.sum()),
+        }
+        extra = {
+            "producer": {"kind": "network", "clock": self.rc.clock, "hold": self.rc.hold,
+                         "period_s": h, "time_scale": self.rc.time_scale,
+                         "prefix": self.rc.prefix},
+            "runtime": self.rc.to_json(),
+            "recording": recording,
+            "network": self.netstats,
+            "agents": self.agent_status,
+            "emulator_status": self.emulator_status,
+        }
+        arrays = {"received": self.received[rows], "saturated": self.saturated[rows],
+                  "publish_wall_s": self.tw[rows]}
+        try:
+            return write_run(out_dir, self.sc, t, self.z[rows], self.q[rows], self.nu[rows],
+                             self.u[rows], extra_summary=extra, extra_arrays=arrays)
+        except ValueError as exc:
+            # e.g. no sample at all: the figures of merit are undefined, the data is not
+            return self._write_raw(Path(out_dir), t, rows, extra, arrays, str(exc))
+
+    def _write_raw(self, out: Path, t: np.ndarray, rows: np.ndarray, extra: dict[str, Any],
+                   arrays: dict[str, np.ndarray], error: str) -> dict[str, Any]:
+        """Same files without the figures of merit, when they cannot be computed."""
+        out.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(out / "trajectory.npz", t=t, z=self.z[rows], q=self.q[rows],
+                            nu=self.nu[rows], u=self.u[rows],
+                            robots=np.arange(1, self.n + 1), **arrays)
+        summary = {"schema_version": SCHEMA_VERSION, "scenario": self.sc.name,
+                   "source": self.sc.source, "config": self.sc.raw,
+                   "summary_error": f"figures of merit not computed: {error}", **extra}
+        (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+        return summary
+
+
+def record(scenario: Scenario, rc: RuntimeConfig, out_dir: str | Path, session: zenoh.Session,
+           stop: StopFlag) -> int:
+    """Record one run into ``out_dir``."""
+    keys = Keys(rc.prefix)
+    rec = Recording(scenario, rc)
+    q = MessageQueue()
+    subs = [session.declare_subscriber(k, q) for k in (
+        keys.all_states, keys.all_status, keys.emulator_stats, keys.emulator_status,
+        keys.control_stop)]
+    token = session.liveliness().declare_token(keys.recorder_alive)
+    idle_limit = rc.start_timeout_s + 5.0
+    last_msg = time.time()
+    last_in_at: float | None = None
+    reason = "all samples and the final network statistics"
+    complete = True
+    while True:
+        item = q.get(timeout=0.1)
+        now = time.time()
+        if item is not None:
+            last_msg = now
+            key, payload, _ = item
+            if key == keys.control_stop:
+                stop.set("stop message")
+            else:
+                rec.handle(keys, key, payload)
+            for key, payload, _ in q.drain():
+                rec.handle(keys, key, payload)
+        if rec.last_in and last_in_at is None:
+            last_in_at = now
+        final_stats = rec.netstats is not None and rec.netstats.get("final")
+        if rec.last_in and final_stats:
+            break
+        if last_in_at is not None and now - last_in_at > STATS_TIMEOUT_S:
+            reason = "all samples; no final network statistics from the emulator"
+            break
+        if final_stats and not rec.last_in and now - last_msg > 2.0:
+            complete, reason = False, "the emulator ended the run before the last samples"
+            break
+        if stop.is_set():
+            for key, payload, _ in q.drain():
+                rec.handle(keys, key, payload)
+            complete, reason = rec.last_in, f"stopped: {stop.reason}"
+            break
+        if now - last_msg > idle_limit:
+            complete, reason = False, f"no message for {idle_limit:.0f} s"
+            break
+    summary = rec.write(out_dir, complete, reason)
+    token.undeclare()
+    for s in subs:
+        s.undeclare()
+    print(f"recorder: wrote {out_dir} ({summary['recording']['samples_received']} of "
+          f"{summary['recording']['samples_expected']} samples, {reason})", flush=True)
+    return 0 if complete else 3
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``nhfleet recorder`` / ``python -m nhfleet.recorder``."""
+    add_run_arguments(parser)
+    parser.add_argument("--out", required=True, help="run directory to write")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Record one run (see :func:`record`)."""
+    stop = StopFlag()
+    scenario, rc = resolve_run(args)
+    conf = zenoh_config("client", rc.connect, config_file=rc.zenoh_config)
+    with zenoh.open(conf) as session:
+        return record(scenario, rc, args.out, session, stop)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``python -m nhfleet.recorder``."""
+    parser = argparse.ArgumentParser(prog="python -m nhfleet.recorder",
+                                     description="Record a networked run.")
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except ConfigError as exc:
+        print(f"recorder: config error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
