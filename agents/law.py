@@ -79,6 +79,19 @@ EQUATIONS: dict[int, _Theorem] = {
 }
 
 
+#: How messages name each parameter: the scenario file's field.
+FIELDS: dict[str, str] = {
+    "adjacency": "[graph] adjacency_per_s",
+    "p": "[law] p_per_s",
+    "q": "[law] q_per_s",
+    "k": "[law] k_per_s",
+    "tau": "[delay]",
+    "offsets": "[formation] offsets_m",
+}
+#: The pinned (zero-consensus) counterpart of each unpinned law.
+_PINNED = {17: 22, 27: 31}
+
+
 class AssumptionError(ValueError):
     """A configuration breaks the assumption of the theorem its law relies on."""
 
@@ -181,23 +194,23 @@ class Law:
                 f"law.equation = {self.equation!r}: must be one of {sorted(EQUATIONS)} "
                 "(the paper's Eqs. 17, 22, 27, 31)"
             )
-        A = validate_adjacency(self.adjacency)
+        A = validate_adjacency(self.adjacency, FIELDS["adjacency"])
         n = A.shape[0]
         object.__setattr__(self, "adjacency", A)
         tau = np.zeros((n, n)) if self.tau is None else np.asarray(self.tau, dtype=float)
         if tau.shape != (n, n) or not np.all(np.isfinite(tau)) or np.any(tau < 0):
-            raise ValueError(f"delay matrix must be {n} x {n}, finite and >= 0 (s)")
+            raise ValueError(f"{FIELDS['tau']} delays must be {n} x {n}, finite and >= 0 s")
         object.__setattr__(self, "tau", np.where(A > 0, tau, 0.0))
         for name in ("p", "q", "k"):
-            vec = _as_vector(getattr(self, name), n, f"law.{name}")
+            vec = _as_vector(getattr(self, name), n, FIELDS[name])
             if np.any(vec < 0):
-                raise ValueError(f"law.{name} has a negative gain; Theorems 2 and 4 need >= 0")
+                raise ValueError(f"{FIELDS[name]} has a negative gain; Theorems 2 and 4 need >= 0")
             object.__setattr__(self, name, vec)
         if self.offsets is not None:
             off = np.asarray(self.offsets, dtype=float)
             if off.shape != (n, 2) or not np.all(np.isfinite(off)):
                 raise ValueError(
-                    f"formation.offsets_m must be {n} pairs [p_x, p_y], got {off.shape}"
+                    f"{FIELDS['offsets']} must be {n} pairs [p_x, p_y], got {off.shape}"
                 )
             object.__setattr__(self, "offsets", off)
 
@@ -229,40 +242,44 @@ class Law:
         out: list[str] = []
         if spec.assumption == 1:
             if not has_spanning_tree(A):
-                out.append(f"{where}, Assumption 1: graph.adjacency has no directed spanning tree")
+                out.append(
+                    f"{where}, Assumption 1: {FIELDS['adjacency']} has no directed spanning tree"
+                )
             if not is_balanced(A):
                 rows, cols = A.sum(axis=1), A.sum(axis=0)
                 out.append(
-                    f"{where}, Assumption 1: graph.adjacency is not balanced (in-degrees "
+                    f"{where}, Assumption 1: {FIELDS['adjacency']} is not balanced (in-degrees "
                     f"{np.round(rows, 6).tolist()} != out-degrees {np.round(cols, 6).tolist()})"
                 )
         else:
             if not is_bidirectional(A):
                 i, j = np.argwhere(~np.isclose(A, A.T, rtol=0, atol=1e-12))[0]
                 out.append(
-                    f"{where}, Assumption 2: graph.adjacency is not bidirectional "
+                    f"{where}, Assumption 2: {FIELDS['adjacency']} is not bidirectional "
                     f"(a_{i + 1}{j + 1} = {A[i, j]} but a_{j + 1}{i + 1} = {A[j, i]})"
                 )
             if not is_strongly_connected(A):
-                out.append(f"{where}, Assumption 2: graph.adjacency is not strongly connected")
+                out.append(
+                    f"{where}, Assumption 2: {FIELDS['adjacency']} is not strongly connected"
+                )
         if spec.pinning:
             for name in ("p", "q", "k"):
                 if not np.sum(getattr(self, name)) > 0:
                     out.append(
-                        f"{where}: sum of law.{name} must be > 0 (at least one robot pinned); "
-                        f"got all zero"
+                        f"{where}: the sum of {FIELDS[name]} must be > 0 (at least one robot "
+                        "pinned); got all zero"
                     )
         else:
             for name in ("p", "q", "k"):
                 if np.any(getattr(self, name) != 0):
                     out.append(
-                        f"law ({self.equation}) has no pinning gains but law.{name} is non-zero; "
-                        f"use law {self.equation + 5} (pinning) or set law.{name} to zero"
+                        f"law ({self.equation}) has no pinning gains but {FIELDS[name]} is "
+                        f"non-zero; use law {_PINNED[self.equation]} (pinning) or set it to zero"
                     )
         if not spec.delays and self.has_delay:
             out.append(
                 f"{where}, which assumes no communication delay, but delays are configured; "
-                f"use law {27 if self.equation == 17 else 31} for delayed links"
+                f"use law {27 if self.equation == 17 else 31} for delayed links, or remove [delay]"
             )
         return out
 

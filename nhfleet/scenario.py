@@ -244,7 +244,10 @@ def parse_scenario(
     name = str(sc.get("name", Path(source).stem))
     duration = r.number("scenario", "duration_s", positive=True)
     output_dt = r.number("scenario", "output_dt_s", 0.01, positive=True)
-    seed = int(r.number("scenario", "seed", 0, nonneg=True))
+    seed_f = r.number("scenario", "seed", 0, nonneg=True)
+    if seed_f != int(seed_f):
+        raise r.error("[scenario] seed", f"must be a non-negative integer, got {seed_f}")
+    seed = int(seed_f)
 
     tf = Transform(
         l_r=r.number("robot", "l_r_m", 0.5, positive=True),
@@ -282,18 +285,11 @@ def parse_scenario(
     if "offsets_m" in r.table("formation"):
         offsets = r.matrix("formation", "offsets_m", (n, 2))
 
+    gains = {name[0]: _gains(r, name, n) for name in ("p_per_s", "q_per_s", "k_per_s")}
     try:
-        law = Law(
-            equation=int(equation),
-            adjacency=A,
-            tau=tau,
-            p=_gains(r, "p_per_s", n),
-            q=_gains(r, "q_per_s", n),
-            k=_gains(r, "k_per_s", n),
-            offsets=offsets,
-        )
+        law = Law(equation=int(equation), adjacency=A, tau=tau, offsets=offsets, **gains)
     except ValueError as exc:
-        raise r.error("[law]/[graph]", str(exc)) from None
+        raise ConfigError(f"{source}: {exc}") from None
     if enforce:
         try:
             law.require_assumptions()

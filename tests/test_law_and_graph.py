@@ -230,10 +230,10 @@ REFUSALS = [
     pytest.param("paper-case1-eq22", {"graph__adjacency_per_s": UNBALANCED_A1},
                  ["Theorem 2", "Assumption 1", "not balanced"], id="22-unbalanced"),
     pytest.param("paper-case1-eq22", {"law__p_per_s": [0.0] * 4},
-                 ["Theorem 2", "law.p", "> 0"], id="22-zero-p"),
+                 ["Theorem 2", "p_per_s", "> 0"], id="22-zero-p"),
     pytest.param("paper-case1-eq22", {"law__p_per_s": None, "law__q_per_s": None,
                                       "law__k_per_s": None},
-                 ["Theorem 2", "law.p", "law.q", "law.k"], id="22-no-pinning"),
+                 ["Theorem 2", "p_per_s", "q_per_s", "k_per_s"], id="22-no-pinning"),
     pytest.param("case2-eq27-tau0.5", {"graph__adjacency_per_s": A1.tolist()},
                  ["Theorem 3", "Assumption 2", "not bidirectional"], id="27-directed"),
     pytest.param("case2-eq27-tau0.5", {"graph__adjacency_per_s": TWO_PAIRS.tolist()},
@@ -241,11 +241,11 @@ REFUSALS = [
     pytest.param("paper-case2-eq31-tau0.5", {"graph__adjacency_per_s": A1.tolist()},
                  ["Theorem 4", "Assumption 2", "not bidirectional"], id="31-directed"),
     pytest.param("paper-case2-eq31-tau0.5", {"law__k_per_s": [0.0] * 4},
-                 ["Theorem 4", "law.k"], id="31-zero-k"),
+                 ["Theorem 4", "k_per_s"], id="31-zero-k"),
     pytest.param("paper-case1-eq17", {"delay__tau_s": 0.5},
                  ["Theorem 1", "delay", "law 27"], id="17-with-delay"),
     pytest.param("paper-case1-eq17", {"law__p_per_s": 0.5},
-                 ["law (17)", "law.p", "law 22"], id="17-with-pinning"),
+                 ["law (17)", "p_per_s", "law 22"], id="17-with-pinning"),
 ]
 
 

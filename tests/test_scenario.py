@@ -163,9 +163,6 @@ def test_bad_field_gives_config_error_naming_it(
     assert str(info.value).startswith("bad.toml: ")
 
 
-@pytest.mark.xfail(strict=True, reason="library bug: a [law] gain error raised inside the "
-                   "Law(...) try block is wrapped twice ('bad.toml: [law]/[graph]: bad.toml: "
-                   "[law] p_per_s: ...'); see nhfleet/scenario.py parse_scenario")
 def test_bad_gain_message_names_the_file_once() -> None:
     data = _with(load_toml("paper-case1-eq22"), law__p_per_s=[-0.5, 0, 0, 0])
     with pytest.raises(ConfigError) as info:
