@@ -35,6 +35,7 @@ from net.session import (
     StopFlag,
     put_options,
     state_publisher_options,
+    yield_cpu,
     zenoh_config,
 )
 from net.wire import Keys, WireError, decode, encode, parse_robot_key
@@ -294,6 +295,8 @@ def run(args: argparse.Namespace) -> int:
     """Run robot ``args.robot`` until its last sample or a stop."""
     stop = StopFlag()
     scenario, rc = resolve_run(args)
+    if rc.clock == "realtime":
+        yield_cpu()
     conf = zenoh_config("client", rc.connect, config_file=rc.zenoh_config)
     with zenoh.open(conf) as session:
         return Agent(scenario, rc, args.robot, session, stop).run()

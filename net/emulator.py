@@ -19,7 +19,7 @@ Clocks
     how many deliveries per link it must hold first. ``D = 0`` makes this a barrier per
     period; ``D >= h`` lets agents run ahead by ``D``, as conservative parallel simulation.
 ``realtime``
-    A scheduler thread puts each delivery at the wall time ``tw + (tau_ij + jitter) /
+    The emulator's one thread puts each delivery at the wall time ``tw + (tau_ij + jitter) /
     time_scale`` (``tw``: the sender's publish time) and records how late it was.
 
 Start: the emulator waits for the liveliness tokens of robots 1..N and of the recorder,
@@ -36,7 +36,6 @@ import heapq
 import itertools
 import math
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -47,6 +46,7 @@ import zenoh
 from net.session import (
     MessageQueue,
     StopFlag,
+    claim_cpu,
     put_options,
     state_publisher_options,
     zenoh_config,
@@ -64,6 +64,10 @@ from nhfleet.scenario import ConfigError, Scenario
 __all__ = ["LinkStats", "LinkModel", "Emulator", "add_arguments", "run", "main"]
 
 _EPS = 1e-9
+#: Realtime: no incoming sample is handled when a delivery is due within this, s.
+_EARLY_S = 0.001
+#: Realtime: the loop sleeps in steps of at most this close to a due time, s.
+_POLL_S = 0.0002
 
 
 @dataclass
@@ -171,11 +175,10 @@ class Emulator:
         self.t0_wall = 0.0
         self._heap: list[tuple[float, int, tuple[int, int], bytes, float]] = []
         self._tie = itertools.count()
-        self._cv = threading.Condition()
-        self._sched_stop = False
         self.started_wall = time.time()
         self.messages_in = 0
         self.status_note = ""
+        self.scheduling = "normal"
 
     # ---------------------------------------------------------------- helpers
     def _bad(self, what: str) -> None:
@@ -277,10 +280,8 @@ class Emulator:
             else:
                 due = tw + delay / self.rc.time_scale
                 td = t + delay
-                with self._cv:
-                    heapq.heappush(self._heap, (due, next(self._tie), key,
-                                                encode("delivery", td=td, **fields), delay))
-                    self._cv.notify()
+                heapq.heappush(self._heap, (due, next(self._tie), key,
+                                            encode("delivery", td=td, **fields), delay))
 
     # ---------------------------------------------------------------- lockstep grants
     def _update_grant(self) -> None:
@@ -299,25 +300,63 @@ class Emulator:
             expect = {str(ln.sender): self.count_le[(ln.sender, i)] for ln in self.in_links[i]}
             self._clock(i, "grant", t=grant, expect=expect)
 
-    # ---------------------------------------------------------------- realtime scheduler
-    def _scheduler(self) -> None:
-        while True:
-            with self._cv:
-                while not self._sched_stop and (
-                    not self._heap or self._heap[0][0] > time.time()
-                ):
-                    wait = None if not self._heap else self._heap[0][0] - time.time()
-                    self._cv.wait(timeout=None if wait is None else max(wait, 0.0))
-                if self._sched_stop:
-                    return
-                due, _, key, payload, delay = heapq.heappop(self._heap)
+    def _lockstep_loop(self) -> None:
+        next_stats = time.time() + self.rc.network.stats_interval_s
+        while len(self.finished) < self.n and not self.stop.is_set():
+            item = self.q.get(timeout=0.05)
+            if item is not None:
+                self._handle(*item)
+                for more in self.q.drain():
+                    self._handle(*more)
+            self._update_grant()
+            if time.time() >= next_stats:
+                self._publish_stats(final=False)
+                next_stats = time.time() + self.rc.network.stats_interval_s
+
+    # ---------------------------------------------------------------- realtime deliveries
+    def _deliver_due(self) -> float:
+        """Put every delivery that is due; return the wall time of the next one (inf)."""
+        heap = self._heap
+        while heap:
+            due = heap[0][0]
+            left = due - time.time()
+            if left > _POLL_S:
+                return due
+            while left > 0:  # close in on the due time with short sleeps
+                time.sleep(left)
+                left = due - time.time()
+            _, _, key, payload, delay = heapq.heappop(heap)
             self.inbox_pub[key].put(payload)
-            now = time.time()
-            link = self.links[key]
-            link.stats.delivered += 1
-            late = (now - due) * self.rc.time_scale
-            link.stats.lateness.append(late)
-            link.stats.delay_minus_configured.append(delay + late - link.tau)
+            late = (time.time() - due) * self.rc.time_scale
+            st = self.links[key].stats
+            st.delivered += 1
+            st.lateness.append(late)
+            st.delay_minus_configured.append(delay + late - self.links[key].tau)
+        return math.inf
+
+    def _realtime_loop(self) -> None:
+        """One thread for incoming samples and deliveries, deliveries first.
+
+        An incoming sample is handled only when no delivery is due within ``_EARLY_S``;
+        handling one takes ~0.1 ms, so a delivery waits for at most that. (A separate
+        delivery thread competes for the GIL and is woken 1-2 ms late on a loaded machine.)
+        """
+        next_stats = time.time() + self.rc.network.stats_interval_s
+        while len(self.finished) < self.n and not self.stop.is_set():
+            next_due = self._deliver_due()
+            wait = min(next_due - time.time() - _EARLY_S, 0.05)
+            item = self.q.get(timeout=wait) if wait > 0 else self.q.get(timeout=0)
+            if item is not None:
+                self._handle(*item)
+            elif wait <= 0:
+                time.sleep(max(0.0, min(next_due - time.time() - _POLL_S, _EARLY_S)))
+            if time.time() >= next_stats and next_due - time.time() > 10 * _EARLY_S:
+                self._publish_stats(final=False)
+                next_stats = time.time() + self.rc.network.stats_interval_s
+        # deliveries still queued come after every robot's last sample: count them
+        for _, _, key, _, _ in self._heap:
+            self.links[key].stats.undelivered_at_end += 1
+        self._heap.clear()
 
     # ---------------------------------------------------------------- statistics
     def stats(self, final: bool) -> dict[str, Any]:
@@ -355,6 +394,7 @@ class Emulator:
             "malformed": self.malformed, "malformed_examples": self.malformed_examples,
             "sequence_gaps": {str(k): v for k, v in self.sequence_gaps.items()},
             "links": links, "network": self.rc.network.to_json(), "note": self.status_note,
+            "scheduling": self.scheduling,
         }
 
     def _publish_stats(self, final: bool) -> None:
@@ -373,7 +413,6 @@ class Emulator:
         subs.append(live.declare_subscriber(ks.all_robot_alive, live_cb, history=True))
         subs.append(live.declare_subscriber(ks.recorder_alive, live_cb, history=True))
         token = live.declare_token(ks.emulator_alive)
-        sched = None
         code = 0
         try:
             need = {ks.alive(i) for i in range(1, self.n + 1)} | {ks.recorder_alive}
@@ -386,33 +425,16 @@ class Emulator:
                              "the init samples of every robot")
             self.t0_wall = time.time() + (0.3 if self.rc.clock == "realtime" else 0.0)
             if self.rc.clock == "realtime":
-                sched = threading.Thread(target=self._scheduler, name="delivery", daemon=True)
-                sched.start()
+                sys.setswitchinterval(2e-4)  # Zenoh callbacks hand over the GIL quickly
+                self.scheduling = claim_cpu()
             for i in range(1, self.n + 1):
                 self._clock(i, "go", clock=self.rc.clock, t0_wall=self.t0_wall,
                             time_scale=self.rc.time_scale, steps=self.K, period=self.h)
             self._status("running")
-            next_stats = time.time() + self.rc.network.stats_interval_s
-            while len(self.finished) < self.n and not self.stop.is_set():
-                item = self.q.get(timeout=0.05)
-                if item is not None:
-                    self._handle(*item)
-                    for more in self.q.drain():
-                        self._handle(*more)
-                if self.rc.clock == "lockstep":
-                    self._update_grant()
-                if time.time() >= next_stats:
-                    self._publish_stats(final=False)
-                    next_stats = time.time() + self.rc.network.stats_interval_s
-            if sched is not None:
-                # deliveries still queued come after every robot's last sample: count them
-                with self._cv:
-                    self._sched_stop = True
-                    for _, _, key, _, _ in self._heap:
-                        self.links[key].stats.undelivered_at_end += 1
-                    self._heap.clear()
-                    self._cv.notify()
-                sched.join(timeout=2)
+            if self.rc.clock == "realtime":
+                self._realtime_loop()
+            else:
+                self._lockstep_loop()
             complete = len(self.finished) == self.n
             if not complete:
                 code = 1 if self.status_note else 0

@@ -5,6 +5,8 @@
 * :class:`MessageQueue` is the hand-off from Zenoh callbacks: the callback only appends
   ``(key, bytes, wall time)`` to a queue, never blocks, and the process's own thread
   decodes and acts (blocking or Zenoh calls inside a callback back-pressure the session).
+* :func:`yield_cpu` lowers a realtime agent or recorder below the router and emulator;
+  :func:`claim_cpu` raises the realtime emulator where the OS allows it.
 * :class:`StopFlag` turns SIGINT/SIGTERM, a ``stop`` message and the death of the launching
   parent (``NHFLEET_PARENT_PID``) into one event a main loop polls.
 """
@@ -30,6 +32,8 @@ __all__ = [
     "StopFlag",
     "state_publisher_options",
     "put_options",
+    "yield_cpu",
+    "claim_cpu",
 ]
 
 #: Where the embedded router listens unless told otherwise.
@@ -156,3 +160,41 @@ class StopFlag:
 
     def wait(self, timeout: float) -> bool:
         return self.event.wait(timeout)
+
+
+def yield_cpu() -> None:
+    """Realtime: let the router and the network emulator preempt this process at once.
+
+    Their wake-ups set the emulated delays; under the kernel's fair scheduler a task that
+    wakes while agents integrate can wait a whole time slice (~3 ms on this machine), far
+    above the delay accuracy the emulator promises. ``SCHED_IDLE`` (no privilege needed)
+    makes every normal task preempt it on wake-up; it still gets all the idle CPU,
+    which is most of it. Falls back to a higher niceness where ``SCHED_IDLE`` is missing.
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    except (AttributeError, OSError):
+        try:
+            os.nice(5)
+        except OSError:
+            pass
+
+
+def claim_cpu() -> str:
+    """Realtime emulator: ask for the CPU first where the OS allows it; return what it got.
+
+    Tries ``SCHED_FIFO`` at the lowest real-time priority (the emulator sleeps between
+    deliveries, so it never holds a CPU long; the kernel's real-time throttling bounds it
+    anyway), then a lower niceness, else stays as it is. Without privileges the delays are
+    then only as exact as the machine's wake-up latency under load.
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        return "SCHED_FIFO"
+    except (AttributeError, OSError):
+        pass
+    try:
+        os.nice(-5)
+        return "nice -5"
+    except OSError:
+        return "normal"

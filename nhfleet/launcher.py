@@ -24,10 +24,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-import numpy as np
-
-from net.session import DEFAULT_ROUTER_ENDPOINT, PARENT_ENV, MessageQueue, zenoh_config
-from net.wire import Keys, WireError, decode, parse_robot_key
+from net.session import (
+    DEFAULT_ROUTER_ENDPOINT,
+    PARENT_ENV,
+    MessageQueue,
+    yield_cpu,
+    zenoh_config,
+)
+from net.wire import Keys, WireError, decode
 from nhfleet.runfiles import read_summary
 from nhfleet.runtime_config import add_run_arguments, resolve_run, run_arguments_of
 
@@ -148,42 +152,26 @@ def _wait_for_router(endpoint: str, router: Child | None, timeout: float = 15.0)
 
 
 class _Progress:
-    """What the launcher shows while the run goes on (its own Zenoh client)."""
+    """What the launcher shows: the recorder's progress reports (its own Zenoh client)."""
 
-    def __init__(self, n: int, keys: Keys, prefix: str) -> None:
-        self.n, self.keys, self.prefix = n, keys, prefix
-        self.z = np.full((n, 5), np.nan)
-        self.t = np.full(n, -1.0)
-        self.states = 0
-        self.stats: dict[str, Any] = {}
+    def __init__(self, keys: Keys) -> None:
+        self.keys = keys
+        self.report: dict[str, Any] = {}
         self.q = MessageQueue()
 
     def pump(self) -> None:
-        for key, payload, _ in self.q.drain():
-            if key == self.keys.emulator_stats:
-                msg = decode(payload, ("netstats",))
-                if not isinstance(msg, WireError):
-                    self.stats = msg
-                continue
-            parsed = parse_robot_key(self.prefix, key)
-            if parsed is None or parsed[1] != "state":
-                continue
-            msg = decode(payload, ("state",))
-            if isinstance(msg, WireError) or not 1 <= parsed[0] <= self.n:
-                continue
-            self.states += 1
-            i = parsed[0] - 1
-            self.z[i] = msg["z"]
-            self.t[i] = msg["t"]
+        for _key, payload, _ in self.q.drain():
+            msg = decode(payload, ("status",))
+            if not isinstance(msg, WireError) and msg.get("state") == "recording":
+                self.report = msg
 
     def line(self, duration: float, wall: float) -> str:
-        t = float(self.t.min()) if np.all(self.t >= 0) else 0.0
-        spread = float(np.nanmax(np.ptp(self.z, axis=0))) if np.all(np.isfinite(self.z)) else (
-            float("nan"))
-        tot = self.stats.get("totals", {})
-        return (f"t = {t:7.2f} / {duration:.2f} s | spread {spread:9.3e} | states "
-                f"{self.states} | delivered {tot.get('delivered', 0)} | dropped "
-                f"{tot.get('dropped', 0)} | wall {wall:6.1f} s")
+        r = self.report
+        spread = r.get("spread", -1.0)
+        shown = f"{spread:9.3e}" if isinstance(spread, float) and spread >= 0 else "      n/a"
+        return (f"t = {max(r.get('t', 0.0), 0.0):7.2f} / {duration:.2f} s | spread {shown} | "
+                f"samples {r.get('samples', 0)} | delivered {r.get('delivered', 0)} | dropped "
+                f"{r.get('dropped', 0)} | missing {r.get('missing', 0)} | wall {wall:6.1f} s")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -239,12 +227,13 @@ def run(args: argparse.Namespace) -> int:
         fleet.start("recorder", ["-m", "nhfleet.recorder", *common, "--out", str(out)])
         for i in range(1, scenario.n + 1):
             fleet.start(f"agent-{i}", ["-m", "agents.process", *common, "--robot", str(i)])
+        if rc.clock == "realtime":
+            yield_cpu()  # after the children are started: they do not inherit it
         keys = Keys(rc.prefix)
-        progress = _Progress(scenario.n, keys, rc.prefix)
+        progress = _Progress(keys)
         conf = zenoh_config("client", connect, config_file=rc.zenoh_config)
         with zenoh.open(conf) as session:
-            subs = [session.declare_subscriber(keys.all_states, progress.q),
-                    session.declare_subscriber(keys.emulator_stats, progress.q)]
+            subs = [session.declare_subscriber(keys.recorder_status, progress.q)]
             recorder = fleet.children["recorder"]
             next_line = time.time()
             while recorder.alive():

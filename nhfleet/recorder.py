@@ -29,14 +29,16 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from net.session import MessageQueue, StopFlag, zenoh_config
-from net.wire import Keys, WireError, decode, parse_robot_key
+from net.session import MessageQueue, StopFlag, put_options, yield_cpu, zenoh_config
+from net.wire import Keys, WireError, decode, encode, parse_robot_key
 from nhfleet.runfiles import SCHEMA_VERSION, write_run
 from nhfleet.runtime_config import RuntimeConfig, add_run_arguments, resolve_run
 from nhfleet.scenario import ConfigError, Scenario
 
 __all__ = ["Recording", "gap_ranges", "add_arguments", "run", "main"]
 
+#: Wall seconds between the recorder's progress reports on ``<prefix>/recorder/status``.
+PROGRESS_INTERVAL_S = 0.5
 #: How long the recorder waits for the emulator's final statistics after the last sample.
 STATS_TIMEOUT_S = 10.0
 
@@ -142,6 +144,11 @@ class Recording:
         self.tw[k, i] = tw if isinstance(tw, float) else np.nan
         self.saturated[k, i] = bool(msg.get("saturated", False))
 
+    def agents_done(self) -> bool:
+        """Every robot has sent a final status (done, stopped or error)."""
+        return all(self.agent_status.get(str(i), {}).get("state") in ("done", "stopped", "error")
+                   for i in range(1, self.n + 1))
+
     @property
     def last_in(self) -> bool:
         """Every robot's last sample has arrived."""
@@ -152,6 +159,19 @@ class Recording:
         done = self.received.all(axis=1)
         k = int(np.argmin(done)) if not done.all() else self.K + 1
         return (k - 1) * self.rc.period_s
+
+    def progress_report(self) -> dict[str, Any]:
+        """What the recorder's ``status`` messages say: time, spread, counts."""
+        t = self.progress()
+        k = round(t / self.rc.period_s)
+        spread = float(np.max(np.ptp(self.z[k], axis=0))) if k >= 0 else float("nan")
+        tot = (self.netstats or {}).get("totals", {})
+        return {"state": "recording", "t": t, "duration": self.sc.duration,
+                "spread": spread if np.isfinite(spread) else -1.0,
+                "samples": self.messages, "delivered": int(tot.get("delivered", 0)),
+                "dropped": int(tot.get("dropped", 0)),
+                "missing": int((~self.received[: max(k, 0) + 1]).sum()),
+                "malformed": self.malformed}
 
     def write(self, out_dir: str | Path, complete: bool, reason: str) -> dict[str, Any]:
         """Write the run directory; return its summary."""
@@ -224,6 +244,7 @@ def record(scenario: Scenario, rc: RuntimeConfig, out_dir: str | Path, session: 
     idle_limit = rc.start_timeout_s + 5.0
     last_msg = time.time()
     last_in_at: float | None = None
+    next_progress = time.time()
     reason = "all samples and the final network statistics"
     complete = True
     while True:
@@ -238,10 +259,14 @@ def record(scenario: Scenario, rc: RuntimeConfig, out_dir: str | Path, session: 
                 rec.handle(keys, key, payload)
             for key, payload, _ in q.drain():
                 rec.handle(keys, key, payload)
+        if now >= next_progress:
+            session.put(keys.recorder_status, encode("status", **rec.progress_report()),
+                        **put_options())
+            next_progress = now + PROGRESS_INTERVAL_S
         if rec.last_in and last_in_at is None:
             last_in_at = now
         final_stats = rec.netstats is not None and rec.netstats.get("final")
-        if rec.last_in and final_stats:
+        if rec.last_in and final_stats and (rec.agents_done() or now - last_in_at > 2.0):
             break
         if last_in_at is not None and now - last_in_at > STATS_TIMEOUT_S:
             reason = "all samples; no final network statistics from the emulator"
@@ -276,6 +301,8 @@ def run(args: argparse.Namespace) -> int:
     """Record one run (see :func:`record`)."""
     stop = StopFlag()
     scenario, rc = resolve_run(args)
+    if rc.clock == "realtime":
+        yield_cpu()  # samples are filed by sequence number: the recorder is not time-critical
     conf = zenoh_config("client", rc.connect, config_file=rc.zenoh_config)
     with zenoh.open(conf) as session:
         return record(scenario, rc, args.out, session, stop)
