@@ -5,6 +5,8 @@ Sub-commands::
     nhfleet reference CONFIG --out DIR [--model z|plant] [--allow-unproven]
     nhfleet report DIR
     nhfleet check CONFIG
+    nhfleet paper --out DIR [--model z|plant]
+    nhfleet compare DIR1 DIR2 ... [--labels A B ...] --out DIR
 """
 
 from __future__ import annotations
@@ -13,8 +15,14 @@ import argparse
 import json
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
-__all__ = ["main", "build_parser", "register"]
+if TYPE_CHECKING:
+    from nhfleet.reference import ReferenceResult
+    from nhfleet.scenario import Scenario
+
+__all__ = ["main", "build_parser", "register", "run_reference"]
 
 #: Extra sub-commands registered by other modules: name -> (add_arguments, run).
 _EXTRA: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None],
@@ -31,18 +39,53 @@ def register(
     _EXTRA[name] = (help_text, add_arguments, run)
 
 
-def _cmd_reference(args: argparse.Namespace) -> int:
+def run_reference(
+    config: str | Path,
+    out: str | Path,
+    *,
+    model: str = "z",
+    rtol: float = 1e-11,
+    atol: float = 1e-12,
+    allow_unproven: bool = False,
+) -> tuple[Scenario, ReferenceResult, dict[str, Any]]:
+    """Solve a scenario with the reference solver and write its run directory.
+
+    Parameters
+    ----------
+    config : str or Path
+        Scenario TOML file.
+    out : str or Path
+        Run directory to write (``trajectory.npz``, ``summary.json``).
+    model : {"z", "plant"}
+        Integrate the transformed system (4) or the real plants (2).
+    rtol, atol : float
+        Tolerances of the adaptive solver.
+    allow_unproven : bool
+        Run even if the graph or gains break the law's theorem.
+
+    Returns
+    -------
+    tuple
+        The scenario, the solver's result and the written summary.
+    """
     from nhfleet.reference import solve_reference
     from nhfleet.runfiles import write_run
     from nhfleet.scenario import load_scenario
 
-    scenario = load_scenario(args.config, allow_unproven=args.allow_unproven)
-    res = solve_reference(scenario, model=args.model, rtol=args.rtol, atol=args.atol)
+    scenario = load_scenario(config, allow_unproven=allow_unproven)
+    res = solve_reference(scenario, model=model, rtol=rtol, atol=atol)
     summary = write_run(
-        args.out, scenario, res.t, res.z, res.q, res.nu, res.u,
+        out, scenario, res.t, res.z, res.q, res.nu, res.u,
         extra_summary={"producer": {"kind": "reference", "model": res.model, "nfev": res.nfev,
-                                    "rtol": args.rtol, "atol": args.atol}},
+                                    "rtol": rtol, "atol": atol}},
     )
+    return scenario, res, summary
+
+
+def _cmd_reference(args: argparse.Namespace) -> int:
+    scenario, res, summary = run_reference(
+        args.config, args.out, model=args.model, rtol=args.rtol, atol=args.atol,
+        allow_unproven=args.allow_unproven)
     print(f"wrote {args.out}/trajectory.npz and summary.json "
           f"({res.t.size} samples, {scenario.n} robots, model {res.model})")
     print("final spread: " + ", ".join(f"{k} {v:.2e}" for k, v in summary["final_spread"].items()))
@@ -107,6 +150,16 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="time and compare the reference solver's models")
     bench.add_arguments(p)
     p.set_defaults(func=bench.main)
+
+    from nhfleet import report
+
+    p = sub.add_parser("paper", help="reproduce the paper's Figs. 3-7 and 9-13")
+    report.add_paper_arguments(p)
+    p.set_defaults(func=report.paper_main)
+
+    p = sub.add_parser("compare", help="overlay the z profiles of several runs")
+    report.add_compare_arguments(p)
+    p.set_defaults(func=report.compare_main)
 
     _load_runtime_commands()
     for name, (help_text, add_arguments, run) in _EXTRA.items():

@@ -17,13 +17,27 @@ into the same directory:
 
 Missing optional arrays or summary keys and non-finite samples do not stop the report; it
 says what is missing. Numbers in the tables are formatted with :func:`fmt` (``.4g``).
+
+Several runs at once (same colours, axis labels and fonts):
+
+:func:`write_comparison` (``nhfleet compare DIR1 DIR2 ... --labels A B ... --out DIR``)
+    overlays the runs' ``z`` profiles as the paper's figures do: one colour per robot, one
+    line style per run (solid, dash-dot, dashed, dotted, ...), ``<stem>_z1.png`` ..
+    ``<stem>_z5.png`` and ``<stem>_z.png``, and ``<stem>.md`` with the final values.
+:func:`write_paper` (``nhfleet paper --out DIR [--model z|plant]``)
+    runs the paper's four configs and writes Figs. 3-7 and 9-13 and an index ``README.md``.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
-from collections.abc import Mapping, Sequence
+import os
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +48,11 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from numpy.typing import NDArray
 
-__all__ = ["FIGURES", "fmt", "write_report"]
+__all__ = [
+    "FIGURES", "PAPER_CASES", "RUN_STYLES", "PaperCase", "add_compare_arguments",
+    "add_paper_arguments", "compare_main", "default_configs_dir", "fmt", "paper_main",
+    "write_comparison", "write_paper", "write_report",
+]
 
 Array = NDArray[np.float64]
 
@@ -81,33 +99,12 @@ def write_report(run_dir: str | Path) -> Path:
         The path of the written ``report.md``.
     """
     run = Path(run_dir)
-    npz = run / "trajectory.npz"
-    if not npz.is_file():
-        raise FileNotFoundError(f"{npz}: no trajectory; is {run} a run directory?")
-    with np.load(npz) as data:
-        arrays = {k: np.asarray(data[k]) for k in data.files}
-    if "t" not in arrays:
-        raise ValueError(f"{npz} has no time array 't'")
-    notes: list[str] = []
-    try:
-        summary: dict[str, Any] = json.loads((run / "summary.json").read_text())
-    except FileNotFoundError:
-        summary = {}
-        notes.append("`summary.json` is missing: no tables, no predicted consensus.")
-    except json.JSONDecodeError as exc:
-        summary = {}
-        notes.append(f"`summary.json` is not valid JSON ({exc}): no tables.")
-    if not isinstance(summary, dict):
-        notes.append("`summary.json` is not a JSON object: no tables.")
-        summary = {}
-
+    arrays, summary, notes = _load_run(run)
     t = arrays["t"].astype(float)
     n = _robot_count(arrays)
-    robots = [int(r) for r in arrays.get("robots", [])]
-    if len(robots) != n:
-        robots = list(range(1, n + 1))
+    robots = _robot_numbers(arrays, n)
     colors = _robot_colors(n)
-    barred = bool(summary.get("formation") or _get(summary, "config", "formation"))
+    barred = _is_barred(summary)
 
     figures: list[str] = []
     if "z" in arrays:
@@ -140,7 +137,6 @@ def _z_figure(
     fig = Figure(figsize=(7.0, 9.0), layout="constrained")
     axes = fig.subplots(5, 1, sharex=True)
     predicted = _get(summary, "consensus", "predicted") or {}
-    sym = r"\bar z" if barred else "z"
     for c, ax in enumerate(axes):
         for i, r in enumerate(robots):
             ax.plot(t, z[:, i, c], color=colors[i], lw=1.3, label=f"robot {r}")
@@ -148,8 +144,7 @@ def _z_figure(
             if comp == c and _is_number(predicted.get(name)):
                 ax.axhline(predicted[name], color="0.35", ls="--", lw=1.0,
                            label="predicted consensus")
-        unit = "rad" if c == 0 else "m"
-        ax.set_ylabel(rf"${sym}_{{i{c + 1}}}$ [{unit}]")
+        ax.set_ylabel(_z_label(c, barred))
         ax.grid(True, alpha=0.3)
         ax.margins(x=0)
     axes[-1].set_xlabel("time [s]")
@@ -314,7 +309,50 @@ def _robot_colors(n: int) -> list[Any]:
     return [colormaps["viridis"](i / (n - 1)) for i in range(n)]
 
 
+def _z_label(c: int, barred: bool) -> str:
+    """Axis label of component ``c`` (0-based) of ``z`` (or of the barred ``z`` of Eq. 34)."""
+    sym = r"\bar z" if barred else "z"
+    unit = "rad" if c == 0 else "m"
+    return rf"${sym}_{{i{c + 1}}}$ [{unit}]"
+
+
 # --- data helpers ------------------------------------------------------------------------
+
+
+def _load_run(run: Path) -> tuple[dict[str, Array], dict[str, Any], list[str]]:
+    """The arrays of ``trajectory.npz`` (which must exist and hold ``t``), ``summary.json``
+    (``{}`` if missing or unreadable) and notes saying what was missing."""
+    npz = run / "trajectory.npz"
+    if not npz.is_file():
+        raise FileNotFoundError(f"{npz}: no trajectory; is {run} a run directory?")
+    with np.load(npz) as data:
+        arrays = {k: np.asarray(data[k]) for k in data.files}
+    if "t" not in arrays:
+        raise ValueError(f"{npz} has no time array 't'")
+    notes: list[str] = []
+    try:
+        summary: dict[str, Any] = json.loads((run / "summary.json").read_text())
+    except FileNotFoundError:
+        summary = {}
+        notes.append("`summary.json` is missing: no tables, no predicted consensus.")
+    except json.JSONDecodeError as exc:
+        summary = {}
+        notes.append(f"`summary.json` is not valid JSON ({exc}): no tables.")
+    if not isinstance(summary, dict):
+        notes.append("`summary.json` is not a JSON object: no tables.")
+        summary = {}
+    return arrays, summary, notes
+
+
+def _robot_numbers(arrays: Mapping[str, Array], n: int) -> list[int]:
+    """The recorded robot numbers, or 1..n if they are missing or do not match the data."""
+    robots = [int(r) for r in arrays.get("robots", [])]
+    return robots if len(robots) == n else list(range(1, n + 1))
+
+
+def _is_barred(summary: Mapping[str, Any]) -> bool:
+    """Whether the run's ``z`` is the formation's barred state (Eq. 34)."""
+    return bool(summary.get("formation") or _get(summary, "config", "formation"))
 
 
 def _robot_count(arrays: Mapping[str, Array]) -> int:
@@ -562,3 +600,402 @@ def _markdown(
     if notes:
         parts += ["## Notes", "\n".join(f"- {s}" for s in notes)]
     return "\n\n".join(parts) + "\n"
+
+
+# --- comparisons of several runs (``nhfleet compare``, ``nhfleet paper``) -----------------
+
+#: Line style of each run of a comparison, in order, with its name for legends and tables.
+#: The first two are the paper's: solid for its first simulation, dash-dot for its second.
+RUN_STYLES: tuple[tuple[str, Any], ...] = (
+    ("solid", "-"),
+    ("dash-dot", (0, (6.0, 2.0, 1.2, 2.0))),
+    ("dashed", (0, (5.0, 2.5))),
+    ("dotted", (0, (1.0, 1.6))),
+    ("dash-dot-dot", (0, (6.0, 1.8, 1.2, 1.8, 1.2, 1.8))),
+    ("long dash", (0, (11.0, 3.0))),
+)
+_LW = 1.3  # line width of every state profile, as in z_profiles.png
+
+
+@dataclass(frozen=True)
+class _Run:
+    """One run of a comparison, as read from its directory."""
+
+    label: str
+    path: Path
+    t: Array
+    z: Array  # (T, N, 5)
+    robots: list[int]
+    summary: dict[str, Any]
+    notes: list[str]
+
+
+def _load_compared(path: Path, label: str) -> _Run:
+    arrays, summary, notes = _load_run(path)
+    z = arrays.get("z")
+    if z is None or z.ndim != 3 or z.shape[-1] != 5:
+        raise ValueError(f"{path / 'trajectory.npz'}: no z array of shape (T, N, 5) to compare")
+    t = arrays["t"].astype(float)
+    robots = _robot_numbers(arrays, int(z.shape[1]))
+    notes = notes + _nonfinite_notes(t, {"z": z}, robots)
+    return _Run(label, path, t, z.astype(float), robots, summary, notes)
+
+
+def write_comparison(
+    run_dirs: Sequence[Path],
+    labels: Sequence[str],
+    out_dir: Path,
+    title: str,
+    stem: str,
+    *,
+    figure_numbers: Sequence[int] | None = None,
+) -> list[Path]:
+    """Overlay the ``z`` profiles of several runs in the style of the paper's figures.
+
+    Every robot keeps its colour of :func:`write_report` across the runs; every run has its
+    own line style (:data:`RUN_STYLES`: solid, dash-dot, dashed, dotted, ...), so the first
+    two runs are drawn as the paper draws its two simulations.
+
+    Parameters
+    ----------
+    run_dirs : sequence of Path
+        Run directories (:mod:`nhfleet.runfiles`), each with ``trajectory.npz`` holding
+        ``t`` and ``z``; ``summary.json`` is read for the tables if present.
+    labels : sequence of str
+        Legend label of each run, in the order of ``run_dirs``.
+    out_dir : Path
+        Directory of the written files (created if needed).
+    title : str
+        Title of the figures and of the markdown file.
+    stem : str
+        Common prefix of the written file names.
+    figure_numbers : sequence of 5 int, optional
+        The paper's figure numbers of ``z_i1 .. z_i5``; they head the figure titles.
+
+    Returns
+    -------
+    list of Path
+        ``<stem>_z1.png .. <stem>_z5.png`` (one component each, as the paper's individual
+        figures), ``<stem>_z.png`` (all five components) and ``<stem>.md`` (the figures and
+        each run's final spread and final ``max_i |z_ic|`` per component from summary.json).
+
+    Raises
+    ------
+    ValueError
+        If the labels do not match the runs, there are more runs than line styles, a run
+        has no ``z``, or ``stem`` is not a plain file name.
+    FileNotFoundError
+        If a run directory has no ``trajectory.npz``.
+    """
+    if not run_dirs:
+        raise ValueError("no run to compare")
+    if len(labels) != len(run_dirs):
+        raise ValueError(f"{len(run_dirs)} runs but {len(labels)} labels")
+    if len(run_dirs) > len(RUN_STYLES):
+        raise ValueError(f"at most {len(RUN_STYLES)} runs can be told apart by line style, "
+                         f"got {len(run_dirs)}")
+    if figure_numbers is not None and len(figure_numbers) != 5:
+        raise ValueError(f"figure_numbers needs one number per z component, got "
+                         f"{list(figure_numbers)}")
+    if not stem or Path(stem).name != stem:
+        raise ValueError(f"stem must be a plain file name, got {stem!r}")
+    runs = [_load_compared(Path(d), str(lab)) for d, lab in zip(run_dirs, labels, strict=True)]
+    # Colours by robot number over the union of the runs, so robot r has one colour even if
+    # the runs have different fleets.
+    numbers = sorted({r for run in runs for r in run.robots})
+    colors = dict(zip(numbers, _robot_colors(len(numbers)), strict=True))
+    barred = all(_is_barred(run.summary) for run in runs)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+
+    paths: list[Path] = []
+    titles: list[str] = []
+    for c in range(5):
+        head = f"Paper Fig. {figure_numbers[c]}: " if figure_numbers is not None else ""
+        titles.append(head + title)
+        fig = Figure(figsize=(6.4, 4.2), layout="constrained")
+        ax = fig.add_subplot()
+        _plot_component(ax, runs, c, colors)
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel(_z_label(c, barred))
+        _comparison_legend(fig, runs, colors)
+        fig.suptitle(titles[-1], fontsize=11)
+        paths.append(out / f"{stem}_z{c + 1}.png")
+        _save(fig, paths[-1])
+
+    fig = Figure(figsize=(7.0, 9.0), layout="constrained")
+    axes = fig.subplots(5, 1, sharex=True)
+    for c, ax in enumerate(axes):
+        _plot_component(ax, runs, c, colors)
+        ax.set_ylabel(_z_label(c, barred))
+    axes[-1].set_xlabel("time [s]")
+    _comparison_legend(fig, runs, colors)
+    if figure_numbers is not None:
+        titles.append(f"Paper Figs. {_span(figure_numbers)}: {title}")
+    else:
+        titles.append(title)
+    fig.suptitle(titles[-1], fontsize=11)
+    paths.append(out / f"{stem}_z.png")
+    _save(fig, paths[-1])
+
+    md = out / f"{stem}.md"
+    md.write_text(_comparison_markdown(runs, titles, [p.name for p in paths], out, barred))
+    return [*paths, md]
+
+
+def _span(numbers: Sequence[int]) -> str:
+    """``3-7`` for consecutive figure numbers, else ``3, 5, 8``."""
+    nums = list(numbers)
+    if nums == list(range(nums[0], nums[0] + len(nums))):
+        return f"{nums[0]}-{nums[-1]}"
+    return ", ".join(str(n) for n in nums)
+
+
+def _plot_component(ax: Axes, runs: Sequence[_Run], c: int, colors: Mapping[int, Any]) -> None:
+    for k, run in enumerate(runs):
+        style = RUN_STYLES[k][1]
+        for i, r in enumerate(run.robots):
+            ax.plot(run.t, run.z[:, i, c], color=colors[r], ls=style, lw=_LW)
+    ax.grid(True, alpha=0.3)
+    ax.margins(x=0)
+
+
+def _comparison_legend(fig: Figure, runs: Sequence[_Run], colors: Mapping[int, Any]) -> None:
+    """One legend below the panels: the robots by colour, then the runs by line style."""
+    robots = [Line2D([], [], color=c, lw=_LW, label=f"robot {r}") for r, c in colors.items()]
+    styles = [Line2D([], [], color="0.15", lw=_LW, ls=RUN_STYLES[k][1], label=run.label)
+              for k, run in enumerate(runs)]
+    # Robots on the first row(s), runs on the next, at most 6 entries a row so that the
+    # legend fits the width of a one-column figure. A legend fills its columns first, so the
+    # rows are padded with invisible entries and handed over column by column.
+    ncol = min(6, max(len(robots), len(styles)))
+    blank = Line2D([], [], ls="", label=" ")
+    rows: list[list[Line2D]] = []
+    for group in (robots, styles):
+        for k in range(0, len(group), ncol):
+            row = group[k:k + ncol]
+            rows.append(row + [blank] * (ncol - len(row)))
+    handles = [row[j] for j in range(ncol) for row in rows]
+    fig.legend(handles=handles, ncol=ncol, loc="outside lower center", fontsize=9,
+               frameon=False, handlelength=3.2,  # long enough to show a dash-dot period
+               columnspacing=1.6)
+
+
+def _comparison_markdown(
+    runs: Sequence[_Run], titles: Sequence[str], figures: Sequence[str], out: Path,
+    barred: bool,
+) -> str:
+    sym = "z̄" if barred else "z"
+    parts = [f"# {titles[-1]}",
+             f"Colour: robot (as in each run's `report.md`); line style: run. `{sym}_i1` in rad, "
+             f"`{sym}_i2 .. {sym}_i5` in m."]
+    rows = []
+    for k, run in enumerate(runs):
+        cfg = run.summary.get("config") if isinstance(run.summary.get("config"), Mapping) else {}
+        eq = _get(cfg, "law", "equation")
+        rel = Path(os.path.relpath(run.path, out)).as_posix()
+        link = f"[{rel}]({rel}/report.md)" if (run.path / "report.md").is_file() else f"`{rel}`"
+        rows.append((run.label, RUN_STYLES[k][0], run.summary.get("scenario", "—"),
+                     f"({eq})" if eq is not None else None, _delay_text(cfg),
+                     _get(run.summary, "producer", "model"),
+                     f"{fmt(float(run.t[-1]))} s" if run.t.size else None, link))
+    parts.append(_table(("run", "line", "scenario", "law", "delay", "model", "duration",
+                         "directory"), rows))
+    parts.append("## Figures")
+    parts.append(f"![all components]({figures[-1]})\n\n*{sym}_i1 .. {sym}_i5 against time.*")
+    for c, (name, title) in enumerate(zip(figures[:5], titles[:5], strict=True)):
+        parts.append(f"![{sym}_i{c + 1}]({name})\n\n*{title}: {sym}_i{c + 1}.*")
+
+    parts.append("## Final state (last sample, from each run's summary.json)")
+    comps = [f"z{c + 1}" for c in range(5)]
+    for key, what in (("final_spread", f"Spread max_i {sym}_ic - min_i {sym}_ic"),
+                      ("final_abs_max", f"max_i |{sym}_ic|")):
+        parts.append(f"### {what}")
+        parts.append(_table(("run", *comps), [
+            (run.label, *((_get(run.summary, key, cc)) for cc in comps)) for run in runs]))
+    notes = [f"{run.label}: {n}" for run in runs for n in run.notes]
+    notes += [f"{run.label}: `{key}` is not in summary.json." for run in runs if run.summary
+              for key in ("final_spread", "final_abs_max") if key not in run.summary]
+    if notes:
+        parts += ["## Notes", "\n".join(f"- {s}" for s in notes)]
+    return "\n\n".join(parts) + "\n"
+
+
+# --- the paper's figures (``nhfleet paper``) and ``nhfleet compare`` ----------------------
+
+
+@dataclass(frozen=True)
+class PaperCase:
+    """One simulation case of the paper's Section 5 and the figures it plots.
+
+    Attributes
+    ----------
+    stem : str
+        Prefix of the comparison files (:func:`write_comparison`).
+    title : str
+        Title of the comparison; the figure numbers are prepended.
+    figures : tuple of int
+        The paper's figure numbers of ``z_i1 .. z_i5``.
+    runs : tuple of (str, str)
+        ``(config name, legend label)`` in the paper's line-style order (solid, dash-dot).
+    caption : str
+        The paper's caption, with ``{c}`` for the component number.
+    """
+
+    stem: str
+    title: str
+    figures: tuple[int, ...]
+    runs: tuple[tuple[str, str], ...]
+    caption: str
+
+
+#: The paper's two cases: Figs. 3-7 (Case 1) and Figs. 9-13 (Case 2).
+PAPER_CASES = (
+    PaperCase(
+        "fig3-7_case1", "Case 1, graph A1 without delay: law (17) vs law (22)", (3, 4, 5, 6, 7),
+        (("paper-case1-eq17", "law (17)"), ("paper-case1-eq22", "law (22)")),
+        "Profiles of the states z_i{c} with controller (17) and controller (22)",
+    ),
+    PaperCase(
+        "fig9-13_case2", "Case 2, law (31) on graph A2: delay τ = 0.5 s vs 2.5 s",
+        (9, 10, 11, 12, 13),
+        (("paper-case2-eq31-tau0.5", "τ = 0.5 s"), ("paper-case2-eq31-tau2.5", "τ = 2.5 s")),
+        "Profiles of the states z_i{c} with communication delays τ = 0.5 s and τ = 2.5 s",
+    ),
+)
+
+
+def default_configs_dir() -> Path:
+    """The ``configs`` directory shipped with the repository, else ``./configs``."""
+    shipped = Path(__file__).resolve().parents[1] / "configs"
+    return shipped if shipped.is_dir() else Path("configs")
+
+
+def write_paper(
+    out_dir: str | Path,
+    model: str = "z",
+    configs_dir: str | Path | None = None,
+    log: Callable[[str], None] | None = print,
+) -> Path:
+    """Reproduce the paper's Figs. 3-7 and 9-13 from its four shipped configs.
+
+    Runs the reference solver on every config of :data:`PAPER_CASES` into
+    ``out_dir/runs/<config name>/`` and writes its :func:`write_report`, then the
+    comparisons ``out_dir/<stem>_*`` of :func:`write_comparison` and the index
+    ``out_dir/README.md``, which maps each paper figure number to its file.
+
+    Parameters
+    ----------
+    out_dir : str or Path
+        Output directory (created if needed; existing files are overwritten).
+    model : {"z", "plant"}
+        Model of the reference solver (:func:`nhfleet.reference.solve_reference`).
+    configs_dir : str or Path, optional
+        Directory of the ``paper-*.toml`` configs; default :func:`default_configs_dir`.
+    log : callable, optional
+        Receives one line per step; ``None`` for silence.
+
+    Returns
+    -------
+    Path
+        The path of ``out_dir/README.md``.
+    """
+    # Imported here: nhfleet.cli imports this module to register its sub-commands.
+    from nhfleet.cli import run_reference
+
+    out = Path(out_dir)
+    configs = Path(configs_dir) if configs_dir is not None else default_configs_dir()
+    say = log or (lambda _line: None)
+    written: list[tuple[PaperCase, list[Path]]] = []
+    run_rows: list[tuple[str, str, str]] = []
+    for case in PAPER_CASES:
+        dirs = []
+        for k, (name, label) in enumerate(case.runs):
+            cfg, run = configs / f"{name}.toml", out / "runs" / name
+            started = time.perf_counter()
+            _, res, _ = run_reference(cfg, run, model=model)
+            write_report(run)
+            say(f"{name}: {res.t.size} samples in {time.perf_counter() - started:.1f} s, "
+                f"report {run / 'report.md'}")
+            dirs.append(run)
+            rel = run.relative_to(out).as_posix()
+            run_rows.append((f"[{name}]({rel}/report.md)", cfg.as_posix(),
+                             f"{label}: {RUN_STYLES[k][0]} in {case.stem}_*"))
+        paths = write_comparison(dirs, [lab for _, lab in case.runs], out, case.title,
+                                 case.stem, figure_numbers=case.figures)
+        say(f"Figs. {_span(case.figures)}: {paths[-1]}")
+        written.append((case, paths))
+    index = out / "README.md"
+    index.write_text(_paper_index(written, run_rows, model))
+    say(f"index: {index}")
+    return index
+
+
+def _paper_index(
+    written: Sequence[tuple[PaperCase, list[Path]]], run_rows: Sequence[tuple[str, ...]],
+    model: str,
+) -> str:
+    rows = []
+    for case, paths in written:
+        for c, num in enumerate(case.figures):
+            name = paths[c].name
+            rows.append((f"Fig. {num}", case.caption.format(c=c + 1), f"[{name}]({name})"))
+    parts = [
+        "# The paper's simulation figures, reproduced by nhfleet",
+        f"Written by `nhfleet paper --model {model}`: the reference solver on the paper's "
+        "four configs, one figure per paper figure. Colour: robot; solid and dash-dot lines: "
+        "the paper's first and second simulation of each case.",
+        _table(("paper figure", "paper caption", "reproduced by"), rows),
+        "## All five components at once, and the final values",
+        _table(("figures", "combined figure", "figures and tables"),
+               [(f"Figs. {_span(case.figures)}", f"[{paths[5].name}]({paths[5].name})",
+                 f"[{paths[6].name}]({paths[6].name})") for case, paths in written]),
+        "## Runs",
+        _table(("run report", "config", "drawn as"), run_rows),
+        "## Not reproduced",
+        "Figs. 1, 2 and 8 are not simulation output: a drawing of the robot and the "
+        "communication graphs G1 and G2, which the configs give as their adjacency matrices "
+        "A1 (Eq. 36) and A2 (Eq. 37). The paper's text names law (27) for Case 2; its gains "
+        "p1 = q2 = k3 = 1.5 are those of law (31), which the configs use (ERRATA.md, "
+        "section 6).",
+    ]
+    return "\n\n".join(parts) + "\n"
+
+
+def add_paper_arguments(p: argparse.ArgumentParser) -> None:
+    """CLI arguments of ``nhfleet paper``."""
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--model", choices=("z", "plant"), default="z",
+                   help="integrate the transformed system (4), as the paper, or the plants (2)")
+    p.add_argument("--configs", default=None,
+                   help="directory of the paper-*.toml configs (default: the shipped ones)")
+
+
+def paper_main(args: argparse.Namespace) -> int:
+    """Run ``nhfleet paper``."""
+    write_paper(args.out, model=args.model, configs_dir=args.configs)
+    return 0
+
+
+def add_compare_arguments(p: argparse.ArgumentParser) -> None:
+    """CLI arguments of ``nhfleet compare``."""
+    p.add_argument("run_dirs", nargs="+", help="run directories (trajectory.npz, summary.json)")
+    p.add_argument("--labels", nargs="+", default=None,
+                   help="legend label of each run (default: the directory names)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--title", default=None, help="figure title (default: the labels)")
+    p.add_argument("--stem", default="compare", help="prefix of the written files")
+
+
+def compare_main(args: argparse.Namespace) -> int:
+    """Run ``nhfleet compare``; a bad argument or run directory is exit code 2."""
+    dirs = [Path(d) for d in args.run_dirs]
+    labels = args.labels or [d.resolve().name for d in dirs]
+    title = args.title or " vs ".join(labels)
+    try:
+        paths = write_comparison(dirs, labels, Path(args.out), title, args.stem)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"nhfleet compare: {exc}", file=sys.stderr)
+        return 2
+    print("wrote " + ", ".join(str(p) for p in paths))
+    return 0
