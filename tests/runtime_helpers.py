@@ -1,0 +1,133 @@
+"""Helpers of the runtime tests: free ports, unique prefixes, config variants, fleet runs.
+
+Every fleet a test starts listens on its own free loopback port with its own key prefix,
+so tests (and other people's runs on the default port 7447) never see each other.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+import tomllib
+import uuid
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "REPO",
+    "CONFIGS",
+    "NHFLEET",
+    "free_port",
+    "unique_prefix",
+    "write_config",
+    "fleet_command",
+    "run_fleet",
+    "processes_with",
+    "wait_for_port",
+]
+
+REPO = Path(__file__).resolve().parents[1]
+#: The ``nhfleet`` console command of this interpreter's environment.
+NHFLEET = [sys.executable, "-c", "import sys; from nhfleet.cli import main; sys.exit(main())"]
+CONFIGS = REPO / "configs"
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def unique_prefix(tag: str) -> str:
+    """A key prefix no other run uses."""
+    return f"nhtest/{tag}-{uuid.uuid4().hex[:10]}"
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v) if not isinstance(v, float) or v == v else "nan"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def _dump(data: dict[str, Any]) -> str:
+    lines: list[str] = []
+    for table, body in data.items():
+        lines.append(f"[{table}]")
+        for k, v in body.items():
+            lines.append(f"{k} = {_toml_value(v)}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def write_config(tmp: Path, base: str, name: str | None = None, **tables: dict[str, Any]
+                 ) -> Path:
+    """A copy of ``configs/<base>.toml`` with the given tables merged in (key by key)."""
+    data = tomllib.loads((CONFIGS / f"{base}.toml").read_text())
+    for table, values in tables.items():
+        data.setdefault(table, {}).update(values)
+    path = tmp / f"{name or base}.toml"
+    path.write_text(_dump(data))
+    return path
+
+
+def fleet_command(config: Path | str, out: Path, port: int, prefix: str, *extra: str
+                  ) -> list[str]:
+    """``nhfleet run`` on its own port and prefix."""
+    return [*NHFLEET, "run", str(config), "--out", str(out),
+            "--listen", f"tcp/127.0.0.1:{port}", "--prefix", prefix, *extra]
+
+
+def run_fleet(config: Path | str, out: Path, *extra: str, timeout: float = 240.0,
+              tag: str = "run") -> subprocess.CompletedProcess[str]:
+    """Run a fleet to the end; fail the test (after cleaning up) if it does not finish."""
+    prefix, port = unique_prefix(tag), free_port()
+    cmd = fleet_command(config, out, port, prefix, "--progress-interval", "5", *extra)
+    try:
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=REPO)
+    finally:
+        for pid in processes_with(prefix) + processes_with(f"127.0.0.1:{port}"):
+            try:
+                os.kill(pid, 9)
+            except ProcessLookupError:
+                pass
+
+
+def processes_with(marker: str) -> list[int]:
+    """Pids of live processes whose command line contains ``marker``."""
+    out = []
+    me = os.getpid()
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == me:
+            continue
+        try:
+            cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            stat = (entry / "stat").read_text()
+        except OSError:
+            continue
+        if marker in cmd and ") Z " not in stat:
+            out.append(int(entry.name))
+    return out
+
+
+def wait_for_port(port: int, timeout: float = 20.0) -> None:
+    """Wait until something listens on 127.0.0.1:``port``."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return
+        except OSError:
+            time.sleep(0.05)
+    raise TimeoutError(f"nothing listens on port {port} after {timeout} s")
