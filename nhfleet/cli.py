@@ -22,7 +22,7 @@ if TYPE_CHECKING:
     from nhfleet.reference import ReferenceResult
     from nhfleet.scenario import Scenario
 
-__all__ = ["main", "build_parser", "register", "run_reference"]
+__all__ = ["main", "build_parser", "register", "lazy", "run_reference"]
 
 #: Extra sub-commands registered by other modules: name -> (add_arguments, run).
 _EXTRA: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None],
@@ -117,8 +117,35 @@ def _cmd_check(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of ``nhfleet``."""
+def lazy(module: str, attr: str) -> Callable[..., Any]:
+    """A function that imports ``module`` only when called, then calls its ``attr``."""
+
+    def call(*args: Any) -> Any:
+        import importlib
+
+        return getattr(importlib.import_module(module), attr)(*args)
+
+    return call
+
+
+def _chosen_command(argv: Sequence[str] | None) -> str | None:
+    args = sys.argv[1:] if argv is None else list(argv)
+    return next((a for a in args if not a.startswith("-")), None)
+
+
+for _name, _module, _run, _add, _help in (
+    ("bench", "nhfleet.bench", "main", "add_arguments",
+     "time and compare the reference solver's models"),
+    ("paper", "nhfleet.report", "paper_main", "add_paper_arguments",
+     "reproduce the paper's Figs. 3-7 and 9-13"),
+    ("compare", "nhfleet.report", "compare_main", "add_compare_arguments",
+     "overlay the z profiles of several runs"),
+):
+    register(_name, _help, lazy(_module, _add), lazy(_module, _run))
+
+
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The argument parser of ``nhfleet`` (``argv`` selects which sub-command to build)."""
     parser = argparse.ArgumentParser(
         prog="nhfleet",
         description="Distributed cooperative control of type (1,2) nonholonomic robots.",
@@ -145,26 +172,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--allow-unproven", action="store_true")
     p.set_defaults(func=_cmd_check)
 
-    from nhfleet import bench
-
-    p = sub.add_parser("bench", help="time and compare the reference solver's models")
-    bench.add_arguments(p)
-    p.set_defaults(func=bench.main)
-
-    from nhfleet import report
-
-    p = sub.add_parser("paper", help="reproduce the paper's Figs. 3-7 and 9-13")
-    report.add_paper_arguments(p)
-    p.set_defaults(func=report.paper_main)
-
-    p = sub.add_parser("compare", help="overlay the z profiles of several runs")
-    report.add_compare_arguments(p)
-    p.set_defaults(func=report.compare_main)
-
     _load_runtime_commands()
+    chosen = _chosen_command(argv)
     for name, (help_text, add_arguments, run) in _EXTRA.items():
         p = sub.add_parser(name, help=help_text)
-        add_arguments(p)
+        # Only the chosen command's module is imported (figures pull in matplotlib, the
+        # runtime pulls in zenoh): `nhfleet --help` and every other command stay fast.
+        if name == chosen:
+            add_arguments(p)
         p.set_defaults(func=run)
     return parser
 
@@ -183,7 +198,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from agents.chained import SingularStateError
     from nhfleet.scenario import ConfigError
 
-    args = build_parser().parse_args(argv)
+    args = build_parser(argv).parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except ConfigError as exc:
