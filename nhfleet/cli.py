@@ -140,6 +140,8 @@ for _name, _module, _run, _add, _help in (
      "reproduce the paper's Figs. 3-7 and 9-13"),
     ("compare", "nhfleet.report", "compare_main", "add_compare_arguments",
      "overlay the z profiles of several runs"),
+    ("compose", "nhfleet.compose", "run", "add_arguments",
+     "write a docker-compose file: one container per fleet process"),
 ):
     register(_name, _help, lazy(_module, _add), lazy(_module, _run))
 
@@ -212,4 +214,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Run the importable module, not this __main__ copy: sub-commands register there.
+    from nhfleet.cli import main as _main
+
+    sys.exit(_main())
