@@ -18,6 +18,7 @@ import sys
 import time
 
 import msgpack
+import numpy as np
 import zenoh
 from runtime_helpers import (
     CONFIGS,
@@ -160,3 +161,46 @@ def test_the_processes_run_on_their_own():
         proc = subprocess.run([*NHFLEET, sub, "--help"], capture_output=True, text=True,
                               timeout=60, cwd=REPO)
         assert proc.returncode == 0 and "usage" in proc.stdout, proc.stderr
+
+
+def test_two_fleets_share_one_router_without_crosstalk(tmp_path):
+    port = free_port()
+    router = subprocess.Popen([*NHFLEET, "router", "--listen", f"tcp/127.0.0.1:{port}"],
+                              cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    prefixes = [unique_prefix("shareA"), unique_prefix("shareB")]
+    procs = []
+    try:
+        wait_for_port(port)
+        for k, prefix in enumerate(prefixes):
+            cmd = [*NHFLEET, "run", str(CONFIGS / "paper-case1-eq22.toml"), "--out",
+                   str(tmp_path / f"f{k}"), "--no-router", "--connect",
+                   f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--duration", "2", "--quiet"]
+            procs.append(subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE,
+                                          stderr=subprocess.STDOUT, text=True))
+        for p in procs:
+            out, _ = p.communicate(timeout=120)
+            assert p.returncode == 0, out
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+        router.send_signal(signal.SIGINT)
+        assert router.wait(timeout=20) == 0
+        for prefix in prefixes:
+            _kill_all(prefix)
+    a, b = (read_trajectory(tmp_path / f"f{k}") for k in range(2))
+    assert np.array_equal(a["z"], b["z"])  # each fleet ran as if alone
+    for k in range(2):
+        s = read_summary(tmp_path / f"f{k}")
+        assert s["recording"]["complete"] and s["recording"]["malformed"] == 0
+        # 4 robots x (101 samples + 1 init): nothing of the other fleet
+        assert s["network"]["totals"]["messages_in"] == 4 * 102
+        assert s["runtime"]["prefix"] == prefixes[k]
+
+
+def test_agents_do_not_import_plotting():
+    code = ("import sys, agents.process, net.emulator, nhfleet.recorder; "
+            "print('matplotlib' in sys.modules)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=60, cwd=REPO)
+    assert proc.stdout.strip() == "False", proc.stderr

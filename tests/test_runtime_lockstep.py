@@ -65,7 +65,10 @@ def test_foh_matches_the_continuous_solution_of_every_paper_case(tmp_path, name)
     # the network carried every sample and nothing else
     net = s["network"]
     assert net["final"] and net["totals"]["dropped"] == 0
-    A = load_scenario(CONFIGS / f"{name}.toml").law.adjacency
+    sc = load_scenario(CONFIGS / f"{name}.toml")
+    A = sc.law.adjacency
+    # the smallest delay is the lookahead: agents may run that far ahead of the slowest
+    assert net["lookahead_s"] == pytest.approx(float(sc.law.tau[A > 0].min()))
     assert {(ln["sender"], ln["receiver"]) for ln in net["links"]} == {
         (j + 1, i + 1) for i, j in zip(*np.nonzero(A > 0), strict=True)}
     for ln in net["links"]:

@@ -1,0 +1,100 @@
+"""One robot's sampled-data controller (agents.sampled), without the network.
+
+The agent process feeds :class:`SampledAgent` what the emulator delivered; here the
+deliveries are made in-process with the same rule (``td = t + tau_ij``), which checks the
+holds themselves: the first-order hold is O(h^2), the zero-order hold O(h) (ERRATA 5).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+from runtime_helpers import CONFIGS
+
+from agents.chained import Transform
+from agents.sampled import NeighbourLink, Sample, SampledAgent
+from nhfleet.reference import solve_reference
+from nhfleet.scenario import load_scenario
+
+
+def test_foh_extrapolates_from_the_delivery_time():
+    link = NeighbourLink(2, 0.5)
+    link.add(Sample(td=1.5, t=1.0, z=(1.0,) * 5, zdot=(2.0,) * 5, seq=50))
+    link.add(Sample(td=1.0, t=0.5, z=(0.0,) * 5, zdot=(1.0,) * 5, seq=25))
+    link.advance(1.2)  # only the sample delivered at 1.0 is usable
+    assert link.current.seq == 25
+    assert np.allclose(link.value(1.3, "foh"), 0.3)
+    assert np.allclose(link.value(1.3, "zoh"), 0.0)
+    link.advance(1.5)
+    assert link.current.seq == 50 and np.allclose(link.value(1.6, "foh"), 1.2)
+
+
+def test_a_real_sample_replaces_the_history_at_the_same_time():
+    link = NeighbourLink(1, 1.0)
+    link.add(Sample(td=0.0, t=0.0, z=(1.0,) * 5, zdot=(9.0,) * 5, seq=0))
+    link.add(Sample(td=0.0, t=0.0, z=(1.0,) * 5, zdot=(0.0,) * 5, seq=-1))
+    link.advance(0.0)
+    assert link.current.seq == 0
+    with pytest.raises(RuntimeError, match="no sample of robot 3"):
+        NeighbourLink(3, 1.0).value(0.0, "foh")
+
+
+def _simulate(name: str, hold: str, h: float, duration: float) -> float:
+    """Max z error against the reference of an in-process sampled fleet."""
+    sc = load_scenario(CONFIGS / f"{name}.toml")
+    A, tau, law = sc.law.adjacency, sc.law.tau, sc.law
+    agents = [SampledAgent(i + 1, A[i], law.p[i], law.q[i], law.k[i], sc.transform, sc.q0[i],
+                           hold=hold, period=h) for i in range(sc.n)]
+    for i, j in zip(*np.nonzero(A > 0), strict=True):
+        agents[i].deliver(j + 1, Sample(0.0, 0.0, tuple(agents[j].z()), (0.0,) * 5, -1))
+    for a in agents:
+        a.start()
+    K = round(duration / h)
+    Z = np.empty((K + 1, sc.n, 5))
+    for k in range(K + 1):
+        for j, a in enumerate(agents):
+            Z[k, j] = a.z()
+            for i in np.flatnonzero(A[:, j] > 0):
+                agents[i].deliver(j + 1, Sample(a.t + tau[i, j], a.t, tuple(a.z()),
+                                                tuple(a.zdot), k))
+        if k < K:
+            for a in agents:
+                a.advance_links(a.t)
+                assert a.step()
+    ref = _reference(name)
+    idx = np.rint(np.arange(K + 1) * h / sc.output_dt).astype(int)
+    return float(np.abs(Z - ref.z[idx]).max())
+
+
+@functools.cache
+def _reference(name: str):
+    return solve_reference(load_scenario(CONFIGS / f"{name}.toml"), "z")
+
+
+def test_first_order_hold_is_second_order():
+    e1 = _simulate("paper-case1-eq22", "foh", 0.02, 1.6)
+    e2 = _simulate("paper-case1-eq22", "foh", 0.01, 1.6)
+    assert e1 < 2e-3 and 3.0 < e1 / e2 < 5.5, (e1, e2)
+
+
+def test_zero_order_hold_is_first_order():
+    e1 = _simulate("paper-case1-eq22", "zoh", 0.04, 1.6)
+    e2 = _simulate("paper-case1-eq22", "zoh", 0.02, 1.6)
+    assert 1.6 < e1 / e2 < 2.6, (e1, e2)
+
+
+def test_saturated_fallback_respects_the_wheel_limits():
+    tf = Transform()
+    q0 = np.array([0.0, 0.0, 0.3, 0.6, 2.2])
+    agent = SampledAgent(1, np.zeros(1), 0.0, 0.0, 0.0, tf, q0, period=0.1,
+                         nu_limit=np.array([1.0, 2.0, 3.0]))
+
+    def wild(t, st):  # an input whose wheel rates are far beyond the limits
+        return np.array([[50.0, 1e4, -1e4]])
+
+    new = agent._saturated_step(0.0, 0.1, wild).q()[0]
+    assert np.all(np.isfinite(new))
+    assert abs(new[3] - q0[3]) <= 2.0 * 0.1 + 1e-9 and abs(new[4] - q0[4]) <= 3.0 * 0.1 + 1e-9
+    assert abs(new[3] - q0[3]) > 0.1  # it did move, at the limit
