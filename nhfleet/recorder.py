@@ -160,6 +160,15 @@ class Recording:
         k = int(np.argmin(done)) if not done.all() else self.K + 1
         return (k - 1) * self.rc.period_s
 
+    def gaps_so_far(self) -> int:
+        """Samples missing below each robot's newest received one (gaps, not lag)."""
+        missing = 0
+        for i in range(self.n):
+            got = np.flatnonzero(self.received[:, i])
+            if got.size:
+                missing += int(got[-1] + 1 - got.size)
+        return missing
+
     def progress_report(self) -> dict[str, Any]:
         """What the recorder's ``status`` messages say: time, spread, counts."""
         t = self.progress()
@@ -170,7 +179,7 @@ class Recording:
                 "spread": spread if np.isfinite(spread) else -1.0,
                 "samples": self.messages, "delivered": int(tot.get("delivered", 0)),
                 "dropped": int(tot.get("dropped", 0)),
-                "missing": int((~self.received[: max(k, 0) + 1]).sum()),
+                "missing": self.gaps_so_far(),
                 "malformed": self.malformed}
 
     def write(self, out_dir: str | Path, complete: bool, reason: str) -> dict[str, Any]:
