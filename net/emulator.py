@@ -37,6 +37,7 @@ import itertools
 import math
 import sys
 import time
+from array import array
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -81,16 +82,16 @@ class LinkStats:
     dropped_outage: int = 0
     history: int = 0
     undelivered_at_end: int = 0
-    delay_minus_configured: list[float] = field(default_factory=list)
-    lateness: list[float] = field(default_factory=list)
+    delay_minus_configured: array = field(default_factory=lambda: array("d"))
+    lateness: array = field(default_factory=lambda: array("d"))
 
     @property
     def dropped(self) -> int:
         return self.dropped_loss + self.dropped_burst + self.dropped_outage
 
 
-def _dist(values: list[float]) -> dict[str, Any] | None:
-    if not values:
+def _dist(values: array) -> dict[str, Any] | None:
+    if not len(values):
         return None
     a = np.asarray(values)
     return {"count": int(a.size), "mean": float(a.mean()), "min": float(a.min()),
@@ -345,11 +346,12 @@ class Emulator:
         while len(self.finished) < self.n and not self.stop.is_set():
             next_due = self._deliver_due()
             wait = min(next_due - time.time() - _EARLY_S, 0.05)
-            item = self.q.get(timeout=wait) if wait > 0 else self.q.get(timeout=0)
+            if wait <= 0:  # a delivery is due within _EARLY_S: incoming samples wait
+                time.sleep(max(0.0, min(next_due - time.time() - _POLL_S, _EARLY_S)))
+                continue
+            item = self.q.get(timeout=wait)
             if item is not None:
                 self._handle(*item)
-            elif wait <= 0:
-                time.sleep(max(0.0, min(next_due - time.time() - _POLL_S, _EARLY_S)))
             if time.time() >= next_stats and next_due - time.time() > 10 * _EARLY_S:
                 self._publish_stats(final=False)
                 next_stats = time.time() + self.rc.network.stats_interval_s
@@ -362,8 +364,7 @@ class Emulator:
     def stats(self, final: bool) -> dict[str, Any]:
         links = []
         tot = LinkStats()
-        all_err: list[float] = []
-        all_late: list[float] = []
+        all_err, all_late = array("d"), array("d")
         for (j, i), link in sorted(self.links.items()):
             s = link.stats
             links.append({
