@@ -17,6 +17,7 @@ import json
 import os
 import queue
 import signal
+import sys
 import threading
 import time
 from collections.abc import Iterable, Sequence
@@ -185,8 +186,9 @@ def claim_cpu() -> str:
 
     Tries ``SCHED_FIFO`` at the lowest real-time priority (the emulator sleeps between
     deliveries, so it never holds a CPU long; the kernel's real-time throttling bounds it
-    anyway), then a lower niceness, else stays as it is. Without privileges the delays are
-    then only as exact as the machine's wake-up latency under load.
+    anyway), then a lower niceness, then (unprivileged) a short EEVDF time slice, else stays
+    as it is. Without privileges the delays are then only as exact as the machine's wake-up
+    latency under load.
     """
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
@@ -197,4 +199,38 @@ def claim_cpu() -> str:
         os.nice(-5)
         return "nice -5"
     except OSError:
-        return "normal"
+        pass
+    return "short slice" if _request_short_slice() else "normal"
+
+
+#: Time slice a realtime emulator asks the fair scheduler for, ns (EEVDF, Linux >= 6.12).
+SHORT_SLICE_NS = 100_000
+
+
+def _request_short_slice() -> bool:
+    """Ask the EEVDF scheduler for a short slice (no privilege needed).
+
+    A task with a short slice has an early virtual deadline and so preempts a running
+    agent on wake-up instead of waiting out its slice. ``sched_setattr`` with
+    ``sched_runtime`` set, policy ``SCHED_OTHER``; False where unsupported.
+    """
+    import ctypes
+    import platform
+    import struct
+
+    numbers = {"x86_64": 314, "aarch64": 274}
+    nr = numbers.get(platform.machine())
+    if nr is None or not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        # struct sched_attr (SCHED_ATTR_SIZE_VER0 = 48 bytes)
+        attr = ctypes.create_string_buffer(struct.pack("IIQiIQQQ", 48, 0, 0, 0, 0,
+                                                       SHORT_SLICE_NS, 0, 0))
+        ok = libc.syscall(nr, 0, attr, 0) == 0
+        # and every other thread (Zenoh's, which take the GIL to run callbacks)
+        for task in os.listdir("/proc/self/task"):
+            libc.syscall(nr, int(task), attr, 0)
+        return ok
+    except (OSError, AttributeError, ValueError):
+        return False
