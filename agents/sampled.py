@@ -297,9 +297,10 @@ class SampledAgent:
             new, used = integrate_plant(self.state, t0, t1, u_of, self.tf, self.offset,
                                         rtol=self.rtol, atol=self.atol)
             self.nfev += used
-        except SingularStateError as exc:
+        except (SingularStateError, ArithmeticError, ValueError) as exc:
+            # the singular set of Remark 1, or a numerical failure near it: saturate, flag
             ok = False
-            self.last_error = str(exc)
+            self.last_error = f"t = {t0:.4f} s: {exc}"
             self.saturated_periods += 1
             new = self._saturated_step(t0, t1, u_of)
         self.state = new
@@ -325,4 +326,8 @@ class SampledAgent:
 
         sol = solve_ivp(rhs, (t0, t1), q_start, method="RK45", rtol=1e-8, atol=1e-9,
                         max_step=(t1 - t0) / 8)
-        return PlantState.from_q(sol.y[:, -1].reshape(1, 5))
+        q_end = sol.y[:, -1]
+        if not (sol.success and np.all(np.isfinite(q_end))):
+            self.last_error += f"; saturated step failed too ({sol.message}): state held"
+            q_end = q_start
+        return PlantState.from_q(q_end.reshape(1, 5))
