@@ -125,3 +125,27 @@ def test_lockstep_is_reproducible_through_a_lossy_network(tmp_path):
     idx = np.rint(a["t"] / 0.01).astype(int)
     diff = np.abs(a["z"] - ref.z[idx]).max()
     assert 1e-4 < diff < 0.5
+
+
+def test_per_link_delays_and_lookahead(tmp_path):
+    tau = [[0.0, 0.3, 0.5, 0.7],
+           [0.3, 0.0, 0.4, 0.0],
+           [0.5, 0.4, 0.0, 0.0],
+           [0.7, 0.0, 0.0, 0.0]]
+    src = (CONFIGS / "paper-case2-eq31-tau0.5.toml").read_text()
+    text = src.replace("tau_s = 0.5", f"tau_ij_s = {tau}")
+    cfg = tmp_path / "per-link.toml"
+    cfg.write_text(text)
+    sc = load_scenario(cfg)
+    assert sc.law.tau[0, 3] == 0.7 and sc.law.tau[1, 0] == 0.3
+    proc = run_fleet(cfg, tmp_path / "run", "--duration", "6", tag="perlink")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    s = _check_complete(tmp_path / "run", 4, 300)
+    assert s["network"]["lookahead_s"] == pytest.approx(0.3)
+    by_link = {(ln["sender"], ln["receiver"]): ln["tau_s"] for ln in s["network"]["links"]}
+    assert by_link[(4, 1)] == 0.7 and by_link[(1, 2)] == 0.3 and by_link[(3, 2)] == 0.4
+    ref = solve_reference(sc, "z")
+    tr = read_trajectory(tmp_path / "run")
+    idx = np.rint(tr["t"] / sc.output_dt).astype(int)
+    err = np.abs(tr["z"] - ref.z[idx]).max()
+    assert err < 5e-3, err
