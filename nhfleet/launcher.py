@@ -131,6 +131,22 @@ class Fleet:
                 if c.proc.poll() is not None and c.proc.returncode not in (0,)]
 
 
+def _require_free(endpoint: str) -> None:
+    """Refuse to start the embedded router where something already listens."""
+    addr = _tcp_address(endpoint)
+    if addr is None:
+        return
+    with socket.socket(socket.AF_INET6 if ":" in addr[0] else socket.AF_INET) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # TIME_WAIT is no conflict
+        try:
+            s.bind(addr)
+        except OSError as exc:
+            raise RuntimeError(
+                f"cannot start a router on {endpoint}: {exc.strerror} (another router or "
+                f"fleet there?). Use --listen with another endpoint, or --no-router "
+                f"--connect {client_endpoint(endpoint)} to join the router there") from None
+
+
 def _wait_for_router(endpoint: str, router: Child | None, timeout: float = 15.0) -> None:
     addr = _tcp_address(endpoint)
     deadline = time.time() + timeout
@@ -214,6 +230,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         router = None
         if not args.no_router:
+            for e in listen:
+                _require_free(e)
             rargs = ["-m", "net.router"]
             for e in listen:
                 rargs += ["--listen", e]
@@ -271,7 +289,9 @@ def run(args: argparse.Namespace) -> int:
             f"{rec.get('samples_expected')} samples ({rec.get('reason')}); delivered "
             f"{tot.get('delivered')}, dropped {tot.get('dropped')}; wall "
             f"{time.time() - wall0:.1f} s")
-        say("final spread: " + ", ".join(f"{k} {v:.2e}" for k, v in s["final_spread"].items()))
+        if "final_spread" in s:
+            say("final spread: " + ", ".join(
+                f"{k} {v:.2e}" for k, v in s["final_spread"].items()))
         if not rec.get("complete"):
             code = code or 1
     else:

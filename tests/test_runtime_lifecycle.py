@@ -204,3 +204,20 @@ def test_agents_do_not_import_plotting():
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           timeout=60, cwd=REPO)
     assert proc.stdout.strip() == "False", proc.stderr
+
+
+def test_a_busy_router_port_is_refused_with_the_fix(tmp_path):
+    port = free_port()
+    router = subprocess.Popen([*NHFLEET, "router", "--listen", f"tcp/127.0.0.1:{port}"],
+                              cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        wait_for_port(port)
+        proc = subprocess.run([*NHFLEET, "run", str(CONFIGS / "paper-case1-eq22.toml"),
+                               "--out", str(tmp_path / "x"), "--listen",
+                               f"tcp/127.0.0.1:{port}", "--duration", "1"],
+                              capture_output=True, text=True, timeout=60, cwd=REPO)
+    finally:
+        router.send_signal(signal.SIGINT)
+        router.wait(timeout=20)
+    assert proc.returncode == 1
+    assert "--no-router --connect" in proc.stderr
