@@ -44,13 +44,13 @@ from typing import Any
 
 import numpy as np
 
-from agents.sampled import HOLDS
 from net.session import DEFAULT_ROUTER_ENDPOINT
 from net.wire import DEFAULT_PREFIX_ROOT, validate_prefix
 from nhfleet.scenario import KNOWN_TABLES, ConfigError, Scenario, load_scenario
 
 __all__ = [
     "CLOCKS",
+    "HOLDS",
     "RUNTIME_KEYS",
     "NETWORK_KEYS",
     "GilbertElliott",
@@ -63,6 +63,9 @@ __all__ = [
 
 #: The two clocks of a networked run.
 CLOCKS: tuple[str, str] = ("lockstep", "realtime")
+#: The holds (:data:`agents.sampled.HOLDS`; repeated here so that the emulator, recorder
+#: and launcher do not import the integrator and scipy).
+HOLDS: tuple[str, str] = ("zoh", "foh")
 
 RUNTIME_KEYS = {"clock", "time_scale", "hold", "period_s", "prefix", "connect", "listen",
                 "zenoh_config", "rtol", "atol", "start_timeout_s"}

@@ -198,12 +198,25 @@ def test_two_fleets_share_one_router_without_crosstalk(tmp_path):
         assert s["runtime"]["prefix"] == prefixes[k]
 
 
-def test_agents_do_not_import_plotting():
-    code = ("import sys, agents.process, net.emulator, nhfleet.recorder; "
-            "print('matplotlib' in sys.modules)")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=60, cwd=REPO)
-    assert proc.stdout.strip() == "False", proc.stderr
+def test_processes_import_only_what_they_need():
+    def imported(modules: str) -> str:
+        code = (f"import sys, {modules}; "
+                "print('matplotlib' in sys.modules, 'scipy' in sys.modules)")
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                              timeout=60, cwd=REPO)
+        assert proc.returncode == 0, proc.stderr
+        return proc.stdout.strip()
+
+    assert imported("agents.process") == "False True"  # the plant integrator needs scipy
+    assert imported("net.emulator, nhfleet.recorder, nhfleet.launcher, net.router") == (
+        "False False")
+
+
+def test_the_hold_names_agree():
+    from agents.sampled import HOLDS as core_holds
+    from nhfleet.runtime_config import HOLDS
+
+    assert HOLDS == core_holds
 
 
 def test_a_busy_router_port_is_refused_with_the_fix(tmp_path):
