@@ -213,10 +213,10 @@ def test_processes_import_only_what_they_need():
 
 
 def test_the_hold_names_agree():
-    from agents.sampled import HOLDS as core_holds
+    from agents.sampled import HOLDS as CORE_HOLDS
     from nhfleet.runtime_config import HOLDS
 
-    assert HOLDS == core_holds
+    assert HOLDS == CORE_HOLDS
 
 
 def test_a_busy_router_port_is_refused_with_the_fix(tmp_path):
