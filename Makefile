@@ -5,6 +5,8 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 DEMO_CONFIG ?= configs/paper-case1-eq22.toml
 DEMO_OUT ?= runs/demo
+# e.g. DEMO_RUN_FLAGS="--listen tcp/127.0.0.1:7450" if port 7447 is taken
+DEMO_RUN_FLAGS ?=
 
 .PHONY: demo test lint clean
 
@@ -14,10 +16,13 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
+# A paper case through the networked fleet (one OS process per robot, Zenoh, the network
+# emulator), its report, and the paper's Figs. 3-7 and 9-13 from the reference solver.
 demo: $(STAMP)
-	$(BIN)/nhfleet reference $(DEMO_CONFIG) --out $(DEMO_OUT)/reference
-	$(BIN)/nhfleet report $(DEMO_OUT)/reference
-	@echo "Open $(DEMO_OUT)/reference/report.md and the PNGs beside it."
+	$(BIN)/nhfleet run $(DEMO_CONFIG) --out $(DEMO_OUT)/network $(DEMO_RUN_FLAGS)
+	$(BIN)/nhfleet report $(DEMO_OUT)/network
+	$(BIN)/nhfleet paper --out $(DEMO_OUT)/paper
+	@echo "Open $(DEMO_OUT)/network/report.md (the networked run) and $(DEMO_OUT)/paper/README.md (the paper's figures)."
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
