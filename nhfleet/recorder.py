@@ -208,8 +208,8 @@ class Recording:
             "saturated_samples": int(self.saturated.sum()),
         }
         extra = {
-            "producer": {"kind": "network", "clock": self.rc.clock, "hold": self.rc.hold,
-                         "period_s": h, "time_scale": self.rc.time_scale,
+            "producer": {"kind": "network", "model": "plant", "clock": self.rc.clock,
+                         "hold": self.rc.hold, "period_s": h, "time_scale": self.rc.time_scale,
                          "prefix": self.rc.prefix},
             "runtime": self.rc.to_json(),
             "recording": recording,
