@@ -67,17 +67,11 @@ CLOCKS: tuple[str, str] = ("lockstep", "realtime")
 #: and launcher do not import the integrator and scipy).
 HOLDS: tuple[str, str] = ("zoh", "foh")
 
-RUNTIME_KEYS = {"clock", "time_scale", "hold", "period_s", "prefix", "connect", "listen",
-                "zenoh_config", "rtol", "atol", "start_timeout_s"}
-NETWORK_KEYS = {"loss_probability", "jitter_s", "stats_interval_s", "gilbert_elliott",
-                "outages"}
+# The field names live with the scenario loader, which refuses a typo on load.
+RUNTIME_KEYS = KNOWN_TABLES["runtime"]
+NETWORK_KEYS = KNOWN_TABLES["network"]
 _GE_KEYS = {"p_good_to_bad", "p_bad_to_good", "loss_good", "loss_bad"}
 _OUTAGE_KEYS = {"sender", "receiver", "start_s", "end_s"}
-
-# Register the keys with the scenario loader, so a typo in [runtime]/[network] is refused
-# when the scenario is loaded, not only when a networked run starts.
-KNOWN_TABLES["runtime"].update(RUNTIME_KEYS)
-KNOWN_TABLES["network"].update(NETWORK_KEYS)
 
 
 @dataclass(frozen=True)

@@ -42,7 +42,8 @@ class ConfigError(ValueError):
 
 
 #: Tables a scenario may hold, each with the keys it accepts. ``[runtime]`` and
-#: ``[network]`` are read by the networked run (``nhfleet.runtime_config``).
+#: ``[network]`` are read and validated by the networked run (``nhfleet.runtime_config``);
+#: their field names are here so that every loader refuses a typo.
 KNOWN_TABLES: dict[str, set[str]] = {
     "scenario": {"name", "description", "duration_s", "output_dt_s", "seed"},
     "robot": {"l_r_m", "min_singular_margin", "nu_limit_rad_s"},
@@ -52,8 +53,10 @@ KNOWN_TABLES: dict[str, set[str]] = {
     "delay": {"tau_s", "tau_i_s", "tau_ij_s", "history"},
     "initial": {"z", "q"},
     "formation": {"offsets_m"},
-    "runtime": set(),  # validated by the runtime (open set here)
-    "network": set(),  # validated by the network emulator (open set here)
+    "runtime": {"clock", "time_scale", "hold", "period_s", "prefix", "connect", "listen",
+                "zenoh_config", "rtol", "atol", "start_timeout_s"},
+    "network": {"loss_probability", "jitter_s", "stats_interval_s", "gilbert_elliott",
+                "outages"},
 }
 
 
@@ -235,7 +238,7 @@ def parse_scenario(
         if table not in KNOWN_TABLES:
             raise r.error(f"[{table}]", f"unknown table; known: {sorted(KNOWN_TABLES)}")
         keys = KNOWN_TABLES[table]
-        if keys and isinstance(value, dict):
+        if isinstance(value, dict):
             unknown = sorted(set(value) - keys)
             if unknown:
                 raise r.error(f"[{table}] {unknown[0]}", f"unknown field; known: {sorted(keys)}")
