@@ -33,6 +33,7 @@ from agents.sampled import Sample, SampledAgent
 from net.session import (
     MessageQueue,
     StopFlag,
+    process_main,
     put_options,
     state_publisher_options,
     yield_cpu,
@@ -304,15 +305,8 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``python -m agents.process``."""
-    parser = argparse.ArgumentParser(prog="python -m agents.process",
-                                     description="One robot agent of a networked fleet.")
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        return run(args)
-    except ConfigError as exc:
-        print(f"agent: config error: {exc}", file=sys.stderr)
-        return 2
+    return process_main("python -m agents.process", "One robot agent of a networked fleet.",
+                        add_arguments, run, argv)
 
 
 if __name__ == "__main__":

@@ -48,6 +48,7 @@ from net.session import (
     MessageQueue,
     StopFlag,
     claim_cpu,
+    process_main,
     put_options,
     state_publisher_options,
     zenoh_config,
@@ -60,7 +61,7 @@ from nhfleet.runtime_config import (
     min_link_delay,
     resolve_run,
 )
-from nhfleet.scenario import ConfigError, Scenario
+from nhfleet.scenario import Scenario
 
 __all__ = ["LinkStats", "LinkModel", "Emulator", "add_arguments", "run", "main"]
 
@@ -493,15 +494,8 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``python -m net.emulator``."""
-    parser = argparse.ArgumentParser(prog="python -m net.emulator", description=__doc__.split(
-        "\n\n")[0])
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        return run(args)
-    except ConfigError as exc:
-        print(f"emulator: config error: {exc}", file=sys.stderr)
-        return 2
+    return process_main("python -m net.emulator", "The network emulator and lockstep clock.",
+                        add_arguments, run, argv)
 
 
 if __name__ == "__main__":

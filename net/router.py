@@ -14,7 +14,7 @@ import sys
 
 import zenoh
 
-from net.session import DEFAULT_ROUTER_ENDPOINT, StopFlag, zenoh_config
+from net.session import DEFAULT_ROUTER_ENDPOINT, StopFlag, process_main, zenoh_config
 
 __all__ = ["add_arguments", "run", "main"]
 
@@ -49,10 +49,8 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``python -m net.router``."""
-    parser = argparse.ArgumentParser(prog="python -m net.router",
-                                     description="The fleet's Zenoh router.")
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
+    return process_main("python -m net.router", "The fleet's Zenoh router.",
+                        add_arguments, run, argv)
 
 
 if __name__ == "__main__":

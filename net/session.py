@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import queue
@@ -20,7 +21,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 import zenoh
@@ -35,6 +36,7 @@ __all__ = [
     "put_options",
     "yield_cpu",
     "claim_cpu",
+    "process_main",
 ]
 
 #: Where the embedded router listens unless told otherwise.
@@ -234,3 +236,27 @@ def _request_short_slice() -> bool:
         return ok
     except (OSError, AttributeError, ValueError):
         return False
+
+
+def process_main(
+    prog: str,
+    description: str,
+    add_arguments: Callable[[argparse.ArgumentParser], None],
+    run: Callable[[argparse.Namespace], int],
+    argv: Sequence[str] | None = None,
+) -> int:
+    """The ``python -m`` entry point of a fleet process: parse, run, report a bad config.
+
+    A :class:`~nhfleet.scenario.ConfigError` is printed as one line naming the field (exit
+    code 2), never as a traceback.
+    """
+    from nhfleet.scenario import ConfigError
+
+    parser = argparse.ArgumentParser(prog=prog, description=description)
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except ConfigError as exc:
+        print(f"{prog}: config error: {exc}", file=sys.stderr, flush=True)
+        return 2

@@ -28,6 +28,7 @@ from net.session import (
     DEFAULT_ROUTER_ENDPOINT,
     PARENT_ENV,
     MessageQueue,
+    process_main,
     yield_cpu,
     zenoh_config,
 )
@@ -302,17 +303,8 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``python -m nhfleet.launcher``."""
-    from nhfleet.scenario import ConfigError
-
-    parser = argparse.ArgumentParser(prog="python -m nhfleet.launcher",
-                                     description="Run a networked fleet.")
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        return run(args)
-    except ConfigError as exc:
-        print(f"nhfleet run: config error: {exc}", file=sys.stderr)
-        return 2
+    return process_main("python -m nhfleet.launcher", "Run a networked fleet.",
+                        add_arguments, run, argv)
 
 
 if __name__ == "__main__":

@@ -29,11 +29,11 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from net.session import MessageQueue, StopFlag, put_options, yield_cpu, zenoh_config
+from net.session import MessageQueue, StopFlag, process_main, put_options, yield_cpu, zenoh_config
 from net.wire import Keys, WireError, decode, encode, parse_robot_key
 from nhfleet.runfiles import SCHEMA_VERSION, write_run
 from nhfleet.runtime_config import RuntimeConfig, add_run_arguments, resolve_run
-from nhfleet.scenario import ConfigError, Scenario
+from nhfleet.scenario import Scenario
 
 __all__ = ["Recording", "gap_ranges", "add_arguments", "run", "main"]
 
@@ -319,15 +319,8 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``python -m nhfleet.recorder``."""
-    parser = argparse.ArgumentParser(prog="python -m nhfleet.recorder",
-                                     description="Record a networked run.")
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        return run(args)
-    except ConfigError as exc:
-        print(f"recorder: config error: {exc}", file=sys.stderr)
-        return 2
+    return process_main("python -m nhfleet.recorder", "Record a networked run.",
+                        add_arguments, run, argv)
 
 
 if __name__ == "__main__":
