@@ -289,7 +289,7 @@ class Law:
         if problems:
             raise AssumptionError(
                 "; ".join(problems)
-                + ". To run it anyway, set law.enforce_assumptions = false "
+                + ". To run it anyway, set [law] enforce_assumptions = false "
                 "(or pass --allow-unproven)."
             )
 
