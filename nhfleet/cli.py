@@ -70,9 +70,10 @@ def run_reference(
     """
     from nhfleet.reference import solve_reference
     from nhfleet.runfiles import write_run
-    from nhfleet.scenario import load_scenario
+    from nhfleet.scenario import load_scenario, warn_unproven
 
     scenario = load_scenario(config, allow_unproven=allow_unproven)
+    warn_unproven(scenario)
     res = solve_reference(scenario, model=model, rtol=rtol, atol=atol)
     summary = write_run(
         out, scenario, res.t, res.z, res.q, res.nu, res.u,
@@ -209,6 +210,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SingularStateError as exc:
         print(f"nhfleet: singular state: {exc}", file=sys.stderr)
         return 3
+    except FileNotFoundError as exc:
+        what = f"{exc.filename}: no such file" if exc.filename else str(exc)
+        print(f"nhfleet: {what}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         return 130
 

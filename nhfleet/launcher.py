@@ -35,6 +35,7 @@ from net.session import (
 from net.wire import Keys, WireError, decode
 from nhfleet.runfiles import read_summary
 from nhfleet.runtime_config import add_run_arguments, resolve_run, run_arguments_of
+from nhfleet.scenario import warn_unproven
 
 __all__ = ["Child", "Fleet", "add_arguments", "run", "main", "client_endpoint"]
 
@@ -210,6 +211,7 @@ def run(args: argparse.Namespace) -> int:
     import zenoh
 
     scenario, rc = resolve_run(args)
+    warn_unproven(scenario, "nhfleet run")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for stale in ("trajectory.npz", "summary.json"):

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import copy
 import math
+import sys
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,7 +33,8 @@ from numpy.typing import NDArray
 from agents.chained import SingularStateError, Transform, q_to_z, require_regular, z_to_q
 from agents.law import EQUATIONS, AssumptionError, Law
 
-__all__ = ["ConfigError", "Scenario", "load_scenario", "parse_scenario", "KNOWN_TABLES"]
+__all__ = ["ConfigError", "Scenario", "load_scenario", "parse_scenario", "warn_unproven",
+           "KNOWN_TABLES"]
 
 Array = NDArray[np.float64]
 
@@ -305,14 +307,17 @@ def parse_scenario(
     try:
         if "z" in init:
             z0 = r.matrix("initial", "z", (n, 5))
-            q0 = z_to_q(z0, 0.0, tf, offsets)
+            try:
+                q0 = z_to_q(z0, 0.0, tf, offsets)
+            except SingularStateError as exc:
+                raise SingularStateError(f"[initial] z: {exc}") from None
         else:
             q0 = r.matrix("initial", "q", (n, 5))
             require_regular(q0, min_margin, what="[initial] q")
             z0 = q_to_z(q0, 0.0, tf, offsets)
-        require_regular(q0, min_margin, what="initial state")
+        require_regular(q0, min_margin, what="[initial] z (mapped to q)")
     except SingularStateError as exc:
-        raise r.error("[initial]", str(exc)) from None
+        raise ConfigError(f"{source}: {exc}") from None
 
     raw = copy.deepcopy(data)
     raw.setdefault("scenario", {}).update(
@@ -361,3 +366,9 @@ def load_scenario(path: str | Path, *, allow_unproven: bool = False) -> Scenario
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     return parse_scenario(data, str(path), allow_unproven=allow_unproven)
+
+
+def warn_unproven(scenario: Scenario, who: str = "nhfleet") -> None:
+    """Say on stderr that a run goes ahead although its theorem's assumptions fail."""
+    for problem in scenario.law.violations():
+        print(f"{who}: warning: running anyway: {problem}", file=sys.stderr, flush=True)
