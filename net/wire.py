@@ -70,6 +70,24 @@ _REQUIRED: dict[str, dict[str, Any]] = {
     "netstats": {"final": "bool"},
 }
 
+#: Fields that are optional but, when present, must have this type (same notation). A
+#: consumer reads them without a second check, so a ``saturated = "no"`` or a NaN ``tw``
+#: must be refused here rather than be recorded as ``True`` or poison a statistic.
+_OPTIONAL: dict[str, dict[str, Any]] = {
+    "init": {"tw": "float"},
+    "state": {"margins": 2, "saturated": "bool", "chart": "int", "last": "bool",
+              "tw": "float"},
+    "delivery": {"q": 5, "tw": "float"},
+    "go": {"steps": "int", "period": "float"},
+    "stop": {"reason": "str"},
+    "status": {"t": "float", "detail": "str"},
+    "netstats": {"totals": "map", "links": "list"},
+}
+
+#: A robot number in a key: a canonical positive decimal integer (no sign, no leading
+#: zero, no ``_``), so that one robot has exactly one spelling of each of its keys.
+_ROBOT_RE = re.compile(r"[1-9][0-9]*")
+
 
 class WireError(ValueError):
     """A payload that is not a valid message of this schema."""
@@ -159,24 +177,31 @@ class Keys:
         return f"{self.prefix}/**"
 
 
+def _robot_number(text: str) -> int | None:
+    """``int(text)`` if ``text`` is a canonical positive decimal integer, else None."""
+    # int() alone would take "01", "+1", "1_0", " 1" and non-ASCII digits
+    return int(text) if _ROBOT_RE.fullmatch(text) else None
+
+
 def parse_robot_key(prefix: str, key: str) -> tuple[int, str, int | None] | None:
-    """Split ``<prefix>/robot/<i>/<what>[/<j>]`` into ``(i, what, j)``; None if not one."""
+    """Split ``<prefix>/robot/<i>/<what>[/<j>]`` into ``(i, what, j)``; None if not one.
+
+    ``i`` and ``j`` must be canonical positive decimal integers (``1``, ``12``; not
+    ``01``, ``+1``, ``1_0``) and ``what`` a non-empty chunk.
+    """
     head = f"{prefix}/robot/"
     if not key.startswith(head):
         return None
     parts = key[len(head):].split("/")
-    try:
-        i = int(parts[0])
-    except (ValueError, IndexError):
+    if len(parts) not in (2, 3) or not parts[1]:
+        return None
+    i = _robot_number(parts[0])
+    if i is None:
         return None
     if len(parts) == 2:
         return i, parts[1], None
-    if len(parts) == 3:
-        try:
-            return i, parts[1], int(parts[2])
-        except ValueError:
-            return None
-    return None
+    j = _robot_number(parts[2])
+    return None if j is None else (i, parts[1], j)
 
 
 def encode(kind: str, **fields: Any) -> bytes:
@@ -184,29 +209,45 @@ def encode(kind: str, **fields: Any) -> bytes:
     return msgpack.packb({"v": WIRE_VERSION, "kind": kind, **fields}, use_bin_type=True)
 
 
+def _is_real(value: Any) -> bool:
+    """A finite int or float (``bool`` is not a number here)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an int too large for a double
+        return False
+
+
+def _field_ok(want: Any, value: Any) -> bool:
+    """Whether ``value`` has the type ``want`` of :data:`_REQUIRED` / :data:`_OPTIONAL`."""
+    if want == "int":
+        return isinstance(value, int) and not isinstance(value, bool)
+    if want == "float":
+        return _is_real(value)
+    if want == "str":
+        return isinstance(value, str)
+    if want == "bool":
+        return isinstance(value, bool)
+    if want == "map":
+        return isinstance(value, dict)
+    if want == "list":
+        return isinstance(value, list | tuple)
+    # a vector: exactly ``want`` finite numbers (a NaN or inf state would propagate into
+    # every neighbour's law and into the recording without any trace of where it came from)
+    return isinstance(value, list | tuple) and len(value) == want and all(
+        _is_real(x) for x in value)
+
+
 def _check(kind: str, msg: dict[str, Any]) -> None:
     for name, want in _REQUIRED[kind].items():
         if name not in msg:
             raise WireError(f"{kind} message without field {name!r}")
-        value = msg[name]
-        if want == "int":
-            ok = isinstance(value, int) and not isinstance(value, bool)
-        elif want == "float":
-            ok = isinstance(value, int | float) and not isinstance(value, bool) and (
-                math.isfinite(value)
-            )
-        elif want == "str":
-            ok = isinstance(value, str)
-        elif want == "bool":
-            ok = isinstance(value, bool)
-        elif want == "map":
-            ok = isinstance(value, dict)
-        else:
-            ok = isinstance(value, list | tuple) and len(value) == want and all(
-                isinstance(x, int | float) and not isinstance(x, bool) for x in value
-            )
-        if not ok:
-            raise WireError(f"{kind} message field {name!r} is malformed: {value!r:.80}")
+        if not _field_ok(want, msg[name]):
+            raise WireError(f"{kind} message field {name!r} is malformed: {msg[name]!r:.80}")
+    for name, want in _OPTIONAL.get(kind, {}).items():
+        if name in msg and not _field_ok(want, msg[name]):
+            raise WireError(f"{kind} message field {name!r} is malformed: {msg[name]!r:.80}")
 
 
 def decode(payload: bytes | bytearray | memoryview, kinds: tuple[str, ...] | None = None
@@ -221,16 +262,27 @@ def decode(payload: bytes | bytearray | memoryview, kinds: tuple[str, ...] | Non
         Kinds the caller accepts; anything else is a foreign message.
     """
     try:
+        return _decode(payload, kinds)
+    except Exception as exc:  # a bug in a check must not take a process down either
+        return WireError(f"undecodable payload: {type(exc).__name__}: {exc!s:.80}")
+
+
+def _decode(payload: bytes | bytearray | memoryview, kinds: tuple[str, ...] | None
+            ) -> dict[str, Any] | WireError:
+    try:
         msg = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=False)
     except Exception as exc:  # any decoding failure is a malformed payload
         return WireError(f"not msgpack: {type(exc).__name__}")
     if not isinstance(msg, dict):
         return WireError(f"not a msgpack map but {type(msg).__name__}")
-    if msg.get("v") != WIRE_VERSION:
-        return WireError(f"foreign schema version v={msg.get('v')!r} (expected {WIRE_VERSION})")
+    v = msg.get("v")
+    # type() rather than ==: True == 1 and 1.0 == 1, but neither is schema version 1
+    if type(v) is not int or v != WIRE_VERSION:
+        return WireError(f"foreign schema version v={v!r:.40} (expected {WIRE_VERSION})")
     kind = msg.get("kind")
-    if kind not in _REQUIRED:
-        return WireError(f"unknown kind {kind!r}")
+    # isinstance first: a list or map kind is unhashable and would raise in the lookup
+    if not isinstance(kind, str) or kind not in _REQUIRED:
+        return WireError(f"unknown kind {kind!r:.40}")
     if kinds is not None and kind not in kinds:
         return WireError(f"unexpected kind {kind!r} here (expected one of {kinds})")
     try:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import random
 
 import msgpack
+import numpy as np
 import pytest
 
 from net.wire import WIRE_VERSION, Keys, WireError, decode, encode, parse_robot_key
@@ -95,3 +96,211 @@ def test_decode_never_raises_on_random_bytes():
             b[rng.randrange(len(b))] = rng.randrange(256)
         out = decode(bytes(b))
         assert isinstance(out, WireError | dict)
+
+
+# ---------------------------------------------------------------- robustness of decode
+
+@pytest.mark.parametrize("kind", [[1], {"a": 1}, 3, None, b"state", 1.5])
+def test_a_kind_of_the_wrong_type_is_malformed_not_a_crash(kind):
+    # a list or map kind is unhashable: the lookup in the schema table used to raise
+    out = decode(msgpack.packb({"v": WIRE_VERSION, "kind": kind}))
+    assert isinstance(out, WireError) and "unknown kind" in str(out)
+
+
+@pytest.mark.parametrize("v", [True, 1.0, "1", [1], None])
+def test_only_the_integer_1_is_schema_version_1(v):
+    out = decode(msgpack.packb({"v": v, "kind": "state", **_state()}))
+    assert isinstance(out, WireError) and "foreign schema" in str(out)
+
+
+_NONFINITE = [float("nan"), float("inf"), -float("inf")]
+
+
+@pytest.mark.parametrize("field, size", [("z", 5), ("q", 5), ("zdot", 5), ("u", 3),
+                                         ("nu", 3), ("margins", 2)])
+@pytest.mark.parametrize("bad", _NONFINITE)
+def test_non_finite_vectors_are_malformed(field, size, bad):
+    vec = [0.5] * size
+    vec[size // 2] = bad
+    fields = _state(margins=[0.5, 0.5])
+    fields[field] = vec
+    out = decode(encode("state", **fields))
+    assert isinstance(out, WireError) and f"'{field}' is malformed" in str(out)
+
+
+@pytest.mark.parametrize("kind, fields, name", [
+    ("state", _state(tw=float("nan")), "tw"),
+    ("state", _state(tw=float("inf")), "tw"),
+    ("init", dict(robot=1, seq=-1, t=0.0, z=[0.0] * 5, q=[0.0] * 5, tw=-float("inf")), "tw"),
+    ("delivery", dict(robot=1, to=2, seq=0, t=0.0, td=float("inf"), z=[0.0] * 5,
+                      zdot=[0.0] * 5, hist=False), "td"),
+    ("delivery", dict(robot=1, to=2, seq=0, t=0.0, td=0.5, z=[0.0] * 5,
+                      zdot=[0.0] * 4 + [float("nan")], hist=False), "zdot"),
+    ("go", dict(robot=1, clock="realtime", t0_wall=float("nan"), time_scale=1.0), "t0_wall"),
+    ("state", _state(saturated="no"), "saturated"),
+    ("state", _state(saturated=1), "saturated"),
+    ("state", _state(last=0), "last"),
+    ("delivery", dict(robot=1, to=2, seq=0, t=0.0, td=0.5, z=[0.0] * 5, zdot=[0.0] * 5,
+                      hist="false"), "hist"),
+    ("state", _state(chart=True), "chart"),
+    ("status", dict(state="recording", t="soon"), "t"),
+    ("netstats", dict(final=True, totals=[1, 2]), "totals"),
+])
+def test_fields_must_have_their_type_and_be_finite(kind, fields, name):
+    out = decode(encode(kind, **fields))
+    assert isinstance(out, WireError) and f"'{name}' is malformed" in str(out)
+
+
+def test_integers_are_finite_numbers_even_the_largest_msgpack_has():
+    assert isinstance(decode(encode("state", **_state(t=2 ** 64 - 1, z=[-2 ** 63] * 5))), dict)
+    assert isinstance(decode(encode("state", **_state(saturated=False, last=True, tw=1.0,
+                                                      margins=[1, 0.5], chart=1))), dict)
+
+
+@pytest.mark.parametrize("key", [
+    "p/robot/01/state", "p/robot/+1/state", "p/robot/1_0/state", "p/robot/-1/state",
+    "p/robot/0/state", "p/robot/ 1/state", "p/robot/\u0661/state", "p/robot/1/inbox/02",
+    "p/robot/1/inbox/+2", "p/robot/1//", "p/robot/1/", "p/robot/1/state/2/3",
+    "p/robot//state", "p/robot/1\n/state",
+])
+def test_robot_numbers_in_keys_are_canonical(key):
+    assert parse_robot_key("p", key) is None
+
+
+def test_canonical_robot_numbers_parse():
+    assert parse_robot_key("p", "p/robot/10/state") == (10, "state", None)
+    assert parse_robot_key("p", "p/robot/3/inbox/12") == (3, "inbox", 12)
+
+
+# A structured fuzz test (hypothesis is not installed): random nested msgpack maps built
+# from valid messages of every kind with fields dropped, retyped and made non-finite. The
+# oracle below is written independently of net.wire: whatever decode accepts must satisfy it.
+
+_SCHEMA = {
+    "init": {"robot": "i", "seq": "i", "t": "f", "z": 5, "q": 5},
+    "state": {"robot": "i", "seq": "i", "t": "f", "z": 5, "q": 5, "zdot": 5, "u": 3,
+              "nu": 3},
+    "delivery": {"robot": "i", "to": "i", "seq": "i", "t": "f", "td": "f", "z": 5,
+                 "zdot": 5, "hist": "b"},
+    "start": {"robot": "i", "clock": "s"},
+    "go": {"robot": "i", "clock": "s", "t0_wall": "f", "time_scale": "f"},
+    "grant": {"robot": "i", "t": "f", "expect": "m"},
+    "stop": {},
+    "status": {"state": "s"},
+    "netstats": {"final": "b"},
+}
+_EXTRA = {"state": {"margins": 2, "saturated": "b", "last": "b", "chart": "i", "tw": "f"},
+          "init": {"tw": "f"}, "delivery": {"tw": "f", "q": 5}}
+
+
+def _finite_number(x) -> bool:
+    if type(x) is bool or not isinstance(x, int | float):
+        return False
+    try:
+        return x == x and abs(float(x)) != float("inf")
+    except OverflowError:
+        return False
+
+
+def _fits(want, x) -> bool:
+    if want == "i":
+        return type(x) is int
+    if want == "f":
+        return _finite_number(x)
+    if want == "s":
+        return type(x) is str
+    if want == "b":
+        return type(x) is bool
+    if want == "m":
+        return type(x) is dict
+    return isinstance(x, list) and len(x) == want and all(_finite_number(e) for e in x)
+
+
+def _valid_value(rng, want):
+    if want == "i":
+        return int(rng.integers(-3, 20))
+    if want == "f":
+        return float(rng.normal())
+    if want == "s":
+        return "lockstep"
+    if want == "b":
+        return bool(rng.integers(2))
+    if want == "m":
+        return {"1": 2}
+    return [float(x) for x in rng.normal(size=want)]
+
+
+def _junk_value(rng, depth=0):
+    pick = int(rng.integers(14))
+    if pick == 0:
+        return None
+    if pick == 1:
+        return bool(rng.integers(2))
+    if pick == 2:
+        return int(rng.integers(-2 ** 62, 2 ** 62))
+    if pick == 3:
+        return [2 ** 64 - 1, -2 ** 63][int(rng.integers(2))]
+    if pick == 4:
+        return [float("nan"), float("inf"), -float("inf"), 1e308, -0.0][int(rng.integers(5))]
+    if pick == 5:
+        return float(rng.normal())
+    if pick == 6:
+        return "".join(chr(int(c)) for c in rng.integers(32, 0x2000, size=rng.integers(0, 6)))
+    if pick == 7:
+        return bytes(rng.integers(0, 256, size=rng.integers(0, 6), dtype=np.uint8))
+    if pick in (8, 9) and depth < 3:
+        n = int(rng.integers(0, 7))
+        return [_junk_value(rng, depth + 1) for _ in range(n)]
+    if pick == 10 and depth < 3:
+        return {str(k): _junk_value(rng, depth + 1) for k in range(int(rng.integers(0, 4)))}
+    if pick == 11 and depth < 3:  # non-string keys
+        return {int(k): _junk_value(rng, depth + 1) for k in range(int(rng.integers(0, 3)))}
+    if pick == 12:  # a vector with one bad element
+        vec = [float(x) for x in rng.normal(size=int(rng.choice([2, 3, 5])))]
+        vec[int(rng.integers(len(vec)))] = _junk_value(rng, 3)
+        return vec
+    return [float(x) for x in rng.normal(size=int(rng.integers(0, 7)))]
+
+
+def _fuzz_message(rng):
+    kind = list(_SCHEMA)[int(rng.integers(len(_SCHEMA)))]
+    fields = {**_SCHEMA[kind], **_EXTRA.get(kind, {})}
+    msg = {"v": 1, "kind": kind, **{k: _valid_value(rng, w) for k, w in fields.items()}}
+    for _ in range(int(rng.integers(0, 4))):
+        if not msg:
+            break
+        name = list(msg)[int(rng.integers(len(msg)))]
+        action = int(rng.integers(3))
+        if action == 0:
+            del msg[name]
+        else:
+            msg[name] = _junk_value(rng)
+    if rng.random() < 0.1:
+        msg["kind"] = _junk_value(rng)
+    if rng.random() < 0.1:
+        msg["v"] = [True, 1.0, 2, "1", [1], None][int(rng.integers(6))]
+    return msg
+
+
+def test_decode_is_total_on_structured_random_maps():
+    rng = np.random.default_rng(20261213)
+    accepted = refused = 0
+    for _ in range(4000):
+        msg = _fuzz_message(rng)
+        payload = msgpack.packb(msg, use_bin_type=True)
+        out = decode(payload)
+        assert isinstance(out, WireError | dict), msg
+        if isinstance(out, WireError):
+            refused += 1
+            continue
+        accepted += 1
+        assert type(out["v"]) is int and out["v"] == 1, msg
+        kind = out["kind"]
+        assert type(kind) is str and kind in _SCHEMA, msg
+        for name, want in _SCHEMA[kind].items():
+            assert name in out and _fits(want, out[name]), (name, msg)
+        for name, want in _EXTRA.get(kind, {}).items():
+            assert name not in out or _fits(want, out[name]), (name, msg)
+        for kinds in (("state",), ("status", "netstats")):  # the filter never raises either
+            assert isinstance(decode(payload, kinds), WireError | dict)
+    assert accepted > 300 and refused > 1500  # both sides of every check were exercised
