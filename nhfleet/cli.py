@@ -102,9 +102,11 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
+    from nhfleet.runtime_config import load_runtime
     from nhfleet.scenario import load_scenario
 
     scenario = load_scenario(args.config, allow_unproven=args.allow_unproven)
+    rc = load_runtime(scenario)  # [runtime] and [network] too, as `nhfleet run` would
     law = scenario.law
     print(json.dumps({
         "scenario": scenario.name,
@@ -114,6 +116,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
         "assumption_violations": law.violations(),
         "predicted_consensus": None if (c := law.predicted_consensus(scenario.z0)) is None
         else c.tolist(),
+        "runtime": rc.to_json(),
     }, indent=2))
     return 0
 
