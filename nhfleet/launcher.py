@@ -5,20 +5,25 @@ Starts the fleet as separate OS processes, each a fresh interpreter (``subproces
 Zenoh session opened before a ``fork`` would hang the child): the Zenoh router (unless
 ``--no-router``: then every process connects to ``--connect``), the network emulator, the
 recorder and one agent per robot. While the run goes on it prints the simulated time, the
-consensus spread, the message counts and the drops. At the end, on Ctrl-C, or when a
-process fails, it stops them all in order (agents, emulator, recorder, router), so the
-recording is flushed and no process is left behind; ``DIR`` then holds the run
-(``trajectory.npz``, ``summary.json``) and ``DIR/logs/*.log``.
+consensus spread, the message counts and the drops. At the end, on Ctrl-C, SIGTERM or
+SIGHUP, or when a process fails, it stops them all in order (agents, emulator, recorder,
+router), so the recording is flushed and no process is left behind; ``DIR`` then holds the
+run (``trajectory.npz``, ``summary.json``) and ``DIR/logs/*.log``. After a signal it exits
+with ``128 + signal number`` (130 for Ctrl-C, 143 for SIGTERM), once the recording is
+written. A realtime run whose robots published more than one period late is reported
+with a warning (the fleet did not keep up with ``--time-scale``).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +43,49 @@ from nhfleet.runtime_config import add_run_arguments, resolve_run, run_arguments
 from nhfleet.scenario import warn_unproven
 
 __all__ = ["Child", "Fleet", "add_arguments", "run", "main", "client_endpoint"]
+
+
+#: Signals that stop a run like Ctrl-C does (SIGINT stays Python's KeyboardInterrupt).
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+
+
+class _Terminated(BaseException):
+    """Raised in the main thread by SIGTERM/SIGHUP, as KeyboardInterrupt is by SIGINT.
+
+    A BaseException, like KeyboardInterrupt, so that no ``except Exception`` on the way
+    swallows it.
+    """
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    raise _Terminated(signum)
+
+
+def _note_signal(signum: int, frame: Any) -> None:
+    """After the fleet is stopped: a late SIGTERM must not cut the summary short."""
+
+
+def _number(value: Any, default: float) -> float:
+    """``value`` if it is a finite real number (not a bool), else ``default``."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return default
+    return float(value) if math.isfinite(value) else default
+
+
+def _count(value: Any) -> str:
+    """A count for display: the integer, or ``?`` for anything else."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return "?"
+    return str(int(value)) if math.isfinite(value) else "?"
+
+
+def _mapping(value: Any) -> dict[str, Any]:
+    """``value`` if it is a dict, else an empty one (a wrong type reads as missing)."""
+    return value if isinstance(value, dict) else {}
 
 
 def client_endpoint(listen: str) -> str:
@@ -176,20 +224,61 @@ class _Progress:
         self.keys = keys
         self.report: dict[str, Any] = {}
         self.q = MessageQueue()
+        self.malformed = 0
 
     def pump(self) -> None:
         for _key, payload, _ in self.q.drain():
-            msg = decode(payload, ("status",))
-            if not isinstance(msg, WireError) and msg.get("state") == "recording":
-                self.report = msg
+            try:
+                msg = decode(payload, ("status",))
+                if isinstance(msg, WireError):
+                    self.malformed += 1
+                elif msg.get("state") == "recording":
+                    self.report = msg
+            except Exception:  # a progress line is not worth the run
+                self.malformed += 1
 
     def line(self, duration: float, wall: float) -> str:
+        """One progress line; a field of the wrong type is shown as missing."""
         r = self.report
-        spread = r.get("spread", -1.0)
-        shown = f"{spread:9.3e}" if isinstance(spread, float) and spread >= 0 else "      n/a"
-        return (f"t = {max(r.get('t', 0.0), 0.0):7.2f} / {duration:.2f} s | spread {shown} | "
-                f"samples {r.get('samples', 0)} | delivered {r.get('delivered', 0)} | dropped "
-                f"{r.get('dropped', 0)} | missing {r.get('missing', 0)} | wall {wall:6.1f} s")
+        spread = _number(r.get("spread"), -1.0)
+        shown = f"{spread:9.3e}" if spread >= 0 else "      n/a"
+        t = max(_number(r.get("t"), 0.0), 0.0)
+        return (f"t = {t:7.2f} / {duration:.2f} s | spread {shown} | "
+                f"samples {_count(r.get('samples', 0))} | delivered "
+                f"{_count(r.get('delivered', 0))} | dropped {_count(r.get('dropped', 0))} | "
+                f"missing {_count(r.get('missing', 0))} | wall {wall:6.1f} s")
+
+
+def _final_lines(summary: dict[str, Any], out: Path, wall: float) -> tuple[list[str], bool]:
+    """What the launcher says about a written run, and whether the recording is complete.
+
+    Tolerant of any content (a summary holds what other processes sent): a field of the
+    wrong type is shown as missing.
+    """
+    rec = _mapping(summary.get("recording"))
+    tot = _mapping(_mapping(summary.get("network")).get("totals"))
+    lines = [f"wrote {out}/trajectory.npz and summary.json: {rec.get('samples_received')} of "
+             f"{rec.get('samples_expected')} samples ({rec.get('reason')}); delivered "
+             f"{tot.get('delivered')}, dropped {tot.get('dropped')}; wall {wall:.1f} s"]
+    spread = _mapping(summary.get("final_spread"))
+    if spread:
+        t_end = _number(summary.get("t_end_s"), math.nan)
+        lines.append(f"final spread (t = {t_end:g} s): " + ", ".join(
+            f"{k} {_number(v, math.nan):.2e}" for k, v in spread.items()))
+    return lines, rec.get("complete") is True
+
+
+def _late_warning(summary: dict[str, Any], time_scale: float) -> str | None:
+    """A warning if realtime publications ran more than one period late, else None."""
+    rec = _mapping(summary.get("recording"))
+    late = rec.get("late_periods")
+    if isinstance(late, bool) or not isinstance(late, int) or late <= 0:
+        return None
+    lag = _number(rec.get("max_publish_lag_s"), math.nan)
+    return (f"nhfleet run: warning: {late} of {rec.get('samples_received')} samples were "
+            f"published more than one period late (max lag {lag:.3g} s wall): the fleet "
+            f"did not keep up with the wall clock at --time-scale {time_scale:g}; the "
+            "realtime figures are not those of a fleet on time")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -228,8 +317,14 @@ def run(args: argparse.Namespace) -> int:
     fleet = Fleet(out)
     say = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
     wall0 = time.time()
-    interrupted = False
+    interrupted: int | None = None  # the signal that stopped the run
     code = 1
+    on_main = threading.current_thread() is threading.main_thread()
+    # SIGTERM/SIGHUP (kill, a closed terminal, a service manager) stop the run as Ctrl-C
+    # does: without this the launcher dies at once, the children see their parent go and
+    # exit all together, and the recorder may quit before the emulator's final statistics
+    previous = {sig: signal.signal(sig, _raise_terminated) for sig in STOP_SIGNALS} \
+        if on_main else {}
     try:
         router = None
         if not args.no_router:
@@ -272,35 +367,48 @@ def run(args: argparse.Namespace) -> int:
             for s in subs:
                 s.undeclare()
         code = 0 if recorder.proc.poll() == 0 else 1
-    except KeyboardInterrupt:
-        interrupted = True
-        say("nhfleet run: interrupted; stopping every process and flushing the recording")
+    except (KeyboardInterrupt, _Terminated) as exc:
+        interrupted = exc.signum if isinstance(exc, _Terminated) else signal.SIGINT
+        say(f"nhfleet run: interrupted ({signal.Signals(interrupted).name}); stopping every "
+            "process and flushing the recording")
     except RuntimeError as exc:
         print(f"nhfleet run: {exc}", file=sys.stderr, flush=True)
     finally:
         try:
             fleet.stop_all()
-        except KeyboardInterrupt:
+        except (KeyboardInterrupt, _Terminated):  # a second signal: stop waiting
             for c in fleet.children.values():
                 c.signal(signal.SIGKILL)
+        for sig in previous:
+            signal.signal(sig, _note_signal)
+    try:
+        code = _report_run(out, fleet, say, time.time() - wall0, rc.time_scale, code)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return code if interrupted is None else 128 + int(interrupted)
+
+
+def _report_run(out: Path, fleet: Fleet, say: Any, wall: float, time_scale: float,
+                code: int) -> int:
+    """Print what was written; return ``code``, made non-zero if the recording is not whole."""
     summary_path = out / "summary.json"
-    if summary_path.exists():
-        s = read_summary(out)
-        rec = s.get("recording", {})
-        tot = (s.get("network") or {}).get("totals", {})
-        say(f"wrote {out}/trajectory.npz and summary.json: {rec.get('samples_received')} of "
-            f"{rec.get('samples_expected')} samples ({rec.get('reason')}); delivered "
-            f"{tot.get('delivered')}, dropped {tot.get('dropped')}; wall "
-            f"{time.time() - wall0:.1f} s")
-        if "final_spread" in s:
-            say("final spread: " + ", ".join(
-                f"{k} {v:.2e}" for k, v in s["final_spread"].items()))
-        if not rec.get("complete"):
-            code = code or 1
-    else:
+    if not summary_path.exists():
         print(f"nhfleet run: no recording was written; see {fleet.logs}", file=sys.stderr)
-        code = code or 1
-    return 130 if interrupted else code
+        return code or 1
+    try:
+        s = read_summary(out)
+    except ValueError as exc:  # not JSON: say so rather than die with a traceback
+        print(f"nhfleet run: {summary_path} is unreadable: {exc}", file=sys.stderr)
+        return code or 1
+    s = _mapping(s)
+    lines, complete = _final_lines(s, out, wall)
+    for line in lines:
+        say(line)
+    warning = _late_warning(s, time_scale)
+    if warning:
+        print(warning, file=sys.stderr, flush=True)
+    return code if complete else (code or 1)
 
 
 def main(argv: list[str] | None = None) -> int:

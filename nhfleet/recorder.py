@@ -13,14 +13,23 @@ holds the emulator's final network statistics (``network``), the robots' last st
 (``agents``) and the runtime configuration (``runtime``).
 
 It writes when every robot's last sample and the emulator's final statistics are in, or
-on SIGINT/SIGTERM, a ``stop`` message or the launcher's exit (then ``recording.complete``
-is false).
+on SIGINT/SIGTERM, a ``stop`` message or the launcher's exit. ``recording.complete`` is
+true only if every sample of every robot is in (the last one and no gap before it).
+
+In realtime it also measures how far each publication lagged behind the wall-clock
+schedule ``t0_wall + t / time_scale`` (``t0_wall`` from the emulator's ``go``, heard on
+the robots' clock keys): ``recording.max_publish_lag_s`` and ``recording.late_periods``
+(publications more than one period late: the fleet could not keep up with the clock).
+
+A message the recorder cannot make sense of, whatever it holds, is counted as malformed
+and dropped: a status or statistics map with fields of unexpected types is read as if
+those fields were missing.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -31,16 +40,51 @@ import zenoh
 
 from net.session import MessageQueue, StopFlag, process_main, put_options, yield_cpu, zenoh_config
 from net.wire import Keys, WireError, decode, encode, parse_robot_key
-from nhfleet.runfiles import SCHEMA_VERSION, write_run
+from nhfleet.runfiles import SCHEMA_VERSION, last_complete_row, write_run, write_summary
 from nhfleet.runtime_config import RuntimeConfig, add_run_arguments, resolve_run
 from nhfleet.scenario import Scenario
 
-__all__ = ["Recording", "gap_ranges", "add_arguments", "run", "main"]
+__all__ = ["Recording", "gap_ranges", "count_of", "publish_lag", "add_arguments", "run",
+           "main"]
 
 #: Wall seconds between the recorder's progress reports on ``<prefix>/recorder/status``.
 PROGRESS_INTERVAL_S = 0.5
 #: How long the recorder waits for the emulator's final statistics after the last sample.
 STATS_TIMEOUT_S = 10.0
+
+
+def count_of(value: Any) -> int:
+    """``value`` as a count if it is a finite non-negative number, else 0 (treated as missing).
+
+    Status and statistics maps come from other processes: a list, a string or a NaN where
+    a count belongs must not stop the recorder.
+    """
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return 0
+    if isinstance(value, float) and not math.isfinite(value):
+        return 0
+    return max(int(value), 0)
+
+
+def publish_lag(tw: np.ndarray, t: np.ndarray, t0_wall: float, time_scale: float
+                ) -> np.ndarray:
+    """Wall seconds each publication came after its realtime schedule ``t0_wall + t / S``.
+
+    Parameters
+    ----------
+    tw : ndarray, shape (T, N)
+        Wall time of each robot's put (NaN where no sample arrived).
+    t : ndarray, shape (T,)
+        Simulated time of each row, s.
+    t0_wall, time_scale : float
+        The ``go`` message's wall-clock origin and time scale.
+
+    Returns
+    -------
+    ndarray, shape (T, N)
+        ``tw - (t0_wall + t / time_scale)``; NaN where ``tw`` is.
+    """
+    return tw - (t0_wall + t[:, None] / time_scale)
 
 
 def gap_ranges(received: np.ndarray) -> list[list[int]]:
@@ -84,11 +128,23 @@ class Recording:
         self.emulator_status: dict[str, Any] | None = None
         self.inits = 0
         self.messages = 0
+        self.t0_wall: float | None = None
 
     def _bad(self, what: str) -> None:
         self.malformed += 1
         if len(self.malformed_examples) < 10:
             self.malformed_examples.append(what)
+
+    def handle_safely(self, keys: Keys, key: str, payload: bytes) -> None:
+        """:meth:`handle`, with any failure counted as a malformed message instead of raised.
+
+        :meth:`handle` is meant not to raise; this is the backstop that keeps the recording
+        alive (and written) if some payload still finds a way.
+        """
+        try:
+            self.handle(keys, key, payload)
+        except Exception as exc:  # one bad message must not lose the whole run
+            self._bad(f"{key}: could not be filed: {type(exc).__name__}: {exc!s:.80}")
 
     def handle(self, keys: Keys, key: str, payload: bytes) -> None:
         """File one message (never raises on a bad payload)."""
@@ -108,6 +164,14 @@ class Recording:
         if parsed is None or parsed[2] is not None:
             return
         robot, what, _ = parsed
+        if what == "clock":
+            # only the emulator's go matters here: it fixes the realtime schedule
+            msg = decode(payload, ("start", "go", "grant", "stop"))
+            if isinstance(msg, WireError):
+                self._bad(f"{key}: {msg}")
+            elif msg["kind"] == "go" and self.t0_wall is None:
+                self.t0_wall = float(msg["t0_wall"])
+            return
         if what == "status":
             msg = decode(payload, ("status",))
             if isinstance(msg, WireError):
@@ -140,9 +204,9 @@ class Recording:
         self.q[k, i] = msg["q"]
         self.u[k, i] = msg["u"]
         self.nu[k, i] = msg["nu"]
-        tw = msg.get("tw")
-        self.tw[k, i] = tw if isinstance(tw, float) else np.nan
-        self.saturated[k, i] = bool(msg.get("saturated", False))
+        tw = msg.get("tw")  # decode checked it is a finite number when present
+        self.tw[k, i] = float(tw) if tw is not None else np.nan
+        self.saturated[k, i] = msg.get("saturated", False) is True
 
     def agents_done(self) -> bool:
         """Every robot has sent a final status (done, stopped or error)."""
@@ -174,16 +238,46 @@ class Recording:
         t = self.progress()
         k = round(t / self.rc.period_s)
         spread = float(np.max(np.ptp(self.z[k], axis=0))) if k >= 0 else float("nan")
-        tot = (self.netstats or {}).get("totals", {})
+        tot = (self.netstats or {}).get("totals")
+        if not isinstance(tot, dict):
+            tot = {}
         return {"state": "recording", "t": t, "duration": self.sc.duration,
                 "spread": spread if np.isfinite(spread) else -1.0,
-                "samples": self.messages, "delivered": int(tot.get("delivered", 0)),
-                "dropped": int(tot.get("dropped", 0)),
+                "samples": self.messages, "delivered": count_of(tot.get("delivered")),
+                "dropped": count_of(tot.get("dropped")),
                 "missing": self.gaps_so_far(),
                 "malformed": self.malformed}
 
+    @property
+    def missing(self) -> int:
+        """Samples of any robot not (yet) received, gaps and tail alike."""
+        return int((~self.received).sum())
+
+    def timing(self) -> dict[str, Any]:
+        """Lag of the publications behind the realtime schedule (None in lockstep).
+
+        ``max_publish_lag_s``: the largest ``tw - (t0_wall + t / time_scale)`` over every
+        received sample; ``late_periods``: samples published more than one period (in
+        wall seconds, ``period / time_scale``) after their schedule, the agent's own
+        overrun criterion.
+        """
+        if self.rc.clock != "realtime" or self.t0_wall is None:
+            return {"max_publish_lag_s": None, "late_periods": None}
+        t = np.arange(self.K + 1) * self.rc.period_s
+        lag = publish_lag(self.tw, t, self.t0_wall, self.rc.time_scale)
+        known = np.isfinite(lag)
+        if not known.any():
+            return {"max_publish_lag_s": None, "late_periods": 0}
+        period_wall = self.rc.period_s / self.rc.time_scale
+        return {"max_publish_lag_s": float(lag[known].max()),
+                "late_periods": int((lag[known] > period_wall).sum())}
+
     def write(self, out_dir: str | Path, complete: bool, reason: str) -> dict[str, Any]:
-        """Write the run directory; return its summary."""
+        """Write the run directory; return its summary.
+
+        ``complete`` is what the caller saw (the last samples and the statistics in); it is
+        reported as false, with the count in ``reason``, if any sample is missing.
+        """
         h, K = self.rc.period_s, self.K
         m = round(self.sc.output_dt / h)
         if m < 1 or abs(m * h - self.sc.output_dt) > 1e-9 or K % m:
@@ -191,6 +285,15 @@ class Recording:
         rows = np.arange(0, K + 1, m)
         t = rows * h
         gaps = {str(i + 1): gap_ranges(self.received[:, i]) for i in range(self.n)}
+        missing = self.missing
+        if missing:
+            # the last row alone says nothing of the samples lost on the way
+            complete = False
+            reason = f"{reason}; {missing} of {(K + 1) * self.n} samples missing"
+        try:
+            t_complete: float | None = float(t[last_complete_row(self.z[rows], self.q[rows])])
+        except ValueError:
+            t_complete = None
         recording = {
             "complete": complete,
             "reason": reason,
@@ -198,7 +301,9 @@ class Recording:
             "recorded_every_periods": m,
             "samples_expected": int((K + 1) * self.n),
             "samples_received": int(self.received.sum()),
-            "missing_samples": int((~self.received).sum()),
+            "missing_samples": missing,
+            "t_last_complete_s": t_complete,
+            "t_scheduled_end_s": float(t[-1]),
             "gaps": {k: v for k, v in gaps.items() if v},
             "duplicates": self.duplicates,
             "out_of_range": self.out_of_range,
@@ -206,6 +311,8 @@ class Recording:
             "malformed_examples": self.malformed_examples,
             "init_samples": self.inits,
             "saturated_samples": int(self.saturated.sum()),
+            "t0_wall": self.t0_wall,
+            **self.timing(),
         }
         extra = {
             "producer": {"kind": "network", "model": "plant", "clock": self.rc.clock,
@@ -236,7 +343,7 @@ class Recording:
         summary = {"schema_version": SCHEMA_VERSION, "scenario": self.sc.name,
                    "source": self.sc.source, "config": self.sc.raw,
                    "summary_error": f"figures of merit not computed: {error}", **extra}
-        (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+        write_summary(out, summary)
         return summary
 
 
@@ -248,7 +355,7 @@ def record(scenario: Scenario, rc: RuntimeConfig, out_dir: str | Path, session: 
     q = MessageQueue()
     subs = [session.declare_subscriber(k, q) for k in (
         keys.all_states, keys.all_status, keys.emulator_stats, keys.emulator_status,
-        keys.control_stop)]
+        keys.control_stop, keys.clock(1))]  # every go carries the same t0_wall
     token = session.liveliness().declare_token(keys.recorder_alive)
     idle_limit = rc.start_timeout_s + 5.0
     last_msg = time.time()
@@ -265,9 +372,9 @@ def record(scenario: Scenario, rc: RuntimeConfig, out_dir: str | Path, session: 
             if key == keys.control_stop:
                 stop.set("stop message")
             else:
-                rec.handle(keys, key, payload)
+                rec.handle_safely(keys, key, payload)
             for key, payload, _ in q.drain():
-                rec.handle(keys, key, payload)
+                rec.handle_safely(keys, key, payload)
         if now >= next_progress:
             session.put(keys.recorder_status, encode("status", **rec.progress_report()),
                         **put_options())
@@ -285,7 +392,7 @@ def record(scenario: Scenario, rc: RuntimeConfig, out_dir: str | Path, session: 
             break
         if stop.is_set():
             for key, payload, _ in q.drain():
-                rec.handle(keys, key, payload)
+                rec.handle_safely(keys, key, payload)
             complete, reason = rec.last_in, f"stopped: {stop.reason}"
             break
         if now - last_msg > idle_limit:

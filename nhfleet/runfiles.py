@@ -14,12 +14,15 @@ margin     (T, N, 2)    ``|sin(beta2-beta1)|`` and ``|sin beta1 sin beta2|``
 robots     (N,)         robot numbers 1..N
 ========== ============ =====================================================
 
-``DIR/summary.json``: the resolved config and the figures of :func:`summarize`.
+``DIR/summary.json``: the resolved config and the figures of :func:`summarize`, as strict
+JSON (RFC 8259): a non-finite number is written as ``null``, never as a bare ``NaN`` or
+``Infinity`` token that most JSON parsers refuse.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +33,8 @@ from agents.chained import singular_margins
 from agents.law import consensus_components
 from nhfleet.scenario import Scenario
 
-__all__ = ["SCHEMA_VERSION", "summarize", "write_run", "read_trajectory", "read_summary"]
+__all__ = ["SCHEMA_VERSION", "summarize", "last_complete_row", "write_run", "write_summary",
+           "to_json", "read_trajectory", "read_summary"]
 
 Array = NDArray[np.float64]
 
@@ -38,12 +42,31 @@ Array = NDArray[np.float64]
 SCHEMA_VERSION = 1
 
 
-def _finite_max(a: Array, axis: Any = None) -> Array:
-    return np.nanmax(np.where(np.isfinite(a), np.abs(a), np.inf), axis=axis)
+def _finite_max(a: Array) -> float:
+    """Largest ``|a|``, NaN (a sample not taken) ignored, inf kept; NaN if nothing is known."""
+    a = np.abs(np.asarray(a, dtype=float))
+    known = ~np.isnan(a)
+    # a gap in a recording is NaN: it must not turn the peak into inf (nor into NaN)
+    return float(np.max(a[known])) if known.any() else float("nan")
 
 
 def _named(names: list[str], values: Array) -> dict[str, float]:
     return dict(zip(names, np.asarray(values).tolist(), strict=True))
+
+
+def last_complete_row(z: Array, q: Array) -> int:
+    """Index of the last row where every robot has a finite ``z`` and ``q`` sample.
+
+    Raises
+    ------
+    ValueError
+        If no row is complete (nothing to compute final figures on).
+    """
+    ok = np.isfinite(z).all(axis=(1, 2)) & np.isfinite(q).all(axis=(1, 2))
+    rows = np.flatnonzero(ok)
+    if rows.size == 0:
+        raise ValueError("no sample time at which every robot has a finite state")
+    return int(rows[-1])
 
 
 def summarize(
@@ -54,11 +77,21 @@ def summarize(
     Returns a JSON-ready mapping with ``final_spread`` and ``final_abs_max`` per ``z``
     component at the last sample, ``consensus`` (predicted vs reached ``c1, c4, c5``),
     ``singular_margin`` minima over the run, and ``peak_abs_nu`` per robot and component.
+
+    The "final" figures are taken at the last row where every robot has a finite sample
+    (the last row for a complete run); ``t_end_s`` is that row's time, so a run whose data
+    stops early says so instead of quoting the scenario's end beside NaN figures.
+
+    Raises
+    ------
+    ValueError
+        If no row has a finite sample of every robot.
     """
-    zf = z[-1]
+    last = last_complete_row(z, q)
+    zf = z[last]
     margins = np.stack(singular_margins(q), axis=-1)  # (T, N, 2)
     out: dict[str, Any] = {
-        "t_end_s": float(t[-1]),
+        "t_end_s": float(t[last]),
         "samples": int(t.size),
         "final_spread": {f"z{c + 1}": float(np.ptp(zf[:, c])) for c in range(5)},
         "final_abs_max": {f"z{c + 1}": float(np.max(np.abs(zf[:, c]))) for c in range(5)},
@@ -85,10 +118,10 @@ def summarize(
         for i in range(nu.shape[1])
     }
     if scenario.offsets is not None:
-        err = np.linalg.norm(q[-1, :, :2] - scenario.offsets, axis=-1)
+        err = np.linalg.norm(q[last, :, :2] - scenario.offsets, axis=-1)
         out["formation"] = {
             "offsets_m": scenario.offsets.tolist(),
-            "final_position_m": q[-1, :, :2].tolist(),
+            "final_position_m": q[last, :, :2].tolist(),
             "final_distance_to_offset_m": err.tolist(),
         }
     return out
@@ -128,16 +161,38 @@ def write_run(
         **summarize(scenario, arrays["t"], arrays["z"], arrays["q"], arrays["nu"]),
         **(extra_summary or {}),
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default))
+    write_summary(out, summary)
     return summary
 
 
-def _json_default(obj: Any) -> Any:
+def to_json(obj: Any) -> Any:
+    """``obj`` as plain JSON data: non-finite floats become None, keys strings.
+
+    NumPy arrays and scalars become lists and numbers; bytes and any other object their
+    ``str`` (a summary also holds what other processes sent, which may be anything msgpack
+    can carry, and must still be written).
+    """
+    if obj is None or isinstance(obj, bool | str):
+        return obj
+    if isinstance(obj, int):
+        return obj
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
     if isinstance(obj, np.ndarray):
-        return obj.tolist()
+        return to_json(obj.tolist())
     if isinstance(obj, np.generic):
-        return obj.item()
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+        return to_json(obj.item())
+    if isinstance(obj, dict):
+        return {k if isinstance(k, str) else str(k): to_json(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [to_json(v) for v in obj]
+    return str(obj)
+
+
+def write_summary(out_dir: str | Path, summary: dict[str, Any]) -> None:
+    """Write ``out_dir/summary.json`` as strict JSON (see :func:`to_json`)."""
+    text = json.dumps(to_json(summary), indent=2, allow_nan=False)
+    (Path(out_dir) / "summary.json").write_text(text)
 
 
 def read_trajectory(run_dir: str | Path) -> dict[str, Array]:
