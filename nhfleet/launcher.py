@@ -83,6 +83,18 @@ def _count(value: Any) -> str:
     return str(int(value)) if math.isfinite(value) else "?"
 
 
+def _say(line: str) -> None:
+    """Print a progress line; a closed terminal (SIGHUP) must not stop the shutdown."""
+    try:
+        print(line, flush=True)
+    except OSError:
+        pass
+
+
+def _quiet(line: str) -> None:
+    """``--quiet``: no progress lines."""
+
+
 def _mapping(value: Any) -> dict[str, Any]:
     """``value`` if it is a dict, else an empty one (a wrong type reads as missing)."""
     return value if isinstance(value, dict) else {}
@@ -315,7 +327,7 @@ def run(args: argparse.Namespace) -> int:
     child_args.prefix = rc.prefix
     common = run_arguments_of(child_args)
     fleet = Fleet(out)
-    say = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
+    say = _quiet if args.quiet else _say
     wall0 = time.time()
     interrupted: int | None = None  # the signal that stopped the run
     code = 1
