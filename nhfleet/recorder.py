@@ -361,7 +361,7 @@ def record(scenario: Scenario, rc: RuntimeConfig, out_dir: str | Path, session: 
     last_msg = time.time()
     last_in_at: float | None = None
     next_progress = time.time()
-    reason = "all samples and the final network statistics"
+    reason = "every robot's last sample and the final network statistics"
     complete = True
     while True:
         item = q.get(timeout=0.1)
@@ -385,7 +385,7 @@ def record(scenario: Scenario, rc: RuntimeConfig, out_dir: str | Path, session: 
         if rec.last_in and final_stats and (rec.agents_done() or now - last_in_at > 2.0):
             break
         if last_in_at is not None and now - last_in_at > STATS_TIMEOUT_S:
-            reason = "all samples; no final network statistics from the emulator"
+            reason = "every robot's last sample; no final network statistics from the emulator"
             break
         if final_stats and not rec.last_in and now - last_msg > 2.0:
             complete, reason = False, "the emulator ended the run before the last samples"
