@@ -318,7 +318,8 @@ class Recording:
             "producer": {"kind": "network", "model": "plant", "clock": self.rc.clock,
                          "hold": self.rc.hold, "period_s": h, "time_scale": self.rc.time_scale,
                          "prefix": self.rc.prefix},
-            "runtime": self.rc.to_json(),
+            # The recorder knows where it connected, not where a router listens.
+            "runtime": {k: v for k, v in self.rc.to_json().items() if k != "listen"},
             "recording": recording,
             "network": self.netstats,
             "agents": self.agent_status,
