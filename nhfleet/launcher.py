@@ -293,6 +293,25 @@ def _late_warning(summary: dict[str, Any], time_scale: float) -> str | None:
             "realtime figures are not those of a fleet on time")
 
 
+def _refuse_prefix_in_use(prefix: str, connect: list[str], config_file: str | None) -> None:
+    """Refuse to start a fleet whose key prefix a running fleet already holds.
+
+    Two fleets on one prefix would hear each other's messages; every process of a running
+    fleet holds a liveliness token under ``<prefix>/``, so one query tells.
+    """
+    import zenoh
+
+    with zenoh.open(zenoh_config("client", connect, config_file=config_file)) as session:
+        holders = [str(r.ok.key_expr) for r in session.liveliness().get(f"{prefix}/**",
+                                                                         timeout=1.0)
+                   if r.ok is not None]
+    if holders:
+        raise RuntimeError(
+            f"key prefix {prefix!r} is in use by a running fleet ({holders[0]} is alive); "
+            "give this run another --prefix"
+        )
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``nhfleet run``."""
     add_run_arguments(parser)
@@ -349,6 +368,7 @@ def run(args: argparse.Namespace) -> int:
                 rargs += ["--zenoh-config", rc.zenoh_config]
             router = fleet.start("router", rargs)
         _wait_for_router(connect[0], router)
+        _refuse_prefix_in_use(rc.prefix, connect, rc.zenoh_config)
         say(f"nhfleet run: {scenario.name}, {scenario.n} robots, {rc.clock} clock, "
             f"{rc.hold} hold, period {rc.period_s} s, prefix {rc.prefix}, via {connect[0]}")
         fleet.start("emulator", ["-m", "net.emulator", *common])
