@@ -43,14 +43,40 @@ from scipy.integrate import solve_ivp
 from agents.chained import SingularStateError, Transform, omega, q_to_z, u_to_nu
 from agents.plant import plant_rhs
 
-__all__ = ["PlantState", "ChartSegment", "integrate_plant", "DEFAULT_DELTA"]
+__all__ = [
+    "PlantState",
+    "ChartSegment",
+    "IntegrationBudgetError",
+    "integrate_plant",
+    "DEFAULT_DELTA",
+    "DEFAULT_MAX_NFEV",
+]
 
 Array = NDArray[np.float64]
 
 #: Margin below which a robot leaves the beta chart (both margins), and twice which it returns.
 DEFAULT_DELTA = 0.02
+#: Right-hand-side evaluations one call of :func:`integrate_plant` may spend by default.
+#: A regular control period of a paper case takes 17 on average and at most ~350 (a chart
+#: switch); near the singular set DOP853 can shrink its step without end, which froze
+#: agents for whole periods under load.
+DEFAULT_MAX_NFEV = 5000
 #: Beyond this |A| (m-free ratio) a tiny sin(b2 - b1) is the true singular set, not the blow-up.
 _A_MAX = 1e6
+
+
+class IntegrationBudgetError(SingularStateError):
+    """The integration spent its evaluation budget (``max_nfev``) before reaching ``t1``.
+
+    A subclass of :class:`~agents.chained.SingularStateError`: a step size that collapses
+    is what the neighbourhood of the singular set does to an adaptive integrator, and the
+    caller handles both alike (saturated fallback, flagged).
+    """
+
+    def __init__(self, message: str, t: float, nfev: int) -> None:
+        super().__init__(message)
+        self.t = float(t)
+        self.nfev = int(nfev)
 
 
 @dataclass
@@ -193,6 +219,8 @@ def integrate_plant(
     delta: float = DEFAULT_DELTA,
     max_step: float = np.inf,
     on_segment: Callable[[ChartSegment], None] | None = None,
+    max_nfev: int | None = DEFAULT_MAX_NFEV,
+    on_step: Callable[[Array, Array], None] | None = None,
 ) -> tuple[PlantState, int]:
     """Integrate the fleet's plants from ``t0`` to ``t1`` with adaptive step control.
 
@@ -204,6 +232,13 @@ def integrate_plant(
         ``u_of(t, state) -> U`` of shape (N, 3): the law, or a held input.
     on_segment : callable, optional
         Receives each :class:`ChartSegment` (dense output), e.g. to keep a delay history.
+    max_nfev : int or None
+        Budget of right-hand-side evaluations over the whole call (every chart segment),
+        counted inside the right-hand side so that even one runaway ``solve_ivp`` call is
+        cut short; ``None``: unbounded.
+    on_step : callable, optional
+        ``on_step(t, q)`` with the times (M,) and plant states (M, N, 5) of the accepted
+        steps of each segment, e.g. to track the singular margins inside the period.
 
     Returns
     -------
@@ -214,17 +249,28 @@ def integrate_plant(
     ------
     SingularStateError
         If a robot reaches the singular set of Remark 1 (``z4``/``z5`` unbounded).
+    IntegrationBudgetError
+        If ``max_nfev`` evaluations did not reach ``t1``.
     """
     st = state.copy()
     _switch(st, delta)
     nfev = 0
     t = t0
     n = st.x.shape[0]
+    budget = np.inf if max_nfev is None else int(max_nfev)
+    # counted in the rhs itself: one solve_ivp call can run away between two events
+    spent = [0]
     while t < t1:
         chart, k = st.chart.copy(), st.k.copy()
         probe = PlantState(st.x, chart, k)
 
         def rhs(tt: float, xx: Array, chart=chart, k=k, probe=probe) -> Array:
+            spent[0] += 1
+            if spent[0] > budget:
+                raise IntegrationBudgetError(
+                    f"plant integration spent its budget of {budget} evaluations at "
+                    f"t = {tt:.6f} s before reaching {t1:.6f} s (step size collapsed, "
+                    "near the singular set)", tt, spent[0] - 1)
             probe.x = xx.reshape(n, 5)
             U = u_of(tt, probe)
             z = probe.z(tt, tf, offsets)
@@ -240,6 +286,9 @@ def integrate_plant(
         sol = solve_ivp(rhs, (t, t1), st.x.reshape(-1), method="DOP853", rtol=rtol, atol=atol,
                         dense_output=True, events=events, max_step=max_step)
         nfev += sol.nfev
+        if on_step is not None and sol.t.size:
+            on_step(sol.t, chart_to_q(sol.y.T.reshape(-1, 5), np.tile(chart, sol.t.size),
+                                      np.tile(k, (sol.t.size, 1))).reshape(-1, n, 5))
         if sol.status == -1:
             raise SingularStateError(
                 f"plant integration stopped at t = {sol.t[-1]:.6f} s: {sol.message} "

@@ -20,13 +20,27 @@ own plant (2) over ``[t_k, t_{k+1}]`` with adaptive step control
 ERRATA section 5 gives the resulting errors on Case 1: O(h) for ``"zoh"``, O(h^2) for
 ``"foh"``.
 
+The extrapolation has a horizon: a sample is extrapolated over at most ``foh_horizon``
+seconds past its delivery (by default ``2 h``; the agent process adds twice the network's
+jitter), then held at the value it reached there. In normal operation the next sample is
+usable before that (``t - t_delivered < 2 h + 2 jitter``); only a lost burst, an outage or
+a stalled neighbour reaches it, and a linear extrapolation over such a gap drifts without
+bound (Case 2, tau = 0.5 s, robot 2 cut off for 2.5 s: 1.8 off the unperturbed run with an
+unbounded extrapolation, 0.3 with the zero-order hold). A neighbour whose sample is older
+than the horizon is **stale**; the agent lists and counts them.
+
 The constant history of the paper (``z_j(s) = z_j(0)`` for ``s <= 0``) is an ``init``
 sample: delivered at once, its derivative taken as zero.
 
 Singular states: :func:`integrate_plant` raises :class:`SingularStateError` where a robot
-reaches the singular set of Remark 1. The robot then does not die: it integrates that
-period with its wheel inputs saturated (``nu_limit``, or :data:`FALLBACK_NU_LIMIT` where the
-scenario sets none), flags the sample and goes on.
+reaches the singular set of Remark 1, and its subclass :class:`IntegrationBudgetError`
+where the period's evaluation budget (``max_nfev``) runs out, which is what a collapsing
+step size near that set does. The robot then does not die: it integrates that period with
+its wheel inputs saturated (``nu_limit``, or :data:`FALLBACK_NU_LIMIT` where the scenario
+sets none), under a budget as well, flags the sample and goes on; if even that fails it
+holds its state over the period. A state that is not finite is never kept: the robot
+holds its last finite state and counts it (``nonfinite_periods``), so it never publishes
+``inf`` or ``nan``.
 """
 
 from __future__ import annotations
@@ -48,7 +62,12 @@ from agents.chained import (
 )
 from agents.law import control_input
 from agents.plant import plant_rhs
-from agents.plant_integrator import PlantState, integrate_plant
+from agents.plant_integrator import (
+    DEFAULT_MAX_NFEV,
+    IntegrationBudgetError,
+    PlantState,
+    integrate_plant,
+)
 
 __all__ = [
     "HOLDS",
@@ -119,15 +138,28 @@ class NeighbourLink:
             ):
                 self.current = s
 
-    def value(self, t: float, hold: str) -> Array:
-        """The neighbour's value the law uses at ``t``."""
+    def value(self, t: float, hold: str, horizon: float = math.inf) -> Array:
+        """The neighbour's value the law uses at ``t``.
+
+        ``"foh"`` extrapolates over at most ``horizon`` s past the delivery time, then
+        holds the value reached there.
+        """
         c = self.current
         if c is None:
             raise RuntimeError(f"no sample of robot {self.sender} has been delivered yet")
         z = np.asarray(c.z)
         if hold == "foh":
-            return z + np.asarray(c.zdot) * (t - c.td)
+            return z + np.asarray(c.zdot) * min(t - c.td, horizon)
         return z
+
+    def stale(self, t: float, horizon: float) -> bool:
+        """The current sample is older than ``horizon`` at ``t`` (none at all: stale).
+
+        The constant history (``seq < 0``) is never stale: it is the exact value
+        ``z_j(s) = z_j(0)`` for every ``s <= 0``, used until the first real sample is due.
+        """
+        c = self.current
+        return c is None or (c.seq >= 0 and t - c.td > horizon + TIME_EPS)
 
 
 class SampledAgent:
@@ -155,6 +187,11 @@ class SampledAgent:
         Wheel-input bounds for the saturated fallback (inf: use :data:`FALLBACK_NU_LIMIT`).
     rtol, atol : float
         Tolerances of the adaptive plant integration inside each period.
+    foh_horizon : float, optional
+        Longest extrapolation of a neighbour sample past its delivery, s (default
+        ``2 * period``; add twice the network jitter). Beyond it the sample is stale.
+    max_nfev : int or None
+        Evaluation budget of one period's integration, and of its saturated fallback.
     """
 
     def __init__(
@@ -173,6 +210,8 @@ class SampledAgent:
         nu_limit: Array | None = None,
         rtol: float = 1e-10,
         atol: float = 1e-11,
+        foh_horizon: float | None = None,
+        max_nfev: int | None = DEFAULT_MAX_NFEV,
     ) -> None:
         if hold not in HOLDS:
             raise ValueError(f"hold must be one of {HOLDS}, got {hold!r}")
@@ -181,7 +220,7 @@ class SampledAgent:
         self.robot = int(robot)
         row = np.asarray(adjacency_row, dtype=float)
         self.links: dict[int, NeighbourLink] = {
-            j + 1: NeighbourLink(j + 1, row[j]) for j in np.flatnonzero(row > 0)
+            int(j) + 1: NeighbourLink(int(j) + 1, row[j]) for j in np.flatnonzero(row > 0)
         }
         self.degree = float(row.sum())
         self.gains = (float(p), float(q), float(k))
@@ -192,11 +231,23 @@ class SampledAgent:
         limit = np.full(3, np.inf) if nu_limit is None else np.asarray(nu_limit, dtype=float)
         self.nu_limit = np.where(np.isfinite(limit), limit, FALLBACK_NU_LIMIT)
         self.rtol, self.atol = rtol, atol
+        self.horizon = 2.0 * self.period if foh_horizon is None else float(foh_horizon)
+        if not self.horizon >= 0:
+            raise ValueError(f"foh_horizon must be >= 0 s, got {foh_horizon!r}")
+        self.max_nfev = max_nfev
         self.state = PlantState.from_q(np.asarray(q0, dtype=float).reshape(1, 5))
         self.k = 0
         self.u = np.zeros(3)  # input in effect at t_k (left limit for k >= 1)
         self.zdot = np.zeros(5)
         self.saturated_periods = 0
+        self.budget_periods = 0  # of which the evaluation budget ran out
+        self.held_periods = 0  # even the saturated fallback failed: state held
+        self.nonfinite_periods = 0  # a non-finite state or input replaced by the last finite
+        self.stale: list[int] = []  # neighbours stale during the last period
+        self.stale_periods = 0  # periods with at least one stale neighbour
+        self.deferred_periods = 0  # periods begun with a received sample not yet usable
+        self.noncausal_periods = 0  # periods begun with a sample in use before its td
+        self.margins_min = self.margins()  # smallest margins over the last period's steps
         self.last_error = ""
         self.nfev = 0
 
@@ -248,7 +299,7 @@ class SampledAgent:
         """``S_i(t) = sum_j a_ij z_j(t - tau_ij)`` as the hold reconstructs it."""
         S = np.zeros(5)
         for link in self.links.values():
-            S += link.weight * link.value(t, self.hold)
+            S += link.weight * link.value(t, self.hold, self.horizon)
         return S
 
     def _law(self, t: float, z: Array, S: Array) -> Array:
@@ -267,11 +318,22 @@ class SampledAgent:
         """Integrate over ``[t_k, t_{k+1}]`` with what is usable at ``t_k``.
 
         The caller makes the samples delivered by ``t_k`` usable first
-        (:meth:`advance_links`). Returns False if the period hit the singular set and was
-        integrated with saturated wheel inputs instead (the agent reports it).
+        (:meth:`advance_links`). Returns False if the period hit the singular set (or ran
+        out of its evaluation budget) and was integrated with saturated wheel inputs
+        instead, or if its result was not finite and the last finite state was held (the
+        agent reports both).
         """
         t0 = self.t
         t1 = (self.k + 1) * self.period
+        horizon = self.horizon
+        links = self.links.values()
+        if any(link.pending for link in links):
+            self.deferred_periods += 1
+        if any(link.current is not None and link.current.td > t0 + TIME_EPS for link in links):
+            self.noncausal_periods += 1  # the caller made a sample usable too early
+        self.stale = [j for j, link in self.links.items() if link.stale(t1, horizon)]
+        if self.stale:
+            self.stale_periods += 1
         if self.hold == "zoh":
             z0 = self.z()
             u_held = self._law(t0, z0, self.neighbour_sum(t0)).reshape(1, 3)
@@ -289,25 +351,59 @@ class SampledAgent:
             def u_of(t: float, st: PlantState) -> Array:
                 S = np.zeros(5)
                 for w, z, zd, td in snapshot:
-                    S += w * (z + zd * (t - td))
+                    S += w * (z + zd * min(t - td, horizon))
                 return self._law(t, st.z(t, self.tf, self.offset), S[None, :])
 
         ok = True
+        lowest = list(self.margins())
+
+        def track(ts: Array, qs: Array) -> None:
+            m1, m2 = singular_margins(qs)
+            lowest[0] = min(lowest[0], float(np.min(m1)))
+            lowest[1] = min(lowest[1], float(np.min(m2)))
+
+        old = self.state
         try:
             new, used = integrate_plant(self.state, t0, t1, u_of, self.tf, self.offset,
-                                        rtol=self.rtol, atol=self.atol)
+                                        rtol=self.rtol, atol=self.atol,
+                                        max_nfev=self.max_nfev, on_step=track)
             self.nfev += used
         except (SingularStateError, ArithmeticError, ValueError) as exc:
-            # the singular set of Remark 1, or a numerical failure near it: saturate, flag
+            # the singular set of Remark 1, a step size collapsing near it (the budget),
+            # or a numerical failure near it: saturate, flag
             ok = False
+            if isinstance(exc, IntegrationBudgetError):
+                self.budget_periods += 1
+                self.nfev += exc.nfev
             self.last_error = f"t = {t0:.4f} s: {exc}"
             self.saturated_periods += 1
             new = self._saturated_step(t0, t1, u_of)
+            track(np.array([t1]), new.q()[None])
+        with np.errstate(all="ignore"):
+            z1 = new.z(t1, self.tf, self.offset)[0]
+        if not (np.all(np.isfinite(new.q())) and np.all(np.isfinite(z1))):
+            # never keep (and so never publish) a non-finite state: hold the last finite one
+            ok = False
+            self.nonfinite_periods += 1
+            self.last_error = f"t = {t0:.4f} s: non-finite state after the period: state held"
+            new = old
         self.state = new
         self.k += 1
+        self.margins_min = (lowest[0], lowest[1])
         z1 = self.z()
-        self.u = np.asarray(u_of(t1, self.state), dtype=float).reshape(3)
-        self.zdot = chained_rhs(z1, self.u, t1, self.tf)
+        with np.errstate(all="ignore"):
+            try:
+                u = np.asarray(u_of(t1, self.state), dtype=float).reshape(3)
+            except (ArithmeticError, ValueError):
+                u = np.full(3, np.nan)
+            zdot = chained_rhs(z1, u, t1, self.tf)
+        if not (np.all(np.isfinite(u)) and np.all(np.isfinite(zdot))):
+            # a neighbour must not extrapolate with it: hold (zero input, zero derivative)
+            ok = False
+            self.nonfinite_periods += 1
+            self.last_error = f"t = {t1:.4f} s: non-finite input: published as held (zero)"
+            u, zdot = np.zeros(3), np.zeros(5)
+        self.u, self.zdot = u, np.asarray(zdot, dtype=float).reshape(5)
         return ok
 
     def _saturated_step(self, t0: float, t1: float, u_of) -> PlantState:
@@ -315,8 +411,15 @@ class SampledAgent:
         off = None if self.offset is None else self.offset[0]
         lim = self.nu_limit
         q_start = self.q()
+        budget = math.inf if self.max_nfev is None else int(self.max_nfev)
+        spent = [0]
 
         def rhs(t: float, qq: Array) -> Array:
+            spent[0] += 1
+            if spent[0] > budget:
+                raise IntegrationBudgetError(
+                    f"saturated step spent its budget of {budget} evaluations at "
+                    f"t = {t:.6f} s", t, spent[0] - 1)
             st = PlantState.from_q(qq.reshape(1, 5))
             with np.errstate(all="ignore"):
                 u = np.asarray(u_of(t, st), dtype=float).reshape(3)
@@ -324,10 +427,16 @@ class SampledAgent:
             nu = np.where(np.isfinite(nu), np.clip(nu, -lim, lim), 0.0)
             return plant_rhs(qq, nu, self.tf.l_r)
 
-        sol = solve_ivp(rhs, (t0, t1), q_start, method="RK45", rtol=1e-8, atol=1e-9,
-                        max_step=(t1 - t0) / 8)
-        q_end = sol.y[:, -1]
-        if not (sol.success and np.all(np.isfinite(q_end))):
-            self.last_error += f"; saturated step failed too ({sol.message}): state held"
+        try:
+            sol = solve_ivp(rhs, (t0, t1), q_start, method="RK45", rtol=1e-8, atol=1e-9,
+                            max_step=(t1 - t0) / 8)
+            q_end, failed = sol.y[:, -1], None if sol.success else sol.message
+        except (ArithmeticError, ValueError) as exc:  # the budget, or a numerical failure
+            q_end, failed = q_start, str(exc)
+        self.nfev += spent[0]
+        if failed is not None or not np.all(np.isfinite(q_end)):
+            self.last_error += f"; saturated step failed too ({failed or 'not finite'}): " \
+                "state held"
+            self.held_periods += 1
             q_end = q_start
         return PlantState.from_q(q_end.reshape(1, 5))

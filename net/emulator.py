@@ -204,6 +204,13 @@ class Emulator:
 
     # ---------------------------------------------------------------- messages
     def _handle(self, key: str, payload: bytes, arrival: float) -> None:
+        """Act on one message; one whose handling fails is counted as malformed."""
+        try:
+            self._handle_one(key, payload, arrival)
+        except Exception as exc:  # no message may end the emulator (and so the run)
+            self._bad(f"{key}: handling failed: {type(exc).__name__}: {exc}"[:200])
+
+    def _handle_one(self, key: str, payload: bytes, arrival: float) -> None:
         if key.startswith("@liveliness:"):
             token = key.split(":", 1)[1]
             if payload == b"+":
@@ -224,6 +231,12 @@ class Emulator:
             return
         if msg["robot"] != robot or not 1 <= robot <= self.n:
             self._bad(f"{key}: robot field {msg['robot']} does not match the key")
+            return
+        bad = [name for name in ("z", "q", "zdot") if name in msg
+               and not all(math.isfinite(x) for x in msg[name])]
+        if bad:  # never forward inf/nan: a neighbour's law would take it in
+            self._bad(f"{key}: non-finite {', '.join(bad)} in {msg['kind']} seq "
+                      f"{msg.get('seq')}")
             return
         self.messages_in += 1
         if msg["kind"] == "init":
@@ -343,9 +356,18 @@ class Emulator:
         handling one takes ~0.1 ms, so a delivery waits for at most that. (A separate
         delivery thread competes for the GIL and is woken 1-2 ms late on a loaded machine.)
         """
-        next_stats = time.time() + self.rc.network.stats_interval_s
+        interval = self.rc.network.stats_interval_s
+        next_stats = time.time() + interval
         while len(self.finished) < self.n and not self.stop.is_set():
             next_due = self._deliver_due()
+            now = time.time()
+            # statistics go out in an idle moment if there is one, but at the latest a
+            # quarter interval late: under load there may be none, and they must not go stale
+            if now >= next_stats and (next_due - now > 10 * _EARLY_S
+                                      or now >= next_stats + 0.25 * interval):
+                self._publish_stats(final=False)
+                next_stats = now + interval
+                continue  # deliveries first again
             wait = min(next_due - time.time() - _EARLY_S, 0.05)
             if wait <= 0:  # a delivery is due within _EARLY_S: incoming samples wait
                 time.sleep(max(0.0, min(next_due - time.time() - _POLL_S, _EARLY_S)))
@@ -353,9 +375,6 @@ class Emulator:
             item = self.q.get(timeout=wait)
             if item is not None:
                 self._handle(*item)
-            if time.time() >= next_stats and next_due - time.time() > 10 * _EARLY_S:
-                self._publish_stats(final=False)
-                next_stats = time.time() + self.rc.network.stats_interval_s
         # deliveries still queued come after every robot's last sample: count them
         for _, _, key, _, _ in self._heap:
             self.links[key].stats.undelivered_at_end += 1
