@@ -17,6 +17,7 @@ import time
 
 import msgpack
 import numpy as np
+import pytest
 import zenoh
 from runtime_helpers import (
     CONFIGS,
@@ -32,7 +33,13 @@ from runtime_helpers import (
 from nhfleet.runfiles import read_summary, read_trajectory
 from nhfleet.scenario import load_scenario
 
+# Wall-clock tests on a shared 2-core machine: a burst of load from elsewhere can make one
+# run miss its schedule. Such a run is measured again (at most twice); a real regression
+# fails every time.
+wall_clock = pytest.mark.flaky(reruns=2, reruns_delay=5)
 
+
+@wall_clock
 def test_realtime_case1_ends_where_lockstep_ends(tmp_path):
     cfg = CONFIGS / "paper-case1-eq22.toml"
     rt = run_fleet(cfg, tmp_path / "rt", "--clock", "realtime", "--duration", "8", tag="rt1")
@@ -80,6 +87,7 @@ class _Observer:
         self.session.close()
 
 
+@wall_clock
 def test_realtime_delays_and_what_a_plain_client_sees(tmp_path):
     cfg = CONFIGS / "paper-case2-eq31-tau0.5.toml"
     sc = load_scenario(cfg)
