@@ -219,7 +219,7 @@ def integrate_plant(
     delta: float = DEFAULT_DELTA,
     max_step: float = np.inf,
     on_segment: Callable[[ChartSegment], None] | None = None,
-    max_nfev: int | None = DEFAULT_MAX_NFEV,
+    max_nfev: int | None = None,
     on_step: Callable[[Array, Array], None] | None = None,
 ) -> tuple[PlantState, int]:
     """Integrate the fleet's plants from ``t0`` to ``t1`` with adaptive step control.
@@ -235,7 +235,8 @@ def integrate_plant(
     max_nfev : int or None
         Budget of right-hand-side evaluations over the whole call (every chart segment),
         counted inside the right-hand side so that even one runaway ``solve_ivp`` call is
-        cut short; ``None``: unbounded.
+        cut short; ``None`` (default): unbounded. Agents pass :data:`DEFAULT_MAX_NFEV` per
+        control period; the reference solver integrates whole delay segments unbounded.
     on_step : callable, optional
         ``on_step(t, q)`` with the times (M,) and plant states (M, N, 5) of the accepted
         steps of each segment, e.g. to track the singular margins inside the period.
