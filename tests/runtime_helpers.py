@@ -6,6 +6,7 @@ so tests (and other people's runs on the default port 7447) never see each other
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import subprocess
@@ -15,6 +16,8 @@ import tomllib
 import uuid
 from pathlib import Path
 from typing import Any
+
+import zenoh
 
 __all__ = [
     "REPO",
@@ -131,3 +134,23 @@ def wait_for_port(port: int, timeout: float = 20.0) -> None:
         except OSError:
             time.sleep(0.05)
     raise TimeoutError(f"nothing listens on port {port} after {timeout} s")
+
+
+def plain_client_config(port: int) -> zenoh.Config:
+    """What a foreign client that knows only docs/wire.md writes: client mode, one explicit
+    loopback endpoint, multicast scouting off."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+def put_while_running(proc: subprocess.Popen[str], port: int,
+                      messages: list[tuple[str, bytes]], every: float = 0.02) -> None:
+    """Put ``messages`` (key, payload) again and again until ``proc`` exits."""
+    with zenoh.open(plain_client_config(port)) as session:
+        while proc.poll() is None:
+            for key, payload in messages:
+                session.put(key, payload)
+            time.sleep(every)

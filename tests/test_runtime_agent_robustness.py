@@ -18,7 +18,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
@@ -37,6 +36,7 @@ from runtime_helpers import (
     REPO,
     fleet_command,
     free_port,
+    plain_client_config,
     processes_with,
     run_fleet,
     unique_prefix,
@@ -63,10 +63,7 @@ def _kill_all(*markers: str) -> None:
 
 
 def _client(port: int) -> zenoh.Session:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf = plain_client_config(port)
     return zenoh.open(conf)
 
 

@@ -10,7 +10,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
@@ -19,7 +18,6 @@ import time
 
 import msgpack
 import numpy as np
-import zenoh
 from runtime_helpers import (
     CONFIGS,
     NHFLEET,
@@ -27,6 +25,7 @@ from runtime_helpers import (
     fleet_command,
     free_port,
     processes_with,
+    put_while_running,
     run_fleet,
     unique_prefix,
     wait_for_port,
@@ -107,15 +106,7 @@ def test_malformed_payloads_are_counted_and_dropped(tmp_path):
     ]
     try:
         wait_for_port(port)
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        with zenoh.open(conf) as session:
-            while proc.poll() is None:
-                for key, payload in junk:
-                    session.put(key, payload)
-                time.sleep(0.02)
+        put_while_running(proc, port, junk)
         output = proc.stdout.read()
         assert proc.returncode == 0, output
     finally:

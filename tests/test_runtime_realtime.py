@@ -10,7 +10,6 @@
 
 from __future__ import annotations
 
-import json
 import subprocess
 import threading
 import time
@@ -24,6 +23,7 @@ from runtime_helpers import (
     REPO,
     fleet_command,
     free_port,
+    plain_client_config,
     processes_with,
     run_fleet,
     unique_prefix,
@@ -68,10 +68,7 @@ class _Observer:
 
     def __init__(self, port: int, prefix: str) -> None:
         self.prefix = prefix
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf = plain_client_config(port)
         self.session = zenoh.open(conf)
         self.lock = threading.Lock()
         self.items: list[tuple[str, bytes, float]] = []

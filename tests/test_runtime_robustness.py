@@ -20,13 +20,13 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
-import zenoh
 from runtime_helpers import (
     CONFIGS,
     REPO,
     fleet_command,
     free_port,
     processes_with,
+    put_while_running,
     run_fleet,
     unique_prefix,
     wait_for_port,
@@ -271,15 +271,7 @@ def test_junk_kinds_and_odd_statistics_do_not_stop_a_run(tmp_path):
     ]
     try:
         wait_for_port(port)
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        with zenoh.open(conf) as session:
-            while proc.poll() is None:
-                for key, payload in junk:
-                    session.put(key, payload)
-                time.sleep(0.02)
+        put_while_running(proc, port, junk)
         output = proc.stdout.read()
         assert proc.returncode == 0, output
     finally:
