@@ -53,7 +53,7 @@ from net.session import (
     state_publisher_options,
     zenoh_config,
 )
-from net.wire import Keys, WireError, decode, encode, parse_robot_key
+from net.wire import Keys, WireError, decode_state, encode, parse_robot_key
 from nhfleet.runtime_config import (
     NetworkConfig,
     RuntimeConfig,
@@ -225,18 +225,10 @@ class Emulator:
         if parsed is None or parsed[1] != "state" or parsed[2] is not None:
             return
         robot = parsed[0]
-        msg = decode(payload, ("init", "state"))
+        # decode_state refuses a non-finite vector: inf/nan is never forwarded to a law.
+        msg = decode_state(payload, robot, self.n)
         if isinstance(msg, WireError):
             self._bad(f"{key}: {msg}")
-            return
-        if msg["robot"] != robot or not 1 <= robot <= self.n:
-            self._bad(f"{key}: robot field {msg['robot']} does not match the key")
-            return
-        bad = [name for name in ("z", "q", "zdot") if name in msg
-               and not all(math.isfinite(x) for x in msg[name])]
-        if bad:  # never forward inf/nan: a neighbour's law would take it in
-            self._bad(f"{key}: non-finite {', '.join(bad)} in {msg['kind']} seq "
-                      f"{msg.get('seq')}")
             return
         self.messages_in += 1
         if msg["kind"] == "init":

@@ -42,6 +42,7 @@ __all__ = [
     "Keys",
     "encode",
     "decode",
+    "decode_state",
     "decode_kind",
     "validate_prefix",
     "parse_robot_key",
@@ -295,3 +296,20 @@ def _decode(payload: bytes | bytearray | memoryview, kinds: tuple[str, ...] | No
 def decode_kind(payload: bytes, kind: str) -> dict[str, Any] | WireError:
     """:func:`decode` accepting one kind only."""
     return decode(payload, (kind,))
+
+
+def decode_state(
+    payload: bytes | bytearray | memoryview, robot: int, n: int
+) -> dict[str, Any] | WireError:
+    """Decode an ``init`` or ``state`` put on ``<prefix>/robot/<robot>/state`` (never raise).
+
+    Besides the checks of :func:`decode` (which already refuses a non-finite vector), the
+    ``robot`` field must equal the key's robot, and that robot must be one of 1..``n``.
+    """
+    msg = decode(payload, ("init", "state"))
+    if isinstance(msg, WireError):
+        return msg
+    if msg["robot"] != robot or not 1 <= robot <= n:
+        return WireError(f"robot field {msg['robot']} does not match the key "
+                         f"(robot {robot} of 1..{n})")
+    return msg

@@ -39,7 +39,7 @@ import numpy as np
 import zenoh
 
 from net.session import MessageQueue, StopFlag, process_main, put_options, yield_cpu, zenoh_config
-from net.wire import Keys, WireError, decode, encode, parse_robot_key
+from net.wire import Keys, WireError, decode, decode_state, encode, parse_robot_key
 from nhfleet.runfiles import SCHEMA_VERSION, last_complete_row, write_run, write_summary
 from nhfleet.runtime_config import RuntimeConfig, add_run_arguments, resolve_run
 from nhfleet.scenario import Scenario
@@ -181,12 +181,9 @@ class Recording:
             return
         if what != "state":
             return
-        msg = decode(payload, ("init", "state"))
+        msg = decode_state(payload, robot, self.n)
         if isinstance(msg, WireError):
             self._bad(f"{key}: {msg}")
-            return
-        if msg["robot"] != robot or not 1 <= robot <= self.n:
-            self._bad(f"{key}: robot field {msg['robot']} does not match the key")
             return
         if msg["kind"] == "init":
             self.inits += 1
