@@ -17,6 +17,7 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import zenoh
 
 __all__ = [
@@ -100,7 +101,13 @@ def run_fleet(config: Path | str, out: Path, *extra: str, timeout: float = 240.0
     try:
         return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=REPO)
     finally:
-        for pid in processes_with(prefix) + processes_with(f"127.0.0.1:{port}"):
+        kill_all(prefix, f"127.0.0.1:{port}")
+
+
+def kill_all(*markers: str) -> None:
+    """SIGKILL every live process whose command line contains one of ``markers``."""
+    for marker in markers:
+        for pid in processes_with(marker):
             try:
                 os.kill(pid, 9)
             except ProcessLookupError:
@@ -154,3 +161,36 @@ def put_while_running(proc: subprocess.Popen[str], port: int,
             for key, payload in messages:
                 session.put(key, payload)
             time.sleep(every)
+
+
+def lockstep_in_process(name: str, hold: str, duration: float, h: float = 0.02,
+                        *, require_regular: bool = False) -> np.ndarray:
+    """z (K+1, N, 5) of ``configs/<name>.toml`` under the lockstep delivery rule, without a
+    network: the same :class:`~agents.sampled.SampledAgent` cores, samples usable from
+    ``td = t + tau_ij``, the constant history delivered first. ``require_regular`` fails if
+    any period needed the saturated fallback."""
+    from agents.sampled import Sample, SampledAgent
+    from nhfleet.scenario import load_scenario
+
+    sc = load_scenario(CONFIGS / f"{name}.toml")
+    A, tau, law = sc.law.adjacency, sc.law.tau, sc.law
+    agents = [SampledAgent(i + 1, A[i], law.p[i], law.q[i], law.k[i], sc.transform, sc.q0[i],
+                           hold=hold, period=h) for i in range(sc.n)]
+    for i, j in zip(*np.nonzero(A > 0), strict=True):
+        agents[i].deliver(j + 1, Sample(0.0, 0.0, tuple(agents[j].z()), (0.0,) * 5, -1))
+    for a in agents:
+        a.start()
+    K = round(duration / h)
+    Z = np.empty((K + 1, sc.n, 5))
+    for k in range(K + 1):
+        for j, a in enumerate(agents):
+            Z[k, j] = a.z()
+            for i in np.flatnonzero(A[:, j] > 0):
+                agents[i].deliver(j + 1, Sample(a.t + tau[i, j], a.t, tuple(a.z()),
+                                                tuple(a.zdot), k))
+        if k < K:
+            for a in agents:
+                a.advance_links(a.t)
+                ok = a.step()
+                assert ok or not require_regular, f"robot {a.robot} left the regular set"
+    return Z

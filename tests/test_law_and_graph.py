@@ -4,13 +4,12 @@ values the theorems predict (Eq. 20 and the delayed invariant)."""
 
 from __future__ import annotations
 
-import copy
-import tomllib
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from config_helpers import load_toml
+from config_helpers import with_changes as _with
 from independent import A1, A2, PAPER_Z0, Params, eq4_rhs, law_u
 from scipy.integrate import simpson
 from scipy.linalg import expm
@@ -32,7 +31,6 @@ from net.graph import (
 from nhfleet.reference import solve_reference
 from nhfleet.scenario import ConfigError, parse_scenario
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 TF = Transform(l_r=0.5, rho=1.0, gamma1=1.0, gamma2=1.0)
 TF_ODD = Transform(l_r=0.4, rho=1.4, gamma1=0.6, gamma2=1.7)
 PRM = {TF: Params(0.5, 1.0, 1.0, 1.0), TF_ODD: Params(0.4, 1.4, 0.6, 1.7)}
@@ -44,8 +42,6 @@ CHAIN = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
 TWO_PAIRS = np.array([[0.0, 1, 0, 0], [1, 0, 0, 0], [0, 0, 0, 1], [0, 0, 1, 0]])
 
 
-def load_toml(name: str) -> dict[str, Any]:
-    return tomllib.loads((CONFIGS / f"{name}.toml").read_text())
 
 
 # --------------------------------------------------------------------------- graph
@@ -205,16 +201,6 @@ def test_equations_table_names_the_theorems() -> None:
 # --------------------------------------------------------------------------- assumptions
 
 
-def _with(data: dict[str, Any], **changes: Any) -> dict[str, Any]:
-    """A deep copy of ``data`` with ``table__key=value`` changes (``None`` deletes)."""
-    out = copy.deepcopy(data)
-    for name, value in changes.items():
-        table, key = name.split("__")
-        if value is None:
-            out.setdefault(table, {}).pop(key, None)
-        else:
-            out.setdefault(table, {})[key] = value
-    return out
 
 
 UNBALANCED_A1 = (A1 + np.array([[0, 0, 1.0, 0], [0] * 4, [0] * 4, [0] * 4])).tolist()

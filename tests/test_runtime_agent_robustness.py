@@ -36,8 +36,9 @@ from runtime_helpers import (
     REPO,
     fleet_command,
     free_port,
+    kill_all,
+    lockstep_in_process,
     plain_client_config,
-    processes_with,
     run_fleet,
     unique_prefix,
     wait_for_port,
@@ -48,18 +49,10 @@ from agents.chained import SingularStateError, Transform
 from agents.plant_integrator import IntegrationBudgetError, PlantState, integrate_plant
 from agents.sampled import NeighbourLink, Sample, SampledAgent
 from nhfleet.runfiles import read_summary, read_trajectory
-from nhfleet.scenario import load_scenario
 
 Q0 = np.array([0.0, 0.0, 0.3, 0.6, 2.2])
 
 
-def _kill_all(*markers: str) -> None:
-    for marker in markers:
-        for pid in processes_with(marker):
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
 
 
 def _client(port: int) -> zenoh.Session:
@@ -189,29 +182,8 @@ def test_the_first_order_hold_stops_extrapolating_at_its_horizon():
 
 
 def _unperturbed(name: str, hold: str, duration: float, h: float = 0.02) -> np.ndarray:
-    """z (K+1, N, 5) of the fleet in lockstep without loss, in-process: the lockstep
-    delivery rule (``td = t + tau_ij``, samples usable from ``td``) on the same agents."""
-    sc = load_scenario(CONFIGS / f"{name}.toml")
-    A, tau, law = sc.law.adjacency, sc.law.tau, sc.law
-    agents = [SampledAgent(i + 1, A[i], law.p[i], law.q[i], law.k[i], sc.transform, sc.q0[i],
-                           hold=hold, period=h) for i in range(sc.n)]
-    for i, j in zip(*np.nonzero(A > 0), strict=True):
-        agents[i].deliver(j + 1, Sample(0.0, 0.0, tuple(agents[j].z()), (0.0,) * 5, -1))
-    for a in agents:
-        a.start()
-    K = round(duration / h)
-    Z = np.empty((K + 1, sc.n, 5))
-    for k in range(K + 1):
-        for j, a in enumerate(agents):
-            Z[k, j] = a.z()
-            for i in np.flatnonzero(A[:, j] > 0):
-                agents[i].deliver(j + 1, Sample(a.t + tau[i, j], a.t, tuple(a.z()),
-                                                tuple(a.zdot), k))
-        if k < K:
-            for a in agents:
-                a.advance_links(a.t)
-                a.step()
-    return Z
+    """z (K+1, N, 5) of the fleet in lockstep without loss, in-process."""
+    return lockstep_in_process(name, hold, duration, h)
 
 
 def test_an_outage_no_longer_drives_the_first_order_hold_off(tmp_path):
@@ -276,7 +248,7 @@ def test_realtime_is_causal_and_reports_while_it_runs(tmp_path):
             sub.undeclare()
         if session is not None:
             session.close()
-        _kill_all(prefix, f"127.0.0.1:{port}")
+        kill_all(prefix, f"127.0.0.1:{port}")
     agents = read_summary(tmp_path / "rt")["agents"]
     for r, st in agents.items():
         assert st["noncausal_periods"] == 0, (r, st)
@@ -330,7 +302,7 @@ def test_malformed_grants_and_non_finite_states_are_dropped(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
-        _kill_all(prefix, f"127.0.0.1:{port}")
+        kill_all(prefix, f"127.0.0.1:{port}")
     s = read_summary(out)
     rec = s["recording"]
     assert rec["complete"] and rec["missing_samples"] == 0
@@ -385,6 +357,6 @@ def test_a_hand_run_agent_refuses_a_mismatched_go(tmp_path):
         for p in procs.values():
             if p.poll() is None:
                 p.kill()
-        _kill_all(prefix, f"127.0.0.1:{port}")
+        kill_all(prefix, f"127.0.0.1:{port}")
     st = read_summary(tmp_path / "run")["agents"]["4"]
     assert st["state"] == "error" and "period" in st["detail"], st

@@ -10,7 +10,6 @@
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
@@ -24,6 +23,7 @@ from runtime_helpers import (
     REPO,
     fleet_command,
     free_port,
+    kill_all,
     processes_with,
     put_while_running,
     run_fleet,
@@ -33,14 +33,6 @@ from runtime_helpers import (
 )
 
 from nhfleet.runfiles import read_summary, read_trajectory
-
-
-def _kill_all(marker: str) -> None:
-    for pid in processes_with(marker):
-        try:
-            os.kill(pid, 9)
-        except ProcessLookupError:
-            pass
 
 
 def test_ctrl_c_stops_everything_and_flushes_the_recording(tmp_path):
@@ -69,8 +61,8 @@ def test_ctrl_c_stops_everything_and_flushes_the_recording(tmp_path):
             proc.kill()
     time.sleep(0.5)
     leftover = processes_with(prefix) + processes_with(f"127.0.0.1:{port}")
-    _kill_all(prefix)
-    _kill_all(f"127.0.0.1:{port}")
+    kill_all(prefix)
+    kill_all(f"127.0.0.1:{port}")
     assert leftover == [], f"orphans: {leftover}"
     s = read_summary(out)
     rec = s["recording"]
@@ -112,7 +104,7 @@ def test_malformed_payloads_are_counted_and_dropped(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
-        _kill_all(prefix)
+        kill_all(prefix)
     s = read_summary(out)
     rec = s["recording"]
     assert rec["complete"] and rec["missing_samples"] == 0 and rec["duplicates"] == 0
@@ -178,7 +170,7 @@ def test_two_fleets_share_one_router_without_crosstalk(tmp_path):
         router.send_signal(signal.SIGINT)
         assert router.wait(timeout=20) == 0
         for prefix in prefixes:
-            _kill_all(prefix)
+            kill_all(prefix)
     a, b = (read_trajectory(tmp_path / f"f{k}") for k in range(2))
     assert np.array_equal(a["z"], b["z"])  # each fleet ran as if alone
     for k in range(2):

@@ -11,7 +11,6 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import time
@@ -25,6 +24,7 @@ from runtime_helpers import (
     REPO,
     fleet_command,
     free_port,
+    kill_all,
     processes_with,
     put_while_running,
     run_fleet,
@@ -244,14 +244,6 @@ def test_publish_lag_and_late_periods_are_measured(tmp_path):
 
 # ---------------------------------------------------------------- real fleets
 
-def _kill_all(marker: str) -> None:
-    for pid in processes_with(marker):
-        try:
-            os.kill(pid, 9)
-        except ProcessLookupError:
-            pass
-
-
 def test_junk_kinds_and_odd_statistics_do_not_stop_a_run(tmp_path):
     """The reviewer's repro: a list ``kind`` on a state key used to kill emulator and recorder."""
     port, prefix = free_port(), unique_prefix("junk2")
@@ -277,7 +269,7 @@ def test_junk_kinds_and_odd_statistics_do_not_stop_a_run(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
-        _kill_all(prefix)
+        kill_all(prefix)
     s = _strict_json(out / "summary.json")
     rec = s["recording"]
     assert rec["complete"] and rec["missing_samples"] == 0
@@ -309,8 +301,8 @@ def test_sigterm_stops_the_fleet_in_order_and_writes_the_recording(tmp_path):
             proc.kill()
     time.sleep(0.5)
     leftover = processes_with(prefix) + processes_with(f"127.0.0.1:{port}")
-    _kill_all(prefix)
-    _kill_all(f"127.0.0.1:{port}")
+    kill_all(prefix)
+    kill_all(f"127.0.0.1:{port}")
     assert leftover == [], f"orphans: {leftover}"
     assert "interrupted (SIGTERM)" in rest
     s = _strict_json(out / "summary.json")

@@ -11,7 +11,7 @@ import functools
 
 import numpy as np
 import pytest
-from runtime_helpers import CONFIGS
+from runtime_helpers import CONFIGS, lockstep_in_process
 
 from agents.chained import Transform
 from agents.sampled import NeighbourLink, Sample, SampledAgent
@@ -43,26 +43,9 @@ def test_a_real_sample_replaces_the_history_at_the_same_time():
 
 def _simulate(name: str, hold: str, h: float, duration: float) -> float:
     """Max z error against the reference of an in-process sampled fleet."""
+    Z = lockstep_in_process(name, hold, duration, h, require_regular=True)
     sc = load_scenario(CONFIGS / f"{name}.toml")
-    A, tau, law = sc.law.adjacency, sc.law.tau, sc.law
-    agents = [SampledAgent(i + 1, A[i], law.p[i], law.q[i], law.k[i], sc.transform, sc.q0[i],
-                           hold=hold, period=h) for i in range(sc.n)]
-    for i, j in zip(*np.nonzero(A > 0), strict=True):
-        agents[i].deliver(j + 1, Sample(0.0, 0.0, tuple(agents[j].z()), (0.0,) * 5, -1))
-    for a in agents:
-        a.start()
-    K = round(duration / h)
-    Z = np.empty((K + 1, sc.n, 5))
-    for k in range(K + 1):
-        for j, a in enumerate(agents):
-            Z[k, j] = a.z()
-            for i in np.flatnonzero(A[:, j] > 0):
-                agents[i].deliver(j + 1, Sample(a.t + tau[i, j], a.t, tuple(a.z()),
-                                                tuple(a.zdot), k))
-        if k < K:
-            for a in agents:
-                a.advance_links(a.t)
-                assert a.step()
+    K = Z.shape[0] - 1
     ref = _reference(name)
     idx = np.rint(np.arange(K + 1) * h / sc.output_dt).astype(int)
     return float(np.abs(Z - ref.z[idx]).max())

@@ -5,18 +5,18 @@ an initial state given as q is the same scenario as the same state given as z (E
 from __future__ import annotations
 
 import copy
-import tomllib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from config_helpers import CONFIGS, load_toml
+from config_helpers import with_changes as _with
 from independent import A1, A2, PAPER_Z0, Params, eq3_z
 
 from agents.chained import Transform, z_to_q
 from nhfleet.scenario import KNOWN_TABLES, ConfigError, load_scenario, parse_scenario
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 ALL_CONFIGS = sorted(CONFIGS.glob("*.toml"))
 PAPER = {  # name: (equation, adjacency, pinning gain, common delay)
     "paper-case1-eq17": (17, A1, 0.0, 0.0),
@@ -27,8 +27,6 @@ PAPER = {  # name: (equation, adjacency, pinning gain, common delay)
 }
 
 
-def load_toml(name: str) -> dict[str, Any]:
-    return tomllib.loads((CONFIGS / f"{name}.toml").read_text())
 
 
 def test_the_required_configs_are_shipped() -> None:
@@ -75,16 +73,6 @@ def test_paper_configs_are_the_papers_cases(name: str) -> None:
     np.testing.assert_array_equal(sc.law.tau, np.where(A > 0, tau, 0.0))
 
 
-def _with(data: dict[str, Any], **changes: Any) -> dict[str, Any]:
-    """Deep copy with ``table__key=value`` changes (``None`` deletes the key)."""
-    out = copy.deepcopy(data)
-    for name, value in changes.items():
-        table, key = name.split("__")
-        if value is None:
-            out.setdefault(table, {}).pop(key, None)
-        else:
-            out.setdefault(table, {})[key] = value
-    return out
 
 
 def _on_second_singular_set() -> list[list[float]]:
