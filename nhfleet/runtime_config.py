@@ -222,10 +222,7 @@ def _validate(rc: RuntimeConfig, source: str) -> None:
 def _network(source: str, scenario: Scenario, t: dict[str, Any]) -> NetworkConfig:
     if not isinstance(t, dict):
         raise _err(source, "[network]", "must be a table")
-    unknown = sorted(set(t) - NETWORK_KEYS)
-    if unknown:
-        raise _err(source, f"[network] {unknown[0]}",
-                   f"unknown field; known: {sorted(NETWORK_KEYS)}")
+    # Unknown fields were refused when the scenario was loaded (KNOWN_TABLES).
     loss = _number(source, t, "network", "loss_probability", 0.0, 0.0, 1.0)
     jitter = _number(source, t, "network", "jitter_s", 0.0, 0.0)
     interval = _number(source, t, "network", "stats_interval_s", 1.0, positive=True)
@@ -291,10 +288,6 @@ def load_runtime(scenario: Scenario) -> RuntimeConfig:
     rt = raw.get("runtime", {})
     if not isinstance(rt, dict):
         raise _err(source, "[runtime]", "must be a table")
-    unknown = sorted(set(rt) - RUNTIME_KEYS)
-    if unknown:
-        raise _err(source, f"[runtime] {unknown[0]}",
-                   f"unknown field; known: {sorted(RUNTIME_KEYS)}")
     for key in ("clock", "hold", "prefix", "zenoh_config"):
         if key in rt and not isinstance(rt[key], str):
             raise _err(source, f"[runtime] {key}", f"must be a string, got {rt[key]!r}")
