@@ -23,6 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from agents.errors import SingularStateError
+
 __all__ = [
     "Transform",
     "SingularStateError",
@@ -68,10 +70,6 @@ class Transform:
                 raise ValueError(
                     f"Transform.{name} must be a positive finite number, got {value!r}"
                 )
-
-
-class SingularStateError(ValueError):
-    """A robot state lies in, or too near, a singular set of the transformation (3)."""
 
 
 def omega(t: ArrayLike, rho: float) -> Array:

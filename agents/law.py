@@ -38,6 +38,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from agents.chained import Transform, omega, omega_dot
+from agents.errors import AssumptionError
 from net.graph import (
     has_spanning_tree,
     is_balanced,
@@ -50,7 +51,9 @@ from net.graph import (
 
 __all__ = [
     "EQUATIONS",
+    "PARAMETERS",
     "AssumptionError",
+    "Violation",
     "Law",
     "control_input",
     "consensus_components",
@@ -79,21 +82,36 @@ EQUATIONS: dict[int, _Theorem] = {
 }
 
 
-#: How messages name each parameter: the scenario file's field.
-FIELDS: dict[str, str] = {
-    "adjacency": "[graph] adjacency_per_s",
-    "p": "[law] p_per_s",
-    "q": "[law] q_per_s",
-    "k": "[law] k_per_s",
-    "tau": "[delay]",
-    "offsets": "[formation] offsets_m",
+#: How messages name each parameter of the law by default (the math's symbols). A
+#: configuration layer renders :class:`Violation` with its own field names instead.
+PARAMETERS: dict[str, str] = {
+    "adjacency": "the adjacency matrix A",
+    "p": "the pinning gains p",
+    "q": "the pinning gains q",
+    "k": "the pinning gains k",
+    "tau": "the delays tau",
+    "offsets": "the formation offsets",
 }
 #: The pinned (zero-consensus) counterpart of each unpinned law.
 _PINNED = {17: 22, 27: 31}
 
 
-class AssumptionError(ValueError):
-    """A configuration breaks the assumption of the theorem its law relies on."""
+@dataclass(frozen=True)
+class Violation:
+    """One broken assumption: a message with ``{parameter}`` placeholders.
+
+    ``str(v)`` names the parameters as the math does (:data:`PARAMETERS`);
+    ``v.render(names)`` as a configuration file does (e.g. ``[law] p_per_s``).
+    """
+
+    template: str
+
+    def render(self, names: dict[str, str] | None = None) -> str:
+        """The message with each ``{parameter}`` replaced by ``names[parameter]``."""
+        return self.template.format(**{**PARAMETERS, **(names or {})})
+
+    def __str__(self) -> str:
+        return self.render()
 
 
 def control_input(
@@ -194,23 +212,24 @@ class Law:
                 f"law.equation = {self.equation!r}: must be one of {sorted(EQUATIONS)} "
                 "(the paper's Eqs. 17, 22, 27, 31)"
             )
-        A = validate_adjacency(self.adjacency, FIELDS["adjacency"])
+        A = validate_adjacency(self.adjacency, PARAMETERS["adjacency"])
         n = A.shape[0]
         object.__setattr__(self, "adjacency", A)
         tau = np.zeros((n, n)) if self.tau is None else np.asarray(self.tau, dtype=float)
         if tau.shape != (n, n) or not np.all(np.isfinite(tau)) or np.any(tau < 0):
-            raise ValueError(f"{FIELDS['tau']} delays must be {n} x {n}, finite and >= 0 s")
+            raise ValueError(f"{PARAMETERS['tau']} must be {n} x {n}, finite and >= 0 s")
         object.__setattr__(self, "tau", np.where(A > 0, tau, 0.0))
         for name in ("p", "q", "k"):
-            vec = _as_vector(getattr(self, name), n, FIELDS[name])
+            vec = _as_vector(getattr(self, name), n, PARAMETERS[name])
             if np.any(vec < 0):
-                raise ValueError(f"{FIELDS[name]} has a negative gain; Theorems 2 and 4 need >= 0")
+                raise ValueError(
+                    f"{PARAMETERS[name]} has a negative gain; Theorems 2 and 4 need >= 0")
             object.__setattr__(self, name, vec)
         if self.offsets is not None:
             off = np.asarray(self.offsets, dtype=float)
             if off.shape != (n, 2) or not np.all(np.isfinite(off)):
                 raise ValueError(
-                    f"{FIELDS['offsets']} must be {n} pairs [p_x, p_y], got {off.shape}"
+                    f"{PARAMETERS['offsets']} must be {n} pairs [p_x, p_y], got {off.shape}"
                 )
             object.__setattr__(self, "offsets", off)
 
@@ -234,7 +253,7 @@ class Law:
         """The theorem of the paper this law relies on."""
         return EQUATIONS[self.equation].theorem
 
-    def violations(self) -> list[str]:
+    def check(self) -> list[Violation]:
         """Every way this configuration breaks its theorem's assumptions (empty if none)."""
         spec = EQUATIONS[self.equation]
         A = self.adjacency
@@ -242,56 +261,57 @@ class Law:
         out: list[str] = []
         if spec.assumption == 1:
             if not has_spanning_tree(A):
-                out.append(
-                    f"{where}, Assumption 1: {FIELDS['adjacency']} has no directed spanning tree"
-                )
+                out.append(f"{where}, Assumption 1: {{adjacency}} has no directed spanning tree")
             if not is_balanced(A):
                 rows, cols = A.sum(axis=1), A.sum(axis=0)
                 out.append(
-                    f"{where}, Assumption 1: {FIELDS['adjacency']} is not balanced (in-degrees "
+                    f"{where}, Assumption 1: {{adjacency}} is not balanced (in-degrees "
                     f"{np.round(rows, 6).tolist()} != out-degrees {np.round(cols, 6).tolist()})"
                 )
         else:
             if not is_bidirectional(A):
                 i, j = np.argwhere(~np.isclose(A, A.T, rtol=0, atol=1e-12))[0]
                 out.append(
-                    f"{where}, Assumption 2: {FIELDS['adjacency']} is not bidirectional "
+                    f"{where}, Assumption 2: {{adjacency}} is not bidirectional "
                     f"(a_{i + 1}{j + 1} = {A[i, j]} but a_{j + 1}{i + 1} = {A[j, i]})"
                 )
             if not is_strongly_connected(A):
-                out.append(
-                    f"{where}, Assumption 2: {FIELDS['adjacency']} is not strongly connected"
-                )
+                out.append(f"{where}, Assumption 2: {{adjacency}} is not strongly connected")
         if spec.pinning:
             for name in ("p", "q", "k"):
                 if not np.sum(getattr(self, name)) > 0:
                     out.append(
-                        f"{where}: the sum of {FIELDS[name]} must be > 0 (at least one robot "
+                        f"{where}: the sum of {{{name}}} must be > 0 (at least one robot "
                         "pinned); got all zero"
                     )
         else:
             for name in ("p", "q", "k"):
                 if np.any(getattr(self, name) != 0):
                     out.append(
-                        f"law ({self.equation}) has no pinning gains but {FIELDS[name]} is "
+                        f"law ({self.equation}) has no pinning gains but {{{name}}} is "
                         f"non-zero; use law {_PINNED[self.equation]} (pinning) or set it to zero"
                     )
         if not spec.delays and self.has_delay:
             out.append(
-                f"{where}, which assumes no communication delay, but delays are configured; "
-                f"use law {27 if self.equation == 17 else 31} for delayed links, or remove [delay]"
+                f"{where}, which assumes no communication delay, but {{tau}} are configured; "
+                f"use law {27 if self.equation == 17 else 31} for delayed links, or remove them"
             )
-        return out
+        return [Violation(text) for text in out]
 
-    def require_assumptions(self) -> None:
-        """Raise :class:`AssumptionError` listing every violated assumption."""
-        problems = self.violations()
+    def violations(self, names: dict[str, str] | None = None) -> list[str]:
+        """:meth:`check` as messages, parameters named by ``names`` (default: the math's)."""
+        return [v.render(names) for v in self.check()]
+
+    def require_assumptions(self, names: dict[str, str] | None = None,
+                            how_to_override: str = "") -> None:
+        """Raise :class:`AssumptionError` listing every violated assumption.
+
+        ``how_to_override`` is appended, e.g. the configuration field that lifts the check.
+        """
+        problems = self.violations(names)
         if problems:
-            raise AssumptionError(
-                "; ".join(problems)
-                + ". To run it anyway, set [law] enforce_assumptions = false "
-                "(or pass --allow-unproven)."
-            )
+            raise AssumptionError("; ".join(problems) + (
+                f". {how_to_override}" if how_to_override else "."))
 
     def neighbour_sum(self, Z: ArrayLike) -> Array:
         """``S = A Z``: the undelayed neighbour sums for a fleet state ``Z`` of shape (N, 5)."""

@@ -36,37 +36,43 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from agents.errors import ConfigError, StopRequested
 from agents.sampled import Sample, SampledAgent
-from net.session import (
-    MessageQueue,
-    StopFlag,
-    process_main,
-    put_options,
-    state_publisher_options,
-    yield_cpu,
-    zenoh_config,
+from net.checks import MalformedLog, is_int
+from net.config.runtime import RuntimeConfig, add_run_arguments, resolve_run
+from net.config.scenario import Scenario
+from net.lifecycle import StopFlag, process_main, wait_until
+from net.lockstep import Gate
+from net.scheduling import yield_cpu
+from net.session import Mail, Mailbox, open_session, put_options, state_publisher_options
+from net.wire import (
+    Delivery,
+    Go,
+    Grant,
+    Init,
+    Keys,
+    Start,
+    State,
+    Status,
+    Stop,
+    WireError,
+    parse,
+    parse_robot_key,
 )
-from net.wire import Keys, WireError, decode, encode, parse_robot_key
-from nhfleet.runtime_config import RuntimeConfig, add_run_arguments, resolve_run
-from nhfleet.scenario import ConfigError, Scenario
 
 __all__ = ["Agent", "STATUS_INTERVAL_S", "add_arguments", "run", "main"]
 
-_EPS = 1e-9
 #: Wall seconds between two status reports of a running agent.
 STATUS_INTERVAL_S = 1.0
-
-
-class _StopRequestedError(Exception):
-    pass
+_CLOCK_KINDS = ("start", "go", "grant", "stop")
 
 
 class _MismatchError(Exception):
     """The emulator's ``go`` disagrees with this agent's configuration."""
 
 
-def _floats(a: Any) -> list[float]:
-    return [float(x) for x in np.asarray(a, dtype=float).reshape(-1)]
+def _floats(a: Any) -> tuple[float, ...]:
+    return tuple(float(x) for x in np.asarray(a, dtype=float).reshape(-1))
 
 
 class Agent:
@@ -90,14 +96,12 @@ class Agent:
             foh_horizon=2.0 * rc.period_s + 2.0 * rc.network.jitter_s,
         )
         self.K = rc.steps(scenario.duration)
-        self.q = MessageQueue()
-        self.grant = -np.inf
-        self.expect: dict[int, int] = {}
+        self.mail = Mailbox()
+        self.gate = Gate()
         self.started = False
-        self.go: dict[str, Any] | None = None
+        self.go: Go | None = None
         self.stopped_by: str | None = None
-        self.malformed = 0
-        self.malformed_examples: list[str] = []
+        self.malformed = MalformedLog()
         self.foreign_links = 0
         self.overruns = 0
         self.singular_events = 0
@@ -109,21 +113,17 @@ class Agent:
         self.running = False  # between the first and the final status: periodic reports
         self.handler_errors = 0
         self.unpublishable = 0  # samples whose state was not finite: last finite one sent
-        self._last_finite: tuple[list[float], list[float]] | None = None
+        self._last_finite: tuple[tuple[float, ...], tuple[float, ...]] | None = None
+        self._saturated_last = False
 
     # ---------------------------------------------------------------- messages
-    def _bad(self, what: str) -> None:
-        self.malformed += 1
-        if len(self.malformed_examples) < 10:
-            self.malformed_examples.append(what)
-
-    def _handle(self, key: str, payload: bytes) -> None:
+    def _handle(self, mail: Mail) -> None:
         """Act on one message; a message whose handling fails is counted as malformed."""
         try:
-            self._handle_one(key, payload)
+            self._handle_one(mail.key, mail.payload)
         except Exception as exc:  # no message may end the agent
             self.handler_errors += 1
-            self._bad(f"{key}: handling failed: {type(exc).__name__}: {exc}"[:200])
+            self.malformed(f"{mail.key}: handling failed: {type(exc).__name__}: {exc}")
 
     def _parse_expect(self, raw: Any) -> dict[int, int] | None:
         """The ``expect`` map of a grant, checked whole: in-neighbour -> count >= 0."""
@@ -137,8 +137,7 @@ class Agent:
                 jj = int(j)
             except ValueError:
                 return None
-            if jj not in self.core.links or isinstance(c, bool) or not isinstance(c, int) \
-                    or c < 0:
+            if jj not in self.core.links or not is_int(c) or c < 0:
                 return None
             out[jj] = c
         return out
@@ -146,74 +145,68 @@ class Agent:
     def _handle_one(self, key: str, payload: bytes) -> None:
         parsed = parse_robot_key(self.rc.prefix, key)
         if parsed is None or parsed[0] != self.robot:
-            self._bad(f"{key}: not one of this robot's keys")
+            self.malformed(f"{key}: not one of this robot's keys")
             return
         _, what, sender = parsed
         if what == "inbox":
-            msg = decode(payload, ("delivery",))
+            msg = Delivery.from_wire(payload)
             if isinstance(msg, WireError):
-                self._bad(f"{key}: {msg}")
+                self.malformed(f"{key}: {msg}")
                 return
-            if msg["robot"] != sender or msg["to"] != self.robot:
-                self._bad(f"{key}: delivery of robot {msg['robot']} to {msg['to']} on this key")
+            if msg.sender != sender or msg.receiver != self.robot:
+                self.malformed(f"{key}: delivery of robot {msg.sender} to {msg.receiver} "
+                               "on this key")
                 return
-            sample = Sample(float(msg["td"]), float(msg["t"]), tuple(msg["z"]),
-                            tuple(msg["zdot"]), int(msg["seq"]))
+            sample = Sample(float(msg.td), float(msg.t), msg.z, msg.zdot, int(msg.seq))
             if not self.core.deliver(sender, sample):
                 self.foreign_links += 1
-                self._bad(f"{key}: robot {sender} is not an in-neighbour (a_ij = 0)")
+                self.malformed(f"{key}: robot {sender} is not an in-neighbour (a_ij = 0)")
         elif what == "clock":
-            msg = decode(payload, ("start", "go", "grant", "stop"))
-            if isinstance(msg, WireError) or msg.get("robot", self.robot) != self.robot:
-                self._bad(f"{key}: {msg if isinstance(msg, WireError) else 'wrong robot'}")
+            msg = parse(payload, _CLOCK_KINDS)
+            if isinstance(msg, WireError) or msg.robot not in (None, self.robot):
+                self.malformed(f"{key}: {msg if isinstance(msg, WireError) else 'wrong robot'}")
                 return
-            kind = msg["kind"]
-            if kind == "start":
+            if isinstance(msg, Start):
                 self.started = True
-            elif kind == "go":
+            elif isinstance(msg, Go):
                 self.go = msg
-            elif kind == "grant":
+            elif isinstance(msg, Grant):
                 # validate first, then take grant and expect together: a half-applied
                 # grant would let the agent integrate before the deliveries it announces
-                expect = self._parse_expect(msg["expect"])
+                expect = self._parse_expect(msg.expect)
                 if expect is None:
-                    self._bad(f"{key}: grant with a malformed expect map "
-                              f"{msg['expect']!r:.80}")
+                    self.malformed(f"{key}: grant with a malformed expect map "
+                                   f"{msg.expect!r:.80}")
                     return
-                t = float(msg["t"])
-                if t > self.grant:
-                    self.grant, self.expect = t, expect
-            else:
-                self.stopped_by = str(msg.get("reason", "stop"))
+                self.gate.grant(float(msg.t), expect)
+            elif isinstance(msg, Stop):
+                self.stopped_by = str(msg.reason or "stop")
         else:
-            self._bad(f"{key}: unexpected key")
+            self.malformed(f"{key}: unexpected key")
 
     def _pump(self, timeout: float) -> None:
-        item = self.q.get(timeout=timeout)
+        item = self.mail.get(timeout=timeout)
         if item is not None:
-            self._handle(item[0], item[1])
-            for more in self.q.drain():
-                self._handle(more[0], more[1])
+            self._handle(item)
+            for more in self.mail.drain():
+                self._handle(more)
 
     def _wait(self, cond, timeout: float, what: str) -> None:
-        deadline = time.time() + timeout
-        while not cond():
-            if self.stop.is_set():
-                raise _StopRequestedError(self.stop.reason)
-            if self.stopped_by is not None:
-                raise _StopRequestedError(f"stop from the emulator: {self.stopped_by}")
-            if time.time() > deadline:
-                raise TimeoutError(f"robot {self.robot}: timed out after {timeout:.0f} s "
-                                   f"waiting for {what}")
+        def pump(dt: float) -> None:
             if self.running and time.time() >= self.next_status:
                 self._status("running", detail=f"waiting for {what}")
-            self._pump(0.05)
+            self._pump(dt)
+
+        def stopped() -> str | None:
+            return None if self.stopped_by is None else \
+                f"stop from the emulator: {self.stopped_by}"
+
+        wait_until(cond, timeout, what, self.stop, pump, who=f"robot {self.robot}",
+                   stopped=stopped)
 
     def _granted(self, t: float) -> bool:
-        if self.grant < t - _EPS:
-            return False
-        return all(self.core.links[j].received >= c for j, c in self.expect.items()
-                   if j in self.core.links)
+        received = {j: link.received for j, link in self.core.links.items()}
+        return self.gate.open(t, received)
 
     # ---------------------------------------------------------------- publishing
     def _publish_state(self, final: bool) -> None:
@@ -231,44 +224,43 @@ class Agent:
             self.unpublishable += 1
             z, q = self._last_finite
             held = True
-        zdot = _floats(core.zdot) if not held else [0.0] * 5
+        zdot = _floats(core.zdot) if not held else (0.0,) * 5
 
-        def fin(v: Any) -> list[float]:
-            return [float(x) if np.isfinite(x) else 0.0 for x in np.asarray(v).reshape(-1)]
+        def fin(v: Any) -> tuple[float, ...]:
+            return tuple(float(x) if np.isfinite(x) else 0.0 for x in np.asarray(v).reshape(-1))
 
-        mm = core.margins_min
-        msg = encode(
-            "state", robot=self.robot, seq=core.k, t=core.t, z=z, q=q, zdot=fin(zdot),
-            u=fin(core.u), nu=fin(nu), margins=fin([m1, m2]), margins_min=fin(mm),
+        msg = State(
+            robot=self.robot, seq=core.k, t=core.t, z=z, q=q, zdot=fin(zdot), u=fin(core.u),
+            nu=fin(nu), margins=fin([m1, m2]), margins_min=fin(core.margins_min),
             saturated=bool(self._saturated_last) or held, chart=int(core.state.chart[0]),
             stale=[int(j) for j in core.stale], last=final, tw=time.time(),
         )
-        self.state_pub.put(msg)
+        self.state_pub.put(msg.to_wire())
 
     def _status(self, state: str, detail: str = "") -> None:
         core = self.core
-        self.session.put(self.keys.status(self.robot), encode(
-            "status", robot=self.robot, state=state, detail=detail, t=core.t, seq=core.k,
+        self.session.put(self.keys.status(self.robot), Status(
+            robot=self.robot, state=state, detail=detail, t=core.t, seq=core.k, extra=dict(
             hold=self.rc.hold, clock=self.rc.clock, saturated_periods=core.saturated_periods,
-            last_error=core.last_error, malformed=self.malformed,
-            malformed_examples=self.malformed_examples, overruns=self.overruns,
+            last_error=core.last_error, malformed=self.malformed.count,
+            malformed_examples=self.malformed.examples, overruns=self.overruns,
             nfev=core.nfev, wait_s=self.wait_s, compute_s=self.compute_s,
             budget_periods=core.budget_periods, held_periods=core.held_periods,
             nonfinite_periods=core.nonfinite_periods + self.unpublishable,
             stale_periods=core.stale_periods, stale=[int(j) for j in core.stale],
             handler_errors=self.handler_errors, deferred_periods=core.deferred_periods,
             noncausal_periods=core.noncausal_periods,
-        ), **put_options())
+        )).to_wire(), **put_options())
         self.next_status = time.time() + STATUS_INTERVAL_S
 
-    def _check_go(self, go: dict[str, Any]) -> None:
+    def _check_go(self, go: Go) -> None:
         """Refuse a ``go`` that does not match this agent's configuration."""
         mine = {"clock": self.rc.clock, "period": self.rc.period_s, "steps": self.K,
                 "time_scale": self.rc.time_scale}
         for name, want in mine.items():
-            if name not in go:
+            got = getattr(go, name)
+            if got is None:
                 continue
-            got = go[name]
             if isinstance(want, float):
                 same = isinstance(got, int | float) and not isinstance(got, bool) and \
                     abs(float(got) - want) <= 1e-12 * max(1.0, abs(want))
@@ -282,18 +274,25 @@ class Agent:
 
     # ---------------------------------------------------------------- main loop
     def run(self) -> int:
+        """Take part in the run until the emulator's ``stop``; return the exit code."""
         ks = self.keys
-        subs = [self.session.declare_subscriber(ks.inbox_all(self.robot), self.q),
-                self.session.declare_subscriber(ks.clock(self.robot), self.q)]
-        token = self.session.liveliness().declare_token(ks.alive(self.robot))
-        self._saturated_last = False
+        with (
+            self.session.declare_subscriber(ks.inbox_all(self.robot), self.mail),
+            self.session.declare_subscriber(ks.clock(self.robot), self.mail),
+            self.session.liveliness().declare_token(ks.alive(self.robot)),
+        ):
+            code = self._run()
+            time.sleep(0.1)
+        return code
+
+    def _run(self) -> int:
         code = 0
+        core = self.core
         try:
             t_out = self.rc.start_timeout_s
             self._wait(lambda: self.started, t_out, "start from the emulator")
-            core = self.core
-            self.state_pub.put(encode("init", robot=self.robot, seq=-1, t=0.0,
-                                      z=_floats(core.z()), q=_floats(core.q()), tw=time.time()))
+            self.state_pub.put(Init(robot=self.robot, seq=-1, t=0.0, z=_floats(core.z()),
+                                    q=_floats(core.q()), tw=time.time()).to_wire())
             self._wait(lambda: self.go is not None, t_out, "go from the emulator")
             assert self.go is not None
             self._check_go(self.go)
@@ -313,17 +312,13 @@ class Agent:
                 self._wait(lambda: False, 30.0, "stop")
             except TimeoutError:
                 pass
-        except _StopRequestedError as exc:
+        except StopRequested as exc:
             if self.core.k < self.K:
                 self._status("stopped", detail=str(exc))
         except (TimeoutError, _MismatchError) as exc:
             print(str(exc), file=sys.stderr, flush=True)
             self._status("error", detail=str(exc))
             code = 1
-        time.sleep(0.1)
-        token.undeclare()
-        for s in subs:
-            s.undeclare()
         return code
 
     def _step(self) -> None:
@@ -351,8 +346,8 @@ class Agent:
                 self._wait(lambda t=t_k: self._granted(t), self.rc.start_timeout_s,
                            f"the grant of t = {t_k:.4f} s")
             else:
-                for item in self.q.drain():
-                    self._handle(item[0], item[1])
+                for item in self.mail.drain():
+                    self._handle(item)
             self.wait_s += time.perf_counter() - t0
             core.advance_links(t_k)
             self._step()
@@ -360,14 +355,14 @@ class Agent:
     def _run_realtime(self) -> None:
         core = self.core
         assert self.go is not None
-        t0_wall = float(self.go["t0_wall"])
+        t0_wall = float(self.go.t0_wall)
         scale = self.rc.time_scale
         window = 0.25 * self.rc.period_s / scale
         for k in range(self.K + 1):
             due = t0_wall + core.t / scale
             while (now := time.time()) < due:
                 if self.stop.is_set() or self.stopped_by is not None:
-                    raise _StopRequestedError(self.stop.reason or str(self.stopped_by))
+                    raise StopRequested(self.stop.reason or str(self.stopped_by))
                 self._pump(min(due - now, 0.05))
             if now > due + self.rc.period_s / scale:
                 self.overruns += 1
@@ -377,10 +372,10 @@ class Agent:
             end = time.time() + window
             while (now := time.time()) < end:
                 self._pump(end - now)
-            for item in self.q.drain():
-                self._handle(item[0], item[1])
+            for item in self.mail.drain():
+                self._handle(item)
             if self.stop.is_set() or self.stopped_by is not None:
-                raise _StopRequestedError(self.stop.reason or str(self.stopped_by))
+                raise StopRequested(self.stop.reason or str(self.stopped_by))
             # causal: a sample usable only after t_k (an agent running late, or a delay
             # landing just past the boundary) waits, pending, for the period it belongs to
             core.advance_links(core.t)
@@ -401,8 +396,7 @@ def run(args: argparse.Namespace) -> int:
     scenario, rc = resolve_run(args)
     if rc.clock == "realtime":
         yield_cpu()
-    conf = zenoh_config("client", rc.connect, config_file=rc.zenoh_config)
-    with zenoh.open(conf) as session:
+    with open_session(rc.connect, rc.zenoh_config) as session:
         return Agent(scenario, rc, args.robot, session, stop).run()
 
 

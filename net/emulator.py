@@ -44,28 +44,32 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from net.session import (
-    MessageQueue,
-    StopFlag,
-    claim_cpu,
-    process_main,
-    put_options,
-    state_publisher_options,
-    zenoh_config,
+from agents.errors import StopRequested
+from net.checks import MalformedLog
+from net.config.runtime import RuntimeConfig, add_run_arguments, min_link_delay, resolve_run
+from net.config.scenario import Scenario
+from net.lifecycle import StopFlag, process_main, wait_until
+from net.lockstep import GrantLedger, LinkModel, links_of
+from net.scheduling import claim_cpu
+from net.session import Mail, Mailbox, open_session, put_options, state_publisher_options
+from net.wire import (
+    Delivery,
+    Go,
+    Grant,
+    Init,
+    Keys,
+    NetStats,
+    Start,
+    State,
+    Status,
+    Stop,
+    WireError,
+    parse_robot_key,
+    parse_state,
 )
-from net.wire import Keys, WireError, decode_state, encode, parse_robot_key
-from nhfleet.runtime_config import (
-    NetworkConfig,
-    RuntimeConfig,
-    add_run_arguments,
-    min_link_delay,
-    resolve_run,
-)
-from nhfleet.scenario import Scenario
 
 __all__ = ["LinkStats", "LinkModel", "Emulator", "add_arguments", "run", "main"]
 
-_EPS = 1e-9
 #: Realtime: no incoming sample is handled when a delivery is due within this, s.
 _EARLY_S = 0.001
 #: Realtime: the loop sleeps in steps of at most this close to a due time, s.
@@ -100,41 +104,6 @@ def _dist(values: array) -> dict[str, Any] | None:
             "max": float(a.max()), "abs_p99": float(np.percentile(np.abs(a), 99))}
 
 
-class LinkModel:
-    """Loss, bursts, outages and jitter of one link, with its own random stream."""
-
-    def __init__(self, sender: int, receiver: int, tau: float, net: NetworkConfig, seed: int
-                 ) -> None:
-        self.sender, self.receiver, self.tau = sender, receiver, float(tau)
-        self.net = net
-        self.rng = np.random.default_rng([seed, receiver, sender])
-        self.bad = False
-        self.outages = [(o.start_s, o.end_s) for o in net.outages
-                        if o.sender == sender and o.receiver == receiver]
-        self.stats = LinkStats()
-
-    def decide(self, t: float) -> tuple[str | None, float]:
-        """Fate of the sample taken at ``t``: ``(drop reason or None, delay in s)``.
-
-        Four draws per message whatever the configuration, so streams stay aligned.
-        """
-        r_ge, r_ge_loss, r_loss, r_jit = self.rng.random(4)
-        ge = self.net.gilbert_elliott
-        reason = None
-        if ge is not None:
-            self.bad = (r_ge >= ge.p_bad_to_good) if self.bad else (r_ge < ge.p_good_to_bad)
-            if r_ge_loss < (ge.loss_bad if self.bad else ge.loss_good):
-                reason = "burst"
-        if reason is None and r_loss < self.net.loss_probability:
-            reason = "loss"
-        if any(a <= t < b for a, b in self.outages):
-            reason = "outage"
-        delay = self.tau
-        if self.net.jitter_s > 0:
-            delay = max(0.0, self.tau + (2 * r_jit - 1) * self.net.jitter_s)
-        return reason, delay
-
-
 class Emulator:
     """The emulator process's state; :meth:`run` is its main loop."""
 
@@ -145,35 +114,29 @@ class Emulator:
         self.n = scenario.n
         self.K = rc.steps(scenario.duration)
         self.h = rc.period_s
-        A, tau = scenario.law.adjacency, scenario.law.tau
-        self.links: dict[tuple[int, int], LinkModel] = {}
+        #: every link (i, j): receiver i hears sender j
+        self.links: dict[tuple[int, int], LinkModel] = links_of(scenario, rc.network)
+        self.link_stats: dict[tuple[int, int], LinkStats] = {
+            key: LinkStats() for key in self.links}
         self.out_links: dict[int, list[LinkModel]] = {j: [] for j in range(1, self.n + 1)}
-        self.in_links: dict[int, list[LinkModel]] = {i: [] for i in range(1, self.n + 1)}
-        for i, j in zip(*np.nonzero(A > 0), strict=True):
-            link = LinkModel(int(j) + 1, int(i) + 1, tau[i, j], rc.network, scenario.seed)
-            self.links[(link.sender, link.receiver)] = link
-            self.out_links[link.sender].append(link)
-            self.in_links[link.receiver].append(link)
+        for link in self.links.values():
+            self.out_links[link.j].append(link)
         self.lookahead = min_link_delay(scenario, rc.network)
-        self.q = MessageQueue()
+        self.ledger = GrantLedger(self.links, self.n, self.lookahead, scenario.duration)
+        self.mail = Mailbox()
         opts = state_publisher_options()
-        self.inbox_pub = {(ln.sender, ln.receiver): session.declare_publisher(
-            self.keys.inbox(ln.receiver, ln.sender), **opts) for ln in self.links.values()}
+        self.inbox_pub = {(i, j): session.declare_publisher(self.keys.inbox(i, j), **opts)
+                          for i, j in self.links}
         self.clock_pub = {i: session.declare_publisher(self.keys.clock(i), **opts)
                           for i in range(1, self.n + 1)}
-        self.malformed = 0
-        self.malformed_examples: list[str] = []
+        self.malformed = MalformedLog()
         self.sequence_gaps: dict[int, int] = {}
         self.last_seq = {i: -1 for i in range(1, self.n + 1)}
         self.latest_t = {i: -math.inf for i in range(1, self.n + 1)}
         self.inits: set[int] = set()
         self.finished: set[int] = set()
         self.alive: set[str] = set()
-        # lockstep: per link, heap of delivery times sent, and how many are <= the grant
-        self.pending_td: dict[tuple[int, int], list[float]] = {k: [] for k in self.links}
-        self.count_le: dict[tuple[int, int], int] = dict.fromkeys(self.links, 0)
-        self.grant = -math.inf
-        # realtime scheduler
+        # realtime scheduler: (due wall time, tie, link, payload, delay)
         self.t0_wall = 0.0
         self._heap: list[tuple[float, int, tuple[int, int], bytes, float]] = []
         self._tie = itertools.count()
@@ -182,41 +145,38 @@ class Emulator:
         self.status_note = ""
         self.scheduling = "normal"
 
-    # ---------------------------------------------------------------- helpers
-    def _bad(self, what: str) -> None:
-        self.malformed += 1
-        if len(self.malformed_examples) < 10:
-            self.malformed_examples.append(what)
+    @property
+    def grant(self) -> float:
+        """The last lockstep grant (``-inf`` before the first)."""
+        return self.ledger.t
 
-    def _clock(self, i: int, kind: str, **fields: Any) -> None:
-        self.clock_pub[i].put(encode(kind, robot=i, **fields))
+    # ---------------------------------------------------------------- helpers
+    def _clock(self, i: int, msg: Start | Go | Grant | Stop) -> None:
+        self.clock_pub[i].put(msg.to_wire())
+
+    def _pump(self, timeout: float) -> None:
+        item = self.mail.get(timeout=timeout)
+        if item is not None:
+            self._handle(item)
 
     def _wait_until(self, cond, timeout: float, what: str) -> None:
-        deadline = time.time() + timeout
-        while not cond():
-            if self.stop.is_set():
-                raise _StopRequestedError(self.stop.reason)
-            if time.time() > deadline:
-                raise TimeoutError(f"emulator: timed out after {timeout:.0f} s waiting for {what}")
-            item = self.q.get(timeout=0.05)
-            if item is not None:
-                self._handle(*item)
+        wait_until(cond, timeout, what, self.stop, self._pump, who="emulator")
 
     # ---------------------------------------------------------------- messages
-    def _handle(self, key: str, payload: bytes, arrival: float) -> None:
+    def _handle(self, mail: Mail) -> None:
         """Act on one message; one whose handling fails is counted as malformed."""
         try:
-            self._handle_one(key, payload, arrival)
+            self._handle_one(mail)
         except Exception as exc:  # no message may end the emulator (and so the run)
-            self._bad(f"{key}: handling failed: {type(exc).__name__}: {exc}"[:200])
+            self.malformed(f"{mail.key}: handling failed: {type(exc).__name__}: {exc}")
 
-    def _handle_one(self, key: str, payload: bytes, arrival: float) -> None:
-        if key.startswith("@liveliness:"):
-            token = key.split(":", 1)[1]
-            if payload == b"+":
-                self.alive.add(token)
+    def _handle_one(self, mail: Mail) -> None:
+        key = mail.key
+        if mail.alive:
+            if mail.alive > 0:
+                self.alive.add(key)
             else:
-                self._lost(token)
+                self._lost(key)
             return
         if key == self.keys.control_stop:
             self.stop.set("stop message")
@@ -225,16 +185,16 @@ class Emulator:
         if parsed is None or parsed[1] != "state" or parsed[2] is not None:
             return
         robot = parsed[0]
-        # decode_state refuses a non-finite vector: inf/nan is never forwarded to a law.
-        msg = decode_state(payload, robot, self.n)
+        # parse_state refuses a non-finite vector: inf/nan is never forwarded to a law.
+        msg = parse_state(mail.payload, robot, self.n)
         if isinstance(msg, WireError):
-            self._bad(f"{key}: {msg}")
+            self.malformed(f"{key}: {msg}")
             return
         self.messages_in += 1
-        if msg["kind"] == "init":
-            self._on_init(robot, msg)
+        if isinstance(msg, Init):
+            self._on_init(msg)
         else:
-            self._on_state(robot, msg, arrival)
+            self._on_state(msg, mail.arrival)
 
     def _lost(self, token: str) -> None:
         self.alive.discard(token)
@@ -244,21 +204,23 @@ class Emulator:
                 self.status_note = f"robot {parsed[0]} vanished before its last sample"
                 self.stop.set(self.status_note)
 
-    def _on_init(self, j: int, msg: dict[str, Any]) -> None:
+    def _on_init(self, msg: Init) -> None:
+        j = msg.robot
         if j in self.inits:
             return
         self.inits.add(j)
+        zeros = (0.0,) * 5
         for link in self.out_links[j]:
-            link.stats.history += 1
-            payload = encode("delivery", robot=j, to=link.receiver, seq=-1, t=0.0, td=0.0,
-                             z=msg["z"], zdot=[0.0] * 5, q=msg["q"], hist=True, tw=time.time())
-            self.inbox_pub[(j, link.receiver)].put(payload)
-            heapq.heappush(self.pending_td[(j, link.receiver)], 0.0)
+            self.link_stats[(link.i, j)].history += 1
+            hist = Delivery(sender=j, receiver=link.i, seq=-1, t=0.0, td=0.0, z=msg.z,
+                            zdot=zeros, hist=True, q=msg.q, tw=time.time())
+            self.inbox_pub[(link.i, j)].put(hist.to_wire())
+            self.ledger.sent(link.i, j, 0.0)
 
-    def _on_state(self, j: int, msg: dict[str, Any], arrival: float) -> None:
-        seq, t = msg["seq"], float(msg["t"])
+    def _on_state(self, msg: State, arrival: float) -> None:
+        j, seq, t = msg.robot, msg.seq, float(msg.t)
         if seq <= self.last_seq[j]:
-            self._bad(f"robot {j}: repeated or old seq {seq}")
+            self.malformed(f"robot {j}: repeated or old seq {seq}")
             return
         if seq != self.last_seq[j] + 1:
             self.sequence_gaps[j] = self.sequence_gaps.get(j, 0) + seq - self.last_seq[j] - 1
@@ -266,55 +228,48 @@ class Emulator:
         self.latest_t[j] = t
         if seq >= self.K:
             self.finished.add(j)
-        tw = float(msg.get("tw", arrival)) if isinstance(msg.get("tw"), float) else arrival
+        tw = float(msg.tw) if isinstance(msg.tw, float) else arrival
+        lockstep = self.rc.clock == "lockstep"
         for link in self.out_links[j]:
-            reason, delay = link.decide(t)
-            st = link.stats
+            fate = link.decide(t)
+            key = (link.i, j)
+            st = self.link_stats[key]
             st.sent += 1
-            if reason is not None:
-                setattr(st, f"dropped_{reason}", getattr(st, f"dropped_{reason}") + 1)
+            if fate.dropped is not None:
+                setattr(st, f"dropped_{fate.dropped}", getattr(st, f"dropped_{fate.dropped}") + 1)
                 continue
-            fields = dict(robot=j, to=link.receiver, seq=seq, t=t, z=msg["z"], zdot=msg["zdot"],
-                          q=msg["q"], hist=False, tw=tw)
-            key = (j, link.receiver)
-            if self.rc.clock == "lockstep":
-                td = t + delay
-                self.inbox_pub[key].put(encode("delivery", td=td, **fields))
-                heapq.heappush(self.pending_td[key], td)
+            td = t + fate.delay
+            payload = Delivery(sender=j, receiver=link.i, seq=seq, t=t, td=td, z=msg.z,
+                               zdot=msg.zdot, hist=False, q=msg.q, tw=tw).to_wire()
+            if lockstep:
+                self.inbox_pub[key].put(payload)
+                self.ledger.sent(link.i, j, td)
                 st.delivered += 1
-                st.delay_minus_configured.append(delay - link.tau)
+                st.delay_minus_configured.append(fate.delay - link.tau)
                 st.lateness.append(0.0)
             else:
-                due = tw + delay / self.rc.time_scale
-                td = t + delay
-                heapq.heappush(self._heap, (due, next(self._tie), key,
-                                            encode("delivery", td=td, **fields), delay))
+                due = tw + fate.delay / self.rc.time_scale
+                heapq.heappush(self._heap, (due, next(self._tie), key, payload, fate.delay))
+        if lockstep:
+            self.ledger.sample(j, t)
 
     # ---------------------------------------------------------------- lockstep grants
     def _update_grant(self) -> None:
-        t_min = min(self.latest_t.values())
-        if t_min == -math.inf:
+        grant = self.ledger.advance()
+        if grant is None:
             return
-        grant = min(t_min + self.lookahead, self.sc.duration)
-        if grant <= self.grant + _EPS:
-            return
-        self.grant = grant
-        for key, heap in self.pending_td.items():
-            while heap and heap[0] <= grant + _EPS:
-                heapq.heappop(heap)
-                self.count_le[key] += 1
         for i in range(1, self.n + 1):
-            expect = {str(ln.sender): self.count_le[(ln.sender, i)] for ln in self.in_links[i]}
-            self._clock(i, "grant", t=grant, expect=expect)
+            expect = {str(j): c for j, c in self.ledger.expect(i).items()}
+            self._clock(i, Grant(robot=i, t=grant, expect=expect))
 
     def _lockstep_loop(self) -> None:
         next_stats = time.time() + self.rc.network.stats_interval_s
         while len(self.finished) < self.n and not self.stop.is_set():
-            item = self.q.get(timeout=0.05)
+            item = self.mail.get(timeout=0.05)
             if item is not None:
-                self._handle(*item)
-                for more in self.q.drain():
-                    self._handle(*more)
+                self._handle(item)
+                for more in self.mail.drain():
+                    self._handle(more)
             self._update_grant()
             if time.time() >= next_stats:
                 self._publish_stats(final=False)
@@ -335,7 +290,7 @@ class Emulator:
             _, _, key, payload, delay = heapq.heappop(heap)
             self.inbox_pub[key].put(payload)
             late = (time.time() - due) * self.rc.time_scale
-            st = self.links[key].stats
+            st = self.link_stats[key]
             st.delivered += 1
             st.lateness.append(late)
             st.delay_minus_configured.append(delay + late - self.links[key].tau)
@@ -364,12 +319,12 @@ class Emulator:
             if wait <= 0:  # a delivery is due within _EARLY_S: incoming samples wait
                 time.sleep(max(0.0, min(next_due - time.time() - _POLL_S, _EARLY_S)))
                 continue
-            item = self.q.get(timeout=wait)
+            item = self.mail.get(timeout=wait)
             if item is not None:
-                self._handle(*item)
+                self._handle(item)
         # deliveries still queued come after every robot's last sample: count them
         for _, _, key, _, _ in self._heap:
-            self.links[key].stats.undelivered_at_end += 1
+            self.link_stats[key].undelivered_at_end += 1
         self._heap.clear()
 
     # ---------------------------------------------------------------- statistics
@@ -377,8 +332,9 @@ class Emulator:
         links = []
         tot = LinkStats()
         all_err, all_late = array("d"), array("d")
-        for (j, i), link in sorted(self.links.items()):
-            s = link.stats
+        # listed by sender, then receiver, as schema v1 always did
+        for (i, j), link in sorted(self.links.items(), key=lambda kv: (kv[0][1], kv[0][0])):
+            s = self.link_stats[(i, j)]
             links.append({
                 "sender": j, "receiver": i, "tau_s": link.tau, "sent": s.sent,
                 "delivered": s.delivered, "dropped": s.dropped,
@@ -404,89 +360,81 @@ class Emulator:
                        "messages_in": self.messages_in},
             "delay_minus_configured_s": _dist(all_err) if final else None,
             "lateness_s": _dist(all_late) if final else None,
-            "malformed": self.malformed, "malformed_examples": self.malformed_examples,
+            "malformed": self.malformed.count, "malformed_examples": self.malformed.examples,
             "sequence_gaps": {str(k): v for k, v in self.sequence_gaps.items()},
             "links": links, "network": self.rc.network.to_json(), "note": self.status_note,
             "scheduling": self.scheduling,
         }
 
     def _publish_stats(self, final: bool) -> None:
-        self.session.put(self.keys.emulator_stats, encode("netstats", **self.stats(final)),
-                         **put_options())
+        stats = self.stats(final)
+        msg = NetStats(final=final, totals=stats.pop("totals"), links=stats.pop("links"),
+                       extra={k: v for k, v in stats.items() if k != "final"})
+        self.session.put(self.keys.emulator_stats, msg.to_wire(), **put_options())
 
     # ---------------------------------------------------------------- main loop
     def run(self) -> int:
+        """Start the fleet, carry its messages until the last sample or a stop, then stop it."""
         ks = self.keys
-        subs = [
-            self.session.declare_subscriber(ks.all_states, self.q),
-            self.session.declare_subscriber(ks.control_stop, self.q),
-        ]
         live = self.session.liveliness()
-        live_cb = _LivelinessToQueue(self.q)
-        subs.append(live.declare_subscriber(ks.all_robot_alive, live_cb, history=True))
-        subs.append(live.declare_subscriber(ks.recorder_alive, live_cb, history=True))
-        token = live.declare_token(ks.emulator_alive)
+        with (
+            self.session.declare_subscriber(ks.all_states, self.mail),
+            self.session.declare_subscriber(ks.control_stop, self.mail),
+            live.declare_subscriber(ks.all_robot_alive, self.mail.liveliness, history=True),
+            live.declare_subscriber(ks.recorder_alive, self.mail.liveliness, history=True),
+            live.declare_token(ks.emulator_alive),
+        ):
+            code = self._run()
+            time.sleep(0.2)  # let the last puts leave before the session closes
+        return code
+
+    def _run(self) -> int:
+        ks = self.keys
         code = 0
+        robots = range(1, self.n + 1)
         try:
-            need = {ks.alive(i) for i in range(1, self.n + 1)} | {ks.recorder_alive}
+            need = {ks.alive(i) for i in robots} | {ks.recorder_alive}
             self._status("waiting", detail="for robots and recorder")
             self._wait_until(lambda: need <= self.alive, self.rc.start_timeout_s,
                              f"liveliness of {sorted(need - self.alive)}")
-            for i in range(1, self.n + 1):
-                self._clock(i, "start", clock=self.rc.clock)
+            for i in robots:
+                self._clock(i, Start(robot=i, clock=self.rc.clock))
             self._wait_until(lambda: len(self.inits) == self.n, self.rc.start_timeout_s,
                              "the init samples of every robot")
-            self.t0_wall = time.time() + (0.3 if self.rc.clock == "realtime" else 0.0)
-            if self.rc.clock == "realtime":
+            realtime = self.rc.clock == "realtime"
+            self.t0_wall = time.time() + (0.3 if realtime else 0.0)
+            if realtime:
                 sys.setswitchinterval(2e-4)  # Zenoh callbacks hand over the GIL quickly
                 self.scheduling = claim_cpu()
-            for i in range(1, self.n + 1):
-                self._clock(i, "go", clock=self.rc.clock, t0_wall=self.t0_wall,
-                            time_scale=self.rc.time_scale, steps=self.K, period=self.h)
+            for i in robots:
+                self._clock(i, Go(robot=i, clock=self.rc.clock, t0_wall=self.t0_wall,
+                                  time_scale=self.rc.time_scale, steps=self.K, period=self.h))
             self._status("running")
-            if self.rc.clock == "realtime":
+            if realtime:
                 self._realtime_loop()
             else:
                 self._lockstep_loop()
             complete = len(self.finished) == self.n
             if not complete:
                 code = 1 if self.status_note else 0
-        except _StopRequestedError:
+        except StopRequested:
             complete = False
         except TimeoutError as exc:
             print(str(exc), file=sys.stderr, flush=True)
             self.status_note = str(exc)
             complete, code = False, 1
         self._publish_stats(final=True)
-        for i in range(1, self.n + 1):
-            self._clock(i, "stop", reason="end of run" if complete else (
-                self.status_note or self.stop.reason or "stopped"))
+        reason = "end of run" if complete else (self.status_note or self.stop.reason
+                                                or "stopped")
+        for i in robots:
+            self._clock(i, Stop(robot=i, reason=reason))
         self._status("done" if complete else "stopped", detail=self.status_note)
-        time.sleep(0.2)  # let the last puts leave before the session closes
-        token.undeclare()
-        for s in subs:
-            s.undeclare()
         return code
 
     def _status(self, state: str, detail: str = "") -> None:
+        t = self.grant if math.isfinite(self.grant) else 0.0
         self.session.put(self.keys.emulator_status,
-                         encode("status", state=state, detail=detail, t=self.grant
-                                if math.isfinite(self.grant) else 0.0))
-
-
-class _StopRequestedError(Exception):
-    pass
-
-
-class _LivelinessToQueue:
-    """Liveliness samples into the message queue as ``@liveliness:<key>`` with ``+``/``-``."""
-
-    def __init__(self, q: MessageQueue) -> None:
-        self.q = q
-
-    def __call__(self, sample: zenoh.Sample) -> None:
-        mark = b"+" if sample.kind == zenoh.SampleKind.PUT else b"-"
-        self.q._q.put((f"@liveliness:{sample.key_expr}", mark, time.time()))
+                         Status(state=state, detail=detail, t=t).to_wire())
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -498,8 +446,7 @@ def run(args: argparse.Namespace) -> int:
     """Run the emulator until the fleet's last sample or a stop."""
     stop = StopFlag()
     scenario, rc = resolve_run(args)
-    conf = zenoh_config("client", rc.connect, config_file=rc.zenoh_config)
-    with zenoh.open(conf) as session:
+    with open_session(rc.connect, rc.zenoh_config) as session:
         return Emulator(scenario, rc, session, stop).run()
 
 

@@ -14,7 +14,9 @@ import sys
 
 import zenoh
 
-from net.session import DEFAULT_ROUTER_ENDPOINT, StopFlag, process_main, zenoh_config
+from net.config.runtime import DEFAULT_ROUTER_ENDPOINT
+from net.lifecycle import StopFlag, process_main
+from net.session import zenoh_config
 
 __all__ = ["add_arguments", "run", "main"]
 

@@ -28,21 +28,38 @@ Every payload is a msgpack map with string keys, ``v`` (:data:`WIRE_VERSION`) an
 
 from __future__ import annotations
 
-import math
+import dataclasses
 import re
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, TypeVar
 
 import msgpack
+
+from agents.errors import WireError
+from net.checks import is_int, is_real
+from net.config.runtime import DEFAULT_PREFIX_ROOT, validate_prefix
 
 __all__ = [
     "WIRE_VERSION",
     "DEFAULT_PREFIX_ROOT",
     "WireError",
     "Keys",
+    "Message",
+    "Init",
+    "State",
+    "Delivery",
+    "Start",
+    "Go",
+    "Grant",
+    "Stop",
+    "Status",
+    "NetStats",
+    "MESSAGES",
     "encode",
     "decode",
+    "parse",
     "decode_state",
+    "parse_state",
     "decode_kind",
     "validate_prefix",
     "parse_robot_key",
@@ -50,60 +67,226 @@ __all__ = [
 
 #: Version of the payload schema (the ``v`` field of every message).
 WIRE_VERSION = 1
-#: First chunk of the default prefix: ``nhfleet/<scenario name>``.
-DEFAULT_PREFIX_ROOT = "nhfleet"
 
-_PREFIX_RE = re.compile(r"^[A-Za-z0-9_.\-]+(/[A-Za-z0-9_.\-]+)*$")
+M = TypeVar("M", bound="Message")
 
-#: Fields each kind must carry, with their expected type: "int", "float", "str", "bool",
-#: a vector length (``5`` means a list of 5 numbers), or "map".
+
+def _f(spec: Any, doc: str, *, optional: bool = False, wire: str | None = None) -> Any:
+    """A message field: its wire type ``spec`` ("int", "float", "str", "bool", "map",
+    "list", "ints", or a vector length), its meaning, and its wire name if it differs."""
+    meta = {"spec": spec, "doc": doc, "wire": wire}
+    return field(default=None, metadata=meta) if optional else field(metadata=meta)
+
+
+@dataclass(frozen=True)
+class Message:
+    """A payload of the schema: a msgpack map with ``v``, ``kind`` and the fields below.
+
+    Each subclass is one ``kind``; its dataclass fields are the wire fields (a field with
+    ``wire=...`` travels under that name), optional ones default to ``None`` (absent on the
+    wire). Fields a decoder does not know are kept in :attr:`extra` and sent back as they
+    came, so a newer minor revision passes through an older process.
+    """
+
+    KIND: ClassVar[str] = ""
+    extra: dict[str, Any] = field(default_factory=dict, kw_only=True, compare=False,
+                                  repr=False, metadata={"spec": None})
+
+    def to_map(self) -> dict[str, Any]:
+        """The msgpack map (absent optionals left out, ``extra`` merged in)."""
+        out: dict[str, Any] = {"v": WIRE_VERSION, "kind": self.KIND, **self.extra}
+        for name, wire_name, _spec, _req in _FIELDS[self.KIND]:
+            value = getattr(self, name)
+            if value is not None:
+                out[wire_name] = value
+        return out
+
+    def to_wire(self) -> bytes:
+        """The payload bytes (floats stay IEEE doubles)."""
+        return msgpack.packb(self.to_map(), use_bin_type=True)
+
+    @classmethod
+    def from_map(cls: type[M], msg: dict[str, Any]) -> M:
+        """Build from a map that :func:`decode` has checked."""
+        kw: dict[str, Any] = {}
+        known = {"v", "kind"}
+        for name, wire_name, spec, _req in _FIELDS[cls.KIND]:
+            known.add(wire_name)
+            if wire_name in msg:
+                value = msg[wire_name]
+                kw[name] = tuple(value) if isinstance(spec, int) else value
+        extra = {k: v for k, v in msg.items() if k not in known}
+        return cls(**kw, extra=extra)
+
+    @classmethod
+    def from_wire(cls: type[M], payload: bytes | bytearray | memoryview) -> M | WireError:
+        """Decode a payload of this kind; a :class:`WireError` (returned, never raised)."""
+        msg = decode(payload, (cls.KIND,))
+        return msg if isinstance(msg, WireError) else cls.from_map(msg)
+
+    @classmethod
+    def fields_doc(cls) -> dict[str, tuple[Any, bool, str]]:
+        """``wire name -> (type, required, meaning)``: what docs/wire.md tabulates."""
+        return {wire_name: (spec, req, _DOCS[cls.KIND][wire_name])
+                for _n, wire_name, spec, req in _FIELDS[cls.KIND]}
+
+
+Vec = tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class Init(Message):
+    """Robot ``robot``'s state before ``t = 0``: the constant history of the delayed laws."""
+
+    KIND: ClassVar[str] = "init"
+    robot: int = _f("int", "robot number i (must match the key)")
+    seq: int = _f("int", "-1")
+    t: float = _f("float", "0")
+    z: Vec = _f(5, "chained-form state (3) (barred (34) for a formation)")
+    q: Vec = _f(5, "plant state x m, y m, theta, beta1, beta2 rad")
+    tw: float | None = _f("float", "wall-clock time of the put (Unix s)", optional=True)
+
+
+@dataclass(frozen=True)
+class State(Message):
+    """Robot ``robot``'s sample ``seq`` at simulated time ``t``, once per control period."""
+
+    KIND: ClassVar[str] = "state"
+    robot: int = _f("int", "robot number i (must match the key)")
+    seq: int = _f("int", "k, consecutive from 0; t = k * period")
+    t: float = _f("float", "simulated time of the sample, s")
+    z: Vec = _f(5, "chained-form state (3) (barred (34) for a formation) at t")
+    q: Vec = _f(5, "plant state x m, y m, theta, beta1, beta2 rad at t")
+    zdot: Vec = _f(5, "dz/dt at t (left limit; exact at t = 0)")
+    u: Vec = _f(3, "chained-form input in effect at t")
+    nu: Vec = _f(3, "wheel inputs nu1, nu2, nu3 rad/s matching u")
+    margins: Vec | None = _f(2, "|sin(beta2 - beta1)|, |sin beta1 sin beta2|", optional=True)
+    margins_min: Vec | None = _f(2, "smallest of each margin over the period ending at t",
+                                 optional=True)
+    saturated: bool | None = _f("bool", "the period ran with saturated nu (or held)",
+                                optional=True)
+    stale: list[int] | None = _f("ints", "in-neighbours older than the hold's horizon",
+                                 optional=True)
+    chart: int | None = _f("int", "0: beta chart, 1: (A, B) chart", optional=True)
+    last: bool | None = _f("bool", "true on the final sample", optional=True)
+    tw: float | None = _f("float", "wall-clock time of the put (Unix s)", optional=True)
+
+
+@dataclass(frozen=True)
+class Delivery(Message):
+    """What ``receiver`` hears of ``sender``'s sample, on ``robot/<receiver>/inbox/<sender>``.
+
+    On the wire the sender is ``robot`` and the receiver ``to`` (schema v1 names).
+    """
+
+    KIND: ClassVar[str] = "delivery"
+    sender: int = _f("int", "sender j (must match the key)", wire="robot")
+    receiver: int = _f("int", "receiver i (must match the key)", wire="to")
+    seq: int = _f("int", "the sender's seq (-1 for the history)")
+    t: float = _f("float", "the sender's sample time, s")
+    td: float = _f("float", "simulated time from which the receiver may use it, s")
+    z: Vec = _f(5, "the sender's z at t")
+    zdot: Vec = _f(5, "the sender's dz/dt at t (0 for the history)")
+    hist: bool = _f("bool", "the constant-history copy of init")
+    q: Vec | None = _f(5, "the sender's plant state at t", optional=True)
+    tw: float | None = _f("float", "the sender's wall-clock time of its put", optional=True)
+
+
+@dataclass(frozen=True)
+class Start(Message):
+    """Publish your ``init`` now."""
+
+    KIND: ClassVar[str] = "start"
+    robot: int = _f("int", "robot i")
+    clock: str = _f("str", "lockstep or realtime")
+
+
+@dataclass(frozen=True)
+class Go(Message):
+    """The run begins; in realtime, simulated ``t`` is wall ``t0_wall + t / time_scale``."""
+
+    KIND: ClassVar[str] = "go"
+    robot: int = _f("int", "robot i")
+    clock: str = _f("str", "lockstep or realtime")
+    t0_wall: float = _f("float", "wall-clock time of t = 0 (Unix s)")
+    time_scale: float = _f("float", "simulated seconds per wall second")
+    steps: int | None = _f("int", "number of control periods K", optional=True)
+    period: float | None = _f("float", "control period, s", optional=True)
+
+
+@dataclass(frozen=True)
+class Grant(Message):
+    """Lockstep: integrate every period starting at or before ``t`` once ``expect`` is in."""
+
+    KIND: ClassVar[str] = "grant"
+    robot: int = _f("int", "robot i")
+    t: float = _f("float", "granted simulated time, s")
+    expect: dict[str, int] = _f("map", "str(j) -> deliveries on j -> i with td <= t")
+
+
+@dataclass(frozen=True)
+class Stop(Message):
+    """End of the run (or an abort): flush and exit."""
+
+    KIND: ClassVar[str] = "stop"
+    robot: int | None = _f("int", "robot i (on a clock key)", optional=True)
+    reason: str | None = _f("str", "why", optional=True)
+
+
+@dataclass(frozen=True)
+class Status(Message):
+    """A process's life cycle and counters (agents, emulator, recorder)."""
+
+    KIND: ClassVar[str] = "status"
+    state: str = _f("str", "waiting, running, recording, done, stopped, error")
+    detail: str | None = _f("str", "what it waits for, or the error", optional=True)
+    t: float | None = _f("float", "simulated time reached, s", optional=True)
+    robot: int | None = _f("int", "robot i (agents)", optional=True)
+    seq: int | None = _f("int", "last sample published (agents)", optional=True)
+
+
+@dataclass(frozen=True)
+class NetStats(Message):
+    """The emulator's per-link counts and delay statistics."""
+
+    KIND: ClassVar[str] = "netstats"
+    final: bool = _f("bool", "the last statistics of the run")
+    totals: dict[str, Any] | None = _f("map", "counts over every link", optional=True)
+    links: list[dict[str, Any]] | None = _f("list", "one entry per link", optional=True)
+
+
+#: Every message class by kind.
+MESSAGES: dict[str, type[Message]] = {
+    cls.KIND: cls for cls in (Init, State, Delivery, Start, Go, Grant, Stop, Status, NetStats)
+}
+
+
+def _schema() -> tuple[dict[str, list[tuple[str, str, Any, bool]]], dict[str, dict[str, str]]]:
+    fields: dict[str, list[tuple[str, str, Any, bool]]] = {}
+    docs: dict[str, dict[str, str]] = {}
+    for kind, cls in MESSAGES.items():
+        rows = []
+        for f in dataclasses.fields(cls):
+            if f.name == "extra":
+                continue
+            wire_name = f.metadata.get("wire") or f.name
+            required = f.default is dataclasses.MISSING
+            rows.append((f.name, wire_name, f.metadata["spec"], required))
+            docs.setdefault(kind, {})[wire_name] = f.metadata["doc"]
+        fields[kind] = rows
+    return fields, docs
+
+
+_FIELDS, _DOCS = _schema()
+#: Fields each kind must carry, with their type (derived from the dataclasses).
 _REQUIRED: dict[str, dict[str, Any]] = {
-    "init": {"robot": "int", "seq": "int", "t": "float", "z": 5, "q": 5},
-    "state": {"robot": "int", "seq": "int", "t": "float", "z": 5, "q": 5, "zdot": 5, "u": 3,
-              "nu": 3},
-    "delivery": {"robot": "int", "to": "int", "seq": "int", "t": "float", "td": "float",
-                 "z": 5, "zdot": 5, "hist": "bool"},
-    "start": {"robot": "int", "clock": "str"},
-    "go": {"robot": "int", "clock": "str", "t0_wall": "float", "time_scale": "float"},
-    "grant": {"robot": "int", "t": "float", "expect": "map"},
-    "stop": {},
-    "status": {"state": "str"},
-    "netstats": {"final": "bool"},
-}
-
-#: Fields that are optional but, when present, must have this type (same notation). A
-#: consumer reads them without a second check, so a ``saturated = "no"`` or a NaN ``tw``
-#: must be refused here rather than be recorded as ``True`` or poison a statistic.
+    k: {w: spec for _n, w, spec, req in rows if req} for k, rows in _FIELDS.items()}
+#: Fields that are optional but, when present, must have this type. A consumer reads them
+#: without a second check, so a ``saturated = "no"`` or a NaN ``tw`` is refused here.
 _OPTIONAL: dict[str, dict[str, Any]] = {
-    "init": {"tw": "float"},
-    "state": {"margins": 2, "saturated": "bool", "chart": "int", "last": "bool",
-              "tw": "float"},
-    "delivery": {"q": 5, "tw": "float"},
-    "go": {"steps": "int", "period": "float"},
-    "stop": {"reason": "str"},
-    "status": {"t": "float", "detail": "str"},
-    "netstats": {"totals": "map", "links": "list"},
-}
+    k: {w: spec for _n, w, spec, req in rows if not req} for k, rows in _FIELDS.items()}
 
-#: A robot number in a key: a canonical positive decimal integer (no sign, no leading
-#: zero, no ``_``), so that one robot has exactly one spelling of each of its keys.
 _ROBOT_RE = re.compile(r"[1-9][0-9]*")
-
-
-class WireError(ValueError):
-    """A payload that is not a valid message of this schema."""
-
-
-def validate_prefix(prefix: str) -> str:
-    """Return ``prefix`` if it is a usable key prefix (no wildcards, no empty chunks)."""
-    if not isinstance(prefix, str) or not _PREFIX_RE.match(prefix):
-        raise ValueError(
-            f"key prefix {prefix!r} must be chunks of letters, digits, '_', '-', '.' "
-            "separated by '/', without wildcards or a trailing '/'"
-        )
-    return prefix
-
-
 @dataclass(frozen=True)
 class Keys:
     """The key expressions of one fleet under ``prefix``."""
@@ -206,26 +389,20 @@ def parse_robot_key(prefix: str, key: str) -> tuple[int, str, int | None] | None
 
 
 def encode(kind: str, **fields: Any) -> bytes:
-    """Pack a message of ``kind`` (adds ``v`` and ``kind``); floats stay doubles."""
+    """Pack a map of ``kind`` (adds ``v`` and ``kind``) as it is; floats stay doubles.
+
+    For tests and foreign tools that write raw maps; processes send typed messages
+    (:meth:`Message.to_wire`).
+    """
     return msgpack.packb({"v": WIRE_VERSION, "kind": kind, **fields}, use_bin_type=True)
-
-
-def _is_real(value: Any) -> bool:
-    """A finite int or float (``bool`` is not a number here)."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        return False
-    try:
-        return math.isfinite(value)
-    except OverflowError:  # an int too large for a double
-        return False
 
 
 def _field_ok(want: Any, value: Any) -> bool:
     """Whether ``value`` has the type ``want`` of :data:`_REQUIRED` / :data:`_OPTIONAL`."""
     if want == "int":
-        return isinstance(value, int) and not isinstance(value, bool)
+        return is_int(value)
     if want == "float":
-        return _is_real(value)
+        return is_real(value)
     if want == "str":
         return isinstance(value, str)
     if want == "bool":
@@ -234,10 +411,12 @@ def _field_ok(want: Any, value: Any) -> bool:
         return isinstance(value, dict)
     if want == "list":
         return isinstance(value, list | tuple)
+    if want == "ints":
+        return isinstance(value, list | tuple) and all(is_int(x) for x in value)
     # a vector: exactly ``want`` finite numbers (a NaN or inf state would propagate into
     # every neighbour's law and into the recording without any trace of where it came from)
     return isinstance(value, list | tuple) and len(value) == want and all(
-        _is_real(x) for x in value)
+        is_real(x) for x in value)
 
 
 def _check(kind: str, msg: dict[str, Any]) -> None:
@@ -309,7 +488,29 @@ def decode_state(
     msg = decode(payload, ("init", "state"))
     if isinstance(msg, WireError):
         return msg
+
     if msg["robot"] != robot or not 1 <= robot <= n:
         return WireError(f"robot field {msg['robot']} does not match the key "
                          f"(robot {robot} of 1..{n})")
     return msg
+
+
+def parse(payload: bytes | bytearray | memoryview, kinds: tuple[str, ...] | None = None
+          ) -> Message | WireError:
+    """:func:`decode` into the typed :class:`Message` of its kind (never raises)."""
+    msg = decode(payload, kinds)
+    if isinstance(msg, WireError):
+        return msg
+    try:
+        return MESSAGES[msg["kind"]].from_map(msg)
+    except Exception as exc:  # pragma: no cover - decode checked every field
+        return WireError(f"unbuildable {msg['kind']}: {type(exc).__name__}: {exc!s:.80}")
+
+
+def parse_state(payload: bytes | bytearray | memoryview, robot: int, n: int
+                ) -> Init | State | WireError:
+    """:func:`decode_state` into an :class:`Init` or a :class:`State` (never raises)."""
+    msg = decode_state(payload, robot, n)
+    if isinstance(msg, WireError):
+        return msg
+    return (Init if msg["kind"] == "init" else State).from_map(msg)

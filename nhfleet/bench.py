@@ -17,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
+from net.config.scenario import load_scenario
 from nhfleet.reference import solve_reference
-from nhfleet.scenario import load_scenario
 
-__all__ = ["run_bench", "add_arguments", "main"]
+__all__ = ["run_bench", "add_arguments", "run"]
 
 DEFAULT_CONFIGS = (
     "configs/paper-case1-eq17.toml",
@@ -70,7 +70,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="scenario files (default: the paper's cases)")
 
 
-def main(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     """Run ``nhfleet bench``."""
     run_bench(args.configs)
     return 0

@@ -16,7 +16,8 @@ import json
 from pathlib import Path
 from typing import Any
 
-from nhfleet.runtime_config import add_run_arguments, resolve_run, run_arguments_of
+from net.config.runtime import add_run_arguments, resolve_run, run_arguments_of
+from nhfleet.commands import FLEET
 
 __all__ = ["compose_file", "add_arguments", "run", "parse_robots"]
 
@@ -69,16 +70,18 @@ def compose_file(
     svc = doc["services"]
     deps = {"router": {"condition": "service_started"}} if "router" in services else {}
     if "router" in services:
-        svc["router"] = service(["router", "--listen", f"tcp/0.0.0.0:{ROUTER_PORT}"],
+        svc["router"] = service([FLEET["router"].name, "--listen",
+                                 f"tcp/0.0.0.0:{ROUTER_PORT}"],
                                 ports=[f"{ROUTER_PORT}:{ROUTER_PORT}"])
     if "emulator" in services:
-        svc["emulator"] = service(["emulator", *common], depends_on=deps)
+        svc["emulator"] = service([FLEET["emulator"].name, *common], depends_on=deps)
     if "recorder" in services:
-        svc["recorder"] = service(["recorder", *common, "--out", "/runs/out"],
+        svc["recorder"] = service([FLEET["recorder"].name, *common, "--out", "/runs/out"],
                                   depends_on=deps, volumes=("./runs:/runs",))
     if "agents" in services:
         for i in robots or range(1, scenario.n + 1):
-            svc[f"agent-{i}"] = service(["agent", *common, "--robot", str(i)], depends_on=deps)
+            svc[f"agent-{i}"] = service([FLEET["agent"].name, *common, "--robot", str(i)],
+                                        depends_on=deps)
     return doc
 
 

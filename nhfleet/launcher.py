@@ -29,18 +29,19 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-from net.session import (
+from net.config.runtime import (
     DEFAULT_ROUTER_ENDPOINT,
-    PARENT_ENV,
-    MessageQueue,
-    process_main,
-    yield_cpu,
-    zenoh_config,
+    add_run_arguments,
+    resolve_run,
+    run_arguments_of,
 )
+from net.config.scenario import warn_unproven
+from net.lifecycle import PARENT_ENV, process_main
+from net.scheduling import yield_cpu
+from net.session import Mailbox, zenoh_config
 from net.wire import Keys, WireError, decode
+from nhfleet.commands import FLEET
 from nhfleet.runfiles import read_summary
-from nhfleet.runtime_config import add_run_arguments, resolve_run, run_arguments_of
-from nhfleet.scenario import warn_unproven
 
 __all__ = ["Child", "Fleet", "add_arguments", "run", "main", "client_endpoint"]
 
@@ -235,13 +236,13 @@ class _Progress:
     def __init__(self, keys: Keys) -> None:
         self.keys = keys
         self.report: dict[str, Any] = {}
-        self.q = MessageQueue()
+        self.mail = Mailbox()
         self.malformed = 0
 
     def pump(self) -> None:
-        for _key, payload, _ in self.q.drain():
+        for item in self.mail.drain():
             try:
-                msg = decode(payload, ("status",))
+                msg = decode(item.payload, ("status",))
                 if isinstance(msg, WireError):
                     self.malformed += 1
                 elif msg.get("state") == "recording":
@@ -361,7 +362,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.no_router:
             for e in listen:
                 _require_free(e)
-            rargs = ["-m", "net.router"]
+            rargs = ["-m", FLEET["router"].module]
             for e in listen:
                 rargs += ["--listen", e]
             if rc.zenoh_config:
@@ -371,17 +372,17 @@ def run(args: argparse.Namespace) -> int:
         _refuse_prefix_in_use(rc.prefix, connect, rc.zenoh_config)
         say(f"nhfleet run: {scenario.name}, {scenario.n} robots, {rc.clock} clock, "
             f"{rc.hold} hold, period {rc.period_s} s, prefix {rc.prefix}, via {connect[0]}")
-        fleet.start("emulator", ["-m", "net.emulator", *common])
-        fleet.start("recorder", ["-m", "nhfleet.recorder", *common, "--out", str(out)])
+        fleet.start("emulator", ["-m", FLEET["emulator"].module, *common])
+        fleet.start("recorder", ["-m", FLEET["recorder"].module, *common, "--out", str(out)])
         for i in range(1, scenario.n + 1):
-            fleet.start(f"agent-{i}", ["-m", "agents.process", *common, "--robot", str(i)])
+            fleet.start(f"agent-{i}", ["-m", FLEET["agent"].module, *common, "--robot", str(i)])
         if rc.clock == "realtime":
             yield_cpu()  # after the children are started: they do not inherit it
         keys = Keys(rc.prefix)
         progress = _Progress(keys)
         conf = zenoh_config("client", connect, config_file=rc.zenoh_config)
         with zenoh.open(conf) as session:
-            subs = [session.declare_subscriber(keys.recorder_status, progress.q)]
+            subs = [session.declare_subscriber(keys.recorder_status, progress.mail)]
             recorder = fleet.children["recorder"]
             next_line = time.time()
             while recorder.alive():

@@ -29,6 +29,7 @@ those fields were missing.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import sys
 import time
@@ -38,11 +39,14 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from net.session import MessageQueue, StopFlag, process_main, put_options, yield_cpu, zenoh_config
-from net.wire import Keys, WireError, decode, decode_state, encode, parse_robot_key
+from net.checks import MalformedLog
+from net.config.runtime import RuntimeConfig, add_run_arguments, resolve_run
+from net.config.scenario import Scenario
+from net.lifecycle import StopFlag, process_main
+from net.scheduling import yield_cpu
+from net.session import Mailbox, open_session, put_options
+from net.wire import Init, Keys, Status, WireError, decode, parse, parse_robot_key, parse_state
 from nhfleet.runfiles import SCHEMA_VERSION, last_complete_row, write_run, write_summary
-from nhfleet.runtime_config import RuntimeConfig, add_run_arguments, resolve_run
-from nhfleet.scenario import Scenario
 
 __all__ = ["Recording", "gap_ranges", "count_of", "publish_lag", "add_arguments", "run",
            "main"]
@@ -121,8 +125,7 @@ class Recording:
         self.saturated = np.zeros((T, n), dtype=bool)
         self.duplicates = 0
         self.out_of_range = 0
-        self.malformed = 0
-        self.malformed_examples: list[str] = []
+        self.bad = MalformedLog()
         self.netstats: dict[str, Any] | None = None
         self.agent_status: dict[str, Any] = {}
         self.emulator_status: dict[str, Any] | None = None
@@ -130,10 +133,15 @@ class Recording:
         self.messages = 0
         self.t0_wall: float | None = None
 
-    def _bad(self, what: str) -> None:
-        self.malformed += 1
-        if len(self.malformed_examples) < 10:
-            self.malformed_examples.append(what)
+    @property
+    def malformed(self) -> int:
+        """Messages dropped as malformed."""
+        return self.bad.count
+
+    @property
+    def malformed_examples(self) -> list[str]:
+        """The first few of them, described."""
+        return self.bad.examples
 
     def handle_safely(self, keys: Keys, key: str, payload: bytes) -> None:
         """:meth:`handle`, with any failure counted as a malformed message instead of raised.
@@ -144,14 +152,14 @@ class Recording:
         try:
             self.handle(keys, key, payload)
         except Exception as exc:  # one bad message must not lose the whole run
-            self._bad(f"{key}: could not be filed: {type(exc).__name__}: {exc!s:.80}")
+            self.bad(f"{key}: could not be filed: {type(exc).__name__}: {exc!s:.80}")
 
     def handle(self, keys: Keys, key: str, payload: bytes) -> None:
         """File one message (never raises on a bad payload)."""
         if key == keys.emulator_stats:
             msg = decode(payload, ("netstats",))
             if isinstance(msg, WireError):
-                self._bad(f"{key}: {msg}")
+                self.bad(f"{key}: {msg}")
             elif msg["final"] or self.netstats is None or not self.netstats.get("final"):
                 self.netstats = msg
             return
@@ -166,29 +174,29 @@ class Recording:
         robot, what, _ = parsed
         if what == "clock":
             # only the emulator's go matters here: it fixes the realtime schedule
-            msg = decode(payload, ("start", "go", "grant", "stop"))
-            if isinstance(msg, WireError):
-                self._bad(f"{key}: {msg}")
-            elif msg["kind"] == "go" and self.t0_wall is None:
-                self.t0_wall = float(msg["t0_wall"])
+            clock = parse(payload, ("start", "go", "grant", "stop"))
+            if isinstance(clock, WireError):
+                self.bad(f"{key}: {clock}")
+            elif clock.KIND == "go" and self.t0_wall is None:
+                self.t0_wall = float(clock.t0_wall)  # type: ignore[attr-defined]
             return
         if what == "status":
             msg = decode(payload, ("status",))
             if isinstance(msg, WireError):
-                self._bad(f"{key}: {msg}")
+                self.bad(f"{key}: {msg}")
             else:
                 self.agent_status[str(robot)] = msg
             return
         if what != "state":
             return
-        msg = decode_state(payload, robot, self.n)
-        if isinstance(msg, WireError):
-            self._bad(f"{key}: {msg}")
+        sample = parse_state(payload, robot, self.n)
+        if isinstance(sample, WireError):
+            self.bad(f"{key}: {sample}")
             return
-        if msg["kind"] == "init":
+        if isinstance(sample, Init):
             self.inits += 1
             return
-        k, i = int(msg["seq"]), robot - 1
+        k, i = int(sample.seq), robot - 1
         if not 0 <= k <= self.K:
             self.out_of_range += 1
             return
@@ -197,13 +205,13 @@ class Recording:
             return
         self.messages += 1
         self.received[k, i] = True
-        self.z[k, i] = msg["z"]
-        self.q[k, i] = msg["q"]
-        self.u[k, i] = msg["u"]
-        self.nu[k, i] = msg["nu"]
-        tw = msg.get("tw")  # decode checked it is a finite number when present
-        self.tw[k, i] = float(tw) if tw is not None else np.nan
-        self.saturated[k, i] = msg.get("saturated", False) is True
+        self.z[k, i] = sample.z
+        self.q[k, i] = sample.q
+        self.u[k, i] = sample.u
+        self.nu[k, i] = sample.nu
+        # parse_state checked that tw is a finite number and saturated a bool when present
+        self.tw[k, i] = float(sample.tw) if sample.tw is not None else np.nan
+        self.saturated[k, i] = sample.saturated is True
 
     def agents_done(self) -> bool:
         """Every robot has sent a final status (done, stopped or error)."""
@@ -350,59 +358,63 @@ def record(scenario: Scenario, rc: RuntimeConfig, out_dir: str | Path, session: 
     """Record one run into ``out_dir``."""
     keys = Keys(rc.prefix)
     rec = Recording(scenario, rc)
-    q = MessageQueue()
-    subs = [session.declare_subscriber(k, q) for k in (
-        keys.all_states, keys.all_status, keys.emulator_stats, keys.emulator_status,
-        keys.control_stop, keys.clock(1))]  # every go carries the same t0_wall
-    token = session.liveliness().declare_token(keys.recorder_alive)
+    mail = Mailbox()
+    watched = (keys.all_states, keys.all_status, keys.emulator_stats, keys.emulator_status,
+               keys.control_stop, keys.clock(1))  # every go carries the same t0_wall
+    with contextlib.ExitStack() as declared:
+        for k in watched:
+            declared.enter_context(session.declare_subscriber(k, mail))
+        declared.enter_context(session.liveliness().declare_token(keys.recorder_alive))
+        complete, reason = _record_until_done(rec, keys, mail, session, rc, stop)
+        summary = rec.write(out_dir, complete, reason)
+    print(f"recorder: wrote {out_dir} ({summary['recording']['samples_received']} of "
+          f"{summary['recording']['samples_expected']} samples, {reason})", flush=True)
+    return 0 if complete else 3
+
+
+def _record_until_done(rec: Recording, keys: Keys, mail: Mailbox, session: zenoh.Session,
+                       rc: RuntimeConfig, stop: StopFlag) -> tuple[bool, str]:
+    """File messages until the run is over; return (complete, why it ended)."""
     idle_limit = rc.start_timeout_s + 5.0
     last_msg = time.time()
     last_in_at: float | None = None
     next_progress = time.time()
-    reason = "every robot's last sample and the final network statistics"
-    complete = True
+
+    def file(key: str, payload: bytes) -> None:
+        if key == keys.control_stop:
+            stop.set("stop message")
+        else:
+            rec.handle_safely(keys, key, payload)
+
     while True:
-        item = q.get(timeout=0.1)
+        item = mail.get(timeout=0.1)
         now = time.time()
         if item is not None:
             last_msg = now
-            key, payload, _ = item
-            if key == keys.control_stop:
-                stop.set("stop message")
-            else:
-                rec.handle_safely(keys, key, payload)
-            for key, payload, _ in q.drain():
-                rec.handle_safely(keys, key, payload)
+            file(item.key, item.payload)
+            for more in mail.drain():
+                file(more.key, more.payload)
         if now >= next_progress:
-            session.put(keys.recorder_status, encode("status", **rec.progress_report()),
-                        **put_options())
+            report = rec.progress_report()
+            status = Status(state=report.pop("state"), t=report.pop("t"), extra=report)
+            session.put(keys.recorder_status, status.to_wire(), **put_options())
             next_progress = now + PROGRESS_INTERVAL_S
         if rec.last_in and last_in_at is None:
             last_in_at = now
         final_stats = rec.netstats is not None and rec.netstats.get("final")
         if rec.last_in and final_stats and (rec.agents_done() or now - last_in_at > 2.0):
-            break
+            return True, "every robot's last sample and the final network statistics"
         if last_in_at is not None and now - last_in_at > STATS_TIMEOUT_S:
-            reason = "every robot's last sample; no final network statistics from the emulator"
-            break
+            return True, ("every robot's last sample; no final network statistics from the "
+                          "emulator")
         if final_stats and not rec.last_in and now - last_msg > 2.0:
-            complete, reason = False, "the emulator ended the run before the last samples"
-            break
+            return False, "the emulator ended the run before the last samples"
         if stop.is_set():
-            for key, payload, _ in q.drain():
-                rec.handle_safely(keys, key, payload)
-            complete, reason = rec.last_in, f"stopped: {stop.reason}"
-            break
+            for more in mail.drain():
+                rec.handle_safely(keys, more.key, more.payload)
+            return rec.last_in, f"stopped: {stop.reason}"
         if now - last_msg > idle_limit:
-            complete, reason = False, f"no message for {idle_limit:.0f} s"
-            break
-    summary = rec.write(out_dir, complete, reason)
-    token.undeclare()
-    for s in subs:
-        s.undeclare()
-    print(f"recorder: wrote {out_dir} ({summary['recording']['samples_received']} of "
-          f"{summary['recording']['samples_expected']} samples, {reason})", flush=True)
-    return 0 if complete else 3
+            return False, f"no message for {idle_limit:.0f} s"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -417,8 +429,7 @@ def run(args: argparse.Namespace) -> int:
     scenario, rc = resolve_run(args)
     if rc.clock == "realtime":
         yield_cpu()  # samples are filed by sequence number: the recorder is not time-critical
-    conf = zenoh_config("client", rc.connect, config_file=rc.zenoh_config)
-    with zenoh.open(conf) as session:
+    with open_session(rc.connect, rc.zenoh_config) as session:
         return record(scenario, rc, args.out, session, stop)
 
 

@@ -16,11 +16,13 @@ output serves as the history.
 
 from __future__ import annotations
 
+import argparse
 import bisect
 import itertools
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -28,9 +30,10 @@ from scipy.integrate import solve_ivp
 
 from agents.chained import chained_rhs, u_to_nu, z_to_q
 from agents.plant_integrator import DEFAULT_DELTA, ChartSegment, PlantState, integrate_plant
-from nhfleet.scenario import Scenario
+from net.config.scenario import Scenario, load_scenario, warn_unproven
 
-__all__ = ["Model", "ReferenceResult", "solve_reference", "breakpoints", "BREAKPOINT_ORDER"]
+__all__ = ["Model", "ReferenceResult", "solve_reference", "breakpoints", "BREAKPOINT_ORDER",
+           "run_reference", "add_arguments", "run"]
 
 Array = NDArray[np.float64]
 Model = Literal["z", "plant"]
@@ -179,3 +182,70 @@ def solve_reference(
     u = np.stack([law_input(s, zs) for s, zs in zip(grid, z, strict=True)])
     nu = u_to_nu(q, u, grid[:, None], tf, offsets)
     return ReferenceResult(t=grid, z=z, q=q, nu=nu, u=u, model=model, nfev=nfev)
+
+
+# ---------------------------------------------------------------------------- command line
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of ``nhfleet reference``."""
+    p.add_argument("config", help="scenario TOML file")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--model", choices=("z", "plant"), default="z",
+                   help="integrate the transformed system (4) or the real plants (2)")
+    p.add_argument("--rtol", type=float, default=1e-11, help="relative tolerance")
+    p.add_argument("--atol", type=float, default=1e-12, help="absolute tolerance")
+    p.add_argument("--allow-unproven", action="store_true",
+                   help="run even if the graph or gains break the law's theorem")
+
+
+def run_reference(
+    config: str | Path,
+    out: str | Path,
+    *,
+    model: str = "z",
+    rtol: float = 1e-11,
+    atol: float = 1e-12,
+    allow_unproven: bool = False,
+) -> tuple[Scenario, ReferenceResult, dict[str, Any]]:
+    """Solve a scenario with the reference solver and write its run directory.
+
+    Parameters
+    ----------
+    config : str or Path
+        Scenario TOML file.
+    out : str or Path
+        Run directory to write (``trajectory.npz``, ``summary.json``).
+    model : {"z", "plant"}
+        Integrate the transformed system (4) or the real plants (2).
+    rtol, atol : float
+        Tolerances of the adaptive solver.
+    allow_unproven : bool
+        Run even if the graph or gains break the law's theorem.
+
+    Returns
+    -------
+    tuple
+        The scenario, the solver's result and the written summary.
+    """
+    from nhfleet.reference import solve_reference
+    from nhfleet.runfiles import write_run
+
+    scenario = load_scenario(config, allow_unproven=allow_unproven)
+    warn_unproven(scenario)
+    res = solve_reference(scenario, model=model, rtol=rtol, atol=atol)
+    summary = write_run(
+        out, scenario, res.t, res.z, res.q, res.nu, res.u,
+        extra_summary={"producer": {"kind": "reference", "model": res.model, "nfev": res.nfev,
+                                    "rtol": rtol, "atol": atol}},
+    )
+    return scenario, res, summary
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``nhfleet reference``."""
+    scenario, res, summary = run_reference(
+        args.config, args.out, model=args.model, rtol=args.rtol, atol=args.atol,
+        allow_unproven=args.allow_unproven)
+    print(f"wrote {args.out}/trajectory.npz and summary.json "
+          f"({res.t.size} samples, {scenario.n} robots, model {res.model})")
+    print("final spread: " + ", ".join(f"{k} {v:.2e}" for k, v in summary["final_spread"].items()))
+    return 0

@@ -900,8 +900,7 @@ def write_paper(
     Path
         The path of ``out_dir/README.md``.
     """
-    # Imported here: nhfleet.cli imports this module to register its sub-commands.
-    from nhfleet.cli import run_reference
+    from nhfleet.reference import run_reference
 
     out = Path(out_dir)
     configs = Path(configs_dir) if configs_dir is not None else default_configs_dir()
@@ -960,6 +959,17 @@ def _paper_index(
         "section 6).",
     ]
     return "\n\n".join(parts) + "\n"
+
+
+def add_report_arguments(p: argparse.ArgumentParser) -> None:
+    """CLI arguments of ``nhfleet report``."""
+    p.add_argument("run_dir", help="directory with trajectory.npz and summary.json")
+
+
+def report_main(args: argparse.Namespace) -> int:
+    """Run ``nhfleet report``."""
+    print(f"wrote {write_report(args.run_dir)}")
+    return 0
 
 
 def add_paper_arguments(p: argparse.ArgumentParser) -> None:

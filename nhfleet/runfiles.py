@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 
 from agents.chained import singular_margins
 from agents.law import consensus_components
-from nhfleet.scenario import Scenario
+from net.config.scenario import Scenario
 
 __all__ = ["SCHEMA_VERSION", "summarize", "last_complete_row", "write_run", "write_summary",
            "to_json", "read_trajectory", "read_summary"]

@@ -16,6 +16,7 @@ from scipy.linalg import expm
 
 from agents.chained import Transform, chained_rhs
 from agents.law import EQUATIONS, AssumptionError, Law, control_input
+from net.config.scenario import ConfigError, parse_scenario
 from net.graph import (
     edges,
     has_spanning_tree,
@@ -29,7 +30,6 @@ from net.graph import (
     validate_adjacency,
 )
 from nhfleet.reference import solve_reference
-from nhfleet.scenario import ConfigError, parse_scenario
 
 TF = Transform(l_r=0.5, rho=1.0, gamma1=1.0, gamma2=1.0)
 TF_ODD = Transform(l_r=0.4, rho=1.4, gamma1=0.6, gamma2=1.7)

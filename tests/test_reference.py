@@ -35,9 +35,9 @@ from independent import (
     solve_nodelay,
 )
 
+from net.config.scenario import load_scenario
 from nhfleet.cli import main
 from nhfleet.reference import ReferenceResult, solve_reference
-from nhfleet.scenario import load_scenario
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 PRM = Params(l_r=0.5, rho=1.0, gamma1=1.0, gamma2=1.0)

@@ -125,7 +125,7 @@ def _spawn_under_parent(child_code: str) -> tuple[subprocess.Popen[str], int]:
 
 def test_a_busy_fleet_process_dies_with_its_launcher():
     child = textwrap.dedent("""
-        from net.session import die_with_parent
+        from net.lifecycle import die_with_parent
         assert die_with_parent()
         print("ready", flush=True)
         while True:  # stuck in a computation: polls nothing
@@ -147,7 +147,7 @@ def test_a_busy_fleet_process_dies_with_its_launcher():
 
 def test_sigterm_ends_a_process_busy_computing():
     child = textwrap.dedent("""
-        from net.session import StopFlag
+        from net.lifecycle import StopFlag
         stop = StopFlag(exit_grace_s=0.5)
         print("ready", flush=True)
         while True:  # the main loop never looks at the flag

@@ -1,4 +1,4 @@
-"""Validation of the [runtime] and [network] tables (nhfleet.runtime_config)."""
+"""Validation of the [runtime] and [network] tables (net.config.runtime)."""
 
 from __future__ import annotations
 
@@ -7,13 +7,13 @@ import math
 import pytest
 from runtime_helpers import write_config
 
-from nhfleet.runtime_config import (
+from net.config.runtime import (
     RuntimeConfig,
     load_runtime,
     min_link_delay,
     with_duration,
 )
-from nhfleet.scenario import ConfigError, load_scenario
+from net.config.scenario import ConfigError, load_scenario
 
 
 def _load(tmp_path, base="paper-case1-eq22", **tables):

@@ -197,7 +197,7 @@ def test_processes_import_only_what_they_need():
 
 def test_the_hold_names_agree():
     from agents.sampled import HOLDS as CORE_HOLDS
-    from nhfleet.runtime_config import HOLDS
+    from net.config.runtime import HOLDS
 
     assert HOLDS == CORE_HOLDS
 

@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 from runtime_helpers import CONFIGS, run_fleet, write_config
 
+from net.config.scenario import load_scenario
 from nhfleet.reference import solve_reference
 from nhfleet.runfiles import read_summary, read_trajectory
-from nhfleet.scenario import load_scenario
 
 PAPER_CASES = ["paper-case1-eq17", "paper-case1-eq22", "paper-case2-eq31-tau0.5",
                "paper-case2-eq31-tau2.5"]

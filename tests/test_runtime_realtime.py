@@ -30,8 +30,8 @@ from runtime_helpers import (
     wait_for_port,
 )
 
+from net.config.scenario import load_scenario
 from nhfleet.runfiles import read_summary, read_trajectory
-from nhfleet.scenario import load_scenario
 
 # Wall-clock tests on a shared 2-core machine: a burst of load from elsewhere can make one
 # run miss its schedule. Such a run is measured again (at most twice); a real regression
@@ -114,7 +114,7 @@ def test_realtime_delays_and_what_a_plain_client_sees(tmp_path):
     d = net["delay_minus_configured_s"]
     assert d["count"] == net["totals"]["delivered"] > 2000
     # the emulator's delivered delays, at tau = 0.5 s: within 1 ms at p99 when it could take
-    # the CPU first (net.session.claim_cpu); an unprivileged emulator on a loaded 2-core
+    # the CPU first (net.scheduling.claim_cpu); an unprivileged emulator on a loaded 2-core
     # machine sees the kernel's wake-up latency (a few ms) and is only held to that
     if net["scheduling"] in ("SCHED_FIFO", "nice -5"):
         assert d["abs_p99"] < 1e-3, d

@@ -32,12 +32,12 @@ from runtime_helpers import (
     wait_for_port,
 )
 
+from net.config.runtime import load_runtime, with_duration
+from net.config.scenario import load_scenario
 from net.wire import Keys, encode
 from nhfleet.launcher import _final_lines, _late_warning, _Progress
 from nhfleet.recorder import Recording
 from nhfleet.runfiles import read_summary, read_trajectory, to_json, write_run
-from nhfleet.runtime_config import load_runtime, with_duration
-from nhfleet.scenario import load_scenario
 
 PREFIX = "nhtest/unit"
 
@@ -121,7 +121,7 @@ def test_launcher_progress_line_survives_odd_status(report):
     line = prog.line(30.0, 1.0)
     assert line.startswith("t =") and "/ 30.00 s" in line
     prog.report = {}
-    prog.q(_Sample(msgpack.packb({"v": 1, "kind": "status", **report})))
+    prog.mail(_Sample(msgpack.packb({"v": 1, "kind": "status", **report})))
     prog.pump()  # decode refuses the odd ones it knows the type of: counted, not shown
     assert prog.malformed + (prog.report != {}) == 1
     assert prog.line(30.0, 1.0).startswith("t =")

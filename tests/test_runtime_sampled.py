@@ -15,8 +15,8 @@ from runtime_helpers import CONFIGS, lockstep_in_process
 
 from agents.chained import Transform
 from agents.sampled import NeighbourLink, Sample, SampledAgent
+from net.config.scenario import load_scenario
 from nhfleet.reference import solve_reference
-from nhfleet.scenario import load_scenario
 
 
 def test_foh_extrapolates_from_the_delivery_time():

@@ -1,0 +1,14 @@
+"""The configuration every fleet process reads: a scenario file and its runtime tables.
+
+``scenario`` validates the fleet (robots, graph, law, delays, initial state, formation);
+``runtime`` the ``[runtime]`` and ``[network]`` tables of a networked run and the options
+every process shares; ``fields`` is the one field reader both use. Importing it imports
+numpy and the math, never Zenoh.
+"""
+
+from agents.errors import ConfigError
+from net.config.runtime import NetworkConfig, RuntimeConfig, load_runtime, resolve_run
+from net.config.scenario import Scenario, load_scenario, parse_scenario
+
+__all__ = ["ConfigError", "Scenario", "load_scenario", "parse_scenario", "NetworkConfig",
+           "RuntimeConfig", "load_runtime", "resolve_run"]

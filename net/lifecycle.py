@@ -1,0 +1,196 @@
+"""Process life cycle of the fleet processes: stop requests, dying with the launcher, entry.
+
+* :class:`StopFlag` turns SIGINT/SIGTERM, a ``stop`` message and the death of the launching
+  parent (``NHFLEET_PARENT_PID``) into one event a main loop polls. A main loop busy
+  elsewhere (an agent inside one period's integration) does not poll it: after a signal or
+  the parent's death, the process is ended with ``os._exit`` once ``exit_grace_s`` has
+  passed without it stopping on its own.
+* :func:`die_with_parent` (called by :func:`process_main`, so by every fleet process a
+  launcher started) asks Linux to SIGKILL the process when its launcher dies
+  (``PR_SET_PDEATHSIG``): no fleet process outlives its launcher, even one stuck in a
+  computation.
+* :func:`wait_until`: the one loop that waits for a condition while handling messages,
+  with a deadline and the stop flag.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from agents.errors import ConfigError, StopRequested
+
+__all__ = [
+    "PARENT_ENV",
+    "DEFAULT_EXIT_GRACE_S",
+    "StopFlag",
+    "StopRequested",
+    "die_with_parent",
+    "wait_until",
+    "process_main",
+]
+
+#: Environment variable naming the launcher's pid; a child exits when that parent dies.
+PARENT_ENV = "NHFLEET_PARENT_PID"
+#: Wall seconds a process may take to stop on its own after SIGINT/SIGTERM or its parent's
+#: death before :class:`StopFlag` ends it. Long enough for the recorder to write its files
+#: (the launcher gives it 10 s before SIGKILL).
+DEFAULT_EXIT_GRACE_S = 10.0
+
+
+class StopFlag:
+    """One event set by SIGINT/SIGTERM, by :meth:`set`, or when the launching parent dies.
+
+    Parameters
+    ----------
+    install_signals : bool
+        Handle SIGINT and SIGTERM (main thread only).
+    watch_parent : bool
+        Watch the pid in ``NHFLEET_PARENT_PID`` and stop when it is no longer the parent.
+    exit_grace_s : float or None
+        After a signal or the parent's death, end the process (``os._exit``, code
+        ``128 + signal`` or 1) if it is still running this many wall seconds later: the
+        flag only helps a main loop that polls it, and one stuck in a computation does
+        not. ``None``: never force.
+    """
+
+    def __init__(self, install_signals: bool = True, watch_parent: bool = True,
+                 exit_grace_s: float | None = DEFAULT_EXIT_GRACE_S) -> None:
+        self.event = threading.Event()
+        self.reason = ""
+        self.exit_grace_s = exit_grace_s
+        self._forcing = False
+        if install_signals and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGINT, self._on_signal)
+            signal.signal(signal.SIGTERM, self._on_signal)
+        parent = os.environ.get(PARENT_ENV)
+        if watch_parent and parent and parent.isdigit():
+            threading.Thread(target=self._watch, args=(int(parent),), daemon=True,
+                             name="parent-watch").start()
+
+    def _on_signal(self, signum: int, frame: Any) -> None:
+        self.set(signal.Signals(signum).name)
+        self._force_exit_later(128 + signum)
+
+    def _watch(self, parent: int) -> None:
+        while not self.event.wait(0.5):
+            if os.getppid() != parent:
+                self.set("parent process exited")
+                self._force_exit_later(1)
+                return
+        # stopped for another reason: keep watching, an orphan must still end
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        self._force_exit_later(1)
+
+    def _force_exit_later(self, code: int) -> None:
+        """Arm (once) the deadline after which the process ends whatever it is doing."""
+        if self.exit_grace_s is None or self._forcing:
+            return
+        self._forcing = True
+        grace = float(self.exit_grace_s)
+
+        def force() -> None:
+            time.sleep(grace)
+            try:
+                print(f"{os.path.basename(sys.argv[0]) or 'process'} (pid {os.getpid()}): "
+                      f"still running {grace:g} s after '{self.reason}': exiting now",
+                      file=sys.stderr, flush=True)
+            finally:
+                os._exit(code)
+
+        threading.Thread(target=force, daemon=True, name="forced-exit").start()
+
+    def set(self, reason: str = "stop requested") -> None:
+        """Request a stop (first reason wins)."""
+        if not self.event.is_set():
+            self.reason = reason
+        self.event.set()
+
+    def is_set(self) -> bool:
+        return self.event.is_set()
+
+    def wait(self, timeout: float) -> bool:
+        return self.event.wait(timeout)
+
+
+def die_with_parent() -> bool:
+    """Linux: have the kernel SIGKILL this process when the launcher that started it dies.
+
+    Only for a process started by a launcher (``NHFLEET_PARENT_PID`` names its parent): a
+    fleet process run by hand from a shell keeps running on its own. The parent-watch thread
+    of :class:`StopFlag` remains the portable fallback (it needs the interpreter to run).
+    Returns True if the request took effect.
+    """
+    parent = os.environ.get(PARENT_ENV, "")
+    if not (sys.platform.startswith("linux") and parent.isdigit()):
+        return False
+    if os.getppid() != int(parent):
+        return False  # not the launcher's direct child: the watch thread decides
+    import ctypes
+
+    PR_SET_PDEATHSIG = 1
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        ok = libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+    if ok and os.getppid() != int(parent):
+        os._exit(1)  # the launcher died between the check and the request
+    return ok
+
+
+def wait_until(cond: Callable[[], bool], timeout: float, what: str, stop: StopFlag,
+               pump: Callable[[float], None], who: str = "process",
+               stopped: Callable[[], str | None] = lambda: None) -> None:
+    """Call ``pump(0.05)`` (handle messages) until ``cond()`` holds.
+
+    Raises
+    ------
+    StopRequested
+        If ``stop`` is set, or ``stopped()`` returns a reason (a ``stop`` message).
+    TimeoutError
+        After ``timeout`` wall seconds, naming ``who`` and ``what`` it waited for.
+    """
+    deadline = time.time() + timeout
+    while not cond():
+        if stop.is_set():
+            raise StopRequested(stop.reason)
+        reason = stopped()
+        if reason is not None:
+            raise StopRequested(reason)
+        if time.time() > deadline:
+            raise TimeoutError(f"{who}: timed out after {timeout:.0f} s waiting for {what}")
+        pump(0.05)
+
+
+def process_main(
+    prog: str,
+    description: str,
+    add_arguments: Callable[[argparse.ArgumentParser], None],
+    run: Callable[[argparse.Namespace], int],
+    argv: Sequence[str] | None = None,
+) -> int:
+    """The ``python -m`` entry point of a fleet process: parse, run, report a bad config.
+
+    First of all, a process started by a launcher asks to die with it
+    (:func:`die_with_parent`).
+
+    A :class:`~agents.errors.ConfigError` is printed as one line naming the field (exit
+    code 2), never as a traceback.
+    """
+    die_with_parent()
+    parser = argparse.ArgumentParser(prog=prog, description=description)
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except ConfigError as exc:
+        print(f"{prog}: config error: {exc}", file=sys.stderr, flush=True)
+        return 2

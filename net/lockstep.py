@@ -1,0 +1,248 @@
+"""The lockstep clock without a network: link model, grant ledger, agent gate, simulator.
+
+Everything the emulator and the agents agree on to make a lockstep run reproducible bit
+for bit lives here, free of Zenoh, so that it is unit-tested directly and the networked
+fleet, the in-process simulator and the tests share one implementation.
+
+Links are indexed as the paper's ``a_ij``: **receiver** ``i`` hears **sender** ``j``; a link
+is the pair ``(i, j)`` everywhere (keys ``robot/<i>/inbox/<j>``, ``tau[i - 1, j - 1]``).
+
+* :class:`LinkModel`: loss, Gilbert-Elliott bursts, outages and jitter of one link, with its
+  own random stream seeded by ``(seed, i, j)`` and consumed once per sample in ``seq`` order.
+* :class:`GrantLedger` (emulator side): with ``D`` the smallest delay a message can see
+  (the lookahead) and ``t_min`` the oldest newest-sample time over the robots, every
+  delivery with ``td <= t_min + D`` has been sent; it tells each receiver that time and how
+  many deliveries per link it must hold first.
+* :class:`Gate` (agent side): a period starting at ``t_k`` may be integrated once a grant
+  ``>= t_k`` has come and the deliveries it announces are in.
+* :func:`simulate_lockstep`: the whole fleet in one process under exactly these rules.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from net.config.runtime import NetworkConfig, RuntimeConfig
+from net.config.scenario import Scenario
+
+__all__ = ["TIME_EPS", "LinkModel", "GrantLedger", "Gate", "Fate", "LockstepRun",
+           "links_of", "simulate_lockstep"]
+
+#: Tolerance of simulated-time comparisons (a delivery time <= a grant), s.
+TIME_EPS = 1e-9
+
+
+@dataclass(frozen=True)
+class Fate:
+    """What the network does to one sample on one link: dropped (and why) or delayed."""
+
+    dropped: str | None
+    delay: float
+
+
+class LinkModel:
+    """Loss, bursts, outages and jitter of the link ``j -> i`` (receiver ``i``, sender ``j``).
+
+    Parameters
+    ----------
+    i, j : int
+        Receiver and sender, robots 1..N.
+    tau : float
+        The link's constant delay ``tau_ij``, s.
+    net : NetworkConfig
+        Loss, bursts, jitter and outages of the scenario.
+    seed : int
+        The scenario's seed; the stream is ``default_rng([seed, i, j])``.
+    """
+
+    def __init__(self, i: int, j: int, tau: float, net: NetworkConfig, seed: int) -> None:
+        self.i, self.j, self.tau = int(i), int(j), float(tau)
+        self.net = net
+        self.rng = np.random.default_rng([seed, self.i, self.j])
+        self.bad = False  # Gilbert-Elliott state
+        self.outages = [(o.start_s, o.end_s) for o in net.outages
+                        if o.sender == self.j and o.receiver == self.i]
+
+    def decide(self, t: float) -> Fate:
+        """Fate of the sample taken at ``t``.
+
+        Four draws per sample whatever the configuration, so streams stay aligned between
+        configurations that differ only in their loss or jitter.
+        """
+        r_ge, r_ge_loss, r_loss, r_jit = self.rng.random(4)
+        ge = self.net.gilbert_elliott
+        reason = None
+        if ge is not None:
+            self.bad = (r_ge >= ge.p_bad_to_good) if self.bad else (r_ge < ge.p_good_to_bad)
+            if r_ge_loss < (ge.loss_bad if self.bad else ge.loss_good):
+                reason = "burst"
+        if reason is None and r_loss < self.net.loss_probability:
+            reason = "loss"
+        if any(a <= t < b for a, b in self.outages):
+            reason = "outage"
+        delay = self.tau
+        if self.net.jitter_s > 0:
+            delay = max(0.0, self.tau + (2 * r_jit - 1) * self.net.jitter_s)
+        return Fate(reason, delay)
+
+
+def links_of(scenario: Scenario, net: NetworkConfig) -> dict[tuple[int, int], LinkModel]:
+    """Every link ``(i, j)`` with ``a_ij > 0``, in row-major order of the adjacency matrix."""
+    A, tau = scenario.law.adjacency, scenario.law.tau
+    return {(int(i) + 1, int(j) + 1): LinkModel(int(i) + 1, int(j) + 1, tau[i, j], net,
+                                               scenario.seed)
+            for i, j in zip(*np.nonzero(A > 0), strict=True)}
+
+
+class GrantLedger:
+    """The emulator's account of what each receiver may integrate (lockstep).
+
+    Parameters
+    ----------
+    links : iterable of (i, j)
+        The links, receiver first.
+    robots : int
+        N; robots are 1..N.
+    lookahead : float
+        ``D``, the smallest delay a message can see, s (``inf`` without links).
+    end : float
+        The run's duration: no grant goes past it.
+    """
+
+    def __init__(self, links: Iterable[tuple[int, int]], robots: int, lookahead: float,
+                 end: float) -> None:
+        self.links = list(links)
+        self.lookahead, self.end = float(lookahead), float(end)
+        self.latest = {r: -math.inf for r in range(1, robots + 1)}
+        self._pending: dict[tuple[int, int], list[float]] = {ln: [] for ln in self.links}
+        self._counted: dict[tuple[int, int], int] = dict.fromkeys(self.links, 0)
+        self._in: dict[int, list[int]] = {r: [] for r in range(1, robots + 1)}
+        for i, j in self.links:
+            self._in[i].append(j)
+        self.t = -math.inf  # the last grant
+
+    def sent(self, i: int, j: int, td: float) -> None:
+        """A delivery on ``j -> i`` usable from ``td`` has been put."""
+        heapq.heappush(self._pending[(i, j)], td)
+
+    def sample(self, j: int, t: float) -> None:
+        """Robot ``j``'s newest sample is at ``t`` (its deliveries already :meth:`sent`)."""
+        self.latest[j] = t
+
+    def advance(self) -> float | None:
+        """The new grant time if it moved forward (then :meth:`expect` is current), else None."""
+        t_min = min(self.latest.values())
+        if t_min == -math.inf:
+            return None
+        grant = min(t_min + self.lookahead, self.end)
+        if grant <= self.t + TIME_EPS:
+            return None
+        self.t = grant
+        for key, heap in self._pending.items():
+            while heap and heap[0] <= grant + TIME_EPS:
+                heapq.heappop(heap)
+                self._counted[key] += 1
+        return grant
+
+    def expect(self, i: int) -> dict[int, int]:
+        """Deliveries per in-neighbour ``j`` that receiver ``i`` must hold for the grant."""
+        return {j: self._counted[(i, j)] for j in self._in[i]}
+
+
+class Gate:
+    """The agent's side of the lockstep clock: the newest grant and what it announces."""
+
+    def __init__(self) -> None:
+        self.t = -math.inf
+        self.expect: dict[int, int] = {}
+
+    def grant(self, t: float, expect: Mapping[int, int]) -> None:
+        """Take a grant; an older or equal one changes nothing (grant and expect together)."""
+        if t > self.t:
+            self.t, self.expect = float(t), dict(expect)
+
+    def open(self, t: float, received: Mapping[int, int]) -> bool:
+        """May the period starting at ``t`` be integrated, given the deliveries received?"""
+        if self.t < t - TIME_EPS:
+            return False
+        return all(received.get(j, 0) >= c for j, c in self.expect.items())
+
+
+@dataclass
+class LockstepRun:
+    """What :func:`simulate_lockstep` returns: states at ``t_k = k h`` and link counts."""
+
+    t: NDArray[np.float64]
+    z: NDArray[np.float64]  # (K + 1, N, 5)
+    q: NDArray[np.float64]  # (K + 1, N, 5)
+    delivered: dict[tuple[int, int], int] = field(default_factory=dict)
+    dropped: dict[tuple[int, int], int] = field(default_factory=dict)
+    saturated_periods: int = 0
+
+
+def simulate_lockstep(scenario: Scenario, rc: RuntimeConfig, *, step: str | None = None
+                      ) -> LockstepRun:
+    """Run the fleet in one process under the lockstep rules of the networked run.
+
+    Every robot is a :class:`~agents.sampled.SampledAgent`; every message goes through the
+    same :class:`LinkModel` (loss, bursts, outages, jitter) in the same order as in the
+    emulator, and a robot uses a delivery from ``td = t + delay`` on. The result equals a
+    networked ``nhfleet run --clock lockstep`` bit for bit (the floats cross the wire
+    unchanged).
+
+    Parameters
+    ----------
+    scenario, rc : Scenario, RuntimeConfig
+        The fleet and its runtime options (``hold``, ``period_s``, ``network``, tolerances).
+    step : str, optional
+        Passed to the agents as their integrator choice where supported.
+    """
+    from agents.sampled import Sample, SampledAgent
+
+    law, n, h = scenario.law, scenario.n, rc.period_s
+    K = rc.steps(scenario.duration)
+    horizon = 2.0 * h + 2.0 * rc.network.jitter_s
+    kw = {} if step is None else {"step": step}
+    agents = [SampledAgent(i + 1, law.adjacency[i], law.p[i], law.q[i], law.k[i],
+                           scenario.transform, scenario.q0[i],
+                           None if scenario.offsets is None else scenario.offsets[i],
+                           hold=rc.hold, period=h, nu_limit=scenario.nu_limit, rtol=rc.rtol,
+                           atol=rc.atol, foh_horizon=horizon, **kw) for i in range(n)]
+    links = links_of(scenario, rc.network)
+    out: dict[int, list[LinkModel]] = {j: [] for j in range(1, n + 1)}
+    for link in links.values():
+        out[link.j].append(link)
+    run = LockstepRun(np.arange(K + 1) * h, np.empty((K + 1, n, 5)), np.empty((K + 1, n, 5)),
+                      dict.fromkeys(links, 0), dict.fromkeys(links, 0))
+    zeros = (0.0,) * 5
+    for a in agents:  # the constant history, delivered at once and never dropped
+        z0 = tuple(float(x) for x in a.z())
+        for link in out[a.robot]:
+            agents[link.i - 1].deliver(a.robot, Sample(0.0, 0.0, z0, zeros, -1))
+    for a in agents:
+        a.advance_links(0.0)
+        a.start()
+    for k in range(K + 1):
+        for a in agents:
+            z = tuple(float(x) for x in a.z())
+            run.z[k, a.robot - 1], run.q[k, a.robot - 1] = z, a.q()
+            zdot = tuple(float(x) for x in a.zdot)
+            for link in out[a.robot]:
+                fate = link.decide(a.t)
+                if fate.dropped is not None:
+                    run.dropped[(link.i, link.j)] += 1
+                    continue
+                run.delivered[(link.i, link.j)] += 1
+                agents[link.i - 1].deliver(a.robot, Sample(a.t + fate.delay, a.t, z, zdot, k))
+        if k < K:
+            for a in agents:
+                a.advance_links(a.t)
+                if not a.step():
+                    run.saturated_periods += 1
+    return run

@@ -1,0 +1,87 @@
+"""CPU scheduling of a realtime fleet: the emulator first, the agents and recorder last.
+
+On a loaded machine the emulated delays are only as exact as the emulator's wake-up
+latency; these calls order the processes so that deliveries go out on time.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+__all__ = ["yield_cpu", "claim_cpu", "SHORT_SLICE_NS"]
+
+
+def yield_cpu() -> None:
+    """Realtime: let the router and the network emulator preempt this process at once.
+
+    Their wake-ups set the emulated delays; under the kernel's fair scheduler a task that
+    wakes while agents integrate can wait a whole time slice (~3 ms on this machine), far
+    above the delay accuracy the emulator promises. ``SCHED_IDLE`` (no privilege needed)
+    makes every normal task preempt it on wake-up; it still gets all the idle CPU,
+    which is most of it. Falls back to a higher niceness where ``SCHED_IDLE`` is missing.
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    except (AttributeError, OSError):
+        try:
+            os.nice(5)
+        except OSError:
+            pass
+
+
+def claim_cpu() -> str:
+    """Realtime emulator: ask for the CPU first where the OS allows it; return what it got.
+
+    Tries ``SCHED_FIFO`` at the lowest real-time priority (the emulator sleeps between
+    deliveries, so it never holds a CPU long; the kernel's real-time throttling bounds it
+    anyway), then a lower niceness, then (unprivileged) a short EEVDF time slice, else stays
+    as it is. Without privileges the delays are then only as exact as the machine's wake-up
+    latency under load.
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        return "SCHED_FIFO"
+    except (AttributeError, OSError):
+        pass
+    try:
+        os.nice(-5)
+        return "nice -5"
+    except OSError:
+        pass
+    return "short slice" if _request_short_slice() else "normal"
+
+
+#: Time slice a realtime emulator asks the fair scheduler for, ns (EEVDF, Linux >= 6.12).
+SHORT_SLICE_NS = 100_000
+
+
+def _request_short_slice() -> bool:
+    """Ask the EEVDF scheduler for a short slice (no privilege needed).
+
+    A task with a short slice has an early virtual deadline and so preempts a running
+    agent on wake-up instead of waiting out its slice. ``sched_setattr`` with
+    ``sched_runtime`` set, policy ``SCHED_OTHER``; False where unsupported.
+    """
+    import ctypes
+    import platform
+    import struct
+
+    numbers = {"x86_64": 314, "aarch64": 274}
+    nr = numbers.get(platform.machine())
+    if nr is None or not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        # struct sched_attr (SCHED_ATTR_SIZE_VER0 = 48 bytes)
+        attr = ctypes.create_string_buffer(struct.pack("IIQiIQQQ", 48, 0, 0, 0, 0,
+                                                       SHORT_SLICE_NS, 0, 0))
+        ok = libc.syscall(nr, 0, attr, 0) == 0
+        # and every other thread (Zenoh's, which take the GIL to run callbacks)
+        for task in os.listdir("/proc/self/task"):
+            libc.syscall(nr, int(task), attr, 0)
+        return ok
+    except (OSError, AttributeError, ValueError):
+        return False
+
+
