@@ -109,6 +109,7 @@ class Agent:
                                                    **state_publisher_options())
         self.wait_s = 0.0
         self.compute_s = 0.0
+        self.cpu_at_go: float | None = None  # process CPU time when the periods began
         self.next_status = 0.0
         self.running = False  # between the first and the final status: periodic reports
         self.handler_errors = 0
@@ -245,6 +246,8 @@ class Agent:
             last_error=core.last_error, malformed=self.malformed.count,
             malformed_examples=self.malformed.examples, overruns=self.overruns,
             nfev=core.nfev, wait_s=self.wait_s, compute_s=self.compute_s,
+            cpu_s=0.0 if self.cpu_at_go is None else time.process_time() - self.cpu_at_go,
+            periods=core.k, pss_mb=_memory_mb("Pss"), rss_mb=_memory_mb("Rss"),
             budget_periods=core.budget_periods, held_periods=core.held_periods,
             nonfinite_periods=core.nonfinite_periods + self.unpublishable,
             stale_periods=core.stale_periods, stale=[int(j) for j in core.stale],
@@ -300,6 +303,7 @@ class Agent:
                        t_out, "the history of every in-neighbour")
             core.advance_links(0.0)
             core.start()
+            self.cpu_at_go = time.process_time()
             self._status("running")
             self.running = True
             if self.rc.clock == "lockstep":
@@ -380,6 +384,22 @@ class Agent:
             # landing just past the boundary) waits, pending, for the period it belongs to
             core.advance_links(core.t)
             self._step()
+
+
+def _memory_mb(field: str) -> float:
+    """This process's proportional (``Pss``) or resident (``Rss``) memory, MB (Linux; else -1).
+
+    PSS counts a page shared by k processes as 1/k: the memory a fleet of agents really
+    costs per agent, where RSS counts the shared interpreter and libraries in full.
+    """
+    try:
+        with open("/proc/self/smaps_rollup") as fh:
+            for line in fh:
+                if line.startswith(field + ":"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return -1.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

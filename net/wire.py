@@ -31,6 +31,7 @@ from __future__ import annotations
 import dataclasses
 import re
 from dataclasses import dataclass, field
+from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
 
 import msgpack
@@ -63,6 +64,7 @@ __all__ = [
     "decode_kind",
     "validate_prefix",
     "parse_robot_key",
+    "schema_markdown",
 ]
 
 #: Version of the payload schema (the ``v`` field of every message).
@@ -107,16 +109,19 @@ class Message:
 
     @classmethod
     def from_map(cls: type[M], msg: dict[str, Any]) -> M:
-        """Build from a map that :func:`decode` has checked."""
-        kw: dict[str, Any] = {}
-        known = {"v", "kind"}
-        for name, wire_name, spec, _req in _FIELDS[cls.KIND]:
-            known.add(wire_name)
-            if wire_name in msg:
-                value = msg[wire_name]
-                kw[name] = tuple(value) if isinstance(spec, int) else value
-        extra = {k: v for k, v in msg.items() if k not in known}
-        return cls(**kw, extra=extra)
+        """Build from a map that :func:`decode` has checked (it is not checked again)."""
+        attrs: dict[str, Any] = {}
+        get = msg.get
+        for name, wire_name, is_vector in _BUILD[cls.KIND]:
+            value = get(wire_name)
+            attrs[name] = tuple(value) if is_vector and value is not None else value
+        known = _KNOWN[cls.KIND]
+        attrs["extra"] = {k: v for k, v in msg.items() if k not in known}
+        # the fields are checked already: fill the frozen instance without re-running
+        # __init__ (a delivery is built ~20,000 times a second in a large fleet)
+        obj = object.__new__(cls)
+        obj.__dict__.update(attrs)
+        return obj
 
     @classmethod
     def from_wire(cls: type[M], payload: bytes | bytearray | memoryview) -> M | WireError:
@@ -278,6 +283,10 @@ def _schema() -> tuple[dict[str, list[tuple[str, str, Any, bool]]], dict[str, di
 
 
 _FIELDS, _DOCS = _schema()
+#: Per kind: (attribute, wire name, is a vector), and the wire names a decoder knows.
+_BUILD = {k: [(n, w, isinstance(spec, int)) for n, w, spec, _r in rows]
+          for k, rows in _FIELDS.items()}
+_KNOWN = {k: {"v", "kind", *(w for _n, w, _s, _r in rows)} for k, rows in _FIELDS.items()}
 #: Fields each kind must carry, with their type (derived from the dataclasses).
 _REQUIRED: dict[str, dict[str, Any]] = {
     k: {w: spec for _n, w, spec, req in rows if req} for k, rows in _FIELDS.items()}
@@ -397,37 +406,54 @@ def encode(kind: str, **fields: Any) -> bytes:
     return msgpack.packb({"v": WIRE_VERSION, "kind": kind, **fields}, use_bin_type=True)
 
 
+def _real(value: Any) -> bool:
+    """:func:`net.checks.is_real`, with a fast path for the floats that make up a state."""
+    if type(value) is float:
+        return value - value == 0.0  # false for nan and +-inf
+    return is_real(value)
+
+
+def _vector(n: int) -> Callable[[Any], bool]:
+    def ok(value: Any) -> bool:
+        # exactly n finite numbers: a NaN or inf state would propagate into every
+        # neighbour's law and into the recording without any trace of where it came from
+        return type(value) in (list, tuple) and len(value) == n and all(map(_real, value))
+    return ok
+
+
+_CHECKS: dict[Any, Callable[[Any], bool]] = {
+    "int": is_int,
+    "float": _real,
+    "str": lambda v: isinstance(v, str),
+    "bool": lambda v: isinstance(v, bool),
+    "map": lambda v: isinstance(v, dict),
+    "list": lambda v: isinstance(v, list | tuple),
+    "ints": lambda v: isinstance(v, list | tuple) and all(map(is_int, v)),
+}
+
+
 def _field_ok(want: Any, value: Any) -> bool:
     """Whether ``value`` has the type ``want`` of :data:`_REQUIRED` / :data:`_OPTIONAL`."""
-    if want == "int":
-        return is_int(value)
-    if want == "float":
-        return is_real(value)
-    if want == "str":
-        return isinstance(value, str)
-    if want == "bool":
-        return isinstance(value, bool)
-    if want == "map":
-        return isinstance(value, dict)
-    if want == "list":
-        return isinstance(value, list | tuple)
-    if want == "ints":
-        return isinstance(value, list | tuple) and all(is_int(x) for x in value)
-    # a vector: exactly ``want`` finite numbers (a NaN or inf state would propagate into
-    # every neighbour's law and into the recording without any trace of where it came from)
-    return isinstance(value, list | tuple) and len(value) == want and all(
-        is_real(x) for x in value)
+    check = _CHECKS.get(want) if isinstance(want, str) else None
+    return check(value) if check is not None else _vector(want)(value)
+
+
+#: Per kind, the compiled checks: (wire name, check, required).
+_COMPILED: dict[str, list[tuple[str, Callable[[Any], bool], bool]]] = {
+    kind: [(w, _CHECKS[spec] if isinstance(spec, str) else _vector(spec), req)
+           for _n, w, spec, req in rows]
+    for kind, rows in _FIELDS.items()
+}
 
 
 def _check(kind: str, msg: dict[str, Any]) -> None:
-    for name, want in _REQUIRED[kind].items():
-        if name not in msg:
+    for name, ok, required in _COMPILED[kind]:
+        if name in msg:
+            if not ok(msg[name]):
+                raise WireError(f"{kind} message field {name!r} is malformed: "
+                                f"{msg[name]!r:.80}")
+        elif required:
             raise WireError(f"{kind} message without field {name!r}")
-        if not _field_ok(want, msg[name]):
-            raise WireError(f"{kind} message field {name!r} is malformed: {msg[name]!r:.80}")
-    for name, want in _OPTIONAL.get(kind, {}).items():
-        if name in msg and not _field_ok(want, msg[name]):
-            raise WireError(f"{kind} message field {name!r} is malformed: {msg[name]!r:.80}")
 
 
 def decode(payload: bytes | bytearray | memoryview, kinds: tuple[str, ...] | None = None
@@ -514,3 +540,24 @@ def parse_state(payload: bytes | bytearray | memoryview, robot: int, n: int
     if isinstance(msg, WireError):
         return msg
     return (Init if msg["kind"] == "init" else State).from_map(msg)
+
+
+def _type_name(spec: Any) -> str:
+    if isinstance(spec, int):
+        return f"{spec} floats"
+    return {"ints": "list of int"}.get(spec, spec)
+
+
+def schema_markdown() -> str:
+    """The field tables of docs/wire.md, one per kind, generated from the dataclasses."""
+    parts = []
+    for kind, cls in MESSAGES.items():
+        rows = [f"| `{name}` | {_type_name(spec)} | {'yes' if req else 'no'} | {doc} |"
+                for name, (spec, req, doc) in cls.fields_doc().items()]
+        parts.append("\n".join([f"#### `{kind}`", "", "| field | type | required | meaning |",
+                                "|---|---|---|---|", *rows]))
+    return "\n\n".join(parts) + "\n"
+
+
+if __name__ == "__main__":
+    print(schema_markdown(), end="")

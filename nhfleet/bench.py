@@ -1,26 +1,56 @@
-"""Benchmarks of the reference solver: run times and agreement, measured side by side.
+"""``nhfleet bench``: every performance figure of the project, measured side by side.
 
-``nhfleet bench [CONFIG ...]`` prints, per scenario, the wall time of ``--model z`` and
-``--model plant``, their largest disagreement in ``z``, and the same for a plant
-integration that never leaves the ``beta`` chart (what a plain adaptive solver on
-``dq/dt = plant(q, F(q)^-1 u)`` achieves). Timings on a shared machine are noisy: read the
-ratios within one run, not the absolute figures across runs.
+Sections (each with its goal or baseline beside it; ``--json FILE`` writes them all):
+
+``realtime``
+    N robot processes (ring with chords, degree 4, law 22, 50 Hz, foh, no configured loss)
+    on the realtime clock: publish lag p99 (goal <= 10 % of the period), missing samples and
+    lost messages (goal 0), CPU per robot-period (goal <= 0.2 ms), agent PSS (goal
+    <= 40 MB), emulator delivery error p99 (goal <= 1 ms), start-up time.
+``lockstep``
+    The paper's Case 1 (no delay) and Case 2 (tau = 0.5 s, lookahead), and an N-robot fleet,
+    on the lockstep clock: simulated seconds per wall second from ``go`` to the last
+    sample, and the whole command; beside them the Zenoh round trip measured in the same
+    run, the floor of a barrier per period.
+``emulator``
+    Deliveries per second at saturation against raw publish/subscribe of the same payload
+    through the same router.
+``reference``
+    The reference solver on sparse random graphs, N = 10 .. 10,000.
+``plant``
+    ``--model z`` against ``--model plant`` on the paper's cases, and a plant integration
+    that never leaves the ``beta`` chart (what a plain adaptive solver achieves).
+
+Timings on a shared machine are noisy: read the ratios within one run, not the absolute
+figures across runs. ``--quick`` runs a reduced version of every section (< 2 minutes).
 """
 
 from __future__ import annotations
 
-import argparse
+import os
+import platform
+import tempfile
 import time
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from net.config.scenario import load_scenario
 from nhfleet.reference import solve_reference
 
-__all__ = ["run_bench", "add_arguments", "run"]
+__all__ = ["run_bench", "run_all", "add_arguments", "run", "SECTIONS"]
+
+#: The sections of ``nhfleet bench``, in the order they run.
+SECTIONS = ("realtime", "lockstep", "emulator", "reference", "plant")
+#: Realtime capacity goals (issue: 100 robot processes at 50 Hz on 2 cores).
+PERIOD_S = 0.02
+GOAL_LAG_P99_MS = 0.1 * PERIOD_S * 1e3
+GOAL_CPU_MS = 0.2
+GOAL_PSS_MB = 40.0
+GOAL_DELIVERY_P99_MS = 1.0
 
 DEFAULT_CONFIGS = (
     "configs/paper-case1-eq17.toml",
@@ -64,13 +94,202 @@ def run_bench(configs: Sequence[str | Path]) -> list[dict[str, object]]:
     return rows
 
 
+def machine() -> dict[str, Any]:
+    """What the figures were measured on."""
+    model = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        import zenoh
+
+        zv = getattr(zenoh, "__version__", "")
+    except ImportError:
+        zv = ""
+    return {"cpus": os.cpu_count(), "cpu_model": model, "python": platform.python_version(),
+            "platform": platform.platform(), "zenoh": zv,
+            "memory_gb": round(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+                               / 2**30, 1) if hasattr(os, "sysconf") else None}
+
+
+def _fleet_config(tmp: Path, robots: int, duration: float, **kw: Any) -> Path:
+    from nhfleet.generate import generate
+
+    path = tmp / f"ring-chords-{robots}.toml"
+    path.write_text(generate(robots=robots, graph="ring-chords", degree=4, law=22,
+                             duration=duration, seed=1, **kw))
+    return path
+
+
+def realtime_section(sizes: Sequence[int], duration: float, tmp: Path,
+                     say: Any = print) -> list[dict[str, Any]]:
+    """Realtime runs of ``sizes`` robots; stops the sweep after the first that fails."""
+    from nhfleet.bench_fleet import fleet_run
+
+    rows = []
+    say(f"realtime: ring with chords, degree 4, law 22, {1 / PERIOD_S:.0f} Hz, foh, "
+        f"{duration:g} s; goals: lag p99 <= {GOAL_LAG_P99_MS:g} ms, CPU <= {GOAL_CPU_MS} ms "
+        f"per robot-period, PSS <= {GOAL_PSS_MB:g} MB, delivery p99 <= "
+        f"{GOAL_DELIVERY_P99_MS:g} ms")
+    say(f"{'N':>5s} {'lag p99 ms':>10s} {'missing':>8s} {'lost':>5s} {'CPU ms':>7s} "
+        f"{'PSS MB':>7s} {'deliv p99 ms':>12s} {'start s':>7s} {'passed':>6s}")
+    for n in sizes:
+        cfg = _fleet_config(tmp, n, duration)
+        r = fleet_run(cfg, tmp / f"rt-{n}", "--clock", "realtime",
+                      timeout=120 + 3 * duration + n)
+        passed = (r.get("returncode") == 0 and r.get("missing") == 0 and r.get("lost") == 0
+                  and _le(r.get("publish_lag_p99_ms"), GOAL_LAG_P99_MS)
+                  and _le(r.get("cpu_ms_per_robot_period"), GOAL_CPU_MS)
+                  and _le(r.get("agent_pss_mb"), GOAL_PSS_MB)
+                  and _le(r.get("delivery_error_p99_ms"), GOAL_DELIVERY_P99_MS))
+        row = {"n": n, "duration_s": duration, **{k: r.get(k) for k in (
+            "publish_lag_p99_ms", "max_publish_lag_ms", "late_periods", "missing", "lost",
+            "cpu_ms_per_robot_period", "agent_pss_mb", "agent_rss_mb",
+            "delivery_error_p99_ms", "startup_s", "command_wall_s")}, "passed": bool(passed)}
+        rows.append(row)
+        say(f"{n:5d} {_f(row['publish_lag_p99_ms'], 10, 2)} {_f(row['missing'], 8, 0)} "
+            f"{_f(row['lost'], 5, 0)} {_f(row['cpu_ms_per_robot_period'], 7, 3)} "
+            f"{_f(row['agent_pss_mb'], 7, 1)} {_f(row['delivery_error_p99_ms'], 12, 2)} "
+            f"{_f(row['startup_s'], 7, 1)} {row['passed']!s:>6s}")
+        if not passed:
+            break
+    return rows
+
+
+def lockstep_section(tmp: Path, quick: bool, big: int, say: Any = print
+                     ) -> dict[str, Any]:
+    """Lockstep speed on the paper's cases and an N-robot fleet, beside the Zenoh floor."""
+    from nhfleet.bench_fleet import fleet_run, zenoh_round_trip
+
+    floor = zenoh_round_trip(500 if quick else 2000)
+    rtt = floor.get("rtt_p50_ms")
+    runs = []
+    cases = [("paper-case1-eq22", 30.0, 30.0), ("paper-case2-eq31-tau0.5", 30.0, 100.0)]
+    for name, duration, goal in cases:
+        cfg = Path(__file__).resolve().parents[1] / "configs" / f"{name}.toml"
+        args = ["--duration", "10"] if quick else []
+        r = fleet_run(cfg, tmp / f"ls-{name}", *args)
+        sim = 10.0 if quick else duration
+        floor_x = None if not rtt else sim / (sim / PERIOD_S * rtt * 1e-3)
+        runs.append({"case": name, "n": 4, "duration_s": sim, "speedup": r.get("speedup"),
+                     "goal_speedup": goal, "floor_speedup": floor_x,
+                     "command_wall_s": r.get("command_wall_s"),
+                     "passed": _ge(r.get("speedup"), goal) and r.get("returncode") == 0})
+    cfg = _fleet_config(tmp, big, 2.0 if quick else 10.0)
+    r = fleet_run(cfg, tmp / f"ls-{big}", timeout=600)
+    runs.append({"case": f"ring-chords-{big}", "n": big, "duration_s": 2.0 if quick else 10.0,
+                 "speedup": r.get("speedup"), "goal_speedup": 5.0 if big >= 100 else None,
+                 "command_wall_s": r.get("command_wall_s"),
+                 "passed": r.get("returncode") == 0 and (big < 100 or _ge(r.get("speedup"),
+                                                                         5.0))})
+    say(f"lockstep: Zenoh round trip p50 {_f(rtt, 0, 3).strip()} ms, p99 "
+        f"{_f(floor.get('rtt_p99_ms'), 0, 3).strip()} ms (a barrier per period costs one)")
+    say(f"{'case':28s} {'N':>4s} {'x real time':>11s} {'goal':>5s} {'floor':>6s} "
+        f"{'command s':>9s}")
+    for x in runs:
+        say(f"{x['case']:28s} {x['n']:4d} {_f(x['speedup'], 11, 1)} "
+            f"{_f(x.get('goal_speedup'), 5, 0)} {_f(x.get('floor_speedup'), 6, 0)} "
+            f"{_f(x['command_wall_s'], 9, 1)}")
+    return {"zenoh_rtt": floor, "runs": runs}
+
+
+def emulator_section(quick: bool, say: Any = print) -> dict[str, Any]:
+    """The emulator's saturation throughput beside raw pub/sub (same router, payload)."""
+    from nhfleet.bench_fleet import emulator_saturation
+
+    r = emulator_saturation(robots=16, seconds=2.0 if quick else 5.0)
+    ratio = r.get("ratio")
+    r["goal_ratio"] = 0.5
+    r["passed"] = _ge(ratio, 0.5)
+    say(f"emulator: {_f(r.get('emulator_deliveries_per_s'), 0, 0).strip()} deliveries/s at "
+        f"saturation; raw pub/sub {_f(r.get('raw_msgs_per_s'), 0, 0).strip()} msg/s; ratio "
+        f"{_f(ratio, 0, 2).strip()} (goal >= 0.5)")
+    return r
+
+
+def reference_section(quick: bool, say: Any = print) -> list[dict[str, Any]]:
+    """The reference solver at scale (sparse graphs)."""
+    from nhfleet.bench_reference import bench_reference
+
+    rows = bench_reference(quick=quick)
+    say(f"reference: {'N':>6s} {'law':>4s} {'tau s':>6s} {'links':>7s} {'wall s':>7s} "
+        f"{'passed':>6s}")
+    for r in rows:
+        say(f"           {r['n']:6d} {r['law']:4d} {r['tau_s']:6g} {r['links']:7d} "
+            f"{r['wall_s']:7.2f} {r['passed']!s:>6s}")
+    return rows
+
+
+def run_all(quick: bool = False, sections: Sequence[str] = SECTIONS,
+            sizes: Sequence[int] | None = None, duration: float | None = None,
+            lockstep_n: int | None = None, say: Any = print) -> dict[str, Any]:
+    """Run the chosen sections; return the JSON document of ``nhfleet bench --json``."""
+    out: dict[str, Any] = {"machine": machine(), "quick": quick}
+    tmp = Path(tempfile.mkdtemp(prefix="nhfleet-bench-"))
+    if "realtime" in sections:
+        sz = sizes or ((4, 16) if quick else (4, 16, 32, 64, 100, 128, 200))
+        out["realtime"] = realtime_section(sz, duration or (5.0 if quick else 60.0), tmp, say)
+    if "lockstep" in sections:
+        out["lockstep"] = lockstep_section(tmp, quick, lockstep_n or (16 if quick else 100),
+                                           say)
+    if "emulator" in sections:
+        out["emulator"] = emulator_section(quick, say)
+    if "reference" in sections:
+        out["reference"] = reference_section(quick, say)
+    if "plant" in sections:
+        configs = DEFAULT_CONFIGS[:2] if quick else DEFAULT_CONFIGS
+        root = Path(__file__).resolve().parents[1]
+        out["plant"] = run_bench([root / c for c in configs])
+    return out
+
+
+def _le(x: Any, bound: float) -> bool:
+    return isinstance(x, int | float) and x <= bound
+
+
+def _ge(x: Any, bound: float) -> bool:
+    return isinstance(x, int | float) and x >= bound
+
+
+def _f(x: Any, width: int, digits: int) -> str:
+    if not isinstance(x, int | float):
+        return f"{'-':>{width}s}"
+    return f"{x:{width}.{digits}f}"
+
+
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """CLI arguments of ``nhfleet bench``."""
-    p.add_argument("configs", nargs="*", default=list(DEFAULT_CONFIGS),
-                   help="scenario files (default: the paper's cases)")
+    p.add_argument("configs", nargs="*", default=None,
+                   help="only the plant section, on these scenario files")
+    p.add_argument("--quick", action="store_true", help="a reduced run of every section")
+    p.add_argument("--json", default=None, metavar="FILE", help="write every figure as JSON")
+    p.add_argument("--sections", default=",".join(SECTIONS),
+                   help=f"comma-separated subset of {','.join(SECTIONS)}")
+    p.add_argument("--sizes", default=None, help="realtime sweep, e.g. 4,16,100")
+    p.add_argument("--duration", type=float, default=None,
+                   help="simulated seconds of each realtime run (default 60, quick 5)")
+    p.add_argument("--lockstep-n", type=int, default=None,
+                   help="robots of the large lockstep fleet (default 100, quick 16)")
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``nhfleet bench``."""
-    run_bench(args.configs)
+    sections = [s.strip() for s in args.sections.split(",") if s.strip()]
+    unknown = sorted(set(sections) - set(SECTIONS))
+    if unknown:
+        raise SystemExit(f"nhfleet bench: unknown --sections {unknown}; known: {SECTIONS}")
+    if args.configs:
+        run_bench(args.configs)
+        return 0
+    sizes = [int(x) for x in args.sizes.split(",")] if args.sizes else None
+    doc = run_all(args.quick, sections, sizes, args.duration, args.lockstep_n)
+    if args.json:
+        Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")
+        print(f"wrote {args.json}")
     return 0

@@ -266,16 +266,23 @@ class Recording:
         wall seconds, ``period / time_scale``) after their schedule, the agent's own
         overrun criterion.
         """
+        seen = np.isfinite(self.tw)
+        none = {"max_publish_lag_s": None, "late_periods": None, "publish_lag_p50_s": None,
+                "publish_lag_p99_s": None,
+                # wall time of the last put: with t0_wall, how fast a lockstep run went
+                "last_put_wall": float(self.tw[seen].max()) if seen.any() else None}
         if self.rc.clock != "realtime" or self.t0_wall is None:
-            return {"max_publish_lag_s": None, "late_periods": None}
+            return none
         t = np.arange(self.K + 1) * self.rc.period_s
         lag = publish_lag(self.tw, t, self.t0_wall, self.rc.time_scale)
         known = np.isfinite(lag)
         if not known.any():
-            return {"max_publish_lag_s": None, "late_periods": 0}
+            return {**none, "late_periods": 0}
         period_wall = self.rc.period_s / self.rc.time_scale
-        return {"max_publish_lag_s": float(lag[known].max()),
-                "late_periods": int((lag[known] > period_wall).sum())}
+        return {**none, "max_publish_lag_s": float(lag[known].max()),
+                "late_periods": int((lag[known] > period_wall).sum()),
+                "publish_lag_p50_s": float(np.percentile(lag[known], 50)),
+                "publish_lag_p99_s": float(np.percentile(lag[known], 99))}
 
     def write(self, out_dir: str | Path, complete: bool, reason: str) -> dict[str, Any]:
         """Write the run directory; return its summary.

@@ -1,0 +1,341 @@
+"""Benchmarks of the networked fleet: realtime capacity, lockstep speed, the emulator, Zenoh.
+
+Every figure comes from a real run of real processes on this machine: ``nhfleet run`` as a
+subprocess (its own loopback port and key prefix), read back from its ``summary.json``
+(the agents' last status reports carry their CPU time and memory), or raw Zenoh clients
+through a router, as a floor to compare with, measured in the same call.
+
+* :func:`fleet_run`: one networked run and its figures (publish lag, missing samples, lost
+  messages, CPU per robot-period, agent PSS, delivery error, start-up, speed).
+* :func:`zenoh_round_trip`: ping-pong between two client processes through a router: the
+  floor of a lockstep barrier per period.
+* :func:`emulator_saturation`: deliveries per second the emulator sustains against raw
+  publish/subscribe of the same payload through the same router.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+__all__ = ["fleet_run", "zenoh_round_trip", "emulator_saturation", "PAYLOAD_BYTES"]
+
+#: Size of a payload like a robot's ``state`` message, bytes.
+PAYLOAD_BYTES = 330
+_NHFLEET = [sys.executable, "-m", "nhfleet"]
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _wait_port(port: int, timeout: float = 15.0) -> None:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return
+        except OSError:
+            time.sleep(0.05)
+    raise TimeoutError(f"no router on port {port}")
+
+
+def _median(values: list[float]) -> float | None:
+    return statistics.median(values) if values else None
+
+
+def fleet_run(config: str | Path, out: str | Path, *args: str, timeout: float = 900.0
+              ) -> dict[str, Any]:
+    """Run ``nhfleet run CONFIG --out OUT ARGS`` on a fresh port; return its figures.
+
+    Returns
+    -------
+    dict
+        ``n``, ``clock``, ``command_wall_s``, ``startup_s`` (launch to ``go``), ``speedup``
+        (simulated seconds per wall second from ``go`` to the last sample),
+        ``publish_lag_p99_ms``, ``max_publish_lag_ms``, ``late_periods``, ``missing``,
+        ``lost`` (messages neither delivered nor dropped on purpose),
+        ``cpu_ms_per_robot_period`` (median over agents, compute and messaging),
+        ``agent_pss_mb`` / ``agent_rss_mb`` (median), ``delivery_error_p99_ms`` (delivered
+        minus configured delay at the emulator's put, absolute p99), ``returncode``.
+    """
+    port = _free_port()
+    prefix = f"nhbench/{uuid.uuid4().hex[:10]}"
+    cmd = [*_NHFLEET, "run", str(config), "--out", str(out), "--listen",
+           f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--quiet", *args]
+    started = time.time()
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    wall = time.time() - started
+    try:
+        summary = json.loads((Path(out) / "summary.json").read_text())
+    except (OSError, ValueError):
+        return {"returncode": proc.returncode, "error": proc.stderr[-2000:],
+                "command_wall_s": wall}
+    return {**summary_figures(summary, started), "returncode": proc.returncode,
+            "command_wall_s": wall}
+
+
+def summary_figures(summary: dict[str, Any], launched: float | None = None) -> dict[str, Any]:
+    """The benchmark's figures of one run's ``summary.json`` (see :func:`fleet_run`)."""
+    rec, net = summary.get("recording", {}), summary.get("network", {})
+    runtime = summary.get("runtime", {})
+    n = len(summary.get("config", {}).get("initial", {}).get("z", [])) or None
+    agents = summary.get("agents", {})
+    cpu = [1e3 * a["cpu_s"] / a["periods"] for a in agents.values()
+           if isinstance(a.get("cpu_s"), float) and a.get("periods")]
+    pss = [a["pss_mb"] for a in agents.values() if isinstance(a.get("pss_mb"), float)]
+    rss = [a["rss_mb"] for a in agents.values() if isinstance(a.get("rss_mb"), float)]
+    tot = net.get("totals", {}) or {}
+    sent, delivered = tot.get("sent", 0), tot.get("delivered", 0)
+    dropped, pending = tot.get("dropped", 0), tot.get("undelivered_at_end", 0)
+    err = (net.get("delay_minus_configured_s") or {}).get("abs_p99")
+    lag99, lagmax = rec.get("publish_lag_p99_s"), rec.get("max_publish_lag_s")
+    t0 = rec.get("t0_wall")
+    duration = summary.get("config", {}).get("scenario", {}).get("duration_s")
+    last_put = rec.get("last_put_wall")
+    return {
+        "n": n,
+        "clock": runtime.get("clock"),
+        "startup_s": None if launched is None or t0 is None else t0 - launched,
+        "speedup": None if not (t0 and duration and last_put) else
+        duration / max(last_put - t0, 1e-9),
+        "publish_lag_p99_ms": None if lag99 is None else 1e3 * lag99,
+        "max_publish_lag_ms": None if lagmax is None else 1e3 * lagmax,
+        "late_periods": rec.get("late_periods"),
+        "missing": rec.get("missing_samples"),
+        "lost": sent - delivered - dropped - pending,
+        "dropped": dropped,
+        "cpu_ms_per_robot_period": _median(cpu),
+        "agent_pss_mb": _median(pss),
+        "agent_rss_mb": _median(rss),
+        "delivery_error_p99_ms": None if err is None else 1e3 * err,
+        "complete": rec.get("complete"),
+    }
+
+
+# ------------------------------------------------------------------- raw Zenoh, as a floor
+def _client(port: int):  # type: ignore[no-untyped-def]
+    import zenoh
+
+    from net.session import zenoh_config
+
+    return zenoh.open(zenoh_config("client", [f"tcp/127.0.0.1:{port}"]))
+
+
+def _router(port: int) -> subprocess.Popen[bytes]:
+    proc = subprocess.Popen([sys.executable, "-m", "net.router", "--listen",
+                             f"tcp/127.0.0.1:{port}"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    _wait_port(port)
+    return proc
+
+
+def _pong(port: int, prefix: str, seconds: float) -> None:
+    """Echo every ``<prefix>/ping`` payload on ``<prefix>/pong`` (a helper process)."""
+    from net.session import state_publisher_options
+
+    with _client(port) as session:
+        pub = session.declare_publisher(f"{prefix}/pong", **state_publisher_options())
+        with session.declare_subscriber(f"{prefix}/ping",
+                                        lambda s: pub.put(s.payload.to_bytes())):
+            time.sleep(seconds)
+
+
+def zenoh_round_trip(count: int = 2000) -> dict[str, Any]:
+    """Round trips of a state-sized payload between two client processes via a router.
+
+    Returns ``rtt_p50_ms``, ``rtt_p99_ms`` and ``count``.
+    """
+    from net.session import state_publisher_options
+
+    port, prefix = _free_port(), f"nhbench/{uuid.uuid4().hex[:8]}"
+    router = _router(port)
+    ponger = subprocess.Popen([sys.executable, "-m", "nhfleet.bench_fleet", "pong",
+                               str(port), prefix, str(30.0)])
+    rtts: list[float] = []
+    try:
+        got = threading.Event()
+        with _client(port) as session:
+            pub = session.declare_publisher(f"{prefix}/ping", **state_publisher_options())
+            with session.declare_subscriber(f"{prefix}/pong", lambda s: got.set()):
+                payload = b"p" * PAYLOAD_BYTES
+                deadline = time.time() + 10.0
+                while time.time() < deadline:  # until the ponger answers
+                    got.clear()
+                    pub.put(payload)
+                    if got.wait(0.2):
+                        break
+                for _ in range(count):
+                    got.clear()
+                    t0 = time.perf_counter()
+                    pub.put(payload)
+                    if not got.wait(1.0):
+                        continue
+                    rtts.append(time.perf_counter() - t0)
+    finally:
+        ponger.kill()
+        router.kill()
+    rtts.sort()
+    pick = (lambda q: 1e3 * rtts[min(len(rtts) - 1, int(q * len(rtts)))]) if rtts else None
+    return {"count": len(rtts), "rtt_p50_ms": pick(0.5) if pick else None,
+            "rtt_p99_ms": pick(0.99) if pick else None}
+
+
+# ---------------------------------------------------------------------- emulator saturation
+def _sink(port: int, key: str, seconds: float, out: str) -> None:
+    """Count the samples on ``key`` for ``seconds``; write ``[first, last, count]``."""
+    stamps: list[float] = []
+    with _client(port) as session, session.declare_subscriber(
+            key, lambda s: stamps.append(time.time())):
+        time.sleep(seconds)
+    Path(out).write_text(json.dumps([stamps[0], stamps[-1], len(stamps)] if stamps else []))
+
+
+def _rate(path: str) -> float | None:
+    data = json.loads(Path(path).read_text() or "[]")
+    if len(data) != 3 or data[2] < 2:
+        return None
+    return (data[2] - 1) / max(data[1] - data[0], 1e-9)
+
+
+def emulator_saturation(robots: int = 16, seconds: float = 4.0) -> dict[str, Any]:
+    """Deliveries per second of the emulator at saturation, and raw pub/sub beside it.
+
+    A driver process stands in for ``robots`` agents on a ring with chords (degree 4): it
+    holds their liveliness tokens, answers ``start`` with their ``init`` samples and then
+    puts state samples as fast as it can; a sink process counts what the emulator delivers
+    on every inbox. The raw figure is the same driver putting the same payloads on one key
+    that the sink counts, through the same router.
+    """
+    from nhfleet.generate import generate
+
+    port = _free_port()
+    router = _router(port)
+    tmp = Path(tempfile.mkdtemp(prefix="nhbench-"))
+    out: dict[str, Any] = {"robots": robots, "payload_bytes": None}
+    try:
+        cfg = tmp / "sat.toml"
+        cfg.write_text(generate(robots=robots, graph="ring-chords", degree=4, law=22,
+                                duration=1000.0, seed=1))
+        # raw: driver -> router -> sink, same payload size
+        prefix = f"nhbench/{uuid.uuid4().hex[:8]}"
+        sink = subprocess.Popen([sys.executable, "-m", "nhfleet.bench_fleet", "sink",
+                                 str(port), f"{prefix}/raw", str(seconds + 2.5),
+                                 str(tmp / "raw.json")])
+        time.sleep(1.5)
+        subprocess.run([sys.executable, "-m", "nhfleet.bench_fleet", "drive-raw", str(port),
+                        f"{prefix}/raw", str(seconds)], check=True)
+        sink.wait(timeout=30)
+        out["raw_msgs_per_s"] = _rate(str(tmp / "raw.json"))
+        # the emulator: driver -> router -> emulator -> router -> sink
+        prefix = f"nhbench/{uuid.uuid4().hex[:8]}"
+        common = [str(cfg), "--connect", f"tcp/127.0.0.1:{port}", "--prefix", prefix]
+        emu = subprocess.Popen([*_NHFLEET, "emulator", *common], stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+        sink = subprocess.Popen([sys.executable, "-m", "nhfleet.bench_fleet", "sink",
+                                 str(port), f"{prefix}/robot/*/inbox/*", str(seconds + 6.0),
+                                 str(tmp / "emu.json")])
+        subprocess.run([sys.executable, "-m", "nhfleet.bench_fleet", "drive-fleet",
+                        str(port), str(cfg), prefix, str(seconds)], check=True, timeout=60)
+        sink.wait(timeout=60)
+        emu.kill()
+        out["emulator_deliveries_per_s"] = _rate(str(tmp / "emu.json"))
+        raw, emu_rate = out["raw_msgs_per_s"], out["emulator_deliveries_per_s"]
+        out["ratio"] = None if not (raw and emu_rate) else emu_rate / raw
+    finally:
+        router.kill()
+    return out
+
+
+def _drive_raw(port: int, key: str, seconds: float) -> None:
+    from net.session import state_publisher_options
+
+    payload = _state_payload(1, 0)
+    with _client(port) as session:
+        pub = session.declare_publisher(key, **state_publisher_options())
+        end = time.time() + seconds
+        while time.time() < end:
+            for _ in range(100):
+                pub.put(payload)
+
+
+def _state_payload(robot: int, seq: int) -> bytes:
+    from net.wire import State
+
+    v5 = (0.125, -0.25, 0.5, 0.75, -1.0)
+    return State(robot=robot, seq=seq, t=seq * 0.02, z=v5, q=v5, zdot=v5, u=v5[:3],
+                 nu=v5[:3], margins=(0.5, 0.5), margins_min=(0.5, 0.5), saturated=False,
+                 chart=0, stale=[], last=False, tw=time.time()).to_wire()
+
+
+def _drive_fleet(port: int, config: str, prefix: str, seconds: float) -> None:
+    """Stand in for every agent and the recorder of ``config`` and flood the emulator."""
+    from net.config.scenario import load_scenario
+    from net.session import Mailbox, state_publisher_options
+    from net.wire import Init, Keys
+
+    n = load_scenario(config).n
+    keys = Keys(prefix)
+    mail = Mailbox()
+    with _client(port) as session:
+        live = session.liveliness()
+        tokens = [live.declare_token(keys.alive(i)) for i in range(1, n + 1)]
+        tokens.append(live.declare_token(keys.recorder_alive))
+        sub = session.declare_subscriber(f"{prefix}/robot/*/clock", mail)
+        pubs = {i: session.declare_publisher(keys.state(i), **state_publisher_options())
+                for i in range(1, n + 1)}
+        started: set[str] = set()
+        deadline = time.time() + 30.0
+        while len(started) < n and time.time() < deadline:
+            item = mail.get(0.1)
+            if item is not None:
+                started.add(item.key)
+        v5 = (0.125, -0.25, 0.5, 0.75, -1.0)
+        for i, pub in pubs.items():
+            pub.put(Init(robot=i, seq=-1, t=0.0, z=v5, q=v5, tw=time.time()).to_wire())
+        end = time.time() + seconds
+        seq = 0
+        while time.time() < end:
+            for i, pub in pubs.items():
+                pub.put(_state_payload(i, seq))
+            seq += 1
+        time.sleep(1.0)
+        sub.undeclare()
+        for tok in tokens:
+            tok.undeclare()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Helper processes of the benchmarks (``python -m nhfleet.bench_fleet ROLE ...``)."""
+    parser = argparse.ArgumentParser(prog="python -m nhfleet.bench_fleet")
+    parser.add_argument("role", choices=("pong", "sink", "drive-raw", "drive-fleet"))
+    parser.add_argument("rest", nargs="*")
+    args = parser.parse_args(argv)
+    r = args.rest
+    os.environ.pop("NHFLEET_PARENT_PID", None)
+    if args.role == "pong":
+        _pong(int(r[0]), r[1], float(r[2]))
+    elif args.role == "sink":
+        _sink(int(r[0]), r[1], float(r[2]), r[3])
+    elif args.role == "drive-raw":
+        _drive_raw(int(r[0]), r[1], float(r[2]))
+    else:
+        _drive_fleet(int(r[0]), r[1], r[2], float(r[3]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
