@@ -27,6 +27,8 @@ figures across runs. ``--quick`` runs a reduced version of every section (< 2 mi
 
 from __future__ import annotations
 
+import argparse
+import json
 import os
 import platform
 import tempfile
