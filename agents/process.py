@@ -356,6 +356,25 @@ class Agent:
             core.advance_links(t_k)
             self._step()
 
+    def _sleep_until(self, wall: float) -> float:
+        """Sleep until ``wall``, then handle what arrived meanwhile; return the time.
+
+        Messages wait in the mailbox while the agent sleeps: nothing wakes it per delivery
+        (a wake-up costs tens of microseconds of CPU here, several per period add up), and
+        they are handled in one batch. It wakes at least every 50 ms to see a stop.
+        """
+        while True:
+            now = time.time()
+            if now < wall:
+                time.sleep(min(wall - now, 0.05))
+            for item in self.mail.drain():
+                self._handle(item)
+            if self.stop.is_set() or self.stopped_by is not None:
+                raise StopRequested(self.stop.reason or str(self.stopped_by))
+            now = time.time()
+            if now >= wall:
+                return now
+
     def _run_realtime(self) -> None:
         core = self.core
         assert self.go is not None
@@ -364,22 +383,13 @@ class Agent:
         window = 0.25 * self.rc.period_s / scale
         for k in range(self.K + 1):
             due = t0_wall + core.t / scale
-            while (now := time.time()) < due:
-                if self.stop.is_set() or self.stopped_by is not None:
-                    raise StopRequested(self.stop.reason or str(self.stopped_by))
-                self._pump(min(due - now, 0.05))
+            now = self._sleep_until(due)
             if now > due + self.rc.period_s / scale:
                 self.overruns += 1
             self._publish_state(final=k == self.K)
             if k == self.K:
                 return
-            end = time.time() + window
-            while (now := time.time()) < end:
-                self._pump(end - now)
-            for item in self.mail.drain():
-                self._handle(item)
-            if self.stop.is_set() or self.stopped_by is not None:
-                raise StopRequested(self.stop.reason or str(self.stopped_by))
+            self._sleep_until(time.time() + window)
             # causal: a sample usable only after t_k (an agent running late, or a delay
             # landing just past the boundary) waits, pending, for the period it belongs to
             core.advance_links(core.t)

@@ -14,15 +14,26 @@ margin     (T, N, 2)    ``|sin(beta2-beta1)|`` and ``|sin beta1 sin beta2|``
 robots     (N,)         robot numbers 1..N
 ========== ============ =====================================================
 
+Networked runs add ``received`` (T, N), ``saturated`` (T, N) and ``publish_wall_s`` (T, N).
+
 ``DIR/summary.json``: the resolved config and the figures of :func:`summarize`, as strict
 JSON (RFC 8259): a non-finite number is written as ``null``, never as a bare ``NaN`` or
 ``Infinity`` token that most JSON parsers refuse.
+
+Writing: :func:`write_run` (and :func:`write_summary`). Reading: :func:`load_run` gives a
+:class:`RunData`, the one loaded run every tool (report, compare, paper) works on;
+:func:`read_trajectory` and :func:`read_summary` give the raw files.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import zipfile
+import zlib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +45,7 @@ from agents.law import consensus_components
 from net.config.scenario import Scenario
 
 __all__ = ["SCHEMA_VERSION", "summarize", "last_complete_row", "write_run", "write_summary",
-           "to_json", "read_trajectory", "read_summary"]
+           "to_json", "read_trajectory", "read_summary", "RunData", "load_run"]
 
 Array = NDArray[np.float64]
 
@@ -204,3 +215,218 @@ def read_trajectory(run_dir: str | Path) -> dict[str, Array]:
 def read_summary(run_dir: str | Path) -> dict[str, Any]:
     """Load ``run_dir/summary.json``."""
     return json.loads((Path(run_dir) / "summary.json").read_text())
+
+
+# --- one loaded run, for the tools -------------------------------------------------------
+
+#: Arrays of ``trajectory.npz`` that hold one row per sample time, as floats.
+_FLOAT_KEYS = ("z", "q", "nu", "u", "margin", "publish_wall_s")
+#: Per-sample flags of a networked run, kept as recorded (bool).
+_FLAG_KEYS = ("received", "saturated")
+#: Every array :class:`RunData` names; any other array of the file goes to ``extra``.
+_NAMED_KEYS = ("t", *_FLOAT_KEYS, *_FLAG_KEYS, "robots")
+
+
+def _lookup(d: Any, *keys: str) -> Any:
+    """``d[k1][k2]...``, or None where a level is missing or not a mapping."""
+    for k in keys:
+        if not isinstance(d, Mapping) or k not in d:
+            return None
+        d = d[k]
+    return d
+
+
+@dataclass(frozen=True, eq=False)  # eq=False: arrays have no single truth value
+class RunData:
+    """One run directory, loaded once: the arrays, the summary and what is derived from them.
+
+    Made by :func:`load_run`. The optional arrays are ``None`` when ``trajectory.npz`` does
+    not hold them, so a tool says what is missing instead of failing.
+
+    Attributes
+    ----------
+    path : Path
+        The run directory.
+    t : ndarray, shape (T,)
+        Sample times, s.
+    z, q, nu, u, margin : ndarray or None
+        ``(T, N, 5)``, ``(T, N, 5)``, ``(T, N, 3)``, ``(T, N, 3)``, ``(T, N, 2)``; see the
+        module's schema. ``margin`` is the stored one; :attr:`margins` falls back on ``q``.
+    robots : ndarray or None
+        The stored robot numbers; :attr:`robot_numbers` checks them against the data.
+    received, saturated : ndarray of bool or None
+        ``(T, N)``, networked runs only.
+    publish_wall_s : ndarray or None
+        ``(T, N)`` wall-clock publication times, networked runs only.
+    extra : mapping of str to ndarray
+        Every other array of ``trajectory.npz``, as stored.
+    summary : dict
+        ``summary.json``; ``{}`` if it is missing or not a JSON object (see ``notes``).
+    notes : tuple of str
+        Sentences on what could not be read (a missing or invalid ``summary.json``).
+    """
+
+    path: Path
+    t: Array
+    z: Array | None = None
+    q: Array | None = None
+    nu: Array | None = None
+    u: Array | None = None
+    margin: Array | None = None
+    robots: NDArray[Any] | None = None
+    received: NDArray[np.bool_] | None = None
+    saturated: NDArray[np.bool_] | None = None
+    publish_wall_s: Array | None = None
+    extra: Mapping[str, NDArray[Any]] = field(default_factory=dict)
+    summary: dict[str, Any] = field(default_factory=dict)
+    notes: tuple[str, ...] = ()
+
+    @property
+    def trajectory_file(self) -> Path:
+        """``path / "trajectory.npz"``, the file that error messages name."""
+        return self.path / "trajectory.npz"
+
+    @cached_property
+    def n(self) -> int:
+        """Number of robots: the second axis of ``z``, ``q`` or ``nu``, else of ``robots``."""
+        for a in (self.z, self.q, self.nu):
+            if a is not None and a.ndim == 3:
+                return int(a.shape[1])
+        return int(self.robots.size) if self.robots is not None else 0
+
+    @cached_property
+    def robot_numbers(self) -> list[int]:
+        """The recorded robot numbers, or ``1..N`` if missing or not one per robot."""
+        robots = [] if self.robots is None else [int(r) for r in self.robots.ravel()]
+        return robots if len(robots) == self.n else list(range(1, self.n + 1))
+
+    @property
+    def barred(self) -> bool:
+        """Whether ``z`` is the formation's barred state (Eq. 34) rather than ``z`` itself."""
+        return bool(self.summary.get("formation") or self.get("config", "formation"))
+
+    @cached_property
+    def offsets(self) -> Array | None:
+        """The formation offsets ``(N, 2)`` in m, from the summary or its config; else None."""
+        off = self.get("formation", "offsets_m") or self.get("config", "formation", "offsets_m")
+        try:
+            a = np.asarray(off, dtype=float)
+        except (TypeError, ValueError):
+            return None
+        return a if a.ndim == 2 and a.shape[1] == 2 else None
+
+    @cached_property
+    def margins(self) -> Array | None:
+        """The two singular margins ``(T, N, 2)``: stored, else computed from ``q``; or None."""
+        if self.margin is not None:
+            return self.margin
+        if self.q is None:
+            return None
+        # a run written before `margin` was in the schema, or trimmed by hand: same formula
+        # as write_run, so both paths agree
+        return np.stack(singular_margins(self.q), axis=-1)
+
+    def get(self, *keys: str) -> Any:
+        """``summary[k1][k2]...``, or None where a level is missing or not a mapping."""
+        return _lookup(self.summary, *keys)
+
+    def nonfinite_notes(self, keys: Sequence[str] = ("z", "q", "nu", "u")) -> list[str]:
+        """One sentence per array of ``keys`` that has a non-finite sample.
+
+        A sample is one robot at one time; the sentence gives the count and the first
+        (time, robot), so a reader finds the singular point in the figures.
+        """
+        notes = []
+        for key in keys:
+            a = getattr(self, key)
+            if a is None or a.ndim != 3:
+                continue
+            bad = ~np.isfinite(a).all(axis=-1)  # (T, N)
+            if bad.any():
+                k, i = np.argwhere(bad)[0]
+                count = int(bad.sum())
+                notes.append(f"`{key}` has {count} non-finite sample{'s' * (count != 1)} "
+                             f"(first at t = {float(self.t[k]):.4g} s, robot "
+                             f"{self.robot_numbers[i]}): a singular point; shown as gaps.")
+        return notes
+
+
+def _load_arrays(npz: Path) -> dict[str, NDArray[Any]]:
+    """Every array of ``npz``; a file that is not an ``.npz`` archive is a ValueError."""
+    try:
+        data = np.load(npz, allow_pickle=False)
+        if not isinstance(data, np.lib.npyio.NpzFile):  # a bare .npy under the npz's name
+            raise ValueError("a single array, not an archive of named arrays")
+        with data:
+            return {k: np.asarray(data[k]) for k in data.files}
+    except (ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+        # numpy's own message ("contains pickled data", "not a zip file") does not say
+        # which file; a directory passed by mistake must be named
+        raise ValueError(f"{npz}: not a readable .npz archive ({exc})") from exc
+
+
+def _load_summary(run: Path) -> tuple[dict[str, Any], list[str]]:
+    """``summary.json`` and notes; a missing or unreadable summary is ``{}`` and a note."""
+    try:
+        summary = json.loads((run / "summary.json").read_text())
+    except FileNotFoundError:
+        return {}, ["`summary.json` is missing: no tables, no predicted consensus."]
+    except json.JSONDecodeError as exc:
+        return {}, [f"`summary.json` is not valid JSON ({exc}): no tables."]
+    if not isinstance(summary, dict):
+        return {}, ["`summary.json` is not a JSON object: no tables."]
+    return summary, []
+
+
+def load_run(run_dir: str | Path) -> RunData:
+    """Load a run directory (reference or networked) into a :class:`RunData`.
+
+    Parameters
+    ----------
+    run_dir : str or Path
+        Directory with ``trajectory.npz`` (required, with a time array ``t``) and
+        ``summary.json`` (optional: its absence is a note, not an error).
+
+    Returns
+    -------
+    RunData
+        The arrays, the summary and the notes on what was missing.
+
+    Raises
+    ------
+    FileNotFoundError
+        If ``run_dir/trajectory.npz`` does not exist.
+    ValueError
+        If ``trajectory.npz`` is not an ``.npz`` archive, has no ``t``, or has an array
+        that is not numeric or not one row per sample time; the message names the file.
+    """
+    run = Path(run_dir)
+    npz = run / "trajectory.npz"
+    if not npz.is_file():
+        raise FileNotFoundError(f"{npz}: no trajectory; is {run} a run directory?")
+    arrays = _load_arrays(npz)
+    if "t" not in arrays:
+        raise ValueError(f"{npz} has no time array 't'")
+    named: dict[str, Any] = {}
+    for key in ("t", *_FLOAT_KEYS):
+        if key not in arrays:
+            continue
+        try:
+            named[key] = np.asarray(arrays[key], dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{npz}: array '{key}' is not numeric ({exc})") from exc
+    t = named["t"]
+    if t.ndim != 1:
+        raise ValueError(f"{npz}: time array 't' has shape {t.shape}, expected (T,)")
+    for key in (*_FLOAT_KEYS, *_FLAG_KEYS):
+        if key in arrays:
+            a = named.setdefault(key, arrays[key])
+            # one row per sample: anything else would fail deep inside a figure instead
+            if a.ndim < 2 or a.shape[0] != t.size:
+                raise ValueError(f"{npz}: array '{key}' has shape {a.shape}, expected "
+                                 f"({t.size}, N, ...) to match 't'")
+    if "robots" in arrays:
+        named["robots"] = arrays["robots"]
+    summary, notes = _load_summary(run)
+    extra = {k: v for k, v in arrays.items() if k not in _NAMED_KEYS}
+    return RunData(path=run, extra=extra, summary=summary, notes=tuple(notes), **named)

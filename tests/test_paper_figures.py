@@ -134,7 +134,7 @@ def test_compare_draws_each_run_component_robot(
     from matplotlib.colors import to_rgba
     from matplotlib.figure import Figure
 
-    import nhfleet.report as report
+    import nhfleet.report.figures as report
 
     figures: dict[str, Figure] = {}
     save = report._save
