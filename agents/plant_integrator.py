@@ -38,7 +38,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.integrate import solve_ivp
 
 from agents.chained import SingularStateError, Transform, omega, q_to_z, u_to_nu
 from agents.plant import plant_rhs
@@ -253,6 +252,8 @@ def integrate_plant(
     IntegrationBudgetError
         If ``max_nfev`` evaluations did not reach ``t1``.
     """
+    from scipy.integrate import solve_ivp  # lazily: the compiled agent step needs no scipy
+
     st = state.copy()
     _switch(st, delta)
     nfev = 0

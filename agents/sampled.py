@@ -6,8 +6,8 @@ any networking (the agent process, :mod:`agents.process`, feeds it what the netw
 delivered), so the same code runs in the networked fleet and in unit tests.
 
 Control period ``h``: robot ``i`` holds a plant state at ``t_k = k h`` and integrates its
-own plant (2) over ``[t_k, t_{k+1}]`` with adaptive step control
-(:func:`agents.plant_integrator.integrate_plant`), the input given by its law on
+own plant (2) over ``[t_k, t_{k+1}]`` with adaptive step control, the input given by its
+law on
 
 * its own state, evaluated continuously inside the period (hold ``"foh"``) or sampled at
   ``t_k`` and held with the whole input ``u`` (hold ``"zoh"``);
@@ -32,6 +32,14 @@ than the horizon is **stale**; the agent lists and counts them.
 The constant history of the paper (``z_j(s) = z_j(0)`` for ``s <= 0``) is an ``init``
 sample: delivered at once, its derivative taken as zero.
 
+Two implementations of the period, the same mathematics: the compiled step
+(:mod:`agents.cstep`, C: law, transform, plant, DOP853 with the chart events and the
+saturated fallback in one call, about 0.02 ms per period) and the scipy path
+(:func:`agents.plant_integrator.integrate_plant` with Python right-hand sides, a few ms).
+An agent uses the compiled step where ``agents._cstep`` is built, else the scipy path;
+``NHFLEET_STEP=c|python`` (or ``SampledAgent(..., step=...)``) forces one. scipy is
+imported only on the scipy path.
+
 Singular states: :func:`integrate_plant` raises :class:`SingularStateError` where a robot
 reaches the singular set of Remark 1, and its subclass :class:`IntegrationBudgetError`
 where the period's evaluation budget (``max_nfev``) runs out, which is what a collapsing
@@ -51,8 +59,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.integrate import solve_ivp
 
+from agents import cstep
 from agents.chained import (
     SingularStateError,
     Transform,
@@ -74,6 +82,7 @@ __all__ = [
     "FALLBACK_NU_LIMIT",
     "TIME_EPS",
     "Sample",
+    "held_value",
     "NeighbourLink",
     "SampledAgent",
 ]
@@ -113,6 +122,20 @@ class Sample:
     seq: int = field(default=0, compare=False)
 
 
+def held_value(sample: Sample, t: float, hold: str, horizon: float = math.inf) -> Array:
+    """A neighbour's value as the hold reconstructs it at ``t`` from one sample.
+
+    ``"zoh"``: the sample's ``z``; ``"foh"``: ``z + zdot min(t - td, horizon)``, the
+    first-order extrapolation from the delivery time ``td`` over at most ``horizon`` s,
+    then held at the value reached there. The one definition of the hold (the compiled
+    step, ``agents/_cstep.c``, evaluates the same expression).
+    """
+    z = np.asarray(sample.z, dtype=float)
+    if hold == "foh":
+        return z + np.asarray(sample.zdot, dtype=float) * min(t - sample.td, horizon)
+    return z
+
+
 class NeighbourLink:
     """What robot ``i`` knows of one in-neighbour ``j``: pending and current samples."""
 
@@ -147,10 +170,7 @@ class NeighbourLink:
         c = self.current
         if c is None:
             raise RuntimeError(f"no sample of robot {self.sender} has been delivered yet")
-        z = np.asarray(c.z)
-        if hold == "foh":
-            return z + np.asarray(c.zdot) * min(t - c.td, horizon)
-        return z
+        return held_value(c, t, hold, horizon)
 
     def stale(self, t: float, horizon: float) -> bool:
         """The current sample is older than ``horizon`` at ``t`` (none at all: stale).
@@ -192,6 +212,15 @@ class SampledAgent:
         ``2 * period``; add twice the network jitter). Beyond it the sample is stale.
     max_nfev : int or None
         Evaluation budget of one period's integration, and of its saturated fallback.
+    step : {"c", "python", "auto"}, optional
+        The implementation of a period: compiled (:mod:`agents.cstep`) or the scipy path;
+        default (``None``): the environment variable ``NHFLEET_STEP``, else compiled where
+        built. The chosen one is :attr:`implementation`.
+
+    Raises
+    ------
+    agents.cstep.CStepUnavailableError
+        The compiled step is asked for and not built.
     """
 
     def __init__(
@@ -212,6 +241,7 @@ class SampledAgent:
         atol: float = 1e-11,
         foh_horizon: float | None = None,
         max_nfev: int | None = DEFAULT_MAX_NFEV,
+        step: str | None = None,
     ) -> None:
         if hold not in HOLDS:
             raise ValueError(f"hold must be one of {HOLDS}, got {hold!r}")
@@ -236,6 +266,8 @@ class SampledAgent:
             raise ValueError(f"foh_horizon must be >= 0 s, got {foh_horizon!r}")
         self.max_nfev = max_nfev
         self.state = PlantState.from_q(np.asarray(q0, dtype=float).reshape(1, 5))
+        # what the compiled step computed at t_k for this state: (state, k, u, outcome)
+        self._cached: tuple[PlantState, int, Array, cstep.StepOutcome] | None = None
         self.k = 0
         self.u = np.zeros(3)  # input in effect at t_k (left limit for k >= 1)
         self.zdot = np.zeros(5)
@@ -250,6 +282,14 @@ class SampledAgent:
         self.margins_min = self.margins()  # smallest margins over the last period's steps
         self.last_error = ""
         self.nfev = 0
+        self.implementation = cstep.select_step(step)
+        self._compiled: cstep.CompiledStep | None = None
+        if self.implementation == "c":
+            self._compiled = cstep.CompiledStep(
+                self.robot, tf, degree=self.degree, gains=self.gains,
+                offset=None if self.offset is None else self.offset[0], hold=hold,
+                horizon=self.horizon, rtol=rtol, atol=atol, max_nfev=max_nfev,
+                nu_limit=self.nu_limit)
 
     # ------------------------------------------------------------------ time and state
     @property
@@ -257,21 +297,40 @@ class SampledAgent:
         """Current simulated time ``t_k = k h``, s."""
         return self.k * self.period
 
+    def _outcome(self) -> cstep.StepOutcome | None:
+        """The compiled step's values at ``t_k`` if they still describe the current state."""
+        c = self._cached
+        if c is not None and c[0] is self.state and c[1] == self.k:
+            return c[3]
+        return None
+
     def z(self) -> Array:
-        """Chained-form state (5,) at ``t_k``."""
+        """Chained-form state (5,) at ``t_k``: Eq. (3), or (34) with a formation offset."""
+        out = self._outcome()
+        if out is not None:
+            return out.z.copy()
         return self.state.z(self.t, self.tf, self.offset)[0]
 
     def q(self) -> Array:
         """Plant state (5,) at ``t_k``."""
+        out = self._outcome()
+        if out is not None:
+            return out.q.copy()
         return self.state.q()[0]
 
     def margins(self) -> tuple[float, float]:
         """Distances of the current state to both singular sets."""
+        out = self._outcome()
+        if out is not None:
+            return out.margins
         m1, m2 = singular_margins(self.q())
         return float(m1), float(m2)
 
     def nu(self) -> Array:
-        """Wheel input (3,) matching :attr:`u` at ``t_k``."""
+        """Wheel input (3,) matching :attr:`u` at ``t_k`` (inverse feedback of Eq. 3)."""
+        out = self._outcome()
+        if out is not None and self._cached is not None and self._cached[2] is self.u:
+            return out.nu.copy()
         with np.errstate(all="ignore"):
             nu = u_to_nu(self.q(), self.u, self.t, self.tf,
                          None if self.offset is None else self.offset[0])
@@ -334,6 +393,57 @@ class SampledAgent:
         self.stale = [j for j, link in self.links.items() if link.stale(t1, horizon)]
         if self.stale:
             self.stale_periods += 1
+        snapshot = self._snapshot(t0)
+        if self._compiled is not None:
+            return self._step_compiled(t0, t1, snapshot)
+        return self._step_python(t0, t1, snapshot)
+
+    def _snapshot(self, t0: float) -> list[tuple[float, Sample]]:
+        """``(a_ij, sample)`` of every in-neighbour's current sample: what the period uses."""
+        snapshot = [(link.weight, link.current) for link in self.links.values()
+                    if link.current is not None]
+        if len(snapshot) != len(self.links):
+            raise RuntimeError(f"robot {self.robot}: neighbours {self.missing_neighbours()} "
+                               f"have no delivered sample at t = {t0:.6f} s")
+        return snapshot
+
+    def _step_compiled(self, t0: float, t1: float,
+                       snapshot: list[tuple[float, Sample]]) -> bool:
+        """The period in C (:mod:`agents.cstep`): the same rules as :meth:`_step_python`."""
+        assert self._compiled is not None
+        out = self._compiled.run(self.state, t0, t1,
+                                 [(w, s.z, s.zdot, s.td) for w, s in snapshot])
+        ok = True
+        self.nfev += out.nfev
+        if out.error:
+            # the singular set of Remark 1, the budget, or a numerical failure near it: the
+            # step saturated (and, if even that failed, held the state); flag
+            ok = False
+            if out.budget:
+                self.budget_periods += 1
+            self.saturated_periods += 1
+            self.held_periods += out.held
+            self.last_error = f"t = {t0:.4f} s: {out.error}"
+        if out.nonfinite_state or out.state is None:
+            ok = False
+            self.nonfinite_periods += 1
+            self.last_error = f"t = {t0:.4f} s: non-finite state after the period: state held"
+        else:
+            self.state = out.state
+        self.k += 1
+        self.margins_min = out.margins_min
+        if out.nonfinite_input:
+            ok = False
+            self.nonfinite_periods += 1
+            self.last_error = f"t = {t1:.4f} s: non-finite input: published as held (zero)"
+        self.u, self.zdot = out.u, out.zdot
+        self._cached = (self.state, self.k, self.u, out)
+        return ok
+
+    def _step_python(self, t0: float, t1: float,
+                     snapshot: list[tuple[float, Sample]]) -> bool:
+        """The period on the scipy path (:func:`agents.plant_integrator.integrate_plant`)."""
+        horizon = self.horizon
         if self.hold == "zoh":
             z0 = self.z()
             u_held = self._law(t0, z0, self.neighbour_sum(t0)).reshape(1, 3)
@@ -341,17 +451,10 @@ class SampledAgent:
             def u_of(t: float, st: PlantState) -> Array:
                 return u_held
         else:
-            snapshot = [(link.weight, np.asarray(link.current.z), np.asarray(link.current.zdot),
-                         link.current.td) for link in self.links.values()
-                        if link.current is not None]
-            if len(snapshot) != len(self.links):
-                raise RuntimeError(f"robot {self.robot}: neighbours {self.missing_neighbours()} "
-                                   f"have no delivered sample at t = {t0:.6f} s")
-
             def u_of(t: float, st: PlantState) -> Array:
                 S = np.zeros(5)
-                for w, z, zd, td in snapshot:
-                    S += w * (z + zd * min(t - td, horizon))
+                for w, sample in snapshot:
+                    S += w * held_value(sample, t, "foh", horizon)
                 return self._law(t, st.z(t, self.tf, self.offset), S[None, :])
 
         ok = True
@@ -407,7 +510,13 @@ class SampledAgent:
         return ok
 
     def _saturated_step(self, t0: float, t1: float, u_of) -> PlantState:
-        """Integrate one period of the plant with the wheel inputs clipped to ``nu_limit``."""
+        """Integrate one period of the plant with the wheel inputs clipped to ``nu_limit``.
+
+        The scipy path's fallback (the compiled step has its own, in C, with the same
+        rules); ``u_of(t, state) -> u``.
+        """
+        from scipy.integrate import solve_ivp  # lazily: only the scipy path needs scipy
+
         off = None if self.offset is None else self.offset[0]
         lim = self.nu_limit
         q_start = self.q()
@@ -428,8 +537,8 @@ class SampledAgent:
             return plant_rhs(qq, nu, self.tf.l_r)
 
         try:
-            sol = solve_ivp(rhs, (t0, t1), q_start, method="RK45", rtol=1e-8, atol=1e-9,
-                            max_step=(t1 - t0) / 8)
+            sol = solve_ivp(rhs, (t0, t1), q_start, method="RK45", rtol=cstep.SATURATED_RTOL,
+                            atol=cstep.SATURATED_ATOL, max_step=(t1 - t0) / 8)
             q_end, failed = sol.y[:, -1], None if sol.success else sol.message
         except (ArithmeticError, ValueError) as exc:  # the budget, or a numerical failure
             q_end, failed = q_start, str(exc)

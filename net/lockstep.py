@@ -22,8 +22,9 @@ from __future__ import annotations
 
 import heapq
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -186,7 +187,8 @@ class LockstepRun:
     saturated_periods: int = 0
 
 
-def simulate_lockstep(scenario: Scenario, rc: RuntimeConfig, *, step: str | None = None
+def simulate_lockstep(scenario: Scenario, rc: RuntimeConfig, *, step: str | None = None,
+                      on_period: Callable[[int, list[Any]], None] | None = None
                       ) -> LockstepRun:
     """Run the fleet in one process under the lockstep rules of the networked run.
 
@@ -200,8 +202,11 @@ def simulate_lockstep(scenario: Scenario, rc: RuntimeConfig, *, step: str | None
     ----------
     scenario, rc : Scenario, RuntimeConfig
         The fleet and its runtime options (``hold``, ``period_s``, ``network``, tolerances).
-    step : str, optional
-        Passed to the agents as their integrator choice where supported.
+    step : {"c", "python"}, optional
+        The agents' period implementation (default: as an agent process chooses).
+    on_period : callable, optional
+        ``on_period(k, agents)`` after every period ``k`` (the agents are
+        :class:`~agents.sampled.SampledAgent`), e.g. to record their counters.
     """
     from agents.sampled import Sample, SampledAgent
 
@@ -245,4 +250,6 @@ def simulate_lockstep(scenario: Scenario, rc: RuntimeConfig, *, step: str | None
                 a.advance_links(a.t)
                 if not a.step():
                     run.saturated_periods += 1
+            if on_period is not None:
+                on_period(k, agents)
     return run

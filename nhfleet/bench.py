@@ -2,6 +2,9 @@
 
 Sections (each with its goal or baseline beside it; ``--json FILE`` writes them all):
 
+``step``
+    CPU per robot-period of one agent's period (the compiled step against the scipy
+    path), in-process, and their largest difference in ``z``.
 ``realtime``
     N robot processes (ring with chords, degree 4, law 22, 50 Hz, foh, no configured loss)
     on the realtime clock: publish lag p99 (goal <= 10 % of the period), missing samples and
@@ -43,10 +46,10 @@ import numpy as np
 from net.config.scenario import load_scenario
 from nhfleet.reference import solve_reference
 
-__all__ = ["run_bench", "run_all", "add_arguments", "run", "SECTIONS"]
+__all__ = ["run_bench", "run_all", "step_cost", "add_arguments", "run", "SECTIONS"]
 
 #: The sections of ``nhfleet bench``, in the order they run.
-SECTIONS = ("realtime", "lockstep", "emulator", "reference", "plant")
+SECTIONS = ("step", "realtime", "lockstep", "emulator", "reference", "plant")
 #: Realtime capacity goals (issue: 100 robot processes at 50 Hz on 2 cores).
 PERIOD_S = 0.02
 GOAL_LAG_P99_MS = 0.1 * PERIOD_S * 1e3
@@ -94,6 +97,76 @@ def run_bench(configs: Sequence[str | Path]) -> list[dict[str, object]]:
         rows.append(row)
         print(f"{sc.name:28s} {tz:7.2f} {tp:9.2f} {tp / tz:6.1f} {dz:11.2e} {dn:>15s}")
     return rows
+
+
+def step_cost(config: str | Path, *, hold: str = "foh", duration: float = 2.0,
+              period: float = 0.02, steps: Sequence[str] = ("c", "python")) -> dict[str, Any]:
+    """CPU time per robot-period of each step implementation on a scenario, in-process.
+
+    The fleet runs under the lockstep delivery rule without a network (as
+    ``tests/runtime_helpers.lockstep_in_process``); only :meth:`SampledAgent.step` is
+    timed, with :func:`time.process_time`.
+
+    Parameters
+    ----------
+    config : str or Path
+        Scenario file.
+    hold : {"foh", "zoh"}
+    duration : float
+        Simulated seconds per implementation.
+    steps : sequence of {"c", "python"}
+        Which implementations to measure (an unbuilt ``"c"`` is reported as unavailable).
+
+    Returns
+    -------
+    dict
+        Per implementation: ``median_ms``, ``mean_ms``, ``p90_ms`` (CPU per robot-period),
+        ``nfev_per_period``, ``periods``; and ``max_abs_dz`` between the first two
+        trajectories.
+    """
+    from agents.cstep import _IMPORT_ERROR, available
+    from agents.sampled import Sample, SampledAgent
+
+    sc = load_scenario(Path(config))
+    A, tau, law = sc.law.adjacency, sc.law.tau, sc.law
+    result: dict[str, Any] = {"config": str(config), "hold": hold, "period_s": period}
+    trajectories = []
+    for name in steps:
+        if name == "c" and not available():
+            result[name] = {"available": False, "why": _IMPORT_ERROR}
+            continue
+        agents = [SampledAgent(i + 1, A[i], law.p[i], law.q[i], law.k[i], sc.transform,
+                               sc.q0[i], None if sc.offsets is None else sc.offsets[i],
+                               hold=hold, period=period, nu_limit=sc.nu_limit, step=name)
+                  for i in range(sc.n)]
+        for i, j in zip(*np.nonzero(A > 0), strict=True):
+            agents[i].deliver(j + 1, Sample(0.0, 0.0, tuple(agents[j].z()), (0.0,) * 5, -1))
+        for a in agents:
+            a.start()
+        K = round(duration / period)
+        cpu: list[float] = []
+        Z = np.empty((K + 1, sc.n, 5))
+        for k in range(K + 1):
+            for j, a in enumerate(agents):
+                Z[k, j] = a.z()
+                for i in np.flatnonzero(A[:, j] > 0):
+                    agents[i].deliver(j + 1, Sample(a.t + tau[i, j], a.t, tuple(Z[k, j]),
+                                                    tuple(a.zdot), k))
+            if k < K:
+                for a in agents:
+                    a.advance_links(a.t)
+                    c0 = time.process_time()
+                    a.step()
+                    cpu.append(time.process_time() - c0)
+        ms = 1e3 * np.asarray(cpu)
+        result[name] = {"available": True, "median_ms": float(np.median(ms)),
+                        "mean_ms": float(ms.mean()), "p90_ms": float(np.percentile(ms, 90)),
+                        "nfev_per_period": sum(a.nfev for a in agents) / max(len(cpu), 1),
+                        "periods": len(cpu)}
+        trajectories.append(Z)
+    if len(trajectories) >= 2:
+        result["max_abs_dz"] = float(np.abs(trajectories[0] - trajectories[1]).max())
+    return result
 
 
 def machine() -> dict[str, Any]:
@@ -232,6 +305,16 @@ def run_all(quick: bool = False, sections: Sequence[str] = SECTIONS,
     """Run the chosen sections; return the JSON document of ``nhfleet bench --json``."""
     out: dict[str, Any] = {"machine": machine(), "quick": quick}
     tmp = Path(tempfile.mkdtemp(prefix="nhfleet-bench-"))
+    root = Path(__file__).resolve().parents[1]
+    if "step" in sections:
+        out["step"] = []
+        say("step: CPU per robot-period of SampledAgent.step (compiled vs scipy path)")
+        for name in ("paper-case1-eq22", "paper-case2-eq31-tau0.5"):
+            r = step_cost(root / "configs" / f"{name}.toml", duration=1.0 if quick else 4.0)
+            out["step"].append(r)
+            c, p = r.get("c", {}), r.get("python", {})
+            say(f"  {name:28s} compiled {_f(c.get('median_ms'), 7, 4)} ms, scipy "
+                f"{_f(p.get('median_ms'), 7, 3)} ms, |dz| {r.get('max_abs_dz', float('nan')):.1e}")
     if "realtime" in sections:
         sz = sizes or ((4, 16) if quick else (4, 16, 32, 64, 100, 128, 200))
         out["realtime"] = realtime_section(sz, duration or (5.0 if quick else 60.0), tmp, say)
@@ -244,7 +327,6 @@ def run_all(quick: bool = False, sections: Sequence[str] = SECTIONS,
         out["reference"] = reference_section(quick, say)
     if "plant" in sections:
         configs = DEFAULT_CONFIGS[:2] if quick else DEFAULT_CONFIGS
-        root = Path(__file__).resolve().parents[1]
         out["plant"] = run_bench([root / c for c in configs])
     return out
 

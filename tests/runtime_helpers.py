@@ -164,33 +164,30 @@ def put_while_running(proc: subprocess.Popen[str], port: int,
 
 
 def lockstep_in_process(name: str, hold: str, duration: float, h: float = 0.02,
-                        *, require_regular: bool = False) -> np.ndarray:
-    """z (K+1, N, 5) of ``configs/<name>.toml`` under the lockstep delivery rule, without a
-    network: the same :class:`~agents.sampled.SampledAgent` cores, samples usable from
-    ``td = t + tau_ij``, the constant history delivered first. ``require_regular`` fails if
-    any period needed the saturated fallback."""
-    from agents.sampled import Sample, SampledAgent
-    from nhfleet.scenario import load_scenario
+                        *, require_regular: bool = False, step: str | None = None,
+                        offsets: bool = False, on_period: Any = None) -> np.ndarray:
+    """z (K+1, N, 5) of ``configs/<name>.toml`` under the lockstep rules, without a network
+    (:func:`net.lockstep.simulate_lockstep`, the same core the networked fleet uses).
+
+    ``require_regular`` fails if any period needed the saturated fallback. ``step`` selects
+    the period's implementation (``"c"``, ``"python"``; default: as an agent process would
+    choose). ``offsets`` applies the scenario's formation offsets (Eq. 34); without it a
+    formation scenario runs as plain consensus. ``on_period(k, agents)`` is called after
+    every period.
+    """
+    import dataclasses
+
+    from net.config.runtime import load_runtime
+    from net.config.scenario import load_scenario
+    from net.lockstep import simulate_lockstep
 
     sc = load_scenario(CONFIGS / f"{name}.toml")
-    A, tau, law = sc.law.adjacency, sc.law.tau, sc.law
-    agents = [SampledAgent(i + 1, A[i], law.p[i], law.q[i], law.k[i], sc.transform, sc.q0[i],
-                           hold=hold, period=h) for i in range(sc.n)]
-    for i, j in zip(*np.nonzero(A > 0), strict=True):
-        agents[i].deliver(j + 1, Sample(0.0, 0.0, tuple(agents[j].z()), (0.0,) * 5, -1))
-    for a in agents:
-        a.start()
-    K = round(duration / h)
-    Z = np.empty((K + 1, sc.n, 5))
-    for k in range(K + 1):
-        for j, a in enumerate(agents):
-            Z[k, j] = a.z()
-            for i in np.flatnonzero(A[:, j] > 0):
-                agents[i].deliver(j + 1, Sample(a.t + tau[i, j], a.t, tuple(a.z()),
-                                                tuple(a.zdot), k))
-        if k < K:
-            for a in agents:
-                a.advance_links(a.t)
-                ok = a.step()
-                assert ok or not require_regular, f"robot {a.robot} left the regular set"
-    return Z
+    if not offsets and sc.offsets is not None:
+        plain = dataclasses.replace(sc.law, offsets=None)
+        sc = dataclasses.replace(sc, law=plain, z0=sc.z0, q0=sc.q0)
+    sc = dataclasses.replace(sc, duration=duration)
+    rc = dataclasses.replace(load_runtime(sc), hold=hold, period_s=h)
+    run = simulate_lockstep(sc, rc, step=step, on_period=on_period)
+    assert not (require_regular and run.saturated_periods), \
+        f"{run.saturated_periods} periods left the regular set"
+    return run.z

@@ -1,0 +1,37 @@
+"""``nhfleet bench --json``: the document's schema on a tiny run (no timing is asserted)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+from runtime_helpers import NHFLEET, REPO
+
+REALTIME_KEYS = {"n", "publish_lag_p99_ms", "missing", "lost", "cpu_ms_per_robot_period",
+                 "agent_pss_mb", "delivery_error_p99_ms", "passed"}
+
+
+def test_bench_json_has_every_section_and_field(tmp_path) -> None:
+    out = tmp_path / "bench.json"
+    proc = subprocess.run(
+        [*NHFLEET, "bench", "--quick", "--sizes", "4", "--duration", "1", "--lockstep-n", "4",
+         "--sections", "realtime,lockstep,emulator,reference", "--json", str(out)],
+        capture_output=True, text=True, timeout=600, cwd=REPO)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    doc = json.loads(out.read_text())
+    assert {"machine", "realtime", "lockstep", "emulator", "reference"} <= set(doc)
+    assert doc["machine"]["cpus"] >= 1
+    row = doc["realtime"][0]
+    assert REALTIME_KEYS <= set(row) and row["n"] == 4
+    # a real run happened: every sample in, nothing lost, CPU and memory measured
+    assert row["missing"] == 0 and row["lost"] == 0
+    assert row["cpu_ms_per_robot_period"] > 0 and row["agent_pss_mb"] > 0
+    assert isinstance(row["passed"], bool)
+    ls = doc["lockstep"]
+    assert ls["zenoh_rtt"]["count"] > 0 and ls["zenoh_rtt"]["rtt_p50_ms"] > 0
+    assert {r["case"] for r in ls["runs"]} >= {"paper-case1-eq22", "paper-case2-eq31-tau0.5"}
+    assert all(r["speedup"] > 0 for r in ls["runs"])
+    emu = doc["emulator"]
+    assert emu["emulator_deliveries_per_s"] > 0 and emu["raw_msgs_per_s"] > 0
+    ref = doc["reference"]
+    assert ref and {"n", "law", "wall_s", "passed"} <= set(ref[0])
