@@ -28,24 +28,34 @@ The consensus term enters only through the in-degree ``d_i = sum_j a_ij`` and th
 neighbour sum ``S_i = sum_j a_ij z_j(t - tau_ij)``, so the same function serves a
 centralized solver (``S = A @ Z`` without delay) and a networked agent (``S`` from received
 messages).
+
+:class:`Law` keeps the graph sparse (``scipy.sparse`` CSR of ``a_ij`` and of ``tau_ij`` on
+the same pattern): its checks, degrees and neighbour sums cost time and memory linear in
+the number of links; the dense ``adjacency`` and ``tau`` matrices are built only when a
+caller asks for them.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from agents.chained import Transform, omega, omega_dot
 from agents.errors import AssumptionError
 from net.graph import (
+    as_csr,
     has_spanning_tree,
+    in_degrees,
     is_balanced,
     is_bidirectional,
     is_strongly_connected,
     laplacian,
     left_eigenvector,
+    out_degrees,
     validate_adjacency,
 )
 
@@ -180,97 +190,223 @@ def _as_vector(value: ArrayLike | None, n: int, name: str) -> Array:
     return arr
 
 
-@dataclass(frozen=True)
+def _link_rows(A: sp.csr_matrix) -> NDArray[np.intp]:
+    """The receiver ``i`` of every stored link of a CSR matrix, aligned with ``A.data``."""
+    return np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
+
+
+def _link_delays(tau: Any, A: sp.csr_matrix) -> Array:
+    """The delay of every link of ``A`` (aligned with ``A.data``) from any accepted ``tau``."""
+    n = A.shape[0]
+    rows, cols = _link_rows(A), A.indices
+    bad = ValueError(f"{PARAMETERS['tau']} must be {n} x {n}, finite and >= 0 s")
+    if tau is None:
+        return np.zeros(A.nnz)
+    if sp.issparse(tau):
+        if tau.shape != (n, n):
+            raise bad
+        T = sp.csr_matrix(tau, dtype=float, copy=True)
+        T.sum_duplicates()
+        if not np.all(np.isfinite(T.data)) or np.any(T.data < 0):
+            raise bad
+        T.sort_indices()
+        # look every link of A up among the stored entries of tau (missing: 0)
+        t_rows = _link_rows(T)
+        keys = t_rows.astype(np.int64) * n + T.indices
+        want = rows.astype(np.int64) * n + cols
+        out = np.zeros(A.nnz)
+        if keys.size:
+            pos = np.minimum(np.searchsorted(keys, want), keys.size - 1)
+            hit = keys[pos] == want
+            out[hit] = T.data[pos[hit]]
+        return out
+    arr = np.asarray(tau, dtype=float)
+    if arr.ndim == 0:
+        if not (np.isfinite(arr) and arr >= 0):
+            raise ValueError(f"{PARAMETERS['tau']} must be finite and >= 0 s, got {float(arr)}")
+        return np.full(A.nnz, float(arr))
+    if arr.ndim == 1:
+        if arr.shape != (n,) or not np.all(np.isfinite(arr)) or np.any(arr < 0):
+            raise ValueError(f"{PARAMETERS['tau']} per receiver must have {n} entries, "
+                             "finite and >= 0 s")
+        return arr[rows].copy()
+    if arr.shape != (n, n) or not np.all(np.isfinite(arr)) or np.any(arr < 0):
+        raise bad
+    return arr[rows, cols].copy()
+
+
 class Law:
     """One distributed law: graph, delays, pinning gains and formation offsets.
+
+    The graph is held as a sparse matrix (``scipy.sparse`` CSR of ``a_ij``, and the
+    delays ``tau_ij`` on the same pattern), so a fleet costs memory and time linear in its
+    number of links; the dense matrices of earlier versions are still there, built on first
+    use and cached.
+
+    Parameters
+    ----------
+    equation : int
+        Which printed law this is: 17, 22, 27 or 31 (see :data:`EQUATIONS`).
+    adjacency : array_like (N, N) or scipy.sparse matrix
+        Weights ``a_ij >= 0`` (robot ``i`` hears robot ``j``), no self-loops.
+    tau : None, float, array_like (N,), array_like (N, N) or scipy.sparse matrix
+        Constant delays in s: none, common to every link, per receiver (the paper's
+        ``tau_i``), or per link ``tau_ij`` (only its entries on links count).
+    p, q, k : float or array_like (N,), optional
+        Pinning gains on ``z1``, ``z4``, ``z5`` (Eqs. 22, 31); zero if omitted.
+    offsets : array_like (N, 2), optional
+        Formation offsets ``(p_ix, p_iy)`` in m (Section 4).
 
     Attributes
     ----------
     equation : int
-        Which printed law this is: 17, 22, 27 or 31 (see :data:`EQUATIONS`).
+        The printed law.
+    adjacency_sparse : scipy.sparse.csr_matrix, shape (N, N)
+        ``a_ij`` on the links (canonical CSR: sorted, no explicit zeros). Read-only.
+    tau_sparse : scipy.sparse.csr_matrix, shape (N, N)
+        ``tau_ij`` on exactly the pattern of :attr:`adjacency_sparse` (a zero delay is
+        an explicit entry), ``tau_sparse.data`` aligned with ``adjacency_sparse.data``.
     adjacency : ndarray, shape (N, N)
-        Weights ``a_ij`` (robot ``i`` hears robot ``j``).
+        Dense ``a_ij`` (built on first use; prefer the sparse form for large N).
     tau : ndarray, shape (N, N)
-        Per-link constant delays ``tau_ij`` in s (zero where there is no link).
+        Dense per-link delays, zero where there is no link (built on first use).
     p, q, k : ndarray, shape (N,)
         Pinning gains on ``z1``, ``z4``, ``z5``.
     offsets : ndarray, shape (N, 2) or None
-        Formation offsets ``(p_ix, p_iy)`` in m (Section 4); ``None`` for consensus.
+        Formation offsets in m; ``None`` for consensus.
     """
 
     equation: int
-    adjacency: Array
-    tau: Array = field(default=None)  # type: ignore[assignment]
-    p: Array = field(default=None)  # type: ignore[assignment]
-    q: Array = field(default=None)  # type: ignore[assignment]
-    k: Array = field(default=None)  # type: ignore[assignment]
-    offsets: Array | None = None
+    p: Array
+    q: Array
+    k: Array
+    offsets: Array | None
 
-    def __post_init__(self) -> None:
-        if self.equation not in EQUATIONS:
+    def __init__(
+        self,
+        equation: int,
+        adjacency: Any,
+        tau: Any = None,
+        p: ArrayLike | None = None,
+        q: ArrayLike | None = None,
+        k: ArrayLike | None = None,
+        offsets: ArrayLike | None = None,
+    ) -> None:
+        if equation not in EQUATIONS:
             raise ValueError(
-                f"law.equation = {self.equation!r}: must be one of {sorted(EQUATIONS)} "
+                f"law.equation = {equation!r}: must be one of {sorted(EQUATIONS)} "
                 "(the paper's Eqs. 17, 22, 27, 31)"
             )
-        A = validate_adjacency(self.adjacency, PARAMETERS["adjacency"])
+        put = super().__setattr__
+        put("equation", equation)
+        checked = validate_adjacency(adjacency, PARAMETERS["adjacency"])
+        dense = None
+        if not sp.issparse(checked):
+            dense = checked
+            A = as_csr(checked)
+        else:
+            A = checked
         n = A.shape[0]
-        object.__setattr__(self, "adjacency", A)
-        tau = np.zeros((n, n)) if self.tau is None else np.asarray(self.tau, dtype=float)
-        if tau.shape != (n, n) or not np.all(np.isfinite(tau)) or np.any(tau < 0):
-            raise ValueError(f"{PARAMETERS['tau']} must be {n} x {n}, finite and >= 0 s")
-        object.__setattr__(self, "tau", np.where(A > 0, tau, 0.0))
-        for name in ("p", "q", "k"):
-            vec = _as_vector(getattr(self, name), n, PARAMETERS[name])
+        tau_data = _link_delays(tau, A)
+        put("_A", A)
+        put("_tau", sp.csr_matrix((tau_data, A.indices.copy(), A.indptr.copy()), shape=(n, n)))
+        put("_cache", {} if dense is None else {"adjacency": dense})
+        for name, value in (("p", p), ("q", q), ("k", k)):
+            vec = _as_vector(value, n, PARAMETERS[name])
             if np.any(vec < 0):
                 raise ValueError(
                     f"{PARAMETERS[name]} has a negative gain; Theorems 2 and 4 need >= 0")
-            object.__setattr__(self, name, vec)
-        if self.offsets is not None:
-            off = np.asarray(self.offsets, dtype=float)
+            put(name, vec)
+        off = None
+        if offsets is not None:
+            off = np.asarray(offsets, dtype=float)
             if off.shape != (n, 2) or not np.all(np.isfinite(off)):
                 raise ValueError(
                     f"{PARAMETERS['offsets']} must be {n} pairs [p_x, p_y], got {off.shape}"
                 )
-            object.__setattr__(self, "offsets", off)
+        put("offsets", off)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise AttributeError(f"Law is immutable: cannot set {name!r}")
+
+    def __repr__(self) -> str:
+        return (f"Law(equation={self.equation}, robots={self.n}, links={self.links}, "
+                f"delays={'yes' if self.has_delay else 'no'})")
+
+    # ------------------------------------------------------------------ the graph
+    @property
+    def adjacency_sparse(self) -> sp.csr_matrix:
+        """``a_ij`` as a canonical CSR matrix (do not modify it)."""
+        return self._A  # type: ignore[attr-defined,no-any-return]
+
+    @property
+    def tau_sparse(self) -> sp.csr_matrix:
+        """``tau_ij`` on the links, CSR with the pattern of :attr:`adjacency_sparse`."""
+        return self._tau  # type: ignore[attr-defined,no-any-return]
+
+    @property
+    def adjacency(self) -> Array:
+        """Dense ``a_ij`` (N, N), built on first use and cached."""
+        cache = self._cache  # type: ignore[attr-defined]
+        if "adjacency" not in cache:
+            cache["adjacency"] = self._A.toarray()  # type: ignore[attr-defined]
+        return cache["adjacency"]  # type: ignore[no-any-return]
+
+    @property
+    def tau(self) -> Array:
+        """Dense per-link delays ``tau_ij`` (N, N) in s, zero off the links; cached."""
+        cache = self._cache  # type: ignore[attr-defined]
+        if "tau" not in cache:
+            cache["tau"] = self._tau.toarray()  # type: ignore[attr-defined]
+        return cache["tau"]  # type: ignore[no-any-return]
 
     @property
     def n(self) -> int:
         """Number of robots N."""
-        return int(self.adjacency.shape[0])
+        return int(self._A.shape[0])  # type: ignore[attr-defined]
+
+    @property
+    def links(self) -> int:
+        """Number of links ``a_ij > 0``."""
+        return int(self._A.nnz)  # type: ignore[attr-defined]
 
     @property
     def degree(self) -> Array:
         """In-degrees ``d_i = sum_j a_ij``."""
-        return self.adjacency.sum(axis=1)
+        cache = self._cache  # type: ignore[attr-defined]
+        if "degree" not in cache:
+            cache["degree"] = in_degrees(self._A)  # type: ignore[attr-defined]
+        return cache["degree"]  # type: ignore[no-any-return]
 
     @property
     def has_delay(self) -> bool:
         """True if any link has a positive delay."""
-        return bool(np.any(self.tau > 0))
+        return bool(np.any(self._tau.data > 0))  # type: ignore[attr-defined]
 
     @property
     def theorem(self) -> str:
         """The theorem of the paper this law relies on."""
         return EQUATIONS[self.equation].theorem
 
+    # ------------------------------------------------------------------ the theorems
     def check(self) -> list[Violation]:
-        """Every way this configuration breaks its theorem's assumptions (empty if none)."""
+        """Every way this configuration breaks its theorem's assumptions (empty if none).
+
+        Linear in the number of links (:mod:`net.graph` on the sparse graph).
+        """
         spec = EQUATIONS[self.equation]
-        A = self.adjacency
+        A = self.adjacency_sparse
         where = f"law ({self.equation}) relies on {spec.theorem}"
         out: list[str] = []
         if spec.assumption == 1:
             if not has_spanning_tree(A):
                 out.append(f"{where}, Assumption 1: {{adjacency}} has no directed spanning tree")
             if not is_balanced(A):
-                rows, cols = A.sum(axis=1), A.sum(axis=0)
-                out.append(
-                    f"{where}, Assumption 1: {{adjacency}} is not balanced (in-degrees "
-                    f"{np.round(rows, 6).tolist()} != out-degrees {np.round(cols, 6).tolist()})"
-                )
+                out.append(f"{where}, Assumption 1: {{adjacency}} is not balanced "
+                           f"({_degree_mismatch(in_degrees(A), out_degrees(A))})")
         else:
             if not is_bidirectional(A):
-                i, j = np.argwhere(~np.isclose(A, A.T, rtol=0, atol=1e-12))[0]
+                i, j = _first_asymmetry(A)
                 out.append(
                     f"{where}, Assumption 2: {{adjacency}} is not bidirectional "
                     f"(a_{i + 1}{j + 1} = {A[i, j]} but a_{j + 1}{i + 1} = {A[j, i]})"
@@ -313,12 +449,15 @@ class Law:
             raise AssumptionError("; ".join(problems) + (
                 f". {how_to_override}" if how_to_override else "."))
 
+    # ------------------------------------------------------------------ the law
     def neighbour_sum(self, Z: ArrayLike) -> Array:
-        """``S = A Z``: the undelayed neighbour sums for a fleet state ``Z`` of shape (N, 5)."""
-        return self.adjacency @ np.asarray(Z, dtype=float)
+        """``S = A Z``: the undelayed neighbour sums for a fleet state ``Z`` of shape (N, 5)
+        (a sparse product: cost linear in the links)."""
+        return np.asarray(self.adjacency_sparse @ np.asarray(Z, dtype=float))
 
-    def fleet_input(self, t: float, Z: ArrayLike, S: ArrayLike, tf: Transform) -> Array:
-        """The law for every robot: ``u`` (N, 3) from states ``Z`` (N, 5) and sums ``S`` (N, 5)."""
+    def fleet_input(self, t: ArrayLike, Z: ArrayLike, S: ArrayLike, tf: Transform) -> Array:
+        """The law for every robot: ``u`` (..., N, 3) from states ``Z`` (..., N, 5) and sums
+        ``S`` (..., N, 5); ``t`` a float, or an array broadcasting against ``Z[..., 0]``."""
         return control_input(t, Z, S, self.degree, self.p, self.q, self.k, tf)
 
     def predicted_consensus(self, Z0: ArrayLike) -> Array | None:
@@ -339,16 +478,38 @@ class Law:
         spec = EQUATIONS[self.equation]
         if spec.pinning:
             return np.zeros(3)
-        A = self.adjacency
+        A = self.adjacency_sparse
         if not self.has_delay:
             if not has_spanning_tree(A):
                 return None
             return left_eigenvector(A) @ Z0
         if not (is_balanced(A) and is_strongly_connected(A)):
             return None
-        weight = 1.0 + (A * self.tau).sum(axis=0)
+        weight = 1.0 + out_degrees(A.multiply(self.tau_sparse))
         return weight @ Z0 / weight.sum()
 
     def laplacian(self) -> Array:
-        """The Laplacian ``L = D - A`` of this law's graph."""
+        """The Laplacian ``L = D - A`` of this law's graph (dense; ``net.graph.laplacian``
+        of :attr:`adjacency_sparse` gives the sparse one)."""
         return laplacian(self.adjacency)
+
+
+def _degree_mismatch(rows: Array, cols: Array, shown: int = 20) -> str:
+    """``in-degrees [...] != out-degrees [...]`` for a small fleet, the first robots that
+    differ for a large one (a message never grows with N)."""
+    if rows.size <= shown:
+        return (f"in-degrees {np.round(rows, 6).tolist()} != "
+                f"out-degrees {np.round(cols, 6).tolist()}")
+    bad = np.flatnonzero(~np.isclose(rows, cols, rtol=0, atol=1e-12))
+    first = ", ".join(f"robot {i + 1}: {rows[i]:.6g} in, {cols[i]:.6g} out" for i in bad[:3])
+    more = f"; {bad.size - 3} more robots differ" if bad.size > 3 else ""
+    return f"in-degree != out-degree at {first}{more}"
+
+
+def _first_asymmetry(A: sp.csr_matrix) -> tuple[int, int]:
+    """The first ``(i, j)`` in row-major order with ``|a_ij - a_ji| > 1e-12``."""
+    D = sp.coo_matrix(A - A.T)
+    bad = np.abs(D.data) > 1e-12
+    rows, cols = D.row[bad], D.col[bad]
+    k = int(np.lexsort((cols, rows))[0])
+    return int(rows[k]), int(cols[k])

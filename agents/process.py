@@ -29,6 +29,7 @@ so a crashed agent's last counters are known.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from typing import Any
@@ -72,7 +73,19 @@ class _MismatchError(Exception):
 
 
 def _floats(a: Any) -> tuple[float, ...]:
-    return tuple(float(x) for x in np.asarray(a, dtype=float).reshape(-1))
+    # tolist() gives Python floats in one call (a loop of float() over numpy is ~5x slower)
+    return tuple(np.asarray(a, dtype=float).reshape(-1).tolist())
+
+
+def _all_finite(values: tuple[float, ...]) -> bool:
+    return all(map(math.isfinite, values))
+
+
+def _finite_or_zero(a: Any) -> tuple[float, ...]:
+    """The values as floats, a non-finite one replaced by 0 (never put inf/nan on the wire)."""
+    values = _floats(a)
+    return values if _all_finite(values) else tuple(
+        x if math.isfinite(x) else 0.0 for x in values)
 
 
 class Agent:
@@ -214,10 +227,10 @@ class Agent:
         core = self.core
         with np.errstate(all="ignore"):
             z, q = _floats(core.z()), _floats(core.q())
-            m1, m2 = core.margins()
+            margins = core.margins()
             nu = core.nu()
         held = False
-        if all(np.isfinite(z)) and all(np.isfinite(q)):
+        if _all_finite(z) and _all_finite(q):
             self._last_finite = (z, q)
         elif self._last_finite is not None:
             # the core never keeps a non-finite state; this is the last line of defence:
@@ -225,14 +238,11 @@ class Agent:
             self.unpublishable += 1
             z, q = self._last_finite
             held = True
-        zdot = _floats(core.zdot) if not held else (0.0,) * 5
-
-        def fin(v: Any) -> tuple[float, ...]:
-            return tuple(float(x) if np.isfinite(x) else 0.0 for x in np.asarray(v).reshape(-1))
-
+        zdot = _finite_or_zero(core.zdot) if not held else (0.0,) * 5
         msg = State(
-            robot=self.robot, seq=core.k, t=core.t, z=z, q=q, zdot=fin(zdot), u=fin(core.u),
-            nu=fin(nu), margins=fin([m1, m2]), margins_min=fin(core.margins_min),
+            robot=self.robot, seq=core.k, t=core.t, z=z, q=q, zdot=zdot,
+            u=_finite_or_zero(core.u), nu=_finite_or_zero(nu),
+            margins=_finite_or_zero(margins), margins_min=_finite_or_zero(core.margins_min),
             saturated=bool(self._saturated_last) or held, chart=int(core.state.chart[0]),
             stale=[int(j) for j in core.stale], last=final, tw=time.time(),
         )

@@ -3,17 +3,27 @@
 Conventions follow the paper: ``a_ij > 0`` iff robot ``i`` receives from robot ``j``
 (the edge ``(j, i)``); the in-degree is ``d_i = sum_j a_ij`` and ``L = D - A``. Robots are
 indexed ``0..N-1`` in arrays and reported as ``1..N`` in every message.
+
+Every function accepts a dense ``(N, N)`` array (or nested lists) **or** a
+``scipy.sparse`` matrix. On sparse input nothing ``N x N`` is ever formed: the
+connectivity checks use :mod:`scipy.sparse.csgraph` (strongly connected components, so
+each check costs ``O(N + links)``), balance and symmetry use sparse row and column sums,
+and :func:`left_eigenvector` solves one sparse linear system for large ``N``.
 """
 
 from __future__ import annotations
 
-from collections import deque
+from typing import Any
 
 import numpy as np
+import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
+from scipy.sparse import csgraph
+from scipy.sparse.linalg import spsolve
 
 __all__ = [
     "validate_adjacency",
+    "as_csr",
     "laplacian",
     "reachable_from",
     "has_spanning_tree",
@@ -23,13 +33,42 @@ __all__ = [
     "is_strongly_connected",
     "left_eigenvector",
     "edges",
+    "in_degrees",
+    "out_degrees",
+    "DENSE_LIMIT",
 ]
 
 Array = NDArray[np.float64]
+#: An adjacency matrix: dense (N, N) or any ``scipy.sparse`` matrix.
+Adjacency = ArrayLike | sp.spmatrix | sp.sparray
+
+#: Largest N for which :func:`left_eigenvector` of a sparse graph densifies (an N x N
+#: eigen-decomposition); above it a sparse solve is used.
+DENSE_LIMIT = 500
 
 
-def validate_adjacency(A: ArrayLike, name: str = "graph.adjacency") -> Array:
+def _is_sparse(A: Any) -> bool:
+    return sp.issparse(A)
+
+
+def as_csr(A: Adjacency) -> sp.csr_matrix:
+    """``A`` as a canonical float CSR matrix (sorted indices, duplicates summed, no explicit
+    zeros). A sparse input is converted without densifying."""
+    if _is_sparse(A):
+        M = sp.csr_matrix(A, dtype=float, copy=True)
+    else:
+        M = sp.csr_matrix(np.asarray(A, dtype=float))
+    M.sum_duplicates()
+    M.eliminate_zeros()
+    M.sort_indices()
+    return M
+
+
+def validate_adjacency(A: Adjacency, name: str = "graph.adjacency") -> Any:
     """Return ``A`` as a float array after checking it is a weighted adjacency matrix.
+
+    A dense input is returned as a dense ndarray, a sparse one as a canonical CSR matrix
+    (:func:`as_csr`).
 
     Raises
     ------
@@ -37,6 +76,31 @@ def validate_adjacency(A: ArrayLike, name: str = "graph.adjacency") -> Array:
         If ``A`` is not square N x N with N >= 2, has a negative or non-finite weight, or
         a self-loop (``a_ii != 0``, which Section 2.1 forbids). The message names ``name``.
     """
+    if _is_sparse(A):
+        shape = A.shape
+        if len(shape) != 2 or shape[0] != shape[1]:
+            raise ValueError(f"{name} must be a square N x N matrix, got shape {shape}")
+        if shape[0] < 2:
+            raise ValueError(f"{name} must describe N >= 2 robots, got N = {shape[0]}")
+        M = sp.csr_matrix(A, dtype=float, copy=True)
+        M.sum_duplicates()
+        M.sort_indices()
+        if not np.all(np.isfinite(M.data)):
+            raise ValueError(f"{name} has a non-finite weight")
+        rows = np.repeat(np.arange(shape[0]), np.diff(M.indptr))
+        neg = np.flatnonzero(M.data < 0)
+        if neg.size:
+            k = int(neg[0])  # CSR order is row-major: the first one as np.argwhere finds it
+            raise ValueError(f"{name}[{rows[k]}][{M.indices[k]}] = {M.data[k]} is negative; "
+                             "weights must be >= 0")
+        loops = np.flatnonzero((rows == M.indices) & (M.data != 0))
+        if loops.size:
+            i = int(rows[loops[0]])
+            raise ValueError(
+                f"{name}[{i}][{i}] = {M.data[loops[0]]}: self-loops are not allowed "
+                "(Section 2.1); set it to 0")
+        M.eliminate_zeros()
+        return M
     A = np.asarray(A, dtype=float)
     if A.ndim != 2 or A.shape[0] != A.shape[1]:
         raise ValueError(f"{name} must be a square N x N matrix, got shape {A.shape}")
@@ -56,62 +120,115 @@ def validate_adjacency(A: ArrayLike, name: str = "graph.adjacency") -> Array:
     return A
 
 
-def laplacian(A: ArrayLike) -> Array:
-    """Laplacian ``L = D - A`` with the in-degree matrix ``D = diag(sum_j a_ij)``."""
+def in_degrees(A: Adjacency) -> Array:
+    """Row sums ``d_i = sum_j a_ij`` (the in-degrees of Section 2.1)."""
+    if _is_sparse(A):
+        return np.asarray(A.sum(axis=1), dtype=float).ravel()
+    return np.asarray(A, dtype=float).sum(axis=1)
+
+
+def out_degrees(A: Adjacency) -> Array:
+    """Column sums ``sum_i a_ij``: what robot ``j`` gives to the others (out-degrees)."""
+    if _is_sparse(A):
+        return np.asarray(A.sum(axis=0), dtype=float).ravel()
+    return np.asarray(A, dtype=float).sum(axis=0)
+
+
+def laplacian(A: Adjacency) -> Any:
+    """Laplacian ``L = D - A`` with the in-degree matrix ``D = diag(sum_j a_ij)``.
+
+    Dense in, dense out; a sparse ``A`` gives a sparse CSR ``L``.
+    """
+    if _is_sparse(A):
+        M = as_csr(A)
+        return sp.csr_matrix(sp.diags(in_degrees(M)) - M)
     A = np.asarray(A, dtype=float)
     return np.diag(A.sum(axis=1)) - A
 
 
-def edges(A: ArrayLike) -> list[tuple[int, int]]:
-    """Directed links ``(j, i)`` (sender ``j``, receiver ``i``, 0-based) for every ``a_ij > 0``."""
+def edges(A: Adjacency) -> list[tuple[int, int]]:
+    """Directed links ``(j, i)`` (sender ``j``, receiver ``i``, 0-based) for every ``a_ij > 0``,
+    in row-major order of ``A``."""
+    if _is_sparse(A):
+        M = as_csr(A)
+        rows = np.repeat(np.arange(M.shape[0]), np.diff(M.indptr))
+        keep = M.data > 0
+        return [(int(j), int(i)) for i, j in zip(rows[keep], M.indices[keep], strict=True)]
     A = np.asarray(A)
     return [(int(j), int(i)) for i, j in np.argwhere(A > 0)]
 
 
-def reachable_from(A: ArrayLike, root: int) -> set[int]:
+def _flow(A: Adjacency) -> sp.csr_matrix:
+    """The information-flow digraph: entry ``(j, i)`` for every link ``a_ij > 0``."""
+    M = as_csr(A)
+    M.data = (M.data > 0).astype(float)
+    M.eliminate_zeros()
+    return sp.csr_matrix(M.T)
+
+
+def reachable_from(A: Adjacency, root: int) -> set[int]:
     """Robots reached from ``root`` along directed paths (information flows ``j -> i``)."""
-    A = np.asarray(A)
-    seen = {root}
-    todo = deque([root])
-    while todo:
-        j = todo.popleft()
-        for i in np.flatnonzero(A[:, j] > 0):
-            if int(i) not in seen:
-                seen.add(int(i))
-                todo.append(int(i))
-    return seen
+    order = csgraph.breadth_first_order(_flow(A), int(root), directed=True,
+                                        return_predecessors=False)
+    return {int(i) for i in order}
 
 
-def spanning_tree_roots(A: ArrayLike) -> list[int]:
-    """Robots (0-based) from which a directed path reaches every other robot."""
-    n = np.asarray(A).shape[0]
-    return [r for r in range(n) if len(reachable_from(A, r)) == n]
+def _source_components(A: Adjacency) -> tuple[int, Any, list[int]]:
+    """Strongly connected components of the flow digraph and those no other one feeds."""
+    G = _flow(A)
+    count, labels = csgraph.connected_components(G, directed=True, connection="strong")
+    coo = G.tocoo()
+    fed = np.zeros(count, dtype=bool)
+    cross = labels[coo.row] != labels[coo.col]
+    fed[labels[coo.col[cross]]] = True
+    return count, labels, [int(c) for c in np.flatnonzero(~fed)]
 
 
-def has_spanning_tree(A: ArrayLike) -> bool:
+def spanning_tree_roots(A: Adjacency) -> list[int]:
+    """Robots (0-based) from which a directed path reaches every other robot.
+
+    They are the robots of the condensation's only source component (a strongly
+    connected component no other one feeds); with several sources there is no root.
+    """
+    _, labels, sources = _source_components(A)
+    if len(sources) != 1:
+        return []
+    return [int(i) for i in np.flatnonzero(labels == sources[0])]
+
+
+def has_spanning_tree(A: Adjacency) -> bool:
     """True if the digraph has a directed spanning tree (some root reaches all)."""
-    return bool(spanning_tree_roots(A))
+    return len(_source_components(A)[2]) == 1
 
 
-def is_strongly_connected(A: ArrayLike) -> bool:
+def is_strongly_connected(A: Adjacency) -> bool:
     """True if every robot reaches every other one along directed paths."""
-    return len(spanning_tree_roots(A)) == np.asarray(A).shape[0]
+    return _source_components(A)[0] == 1
 
 
-def is_balanced(A: ArrayLike, tol: float = 1e-12) -> bool:
+def is_balanced(A: Adjacency, tol: float = 1e-12) -> bool:
     """True if ``1^T L = 0``: every robot's in-degree equals its out-degree."""
-    A = np.asarray(A, dtype=float)
-    return bool(np.allclose(A.sum(axis=0), A.sum(axis=1), rtol=0, atol=tol))
+    return bool(np.allclose(out_degrees(A), in_degrees(A), rtol=0, atol=tol))
 
 
-def is_bidirectional(A: ArrayLike, tol: float = 1e-12) -> bool:
+def is_bidirectional(A: Adjacency, tol: float = 1e-12) -> bool:
     """True if the graph is bidirectional with ``a_ij = a_ji`` (Section 2.1), i.e. ``A = A^T``."""
+    if _is_sparse(A):
+        D = as_csr(A)
+        D = sp.csr_matrix(D - D.T)
+        return bool(D.nnz == 0 or np.max(np.abs(D.data)) <= tol)
     A = np.asarray(A, dtype=float)
     return bool(np.allclose(A, A.T, rtol=0, atol=tol))
 
 
-def left_eigenvector(A: ArrayLike) -> Array:
+def left_eigenvector(A: Adjacency) -> Array:
     """The vector ``w`` of Lemma 1: ``w^T L = 0`` and ``w^T 1 = 1``.
+
+    Small graphs (dense input, or sparse with ``N <= DENSE_LIMIT``) use the
+    eigen-decomposition of ``L^T``. A large sparse graph uses ``w = 1/N`` if it is balanced
+    (``1^T L = 0``), otherwise one sparse solve of ``L^T w = 0`` with one equation replaced
+    by ``1^T w = 1``: zero is a simple eigenvalue of ``L`` (a spanning tree), its left null
+    space is ``span(w)`` and ``1^T w != 0``, so that system is non-singular.
 
     Raises
     ------
@@ -119,10 +236,20 @@ def left_eigenvector(A: ArrayLike) -> Array:
         If the graph has no spanning tree: zero is then not a simple eigenvalue of ``L``
         and ``w`` is not unique.
     """
-    A = np.asarray(A, dtype=float)
     if not has_spanning_tree(A):
         raise ValueError("the graph has no spanning tree: the consensus vector w is not unique")
-    L = laplacian(A)
+    if _is_sparse(A) and A.shape[0] > DENSE_LIMIT:
+        n = A.shape[0]
+        if is_balanced(A):
+            return np.full(n, 1.0 / n)
+        M = sp.lil_matrix(laplacian(A).T)
+        M[0, :] = np.ones(n)
+        rhs = np.zeros(n)
+        rhs[0] = 1.0
+        w = np.asarray(spsolve(sp.csc_matrix(M), rhs), dtype=float)
+        return w / w.sum()
+    dense = A.toarray() if _is_sparse(A) else np.asarray(A, dtype=float)
+    L = laplacian(dense)
     vals, vecs = np.linalg.eig(L.T)
     w = np.real(vecs[:, np.argmin(np.abs(vals))])
     return w / w.sum()

@@ -72,6 +72,8 @@ COMMANDS: tuple[Command, ...] = (
     Command("compare", "nhfleet.report", "overlay the z profiles of several runs",
             add="add_compare_arguments", run="compare_main"),
     Command("bench", "nhfleet.bench", "benchmarks: reference solver, agents, fleets"),
+    Command("scenario", "nhfleet.generate",
+            "write a scenario: N robots, a graph that meets the law's assumptions"),
     Command("compose", "nhfleet.compose",
             "write a docker-compose file: one container per fleet process"),
     *FLEET.values(),

@@ -1,6 +1,7 @@
 """The centralized reference solver: the whole fleet's closed loop in one process.
 
-* ``model="z"`` integrates the transformed closed loop (4) under the law, as the paper did.
+* ``model="z"`` integrates the transformed closed loop (4) under the law (17), (22), (27)
+  or (31) (the consensus systems (18), (23), (28)), as the paper did.
 * ``model="plant"`` integrates every robot's plant (2), its input ``nu`` obtained from the
   law through the inverse feedback of (3) (:mod:`agents.plant_integrator`): the paper's
   claims tested on the robots themselves.
@@ -12,36 +13,69 @@ the time axis is cut at every breakpoint where the solution may lose smoothness 
 delays, up to :data:`BREAKPOINT_ORDER` terms) and at least every ``min tau``, so on each
 segment the delayed arguments fall in already-solved segments, whose 7th-order dense
 output serves as the history.
+
+What scales (``model="z"``). The neighbour sums ``S_i = sum_j a_ij z_j(t - tau_ij)`` are
+sparse products over the law's CSR graph (:attr:`agents.law.Law.adjacency_sparse`), the
+links grouped by distinct delay value: per right-hand side, one history evaluation per
+distinct delay, vectorised over the senders of that delay (all robots for a common delay,
+each receiver group's neighbours for per-receiver delays), so a common delay costs one
+dense-output evaluation of the fleet state, never one per link. The dense output is kept
+only for the last ``max tau`` (the DDE's memory) and the output grid is filled segment by
+segment, so time and memory are linear in robots and links (plus the output arrays,
+``T x N x 5``: choose ``output_dt_s`` accordingly). Many distinct delays cost one group
+each per evaluation; past :data:`MAX_BREAKPOINT_SUMS` delay sums the breakpoint order is
+lowered (see :func:`breakpoints`). Up to :data:`DENSE_COUPLING_MAX` robots the sums are
+formed with dense matrices instead, the arithmetic of earlier versions (``coupling=``
+chooses), and BLAS is held at one thread during a solve (:func:`_one_blas_thread`).
+
+``model="plant"`` shares the sums but not the rest:
+:func:`~agents.plant_integrator.integrate_plant` watches one chart event per robot, the
+whole history is kept and the output is built sample by sample, so its cost grows faster
+than N: it is meant for small fleets (tens of robots).
 """
 
 from __future__ import annotations
 
 import argparse
 import bisect
+import contextlib
+import ctypes
 import itertools
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+import scipy.sparse as sp
 from numpy.typing import NDArray
-from scipy.integrate import solve_ivp
+from scipy.integrate import DOP853
 
 from agents.chained import chained_rhs, u_to_nu, z_to_q
+from agents.law import Law
 from agents.plant_integrator import DEFAULT_DELTA, ChartSegment, PlantState, integrate_plant
 from net.config.scenario import Scenario, load_scenario, warn_unproven
 
-__all__ = ["Model", "ReferenceResult", "solve_reference", "breakpoints", "BREAKPOINT_ORDER",
-           "run_reference", "add_arguments", "run"]
+__all__ = ["Model", "CouplingMode", "ReferenceResult", "solve_reference", "breakpoints",
+           "BREAKPOINT_ORDER", "MAX_BREAKPOINT_SUMS", "DENSE_COUPLING_MAX", "run_reference",
+           "add_arguments", "run"]
 
 Array = NDArray[np.float64]
+Index = NDArray[np.intp]
 Model = Literal["z", "plant"]
+CouplingMode = Literal["auto", "sparse", "dense"]
 
 #: Highest number of delays summed into a breakpoint: the solution of a DDE with a
 #: constant history gains one order of smoothness per delay crossed, so past a few
 #: orders a kink no longer limits an 8th-order method at the tolerances used here.
 BREAKPOINT_ORDER = 6
+#: Most delay sums :func:`breakpoints` enumerates at one order; with many distinct delays
+#: the order is lowered until the sums fit (the kinks left out are of higher order, and
+#: the adaptive step control sees them).
+MAX_BREAKPOINT_SUMS = 20_000
+#: Largest fleet whose neighbour sums ``solve_reference(coupling="auto")`` forms with dense
+#: matrices (the arithmetic of earlier versions); above it they are sparse.
+DENSE_COUPLING_MAX = 32
 
 
 @dataclass(frozen=True)
@@ -57,15 +91,45 @@ class ReferenceResult:
     nfev: int
 
 
+def _delay_sums(taus: Sequence[float], t_end: float, order: int,
+                limit: int) -> set[float] | None:
+    """Every ``sum_k n_k tau_k < t_end`` with ``1 <= sum_k n_k <= order`` (each sum added in
+    ascending order of the delays), or ``None`` past ``limit`` sums."""
+    out: set[float] = set()
+    stack = [(0, 0.0, 0)]
+    count = 0
+    while stack:
+        first, partial, depth = stack.pop()
+        if depth == order:
+            continue
+        for k in range(first, len(taus)):
+            total = partial + taus[k]
+            if total >= t_end:
+                break  # the delays ascend: every later one is past t_end too
+            out.add(total)
+            count += 1
+            if count > limit:
+                return None
+            stack.append((k, total, depth + 1))
+    return out
+
+
 def breakpoints(delays: Array, t_end: float, order: int = BREAKPOINT_ORDER) -> list[float]:
     """Times ``sum_k n_k tau_k < t_end`` with ``sum_k n_k <= order``, with 0 and ``t_end``,
-    refined so that no segment is longer than the smallest positive delay."""
+    refined so that no segment is longer than the smallest positive delay.
+
+    ``delays`` may hold any number of values (e.g. the per-link delays); only the distinct
+    positive ones count. If more than :data:`MAX_BREAKPOINT_SUMS` sums fall before
+    ``t_end`` the order is lowered until they fit (down to 0: the ``min tau`` grid alone).
+    """
     taus = sorted({float(x) for x in np.ravel(delays) if x > 0})
     points = {0.0, float(t_end)}
-    for r in range(1, order + 1 if taus else 1):
-        for combo in itertools.combinations_with_replacement(taus, r):
-            if sum(combo) < t_end:
-                points.add(float(sum(combo)))
+    if taus:
+        for r in range(order, -1, -1):
+            sums = _delay_sums(taus, float(t_end), r, MAX_BREAKPOINT_SUMS)
+            if sums is not None:
+                points |= sums
+                break
     grid = sorted(points)
     if not taus:
         return grid
@@ -82,8 +146,98 @@ def breakpoints(delays: Array, t_end: float, order: int = BREAKPOINT_ORDER) -> l
     return merged
 
 
+# ---------------------------------------------------------------------------- coupling
+@dataclass(frozen=True)
+class _Group:
+    """The links of one delay value ``d``: ``S[rows] += M @ Z(t - d)[cols]``.
+
+    ``rows`` / ``cols`` are ``None`` when they are every robot (no gather, no scatter);
+    ``flat`` indexes the senders' five components in the flat fleet state. ``M`` is a CSR
+    matrix, or a dense ``N x N`` array in the dense coupling.
+    """
+
+    d: float
+    rows: Index | None
+    cols: Index | None
+    flat: Index | None
+    M: Any
+
+
+class _Coupling:
+    """The delayed neighbour sums ``S_i = sum_j a_ij z_j(t - tau_ij)`` of the law, links
+    grouped by exact delay value (ascending).
+
+    ``dense=False``: sparse CSR blocks of the law's sparse graph, gathered on each group's
+    senders and scattered on its receivers (linear in the links). ``dense=True``: one
+    ``N x N`` matrix per delay, summed into ``S = 0 + sum_d A_d Z(t - d)`` exactly as the
+    solver of earlier versions did (bit-identical results on small fleets).
+    """
+
+    def __init__(self, law: Law, dense: bool = False) -> None:
+        A, tau = law.adjacency_sparse, law.tau_sparse.data
+        n = law.n
+        rows_all = np.repeat(np.arange(n), np.diff(A.indptr))
+        self.n, self.dense = n, dense
+        self.groups: list[_Group] = []
+        for d in np.unique(tau):
+            m = tau == d
+            r, c, w = rows_all[m], A.indices[m], A.data[m]
+            if dense:
+                Md = np.zeros((n, n))
+                Md[r, c] = w
+                self.groups.append(_Group(float(d), None, None, None, Md))
+                continue
+            R, J = np.unique(r), np.unique(c)
+            rows = None if R.size == n else R
+            cols = None if J.size == n else J
+            ri = r if rows is None else np.searchsorted(R, r)
+            ci = c if cols is None else np.searchsorted(J, c)
+            M = sp.csr_matrix((w, (ri, ci)), shape=(n if rows is None else R.size,
+                                                     n if cols is None else J.size))
+            M.sort_indices()
+            flat = None if cols is None else (5 * cols[:, None] + np.arange(5)).ravel()
+            self.groups.append(_Group(float(d), rows, cols, flat, M))
+        self.delays = np.array([g.d for g in self.groups if g.d > 0])
+        self.tau_max = float(self.delays.max()) if self.delays.size else 0.0
+
+    def sums(self, t: Any, Z: Array, past: Callable[[Any, _Group], Array]) -> Array:
+        """``S`` for the state ``Z`` (..., N, 5) at ``t`` (a float, or times (T, 1)
+        matching ``Z``'s leading axis); ``past(s, group)`` gives ``Z(s)`` of the group's
+        senders, shaped like ``Z[..., cols, :]``."""
+        S: Array | None = np.zeros(Z.shape[:-2] + (self.n, 5)) if self.dense else None
+        for g in self.groups:
+            if g.d == 0.0:
+                Zd = Z if g.cols is None else Z[..., g.cols, :]
+            else:
+                Zd = past(t - g.d, g)
+            P = _product(g.M, Zd)
+            if S is None and g.rows is None:
+                S = P
+                continue
+            if S is None:
+                S = np.zeros(Z.shape[:-2] + (self.n, 5))
+            if g.rows is None:
+                S += P
+            else:
+                S[..., g.rows, :] += P
+        return np.zeros(Z.shape[:-2] + (self.n, 5)) if S is None else S
+
+
+def _product(M: Any, Z: Array) -> Array:
+    """``M @ Z`` for ``Z`` (J, 5) or, batched over time, (T, J, 5)."""
+    if Z.ndim == 2:
+        return np.asarray(M @ Z)
+    if not sp.issparse(M):
+        return np.stack([M @ Zt for Zt in Z])
+    T, J, _ = Z.shape
+    out = np.asarray(M @ Z.transpose(1, 0, 2).reshape(J, T * 5))
+    return out.reshape(M.shape[0], T, 5).transpose(1, 0, 2)
+
+
+# ---------------------------------------------------------------------------- histories
 class _History:
-    """Chained-form fleet state ``Z(s)`` from solved segments; ``Z(0)`` for ``s <= 0``."""
+    """Chained-form fleet state ``Z(s)`` from solved segments; ``Z(0)`` for ``s <= 0``
+    (any callables: the plant model's chart segments)."""
 
     def __init__(self, z0: Array) -> None:
         self.z0 = z0
@@ -101,12 +255,219 @@ class _History:
         return self.evals[k](s)
 
 
+@dataclass(frozen=True)
+class _Step:
+    """One DOP853 step's 7th-order dense output (``scipy``'s ``Dop853DenseOutput``)."""
+
+    t_old: float
+    h: float
+    F: Array
+    y_old: Array
+
+    def at(self, s: Any, flat: Index | None) -> Array:
+        """The interpolant at ``s`` (float, or (T,) array), restricted to ``flat``: the same
+        arithmetic as ``Dop853DenseOutput._call_impl``, on the wanted components only."""
+        F = self.F if flat is None else self.F[:, flat]
+        y0 = self.y_old if flat is None else self.y_old[flat]
+        x = (np.asarray(s) - self.t_old) / self.h
+        if x.ndim == 0:
+            y = np.zeros_like(y0)
+        else:
+            x = x[:, None]
+            y = np.zeros((x.shape[0], y0.size))
+        for i, f in enumerate(F[::-1]):
+            y += f
+            if i % 2 == 0:
+                y *= x
+            else:
+                y *= 1 - x
+        y += y0
+        return y
+
+
+class _StepHistory:
+    """``Z(s)`` from the dense output of the solved DOP853 steps, ``Z(0)`` for ``s <= 0``,
+    looked up as ``scipy``'s ``OdeSolution`` of each segment would (a time on a step
+    boundary belongs to the earlier step, a segment start to the new segment); segments
+    older than the DDE's memory are dropped (:meth:`forget_before`)."""
+
+    def __init__(self, z0: Array) -> None:
+        self.z0 = z0.reshape(-1)
+        self.starts: list[float] = []
+        self.ends: list[float] = []
+        self.ts: list[Array] = []
+        self.steps: list[list[_Step]] = []
+
+    def add(self, ts: Sequence[float], steps: list[_Step]) -> None:
+        """A solved segment: its step times ``ts`` (len(steps) + 1) and dense outputs."""
+        self.starts.append(float(ts[0]))
+        self.ends.append(float(ts[-1]))
+        self.ts.append(np.asarray(ts, dtype=float))
+        self.steps.append(steps)
+
+    def forget_before(self, t: float) -> None:
+        """Drop the segments that end before ``t`` (always keep the last one)."""
+        while len(self.ends) > 1 and self.ends[0] < t:
+            for seq in (self.starts, self.ends, self.ts, self.steps):
+                seq.pop(0)
+
+    def _step(self, s: float) -> _Step:
+        k = bisect.bisect_right(self.starts, s) - 1
+        if k < 0:
+            raise RuntimeError(f"reference solver: history at s = {s} s was dropped")
+        ts = self.ts[k]
+        j = int(np.searchsorted(ts, s, side="left")) - 1
+        return self.steps[k][min(max(j, 0), len(self.steps[k]) - 1)]
+
+    def at(self, s: Any, flat: Index | None = None) -> Array:
+        """The flat state (its ``flat`` components) at ``s``: a float gives (m,), an
+        array of times (T,) gives (T, m), evaluated one step at a time."""
+        if np.ndim(s) == 0:
+            if s <= 0.0 or not self.steps:
+                return self.z0 if flat is None else self.z0[flat]
+            return self._step(float(s)).at(s, flat)
+        s = np.asarray(s, dtype=float)
+        m = self.z0.size if flat is None else flat.size
+        out = np.empty((s.size, m))
+        pending: dict[int, tuple[_Step, list[int]]] = {}
+        for idx, si in enumerate(s):
+            if si <= 0.0 or not self.steps:
+                out[idx] = self.z0 if flat is None else self.z0[flat]
+                continue
+            step = self._step(float(si))
+            pending.setdefault(id(step), (step, []))[1].append(idx)
+        for step, where in pending.values():
+            out[where] = step.at(s[where], flat)
+        return out
+
+
+def _step_of(solver: DOP853) -> _Step:
+    dense = solver.dense_output()
+    return _Step(float(dense.t_old), float(dense.h), dense.F, dense.y_old)
+
+
+# ---------------------------------------------------------------------------- BLAS threads
+#: (get, set) thread-count functions of the OpenBLAS builds numpy and scipy ship, and of a
+#: plain OpenBLAS.
+_OPENBLAS_API = (
+    ("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
+    ("scipy_openblas_get_num_threads", "scipy_openblas_set_num_threads"),
+    ("openblas_get_num_threads64_", "openblas_set_num_threads64_"),
+    ("openblas_get_num_threads", "openblas_set_num_threads"),
+)
+
+
+@contextlib.contextmanager
+def _one_blas_thread() -> Iterator[None]:
+    """Hold every loaded OpenBLAS at one thread, restoring the count on exit.
+
+    The solver's only BLAS calls are DOP853's stage combinations, ``(16 x 5N)``
+    matrix-vector products far too small to gain from threads: on the 2-core machine the
+    threads cost more than they save (10,000 robots, law (31): 31 s with two BLAS threads,
+    11 s with one). Nothing happens where no OpenBLAS is found (``/proc/self/maps``).
+    """
+    restore: list[tuple[Any, int]] = []
+    try:
+        with open("/proc/self/maps") as maps:
+            paths = {parts[5].strip() for parts in (line.split(maxsplit=5) for line in maps)
+                     if len(parts) == 6 and "openblas" in parts[5].lower()}
+    except OSError:
+        paths = set()
+    for path in sorted(paths):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for get, put in _OPENBLAS_API:
+            if hasattr(lib, get) and hasattr(lib, put):
+                before = int(getattr(lib, get)())
+                getattr(lib, put)(1)
+                restore.append((getattr(lib, put), before))
+                break
+    try:
+        yield
+    finally:
+        for put, before in restore:
+            put(before)
+
+
+# ---------------------------------------------------------------------------- the solver
+def _solve_z(scenario: Scenario, coupling: _Coupling, grid: Array, cuts: list[float],
+             rtol: float, atol: float) -> tuple[Array, Array, int]:
+    """The closed loop (4) under the law by DOP853, segment by segment (method of steps);
+    returns ``z`` (T, N, 5) and ``u`` (T, N, 3) on the grid and the evaluations used."""
+    law, tf, n = scenario.law, scenario.transform, scenario.n
+    delayed = coupling.delays.size > 0
+    history = _StepHistory(scenario.z0)
+
+    def past(s: Any, g: _Group) -> Array:
+        vals = history.at(s, g.flat)
+        return vals.reshape(vals.shape[:-1] + (-1, 5))
+
+    def rhs(t: float, xx: Array) -> Array:
+        Z = xx.reshape(n, 5)
+        u = law.fleet_input(t, Z, coupling.sums(t, Z, past), tf)
+        return chained_rhs(Z, u, t, tf).reshape(-1)
+
+    T = grid.size
+    z = np.empty((T, n, 5))
+    u = np.empty((T, n, 3))
+
+    def fill(idx: Index, Zg: Array) -> None:
+        """z and u at the grid points ``idx`` (their states ``Zg``, (len(idx), N, 5))."""
+        s = grid[idx]
+        z[idx] = Zg
+        S = coupling.sums(s[:, None], Zg, lambda tt, g: past(tt[:, 0], g))
+        u[idx] = law.fleet_input(s[:, None], Zg, S, tf)
+
+    fill(np.array([0]), scenario.z0[None])  # s <= 0: the initial state itself
+    done = 1  # grid points filled so far
+    x = scenario.z0.reshape(-1).copy()
+    nfev = 0
+    for seg, (a, b) in enumerate(itertools.pairwise(cuts)):
+        last = seg == len(cuts) - 2
+        solver = DOP853(rhs, float(a), x, float(b), rtol=rtol, atol=atol)
+        ts, steps = [float(a)], []
+        while True:
+            message = solver.step()
+            if solver.status == "failed":
+                raise RuntimeError(f"reference solver failed on [{a:.3f}, {b:.3f}] s: {message}")
+            if delayed:
+                steps.append(_step_of(solver))
+                ts.append(float(solver.t))
+            else:
+                # an ODE: the grid points of this step, (t_old, t], straight from its output
+                hi = int(np.searchsorted(grid, solver.t, side="right"))
+                if hi > done:
+                    idx = np.arange(done, hi)
+                    vals = _step_of(solver).at(grid[idx], None)
+                    fill(idx, vals.reshape(-1, n, 5))
+                    done = hi
+            if solver.status == "finished":
+                break
+        nfev += solver.nfev
+        x = solver.y
+        if delayed:
+            history.add(ts, steps)
+            # the grid points of this segment: a <= s < b (s <= b on the last one)
+            hi = int(np.searchsorted(grid, b, side="right" if last else "left"))
+            if hi > done:
+                idx = np.arange(done, hi)
+                fill(idx, history.at(grid[idx]).reshape(-1, n, 5))
+                done = hi
+            history.forget_before(float(b) - coupling.tau_max)
+    if done < T:  # only if the grid ends past the last cut (it never does)
+        raise RuntimeError("reference solver: the output grid was not filled")
+    return z, u, nfev
+
+
 def solve_reference(
     scenario: Scenario,
     model: Model = "z",
     rtol: float = 1e-11,
     atol: float = 1e-12,
     chart_delta: float = DEFAULT_DELTA,
+    coupling: CouplingMode = "auto",
 ) -> ReferenceResult:
     """Integrate the scenario's closed loop accurately; see the module docstring.
 
@@ -115,73 +476,79 @@ def solve_reference(
     scenario : Scenario
         The validated scenario.
     model : {"z", "plant"}
-        Integrate the transformed system (4) or the real plants (2).
+        Integrate the transformed system (4) (linear in robots and links) or the real
+        plants (2) (small fleets).
     rtol, atol : float
         Tolerances of the adaptive solver.
     chart_delta : float
         Margin below which a plant leaves the ``beta`` chart near the blow-up point
         (:mod:`agents.plant_integrator`); 0 keeps every robot in the ``beta`` chart.
+    coupling : {"auto", "sparse", "dense"}
+        How the neighbour sums are formed: sparse products over the links, or one dense
+        ``N x N`` matrix per delay value (the arithmetic of earlier versions, bit for bit).
+        ``"auto"``: dense up to :data:`DENSE_COUPLING_MAX` robots, sparse above.
+
+    Returns
+    -------
+    ReferenceResult
+        ``t`` (T,), ``z`` (T, N, 5), ``q`` (T, N, 5), ``nu`` (T, N, 3), ``u`` (T, N, 3) on
+        the scenario's grid, and ``nfev``, the right-hand-side evaluations used.
     """
     if model not in ("z", "plant"):
         raise ValueError(f"model must be 'z' or 'plant', got {model!r}")
-    law, tf, n, offsets = scenario.law, scenario.transform, scenario.n, scenario.offsets
-    A, tau = law.adjacency, law.tau
-    # Links grouped by delay: S = sum over delays d of (A on links of delay d) @ Z(t - d).
-    groups = [(d, np.where(np.isclose(tau, d) & (A > 0), A, 0.0))
-              for d in sorted({float(x) for x in tau[A > 0]})]
-    history = _History(scenario.z0)
-
-    def law_input(t: float, Z: Array) -> Array:
-        S = np.zeros((n, 5))
-        for d, Ad in groups:
-            S += Ad @ (Z if d == 0.0 else history(t - d))
-        return law.fleet_input(t, Z, S, tf)
-
+    if coupling not in ("auto", "sparse", "dense"):
+        raise ValueError(f"coupling must be 'auto', 'sparse' or 'dense', got {coupling!r}")
+    tf, offsets = scenario.transform, scenario.offsets
+    dense = coupling == "dense" or (coupling == "auto" and scenario.n <= DENSE_COUPLING_MAX)
+    sums = _Coupling(scenario.law, dense=dense)
     grid = scenario.time_grid()
-    cuts = breakpoints(tau, float(grid[-1]))
-    nfev = 0
-    if model == "z":
-        x = scenario.z0.reshape(-1).copy()
-
-        def rhs(t: float, xx: Array) -> Array:
-            Z = xx.reshape(n, 5)
-            return chained_rhs(Z, law_input(t, Z), t, tf).reshape(-1)
-
-        for a, b in itertools.pairwise(cuts):
-            sol = solve_ivp(rhs, (a, b), x, method="DOP853", rtol=rtol, atol=atol,
-                            dense_output=True)
-            if not sol.success:
-                raise RuntimeError(
-                    f"reference solver failed on [{a:.3f}, {b:.3f}] s: {sol.message}"
-                )
-            nfev += sol.nfev
-            history.add(a, lambda s, f=sol.sol: f(s).reshape(n, 5))
-            x = sol.y[:, -1]
-        z = np.stack([history(s) for s in grid])
-        q = z_to_q(z, grid[:, None], tf, offsets)
-    else:
-        state = PlantState.from_q(scenario.q0)
-        segments: list[ChartSegment] = []
-
-        def keep(seg: ChartSegment) -> None:
-            segments.append(seg)
-            history.add(seg.t0, lambda s, g=seg: g.state(s).z(s, tf, offsets))
-
-        def u_of(t: float, st: PlantState) -> Array:
-            return law_input(t, st.z(t, tf, offsets))
-
-        for a, b in itertools.pairwise(cuts):
-            state, used = integrate_plant(state, a, b, u_of, tf, offsets, rtol=rtol, atol=atol,
-                                          delta=chart_delta, on_segment=keep)
-            nfev += used
-        starts = [seg.t0 for seg in segments]
-        states = [segments[max(0, bisect.bisect_right(starts, s) - 1)].state(s) if s > 0
-                  else PlantState.from_q(scenario.q0) for s in grid]
-        q = np.stack([st.q() for st in states])
-        z = np.stack([st.z(s, tf, offsets) for s, st in zip(grid, states, strict=True)])
-    u = np.stack([law_input(s, zs) for s, zs in zip(grid, z, strict=True)])
+    cuts = breakpoints(sums.delays, float(grid[-1]))
+    with _one_blas_thread():
+        if model == "z":
+            z, u, nfev = _solve_z(scenario, sums, grid, cuts, rtol, atol)
+            q = z_to_q(z, grid[:, None], tf, offsets)
+        else:
+            z, q, u, nfev = _solve_plant(scenario, sums, grid, cuts, rtol, atol, chart_delta)
     nu = u_to_nu(q, u, grid[:, None], tf, offsets)
     return ReferenceResult(t=grid, z=z, q=q, nu=nu, u=u, model=model, nfev=nfev)
+
+
+def _solve_plant(scenario: Scenario, coupling: _Coupling, grid: Array, cuts: list[float],
+                 rtol: float, atol: float,
+                 chart_delta: float) -> tuple[Array, Array, Array, int]:
+    """Every robot's plant (2) through the inverse feedback of (3), segment by segment."""
+    law, tf, offsets = scenario.law, scenario.transform, scenario.offsets
+    history = _History(scenario.z0)
+
+    def past(s: float, g: _Group) -> Array:
+        Z = history(s)
+        return Z if g.cols is None else Z[g.cols]
+
+    def law_input(t: float, Z: Array) -> Array:
+        return law.fleet_input(t, Z, coupling.sums(t, Z, past), tf)
+
+    state = PlantState.from_q(scenario.q0)
+    segments: list[ChartSegment] = []
+
+    def keep(seg: ChartSegment) -> None:
+        segments.append(seg)
+        history.add(seg.t0, lambda s, g=seg: g.state(s).z(s, tf, offsets))
+
+    def u_of(t: float, st: PlantState) -> Array:
+        return law_input(t, st.z(t, tf, offsets))
+
+    nfev = 0
+    for a, b in itertools.pairwise(cuts):
+        state, used = integrate_plant(state, a, b, u_of, tf, offsets, rtol=rtol, atol=atol,
+                                      delta=chart_delta, on_segment=keep)
+        nfev += used
+    starts = [seg.t0 for seg in segments]
+    states = [segments[max(0, bisect.bisect_right(starts, s) - 1)].state(s) if s > 0
+              else PlantState.from_q(scenario.q0) for s in grid]
+    q = np.stack([st.q() for st in states])
+    z = np.stack([st.z(s, tf, offsets) for s, st in zip(grid, states, strict=True)])
+    u = np.stack([law_input(s, zs) for s, zs in zip(grid, z, strict=True)])
+    return z, q, u, nfev
 
 
 # ---------------------------------------------------------------------------- command line

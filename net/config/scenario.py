@@ -16,6 +16,23 @@ Layout (see ``configs/`` for complete examples)::
     [delay]      tau_s | tau_i_s | tau_ij_s, history = "constant"
     [initial]    z | q  (N x 5)
     [formation]  offsets_m  (N x 2)
+
+Large fleets. With ``[graph] robots = N`` and ``edges`` the graph is built directly as a
+sparse matrix (:class:`agents.law.Law` keeps it sparse) and nothing of size ``N x N`` is
+formed on load: the assumption checks are linear in the links, ``[delay] tau_s`` (common)
+and ``tau_i_s`` (per receiver) are applied to the links alone, and the resolved
+configuration (:attr:`Scenario.raw`, written to ``summary.json``) records the delays as
+given (``tau_s``, or ``tau_i_s`` as N values) instead of an ``N x N`` ``tau_ij_s``; a
+dense ``tau_ij_s`` given with an edge list (itself ``N x N`` in the file) is recorded per
+edge, ``tau_per_edge_s``, in the order of ``edges``. A scenario with a dense
+``adjacency_per_s`` records ``tau_ij_s`` as an ``N x N`` matrix, as before.
+
+Per-robot values given once for all robots: the gains ``p_per_s``, ``q_per_s``,
+``k_per_s`` and the per-receiver delays ``tau_i_s`` accept one number for every robot;
+``nu_limit_rad_s`` is one triple for the whole fleet already. The formation offsets and
+the initial state have no such form: one offset for every robot is a mere shift of the
+rendezvous point and one initial state for every robot is not a fleet, so both stay
+``N x 2`` and ``N x 5``.
 """
 
 from __future__ import annotations
@@ -28,6 +45,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from agents.chained import Transform, q_to_z, require_regular, z_to_q
@@ -148,8 +166,12 @@ def _gains(law: Table, name: str, n: int) -> Array:
     return arr
 
 
-def _adjacency(graph: Table) -> Array:
-    """``[graph] adjacency_per_s`` (dense N x N) or ``edges`` (``[[i, j, a_ij], ...]``)."""
+def _adjacency(graph: Table) -> tuple[Any, Array | None]:
+    """``[graph] adjacency_per_s`` (dense N x N) or ``edges`` (``[[i, j, a_ij], ...]``).
+
+    Returns the adjacency (a dense array, or a sparse CSR matrix built straight from the
+    edge list, never dense) and the edge list itself (``None`` for a dense matrix).
+    """
     given = [k for k in ("adjacency_per_s", "edges") if k in graph]
     if not given:
         raise graph.error("adjacency_per_s", "is required (N x N weights), or give robots = N "
@@ -160,7 +182,7 @@ def _adjacency(graph: Table) -> Array:
         A = graph.matrix("adjacency_per_s", (None, None))
         if A.ndim != 2 or A.shape[0] != A.shape[1]:
             raise graph.error("adjacency_per_s", f"must be square N x N, got {A.shape}")
-        return A
+        return A, None
     n = graph.integer("robots", lo=2)
     E = graph.matrix("edges", (None, 3))
     ij = E[:, :2]
@@ -168,16 +190,18 @@ def _adjacency(graph: Table) -> Array:
         raise graph.error("edges", f"robot numbers i, j must be integers in 1..{n}")
     if np.any(E[:, 2] <= 0):
         raise graph.error("edges", "every weight a_ij must be > 0 (leave a link out instead)")
-    A = np.zeros((n, n))
-    i, j = ij[:, 0].astype(int) - 1, ij[:, 1].astype(int) - 1
+    i, j = ij[:, 0].astype(np.int64) - 1, ij[:, 1].astype(np.int64) - 1
     pairs = i * n + j
     if np.unique(pairs).size != pairs.size:
         raise graph.error("edges", "a link [i, j] is listed twice")
-    A[i, j] = E[:, 2]
-    return A
+    A = sp.csr_matrix((E[:, 2], (i, j)), shape=(n, n))
+    return A, E
 
 
-def _delays(d: Table, n: int) -> tuple[Array, dict[str, Any]]:
+def _delays(d: Table, n: int) -> tuple[Any, str | None, dict[str, Any]]:
+    """The ``[delay]`` table as what :class:`Law` accepts for ``tau``, without N x N unless
+    the file gives ``tau_ij_s``: ``None``, a common delay, ``N`` per-receiver delays or the
+    ``N x N`` matrix; with the field it came from and the resolved ``history``."""
     given = [k for k in ("tau_s", "tau_i_s", "tau_ij_s") if k in d]
     if len(given) > 1:
         raise d.error(None, f"give only one of tau_s, tau_i_s, tau_ij_s (got {given})")
@@ -187,17 +211,35 @@ def _delays(d: Table, n: int) -> tuple[Array, dict[str, Any]]:
             "history",
             f"only 'constant' (z_j(s) = z_j(0) for s <= 0, as dde23) is supported, got {history!r}",
         )
+    tau: Any
     if not given:
-        tau = np.zeros((n, n))
-    elif given[0] == "tau_s":
-        tau = np.full((n, n), d.number("tau_s", nonneg=True))
+        return None, None, {"history": history}
+    if given[0] == "tau_s":
+        tau = d.number("tau_s", nonneg=True)
     elif given[0] == "tau_i_s":
-        tau = np.repeat(d.per_robot("tau_i_s", n)[:, None], n, axis=1)
+        tau = d.per_robot("tau_i_s", n)
     else:
         tau = d.matrix("tau_ij_s", (n, n))
-    if np.any(tau < 0):
+    if np.any(np.asarray(tau) < 0):
         raise d.error(given[0], "delays must be >= 0 s")
-    return tau, {"history": history}
+    return tau, given[0], {"history": history}
+
+
+def _raw_delay(law: Law, tau: Any, key: str | None, edge_list: Array | None,
+               extra: dict[str, Any]) -> dict[str, Any]:
+    """``[delay]`` of the resolved configuration: ``tau_ij_s`` (N x N) for a dense graph, as
+    given (or per edge) for an edge list, so that it grows with the links, not N^2."""
+    if edge_list is None:
+        return {"tau_ij_s": law.tau.tolist(), **extra}
+    if key is None:
+        return dict(extra)
+    if key == "tau_s":
+        return {"tau_s": float(tau), **extra}
+    if key == "tau_i_s":
+        return {"tau_i_s": np.asarray(tau, dtype=float).tolist(), **extra}
+    i = edge_list[:, 0].astype(np.int64) - 1
+    j = edge_list[:, 1].astype(np.int64) - 1
+    return {"tau_per_edge_s": np.asarray(tau, dtype=float)[i, j].tolist(), **extra}
 
 
 def parse_scenario(
@@ -250,7 +292,7 @@ def parse_scenario(
         if np.any(nu_limit <= 0):
             raise robot.error("nu_limit_rad_s", "limits must be > 0 (use inf for none)")
 
-    A = _adjacency(table("graph"))
+    A, edge_list = _adjacency(table("graph"))
     n = A.shape[0]
 
     if "equation" not in law_t:
@@ -260,7 +302,7 @@ def parse_scenario(
         raise law_t.error("equation", f"must be one of {sorted(EQUATIONS)}, got {equation!r}")
     enforce = law_t.boolean("enforce_assumptions", True) and not allow_unproven
 
-    tau, delay_extra = _delays(table("delay"), n)
+    tau, tau_key, delay_extra = _delays(table("delay"), n)
     formation = table("formation")
     offsets = formation.matrix("offsets_m", (n, 2)) if "offsets_m" in formation else None
 
@@ -310,7 +352,7 @@ def parse_scenario(
         "enforce_assumptions": enforce,
         "assumption_violations": law.violations(LAW_FIELDS),
     }
-    raw["delay"] = {"tau_ij_s": law.tau.tolist(), **delay_extra}
+    raw["delay"] = _raw_delay(law, tau, tau_key, edge_list, delay_extra)
     raw["initial"] = {"z": z0.tolist(), "q": q0.tolist()}
     return Scenario(
         name=name,
