@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from net.config.runtime import NetworkConfig, RuntimeConfig
+from net.config.runtime import NetworkConfig, RuntimeConfig, link_arrays
 from net.config.scenario import Scenario
 
 __all__ = ["TIME_EPS", "LinkModel", "GrantLedger", "Gate", "Fate", "LockstepRun",
@@ -95,10 +95,9 @@ class LinkModel:
 
 def links_of(scenario: Scenario, net: NetworkConfig) -> dict[tuple[int, int], LinkModel]:
     """Every link ``(i, j)`` with ``a_ij > 0``, in row-major order of the adjacency matrix."""
-    A, tau = scenario.law.adjacency, scenario.law.tau
-    return {(int(i) + 1, int(j) + 1): LinkModel(int(i) + 1, int(j) + 1, tau[i, j], net,
-                                               scenario.seed)
-            for i, j in zip(*np.nonzero(A > 0), strict=True)}
+    li, lj, tau = link_arrays(scenario.law)
+    return {(i + 1, j + 1): LinkModel(i + 1, j + 1, t, net, scenario.seed)
+            for i, j, t in zip(li.tolist(), lj.tolist(), tau.tolist(), strict=True)}
 
 
 class GrantLedger:

@@ -224,8 +224,11 @@ def _network(t: Table, scenario: Scenario) -> NetworkConfig:
     raw_out = t.data.get("outages", [])
     if not isinstance(raw_out, list):
         raise config_error(t.source, "[[network.outages]]", "must be an array of tables")
-    A = scenario.law.adjacency
     n = scenario.n
+    links: set[tuple[int, int]] = set()
+    if raw_out:
+        li, lj, _ = link_arrays(scenario.law)
+        links = set(zip((li + 1).tolist(), (lj + 1).tolist(), strict=True))
     for idx, o in enumerate(raw_out):
         where = f"[[network.outages]] #{idx + 1}"
         if not isinstance(o, dict):
@@ -243,7 +246,7 @@ def _network(t: Table, scenario: Scenario) -> NetworkConfig:
             if v is None:
                 raise ot.error(key, f"must be a robot number 1..{n}, got {o[key]!r}")
         assert sender is not None and receiver is not None
-        if not A[receiver - 1, sender - 1] > 0:
+        if (receiver, sender) not in links:
             raise ot.error("sender", f"the graph has no link {sender} -> {receiver} "
                            f"(a_{receiver}{sender} = 0)")
         start = ot.number("start_s", 0.0, lo=0.0)
@@ -285,10 +288,29 @@ def load_runtime(scenario: Scenario) -> RuntimeConfig:
 
 def min_link_delay(scenario: Scenario, network: NetworkConfig) -> float:
     """The smallest delay any message can see (``inf`` without links): the lookahead."""
-    A, tau = scenario.law.adjacency, scenario.law.tau
-    if not np.any(A > 0):
+    _, _, tau = link_arrays(scenario.law)
+    if not tau.size:
         return math.inf
-    return max(0.0, float(tau[A > 0].min()) - network.jitter_s)
+    return max(0.0, float(tau.min()) - network.jitter_s)
+
+
+#: Above this many robots the links are read from the law's sparse matrices.
+DENSE_LINKS_MAX = 2000
+
+
+def link_arrays(law: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(i, j, tau_ij)`` of every link ``a_ij > 0``, 0-based, in row-major order.
+
+    Small fleets read the dense matrices; large ones the sparse ones (no ``N x N`` array).
+    """
+    if law.n <= DENSE_LINKS_MAX:
+        A = law.adjacency
+        i, j = np.nonzero(A > 0)
+        return i, j, law.tau[i, j]
+    A = law.adjacency_sparse
+    rows = np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
+    keep = A.data > 0
+    return rows[keep], A.indices[keep], np.asarray(law.tau_sparse.data)[keep]
 
 
 def with_duration(scenario: Scenario, duration: float) -> Scenario:
@@ -352,5 +374,6 @@ def run_arguments_of(args: argparse.Namespace) -> list[str]:
     return out
 
 
-__all__ += ["min_link_delay", "with_duration", "add_run_arguments", "resolve_run",
+__all__ += ["min_link_delay", "link_arrays", "DENSE_LINKS_MAX", "with_duration",
+            "add_run_arguments", "resolve_run",
             "run_arguments_of"]
