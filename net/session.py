@@ -25,6 +25,7 @@ from net.config.runtime import DEFAULT_ROUTER_ENDPOINT
 
 __all__ = [
     "DEFAULT_ROUTER_ENDPOINT",
+    "LEASE_MS",
     "zenoh_config",
     "open_session",
     "Mail",
@@ -35,12 +36,17 @@ __all__ = [
 ]
 
 
+#: Link lease of every fleet session, ms: a hung process is noticed within about this long.
+LEASE_MS = 2000
+
+
 def zenoh_config(
     mode: str,
     connect: Sequence[str] = (),
     listen: Sequence[str] = (),
     config_file: str | None = None,
     multicast: bool = False,
+    lease_ms: int | None = LEASE_MS,
 ) -> zenoh.Config:
     """A Zenoh configuration.
 
@@ -56,6 +62,11 @@ def zenoh_config(
         ``mode`` and the endpoints given here override its values.
     multicast : bool
         Keep multicast scouting on (off by default: endpoints are explicit).
+    lease_ms : int or None
+        The link lease: a peer that sends nothing (not even a keep-alive) for this long is
+        declared gone and its liveliness tokens vanish. Zenoh's default (10 s) lets a hung
+        (SIGSTOP) process go unnoticed for 10 s; :data:`LEASE_MS` notices it within ~2 s.
+        ``None`` keeps the configuration file's (or Zenoh's) value.
     """
     if mode not in ("client", "peer", "router"):
         raise ValueError(f"zenoh mode must be client, peer or router, got {mode!r}")
@@ -69,6 +80,10 @@ def zenoh_config(
         conf.insert_json5("scouting/multicast/enabled", "false")
     if mode == "peer":
         conf.insert_json5("scouting/gossip/enabled", "false")
+    if lease_ms is not None:
+        conf.insert_json5("transport/link/tx/lease", json.dumps(int(lease_ms)))
+        # keep-alives 4 per lease (Zenoh's ratio): a busy but live process is never dropped
+        conf.insert_json5("transport/link/tx/keep_alive", "4")
     return conf
 
 
