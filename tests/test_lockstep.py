@@ -11,11 +11,11 @@ import math
 
 import numpy as np
 import pytest
+from runtime_helpers import CONFIGS, run_fleet, write_config
 
 from net.config.runtime import GilbertElliott, NetworkConfig, Outage, load_runtime
 from net.config.scenario import load_scenario
 from net.lockstep import Gate, GrantLedger, LinkModel, links_of, simulate_lockstep
-from runtime_helpers import CONFIGS, run_fleet, write_config
 
 
 def _fates(link: LinkModel, n: int, h: float = 0.02) -> list[tuple[str | None, float]]:
