@@ -52,6 +52,7 @@ from net.wire import (
     Grant,
     Init,
     Keys,
+    Lost,
     Start,
     State,
     Status,
@@ -65,7 +66,7 @@ __all__ = ["Agent", "STATUS_INTERVAL_S", "add_arguments", "run", "main"]
 
 #: Wall seconds between two status reports of a running agent.
 STATUS_INTERVAL_S = 1.0
-_CLOCK_KINDS = ("start", "go", "grant", "stop")
+_CLOCK_KINDS = ("start", "go", "grant", "lost", "stop")
 
 
 class _MismatchError(Exception):
@@ -123,6 +124,12 @@ class Agent:
         self.wait_s = 0.0
         self.compute_s = 0.0
         self.cpu_at_go: float | None = None  # process CPU time when the periods began
+        #: neighbours the emulator declared lost: robot -> time the policy applies from
+        self.lost_neighbours: dict[int, float] = {}
+        #: "drop" policy: links to remove at the start of the period at or after the time
+        self.pending_drops: dict[int, float] = {}
+        #: deliveries a dropped link had received (a grant may still count them)
+        self.dropped_received: dict[int, int] = {}
         self.next_status = 0.0
         self.running = False  # between the first and the final status: periodic reports
         self.handler_errors = 0
@@ -151,7 +158,8 @@ class Agent:
                 jj = int(j)
             except ValueError:
                 return None
-            if jj not in self.core.links or not is_int(c) or c < 0:
+            known = jj in self.core.links or jj in self.dropped_received
+            if not known or not is_int(c) or c < 0:
                 return None
             out[jj] = c
         return out
@@ -193,6 +201,10 @@ class Agent:
                                    f"{msg.expect!r:.80}")
                     return
                 self.gate.grant(float(msg.t), expect)
+            elif isinstance(msg, Lost):
+                self.lost_neighbours[msg.lost] = msg.t
+                if msg.policy == "drop" and msg.lost in self.core.links:
+                    self.pending_drops[msg.lost] = float(msg.t)
             elif isinstance(msg, Stop):
                 self.stopped_by = str(msg.reason or "stop")
         else:
@@ -220,7 +232,19 @@ class Agent:
 
     def _granted(self, t: float) -> bool:
         received = {j: link.received for j, link in self.core.links.items()}
+        if self.dropped_received:
+            received.update(self.dropped_received)
         return self.gate.open(t, received)
+
+    def _apply_drops(self, t_k: float) -> None:
+        """Remove the links of lost neighbours whose "drop" applies from ``t_k`` on."""
+        for j, t_from in list(self.pending_drops.items()):
+            if t_from <= t_k + 1e-9:
+                link = self.core.links.get(j)
+                if link is not None:
+                    self.dropped_received[j] = link.received
+                self.core.drop_link(j)
+                del self.pending_drops[j]
 
     # ---------------------------------------------------------------- publishing
     def _publish_state(self, final: bool) -> None:
@@ -263,6 +287,8 @@ class Agent:
             stale_periods=core.stale_periods, stale=[int(j) for j in core.stale],
             handler_errors=self.handler_errors, deferred_periods=core.deferred_periods,
             noncausal_periods=core.noncausal_periods,
+            lost_neighbours={str(j): t for j, t in self.lost_neighbours.items()},
+            dropped_links=sorted(self.dropped_received),
         )).to_wire(), **put_options())
         self.next_status = time.time() + STATUS_INTERVAL_S
 
@@ -363,6 +389,8 @@ class Agent:
                 for item in self.mail.drain():
                     self._handle(item)
             self.wait_s += time.perf_counter() - t0
+            if self.pending_drops:
+                self._apply_drops(t_k)
             core.advance_links(t_k)
             self._step()
 
@@ -400,6 +428,8 @@ class Agent:
             if k == self.K:
                 return
             self._sleep_until(time.time() + window)
+            if self.pending_drops:
+                self._apply_drops(core.t)
             # causal: a sample usable only after t_k (an agent running late, or a delay
             # landing just past the boundary) waits, pending, for the period it belongs to
             core.advance_links(core.t)
@@ -443,7 +473,7 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``python -m agents.process``."""
     return process_main("python -m agents.process", "One robot agent of a networked fleet.",
-                        add_arguments, run, argv)
+                        add_arguments, run, argv, title="agent")
 
 
 if __name__ == "__main__":

@@ -345,6 +345,20 @@ class SampledAgent:
         link.add(sample)
         return True
 
+    def drop_link(self, sender: int) -> bool:
+        """Remove the link from ``sender``: a switching topology after a robot is lost.
+
+        From the next period on, the in-degree ``d_i`` and the neighbour sum ``S_i`` of the
+        law run over the links that remain. Returns False if ``sender`` was no neighbour.
+        """
+        link = self.links.pop(int(sender), None)
+        if link is None:
+            return False
+        self.degree = float(sum(ln.weight for ln in self.links.values()))
+        if self._compiled is not None:
+            self._compiled.params[cstep.P_DEGREE] = self.degree
+        return True
+
     def missing_neighbours(self) -> list[int]:
         """In-neighbours of which no sample is usable yet."""
         return [j for j, link in self.links.items() if link.current is None]

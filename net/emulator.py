@@ -46,6 +46,7 @@ import zenoh
 
 from agents.errors import StopRequested
 from net.checks import MalformedLog
+from net.config.faults import load_faults
 from net.config.runtime import RuntimeConfig, add_run_arguments, min_link_delay, resolve_run
 from net.config.scenario import Scenario
 from net.lifecycle import StopFlag, process_main, wait_until
@@ -58,6 +59,7 @@ from net.wire import (
     Grant,
     Init,
     Keys,
+    Lost,
     NetStats,
     Start,
     State,
@@ -135,6 +137,11 @@ class Emulator:
         self.latest_t = {i: -math.inf for i in range(1, self.n + 1)}
         self.inits: set[int] = set()
         self.finished: set[int] = set()
+        self.faults = load_faults(scenario)
+        #: robots whose liveliness token went away: wall time it did (not yet declared lost)
+        self.gone: dict[int, float] = {}
+        #: robots declared lost: their record in the statistics
+        self.lost: dict[int, dict[str, Any]] = {}
         self.alive: set[str] = set()
         # realtime scheduler: (due wall time, tie, link, payload, delay)
         self.t0_wall = 0.0
@@ -175,8 +182,11 @@ class Emulator:
         if mail.alive:
             if mail.alive > 0:
                 self.alive.add(key)
+                parsed = parse_robot_key(self.rc.prefix, key)
+                if parsed is not None and parsed[0] not in self.lost:
+                    self.gone.pop(parsed[0], None)  # back before the timeout: not lost
             else:
-                self._lost(key)
+                self._vanished(key)
             return
         if key == self.keys.control_stop:
             self.stop.set("stop message")
@@ -196,13 +206,44 @@ class Emulator:
         else:
             self._on_state(msg, mail.arrival)
 
-    def _lost(self, token: str) -> None:
+    def _vanished(self, token: str) -> None:
+        """A liveliness token went away: a robot is lost once it stays away long enough."""
         self.alive.discard(token)
-        if token.startswith(f"{self.rc.prefix}/robot/"):
-            parsed = parse_robot_key(self.rc.prefix, token)
-            if parsed and parsed[0] not in self.finished and self.inits:
-                self.status_note = f"robot {parsed[0]} vanished before its last sample"
-                self.stop.set(self.status_note)
+        if not token.startswith(f"{self.rc.prefix}/robot/"):
+            return
+        parsed = parse_robot_key(self.rc.prefix, token)
+        if parsed and parsed[0] not in self.finished and parsed[0] not in self.lost \
+                and self.inits:
+            self.gone.setdefault(parsed[0], time.time())
+            self.status_note = f"robot {parsed[0]} vanished before its last sample"
+
+    def _declare_lost(self) -> None:
+        """Robots gone for ``lost_timeout_s``: the fleet goes on without them, by policy."""
+        now = time.time()
+        for j in [j for j, since in self.gone.items()
+                  if now - since >= self.faults.lost_timeout_s]:
+            del self.gone[j]
+            policy = self.faults.on_robot_lost
+            # the policy applies from the first period no robot can have started yet:
+            # lockstep, after the last grant; realtime, after the wall clock's period
+            if self.rc.clock == "lockstep":
+                t_now = self.ledger.t if math.isfinite(self.ledger.t) else 0.0
+            else:
+                t_now = max(0.0, (now - self.t0_wall) * self.rc.time_scale)
+            t_from = min((math.floor(t_now / self.h + 1e-9) + 1) * self.h, self.sc.duration)
+            self.lost[j] = {"robot": j, "t_last_sample_s": self.latest_t[j]
+                            if math.isfinite(self.latest_t[j]) else None,
+                            "declared_wall": now, "policy": policy, "t_policy_s": t_from}
+            self.ledger.forget(j, drop_links=policy == "drop")
+            for link in self.out_links[j]:
+                self._clock(link.i, Lost(robot=link.i, lost=j, t=t_from, policy=policy))
+            self.status_note = (f"robot {j} lost (last sample t = "
+                                f"{self.lost[j]['t_last_sample_s']} s); going on: {policy}")
+            print(f"emulator: {self.status_note}", file=sys.stderr, flush=True)
+
+    def _done(self) -> bool:
+        """Every robot has sent its last sample or is lost."""
+        return len(self.finished | set(self.lost)) >= self.n
 
     def _on_init(self, msg: Init) -> None:
         j = msg.robot
@@ -264,12 +305,14 @@ class Emulator:
 
     def _lockstep_loop(self) -> None:
         next_stats = time.time() + self.rc.network.stats_interval_s
-        while len(self.finished) < self.n and not self.stop.is_set():
+        while not self._done() and not self.stop.is_set():
             item = self.mail.get(timeout=0.05)
             if item is not None:
                 self._handle(item)
                 for more in self.mail.drain():
                     self._handle(more)
+            if self.gone:
+                self._declare_lost()
             self._update_grant()
             if time.time() >= next_stats:
                 self._publish_stats(final=False)
@@ -305,7 +348,9 @@ class Emulator:
         """
         interval = self.rc.network.stats_interval_s
         next_stats = time.time() + interval
-        while len(self.finished) < self.n and not self.stop.is_set():
+        while not self._done() and not self.stop.is_set():
+            if self.gone:
+                self._declare_lost()
             next_due = self._deliver_due()
             now = time.time()
             # statistics go out in an idle moment if there is one, but at the latest a
@@ -364,6 +409,8 @@ class Emulator:
             "sequence_gaps": {str(k): v for k, v in self.sequence_gaps.items()},
             "links": links, "network": self.rc.network.to_json(), "note": self.status_note,
             "scheduling": self.scheduling,
+            "faults": self.faults.to_json(),
+            "lost_robots": [self.lost[j] for j in sorted(self.lost)],
         }
 
     def _publish_stats(self, final: bool) -> None:
@@ -415,7 +462,7 @@ class Emulator:
             else:
                 self._lockstep_loop()
             complete = len(self.finished) == self.n
-            if not complete:
+            if not complete and not self.lost:
                 code = 1 if self.status_note else 0
         except StopRequested:
             complete = False
@@ -453,7 +500,7 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``python -m net.emulator``."""
     return process_main("python -m net.emulator", "The network emulator and lockstep clock.",
-                        add_arguments, run, argv)
+                        add_arguments, run, argv, title="emulator")
 
 
 if __name__ == "__main__":

@@ -135,8 +135,21 @@ class GrantLedger:
         """Robot ``j``'s newest sample is at ``t`` (its deliveries already :meth:`sent`)."""
         self.latest[j] = t
 
+    def forget(self, j: int, drop_links: bool = False) -> None:
+        """Robot ``j`` is lost: the clock no longer waits for its samples.
+
+        ``drop_links``: its out-links leave the graph, so no grant announces them again.
+        """
+        self.latest.pop(j, None)
+        if drop_links:
+            for senders in self._in.values():
+                if j in senders:
+                    senders.remove(j)
+
     def advance(self) -> float | None:
         """The new grant time if it moved forward (then :meth:`expect` is current), else None."""
+        if not self.latest:  # every robot lost: nothing left to grant
+            return None
         t_min = min(self.latest.values())
         if t_min == -math.inf:
             return None

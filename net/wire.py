@@ -53,6 +53,7 @@ __all__ = [
     "Go",
     "Grant",
     "Stop",
+    "Lost",
     "Status",
     "NetStats",
     "MESSAGES",
@@ -239,6 +240,21 @@ class Stop(Message):
 
 
 @dataclass(frozen=True)
+class Lost(Message):
+    """Robot ``lost`` is gone (its process died or hung); sent to each of its receivers.
+
+    Under ``policy = "drop"`` the receiver removes the link from the period starting at
+    ``t`` on; under ``"hold"`` it keeps the last value (nothing to do: it goes stale).
+    """
+
+    KIND: ClassVar[str] = "lost"
+    robot: int = _f("int", "robot i (the receiver)")
+    lost: int = _f("int", "the robot that is gone")
+    t: float = _f("float", "simulated time from which the policy applies, s")
+    policy: str = _f("str", "hold or drop")
+
+
+@dataclass(frozen=True)
 class Status(Message):
     """A process's life cycle and counters (agents, emulator, recorder)."""
 
@@ -262,7 +278,8 @@ class NetStats(Message):
 
 #: Every message class by kind.
 MESSAGES: dict[str, type[Message]] = {
-    cls.KIND: cls for cls in (Init, State, Delivery, Start, Go, Grant, Stop, Status, NetStats)
+    cls.KIND: cls for cls in (Init, State, Delivery, Start, Go, Grant, Stop, Lost, Status,
+                              NetStats)
 }
 
 

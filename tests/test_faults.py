@@ -1,0 +1,114 @@
+"""A fleet that keeps going when a robot dies: kill -9 and SIGSTOP of a real agent process.
+
+``[faults] on_robot_lost`` says what its neighbours do ("hold" its last value, or "drop" its
+links); the run goes on to the end, the summary names the lost robot and when, and every
+other robot's recording is complete.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from runtime_helpers import (
+    REPO,
+    fleet_command,
+    free_port,
+    kill_all,
+    plain_client_config,
+    processes_with,
+    unique_prefix,
+    wait_for_port,
+    write_config,
+)
+
+from net.config.faults import load_faults
+from net.config.scenario import load_scenario
+
+
+def _agent_pid(prefix: str, robot: int) -> int:
+    for pid in processes_with(prefix):
+        try:
+            cmd = open(f"/proc/{pid}/cmdline").read().replace("\0", " ")
+        except OSError:
+            continue
+        if f"--robot {robot}" in cmd and "agent" in cmd:
+            return pid
+    raise LookupError(f"no agent {robot} running under {prefix}")
+
+
+def _run_and_hit(tmp_path, policy: str, clock: str, duration: float, sig: int,
+                 after_samples: int) -> tuple[dict, float, np.lib.npyio.NpzFile]:
+    """Run a fleet; send ``sig`` to robot 3 once it has published ``after_samples``."""
+    cfg = write_config(tmp_path, "paper-case1-eq22", scenario={"duration_s": duration},
+                       faults={"on_robot_lost": policy, "lost_timeout_s": 0.5})
+    port, prefix = free_port(), unique_prefix(f"fault-{policy}")
+    out = tmp_path / "run"
+    proc = subprocess.Popen(fleet_command(cfg, out, port, prefix, "--clock", clock, "--quiet"),
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    seen, hit = [0], threading.Event()
+    hit_at = [0.0]
+    try:
+        wait_for_port(port)
+        with zenoh.open(plain_client_config(port)) as session:
+            def count(_sample: zenoh.Sample) -> None:
+                seen[0] += 1
+                if seen[0] == after_samples:
+                    hit.set()
+
+            with session.declare_subscriber(f"{prefix}/robot/3/state", count):
+                assert hit.wait(120), "robot 3 never got that far"
+                pid = _agent_pid(prefix, 3)
+                hit_at[0] = time.time()
+                os.kill(pid, sig)
+        output, _ = proc.communicate(timeout=180)
+        assert proc.returncode in (0, 1), output
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        kill_all(prefix, f"127.0.0.1:{port}")
+    summary = json.loads((out / "summary.json").read_text())
+    return summary, hit_at[0], np.load(out / "trajectory.npz")
+
+
+def test_faults_table_is_validated(tmp_path) -> None:
+    from agents.errors import ConfigError
+
+    cfg = write_config(tmp_path, "paper-case1-eq22", faults={"on_robot_lost": "panic"})
+    with pytest.raises(ConfigError, match=r"\[faults\] on_robot_lost"):
+        load_faults(load_scenario(cfg))
+    plain = load_scenario(write_config(tmp_path, "paper-case1-eq22", "b"))
+    assert load_faults(plain).on_robot_lost == "hold"
+
+
+def test_kill_9_of_an_agent_in_lockstep_the_others_go_on_to_the_end(tmp_path) -> None:
+    summary, _, traj = _run_and_hit(tmp_path, "drop", "lockstep", 20.0, signal.SIGKILL, 300)
+    lost = summary["network"]["lost_robots"]
+    assert [r["robot"] for r in lost] == [3] and lost[0]["policy"] == "drop"
+    assert lost[0]["t_last_sample_s"] >= (300 - 2) * 0.02 - 1e-9  # 300 puts: init, 0..298
+    received = traj["received"]
+    others = [0, 1, 3]
+    assert received[:, others].all(), "every other robot's recording is complete"
+    assert not received[-1, 2]
+    # its receivers dropped the link; the survivors ran to the last period
+    assert any(3 in summary["agents"][str(i)].get("dropped_links", []) for i in (1, 2, 4))
+    assert np.all(np.isfinite(traj["z"][-1, others]))
+
+
+def test_a_hung_agent_is_noticed_and_held(tmp_path) -> None:
+    """SIGSTOP: no crash, just silence; the 2 s link lease turns it into a lost robot."""
+    summary, stopped_at, traj = _run_and_hit(tmp_path, "hold", "realtime", 8.0,
+                                             signal.SIGSTOP, 100)
+    lost = summary["network"]["lost_robots"]
+    assert [r["robot"] for r in lost] == [3] and lost[0]["policy"] == "hold"
+    # lease (2 s) + the emulator's lost_timeout_s (0.5 s) + scheduling slack
+    assert lost[0]["declared_wall"] - stopped_at < 2.0 + 0.5 + 1.5
+    assert traj["received"][:, [0, 1, 3]].all()
