@@ -55,6 +55,7 @@ from net.scheduling import claim_cpu
 from net.session import Mail, Mailbox, open_session, put_options, state_publisher_options
 from net.wire import (
     Delivery,
+    DeliveryPacker,
     Go,
     Grant,
     Init,
@@ -271,6 +272,7 @@ class Emulator:
             self.finished.add(j)
         tw = float(msg.tw) if isinstance(msg.tw, float) else arrival
         lockstep = self.rc.clock == "lockstep"
+        packer = DeliveryPacker(j, seq, t, msg.z, msg.zdot, msg.q, tw)
         for link in self.out_links[j]:
             fate = link.decide(t)
             key = (link.i, j)
@@ -280,8 +282,7 @@ class Emulator:
                 setattr(st, f"dropped_{fate.dropped}", getattr(st, f"dropped_{fate.dropped}") + 1)
                 continue
             td = t + fate.delay
-            payload = Delivery(sender=j, receiver=link.i, seq=seq, t=t, td=td, z=msg.z,
-                               zdot=msg.zdot, hist=False, q=msg.q, tw=tw).to_wire()
+            payload = packer.pack(link.i, td)
             if lockstep:
                 self.inbox_pub[key].put(payload)
                 self.ledger.sent(link.i, j, td)

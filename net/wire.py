@@ -49,6 +49,7 @@ __all__ = [
     "Init",
     "State",
     "Delivery",
+    "DeliveryPacker",
     "Start",
     "Go",
     "Grant",
@@ -196,6 +197,31 @@ class Delivery(Message):
     hist: bool = _f("bool", "the constant-history copy of init")
     q: Vec | None = _f(5, "the sender's plant state at t", optional=True)
     tw: float | None = _f("float", "the sender's wall-clock time of its put", optional=True)
+
+
+class DeliveryPacker:
+    """The payloads of one sample's deliveries, one per receiver, the map built once.
+
+    ``pack(receiver, td)`` gives the bytes of ``Delivery(sender, receiver, seq, t, td, z,
+    zdot, hist, q, tw).to_wire()`` (the same bytes), at the cost of one ``msgpack.packb``:
+    the emulator sends ~4 deliveries per sample, ~20,000 a second in a 100-robot fleet.
+    """
+
+    def __init__(self, sender: int, seq: int, t: float, z: Vec, zdot: Vec, q: Vec | None,
+                 tw: float | None, hist: bool = False) -> None:
+        self._map: dict[str, Any] = {"v": WIRE_VERSION, "kind": "delivery", "robot": sender,
+                                     "to": 0, "seq": seq, "t": t, "td": 0.0, "z": z,
+                                     "zdot": zdot, "hist": hist}
+        if q is not None:
+            self._map["q"] = q
+        if tw is not None:
+            self._map["tw"] = tw
+
+    def pack(self, receiver: int, td: float) -> bytes:
+        """The delivery to ``receiver``, usable from ``td``."""
+        m = self._map
+        m["to"], m["td"] = receiver, td
+        return msgpack.packb(m, use_bin_type=True)
 
 
 @dataclass(frozen=True)

@@ -195,8 +195,9 @@ def _fleet_config(tmp: Path, robots: int, duration: float, **kw: Any) -> Path:
     from nhfleet.generate import generate
 
     path = tmp / f"ring-chords-{robots}.toml"
-    path.write_text(generate(robots=robots, graph="ring-chords", degree=4, law=22,
-                             duration=duration, seed=1, **kw))
+    # degree 4, or N - 1 where a directed ring with chords cannot have 4 (N = 4)
+    path.write_text(generate(robots=robots, graph="ring-chords", degree=min(4, robots - 1),
+                             law=22, duration=duration, seed=1, **kw))
     return path
 
 
@@ -287,16 +288,12 @@ def emulator_section(quick: bool, say: Any = print) -> dict[str, Any]:
 
 
 def reference_section(quick: bool, say: Any = print) -> list[dict[str, Any]]:
-    """The reference solver at scale (sparse graphs)."""
+    """The reference solver at scale (sparse graphs): N = 10 .. 10,000, laws 22 and 31."""
     from nhfleet.bench_reference import bench_reference
 
-    rows = bench_reference(quick=quick)
-    say(f"reference: {'N':>6s} {'law':>4s} {'tau s':>6s} {'links':>7s} {'wall s':>7s} "
-        f"{'passed':>6s}")
-    for r in rows:
-        say(f"           {r['n']:6d} {r['law']:4d} {r['tau_s']:6g} {r['links']:7d} "
-            f"{r['wall_s']:7.2f} {r['passed']!s:>6s}")
-    return rows
+    say("reference: random graphs of mean degree 4, 30 s simulated (quick: shorter), "
+        "model z; goal <= 30 s wall each")
+    return bench_reference(quick=quick, echo=say is not None)
 
 
 def run_all(quick: bool = False, sections: Sequence[str] = SECTIONS,

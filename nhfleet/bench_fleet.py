@@ -228,8 +228,8 @@ def emulator_saturation(robots: int = 16, seconds: float = 4.0) -> dict[str, Any
     out: dict[str, Any] = {"robots": robots, "payload_bytes": None}
     try:
         cfg = tmp / "sat.toml"
-        cfg.write_text(generate(robots=robots, graph="ring-chords", degree=4, law=22,
-                                duration=1000.0, seed=1))
+        cfg.write_text(generate(robots=robots, graph="ring-chords", degree=min(4, robots - 1),
+                                law=22, duration=1000.0, seed=1))
         # raw: driver -> router -> sink, same payload size
         prefix = f"nhbench/{uuid.uuid4().hex[:8]}"
         sink = subprocess.Popen([sys.executable, "-m", "nhfleet.bench_fleet", "sink",

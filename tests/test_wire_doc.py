@@ -69,3 +69,14 @@ def test_unknown_fields_pass_through() -> None:
               u=(0.0,) * 3, nu=(0.0,) * 3, extra={"future_field": 3})
     back = parse(s.to_wire())
     assert isinstance(back, State) and back.extra == {"future_field": 3}
+
+
+def test_the_packer_gives_the_bytes_of_the_typed_delivery() -> None:
+    from net.wire import DeliveryPacker
+
+    z, zd, q = (0.5, -1.0, 2.0, 0.25, 3.0), (1e-3,) * 5, (1.0, 2.0, 0.5, 0.1, -0.2)
+    packer = DeliveryPacker(3, 17, 0.34, z, zd, q, 1.7e9)
+    for receiver, td in ((1, 0.84), (2, 0.85)):
+        typed = Delivery(sender=3, receiver=receiver, seq=17, t=0.34, td=td, z=z, zdot=zd,
+                         hist=False, q=q, tw=1.7e9)
+        assert packer.pack(receiver, td) == typed.to_wire()
