@@ -12,13 +12,13 @@ import socket
 import subprocess
 import sys
 import time
-import tomllib
 import uuid
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import zenoh
+from config_helpers import write_config
 
 __all__ = [
     "REPO",
@@ -49,41 +49,6 @@ def free_port() -> int:
 def unique_prefix(tag: str) -> str:
     """A key prefix no other run uses."""
     return f"nhtest/{tag}-{uuid.uuid4().hex[:10]}"
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int | float):
-        return repr(v) if not isinstance(v, float) or v == v else "nan"
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, list | tuple):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
-    raise TypeError(f"cannot write {type(v).__name__} to TOML")
-
-
-def _dump(data: dict[str, Any]) -> str:
-    lines: list[str] = []
-    for table, body in data.items():
-        lines.append(f"[{table}]")
-        for k, v in body.items():
-            lines.append(f"{k} = {_toml_value(v)}")
-        lines.append("")
-    return "\n".join(lines)
-
-
-def write_config(tmp: Path, base: str, name: str | None = None, **tables: dict[str, Any]
-                 ) -> Path:
-    """A copy of ``configs/<base>.toml`` with the given tables merged in (key by key)."""
-    data = tomllib.loads((CONFIGS / f"{base}.toml").read_text())
-    for table, values in tables.items():
-        data.setdefault(table, {}).update(values)
-    path = tmp / f"{name or base}.toml"
-    path.write_text(_dump(data))
-    return path
 
 
 def fleet_command(config: Path | str, out: Path, port: int, prefix: str, *extra: str
