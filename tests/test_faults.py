@@ -39,7 +39,8 @@ def _agent_pid(prefix: str, robot: int) -> int:
             cmd = open(f"/proc/{pid}/cmdline").read().replace("\0", " ")
         except OSError:
             continue
-        if f"--robot {robot}" in cmd and "agent" in cmd:
+        # the command line, or the process title (nhfleet agent <i> <prefix>) that replaces it
+        if f"--robot {robot} " in cmd + " " or f"agent {robot} " in cmd:
             return pid
     raise LookupError(f"no agent {robot} running under {prefix}")
 
