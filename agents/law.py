@@ -29,35 +29,44 @@ neighbour sum ``S_i = sum_j a_ij z_j(t - tau_ij)``, so the same function serves 
 centralized solver (``S = A @ Z`` without delay) and a networked agent (``S`` from received
 messages).
 
-:class:`Law` keeps the graph sparse (``scipy.sparse`` CSR of ``a_ij`` and of ``tau_ij`` on
-the same pattern): its checks, degrees and neighbour sums cost time and memory linear in
-the number of links; the dense ``adjacency`` and ``tau`` matrices are built only when a
-caller asks for them.
+:class:`Law` holds a small dense graph (``N <= net.graph.NUMPY_LIMIT``) dense and works
+on it with numpy alone: every fleet process loads a scenario, and none of them needs
+``scipy``. A sparse graph, or a larger one, is kept sparse (``scipy.sparse`` CSR of
+``a_ij`` and of ``tau_ij`` on the same pattern, imported on first use): its checks,
+degrees and neighbour sums cost time and memory linear in the number of links, and the
+dense ``adjacency`` and ``tau`` matrices are built only when a caller asks for them. The
+CSR forms of a small graph (``adjacency_sparse``, ``tau_sparse``) are built, and scipy
+imported, when a caller asks for them (the reference solver does). Both ways give the same
+numbers, bit for bit: the degrees and neighbour sums of a dense graph add its links in the
+CSR order, as the sparse products do.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from agents.chained import Transform, omega, omega_dot
 from agents.errors import AssumptionError
 from net.graph import (
+    NUMPY_LIMIT,
     as_csr,
     has_spanning_tree,
     in_degrees,
-    is_balanced,
     is_bidirectional,
+    is_sparse,
     is_strongly_connected,
     laplacian,
     left_eigenvector,
     out_degrees,
     validate_adjacency,
 )
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 __all__ = [
     "EQUATIONS",
@@ -195,26 +204,91 @@ def _link_rows(A: sp.csr_matrix) -> NDArray[np.intp]:
     return np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
 
 
-def _link_delays(tau: Any, A: sp.csr_matrix) -> Array:
-    """The delay of every link of ``A`` (aligned with ``A.data``) from any accepted ``tau``."""
-    n = A.shape[0]
-    rows, cols = _link_rows(A), A.indices
+@dataclass(frozen=True, eq=False)
+class _Links:
+    """The links ``a_ij != 0`` of a graph in CSR order (row by row, senders ascending), as
+    plain numpy arrays: what :class:`Law` computes with, on a dense graph without scipy.
+
+    Attributes
+    ----------
+    rows, cols : ndarray of int, shape (links,)
+        Receiver ``i`` and sender ``j`` of every link.
+    data : ndarray, shape (links,)
+        ``a_ij``.
+    indptr : ndarray of int, shape (N + 1,)
+        Row ``i``'s links are ``indptr[i]:indptr[i + 1]`` (as a CSR matrix's).
+    """
+
+    rows: NDArray[np.intp]
+    cols: NDArray[np.intp]
+    data: Array
+    indptr: NDArray[np.intp]
+
+    @classmethod
+    def of_dense(cls, A: Array) -> _Links:
+        """The links of a dense ``A`` (``np.nonzero`` is row-major: the CSR order)."""
+        rows, cols = np.nonzero(A)
+        indptr = np.zeros(A.shape[0] + 1, dtype=np.intp)
+        np.cumsum(np.bincount(rows, minlength=A.shape[0]), out=indptr[1:])
+        return cls(rows, cols, A[rows, cols], indptr)
+
+    @classmethod
+    def of_csr(cls, A: sp.csr_matrix) -> _Links:
+        """The stored entries of a canonical CSR matrix (views of its arrays)."""
+        return cls(_link_rows(A), A.indices, A.data, A.indptr)
+
+    def row_sums(self, n: int) -> Array:
+        """``sum_j a_ij`` per row, added as ``scipy.sparse`` adds a CSR matrix's rows
+        (``np.add.reduceat`` over each non-empty row's links): the same bits."""
+        out = np.zeros(n)
+        nonempty = np.flatnonzero(np.diff(self.indptr))
+        if nonempty.size:
+            out[nonempty] = np.add.reduceat(self.data, self.indptr[nonempty])
+        return out
+
+    def column_sums(self, values: Array, n: int) -> Array:
+        """``sum_i v_ij`` per column of the values ``v`` on the links, added row by row as
+        ``1^T M`` of a CSR matrix adds them: the same bits."""
+        return np.bincount(self.cols, weights=values, minlength=n).astype(float)
+
+    def product(self, Z: Array) -> Array:
+        """``A @ Z`` for ``Z`` of shape (N, ...): each row's products added in CSR order
+        from zero, as the CSR matrix product adds them: the same bits."""
+        n = self.indptr.size - 1
+        if Z.ndim == 0 or Z.shape[0] != n:
+            raise ValueError(f"dimension mismatch: the graph has {n} robots, "
+                             f"got an operand of shape {Z.shape}")
+        S = np.zeros(Z.shape)
+        counts = np.diff(self.indptr)
+        column = (-1,) + (1,) * (Z.ndim - 1)
+        for r in range(int(counts.max(initial=0))):
+            rows = np.flatnonzero(counts > r)
+            k = self.indptr[rows] + r
+            S[rows] += self.data[k].reshape(column) * Z[self.cols[k]]
+        return S
+
+
+def _link_delays(tau: Any, n: int, links: _Links) -> Array:
+    """The delay of every link (aligned with ``links.data``) from any accepted ``tau``."""
+    rows, cols = links.rows, links.cols
     bad = ValueError(f"{PARAMETERS['tau']} must be {n} x {n}, finite and >= 0 s")
     if tau is None:
-        return np.zeros(A.nnz)
-    if sp.issparse(tau):
+        return np.zeros(cols.size)
+    if is_sparse(tau):
+        from scipy.sparse import csr_matrix  # a sparse tau: scipy is loaded already
+
         if tau.shape != (n, n):
             raise bad
-        T = sp.csr_matrix(tau, dtype=float, copy=True)
+        T = csr_matrix(tau, dtype=float, copy=True)
         T.sum_duplicates()
         if not np.all(np.isfinite(T.data)) or np.any(T.data < 0):
             raise bad
         T.sort_indices()
-        # look every link of A up among the stored entries of tau (missing: 0)
+        # look every link up among the stored entries of tau (missing: 0)
         t_rows = _link_rows(T)
         keys = t_rows.astype(np.int64) * n + T.indices
         want = rows.astype(np.int64) * n + cols
-        out = np.zeros(A.nnz)
+        out = np.zeros(cols.size)
         if keys.size:
             pos = np.minimum(np.searchsorted(keys, want), keys.size - 1)
             hit = keys[pos] == want
@@ -224,7 +298,7 @@ def _link_delays(tau: Any, A: sp.csr_matrix) -> Array:
     if arr.ndim == 0:
         if not (np.isfinite(arr) and arr >= 0):
             raise ValueError(f"{PARAMETERS['tau']} must be finite and >= 0 s, got {float(arr)}")
-        return np.full(A.nnz, float(arr))
+        return np.full(cols.size, float(arr))
     if arr.ndim == 1:
         if arr.shape != (n,) or not np.all(np.isfinite(arr)) or np.any(arr < 0):
             raise ValueError(f"{PARAMETERS['tau']} per receiver must have {n} entries, "
@@ -238,10 +312,14 @@ def _link_delays(tau: Any, A: sp.csr_matrix) -> Array:
 class Law:
     """One distributed law: graph, delays, pinning gains and formation offsets.
 
-    The graph is held as a sparse matrix (``scipy.sparse`` CSR of ``a_ij``, and the
-    delays ``tau_ij`` on the same pattern), so a fleet costs memory and time linear in its
-    number of links; the dense matrices of earlier versions are still there, built on first
-    use and cached.
+    A dense graph of ``N <= net.graph.NUMPY_LIMIT`` robots (every paper case, every
+    hand-written scenario) is held dense and everything here is computed with numpy alone,
+    so a fleet process that loads a scenario imports no scipy. A sparse graph, or a larger
+    one, is held as a sparse matrix (``scipy.sparse`` CSR of ``a_ij``, and the delays
+    ``tau_ij`` on the same pattern), so a fleet costs memory and time linear in its number
+    of links; its dense matrices are built on first use and cached. The sparse forms of a
+    small graph are built, and scipy imported, on first use too. Both ways give the same
+    results, bit for bit.
 
     Parameters
     ----------
@@ -267,7 +345,8 @@ class Law:
         ``tau_ij`` on exactly the pattern of :attr:`adjacency_sparse` (a zero delay is
         an explicit entry), ``tau_sparse.data`` aligned with ``adjacency_sparse.data``.
     adjacency : ndarray, shape (N, N)
-        Dense ``a_ij`` (built on first use; prefer the sparse form for large N).
+        Dense ``a_ij`` (for a sparse graph built on first use; prefer the sparse form for
+        large N).
     tau : ndarray, shape (N, N)
         Dense per-link delays, zero where there is no link (built on first use).
     p, q, k : ndarray, shape (N,)
@@ -300,17 +379,23 @@ class Law:
         put = super().__setattr__
         put("equation", equation)
         checked = validate_adjacency(adjacency, PARAMETERS["adjacency"])
-        dense = None
-        if not sp.issparse(checked):
-            dense = checked
+        n = int(checked.shape[0])
+        cache: dict[str, Any]
+        if is_sparse(checked):
+            cache = {"adjacency_sparse": checked}
+            links = _Links.of_csr(checked)
+        elif n > NUMPY_LIMIT:
             A = as_csr(checked)
+            cache = {"adjacency": checked, "adjacency_sparse": A}
+            links = _Links.of_csr(A)
         else:
-            A = checked
-        n = A.shape[0]
-        tau_data = _link_delays(tau, A)
-        put("_A", A)
-        put("_tau", sp.csr_matrix((tau_data, A.indices.copy(), A.indptr.copy()), shape=(n, n)))
-        put("_cache", {} if dense is None else {"adjacency": dense})
+            cache = {"adjacency": checked}
+            links = _Links.of_dense(checked)
+        put("_n", n)
+        put("_small", "adjacency_sparse" not in cache)
+        put("_links", links)
+        put("_tau_data", _link_delays(tau, n, links))
+        put("_cache", cache)
         for name, value in (("p", p), ("q", q), ("k", k)):
             vec = _as_vector(value, n, PARAMETERS[name])
             if np.any(vec < 0):
@@ -336,20 +421,33 @@ class Law:
     # ------------------------------------------------------------------ the graph
     @property
     def adjacency_sparse(self) -> sp.csr_matrix:
-        """``a_ij`` as a canonical CSR matrix (do not modify it)."""
-        return self._A  # type: ignore[attr-defined,no-any-return]
+        """``a_ij`` as a canonical CSR matrix (do not modify it); for a small dense graph
+        built, and ``scipy.sparse`` imported, on first use."""
+        cache = self._cache  # type: ignore[attr-defined]
+        if "adjacency_sparse" not in cache:
+            cache["adjacency_sparse"] = as_csr(cache["adjacency"])
+        return cache["adjacency_sparse"]  # type: ignore[no-any-return]
 
     @property
     def tau_sparse(self) -> sp.csr_matrix:
-        """``tau_ij`` on the links, CSR with the pattern of :attr:`adjacency_sparse`."""
-        return self._tau  # type: ignore[attr-defined,no-any-return]
+        """``tau_ij`` on the links, CSR with the pattern of :attr:`adjacency_sparse`
+        (built, and ``scipy.sparse`` imported, on first use)."""
+        cache = self._cache  # type: ignore[attr-defined]
+        if "tau_sparse" not in cache:
+            from scipy.sparse import csr_matrix
+
+            A = self.adjacency_sparse
+            cache["tau_sparse"] = csr_matrix(
+                (self._tau_data, A.indices.copy(), A.indptr.copy()),  # type: ignore[attr-defined]
+                shape=(self.n, self.n))
+        return cache["tau_sparse"]  # type: ignore[no-any-return]
 
     @property
     def adjacency(self) -> Array:
-        """Dense ``a_ij`` (N, N), built on first use and cached."""
+        """Dense ``a_ij`` (N, N); for a sparse graph built on first use and cached."""
         cache = self._cache  # type: ignore[attr-defined]
         if "adjacency" not in cache:
-            cache["adjacency"] = self._A.toarray()  # type: ignore[attr-defined]
+            cache["adjacency"] = self.adjacency_sparse.toarray()
         return cache["adjacency"]  # type: ignore[no-any-return]
 
     @property
@@ -357,59 +455,88 @@ class Law:
         """Dense per-link delays ``tau_ij`` (N, N) in s, zero off the links; cached."""
         cache = self._cache  # type: ignore[attr-defined]
         if "tau" not in cache:
-            cache["tau"] = self._tau.toarray()  # type: ignore[attr-defined]
+            links: _Links = self._links  # type: ignore[attr-defined]
+            T = np.zeros((self.n, self.n))
+            T[links.rows, links.cols] = self._tau_data  # type: ignore[attr-defined]
+            cache["tau"] = T
         return cache["tau"]  # type: ignore[no-any-return]
 
     @property
     def n(self) -> int:
         """Number of robots N."""
-        return int(self._A.shape[0])  # type: ignore[attr-defined]
+        return self._n  # type: ignore[attr-defined,no-any-return]
 
     @property
     def links(self) -> int:
         """Number of links ``a_ij > 0``."""
-        return int(self._A.nnz)  # type: ignore[attr-defined]
+        return int(self._links.data.size)  # type: ignore[attr-defined]
 
     @property
     def degree(self) -> Array:
         """In-degrees ``d_i = sum_j a_ij``."""
         cache = self._cache  # type: ignore[attr-defined]
         if "degree" not in cache:
-            cache["degree"] = in_degrees(self._A)  # type: ignore[attr-defined]
+            if self._small:  # type: ignore[attr-defined]
+                cache["degree"] = self._links.row_sums(self.n)  # type: ignore[attr-defined]
+            else:
+                cache["degree"] = in_degrees(self.adjacency_sparse)
         return cache["degree"]  # type: ignore[no-any-return]
 
     @property
     def has_delay(self) -> bool:
         """True if any link has a positive delay."""
-        return bool(np.any(self._tau.data > 0))  # type: ignore[attr-defined]
+        return bool(np.any(self._tau_data > 0))  # type: ignore[attr-defined]
 
     @property
     def theorem(self) -> str:
         """The theorem of the paper this law relies on."""
         return EQUATIONS[self.equation].theorem
 
+    def _graph(self) -> Any:
+        """The graph the checks of :mod:`net.graph` run on: the dense matrix of a small
+        graph (numpy alone), the CSR matrix otherwise."""
+        if self._small:  # type: ignore[attr-defined]
+            return self._cache["adjacency"]  # type: ignore[attr-defined]
+        return self.adjacency_sparse
+
+    def _out_degrees(self, values: Array | None = None) -> Array:
+        """Column sums ``sum_i a_ij`` or, with ``values`` on the links, ``sum_i v_ij``."""
+        links: _Links = self._links  # type: ignore[attr-defined]
+        if self._small:  # type: ignore[attr-defined]
+            return links.column_sums(links.data if values is None else values, self.n)
+        A = self.adjacency_sparse
+        if values is None:
+            return out_degrees(A)
+        return out_degrees(A.multiply(self.tau_sparse))
+
+    def _balanced(self) -> bool:
+        """:func:`net.graph.is_balanced` of this graph (its default tolerance)."""
+        return bool(np.allclose(self._out_degrees(), self.degree, rtol=0, atol=1e-12))
+
     # ------------------------------------------------------------------ the theorems
     def check(self) -> list[Violation]:
         """Every way this configuration breaks its theorem's assumptions (empty if none).
 
-        Linear in the number of links (:mod:`net.graph` on the sparse graph).
+        Linear in the number of links on a sparse graph (:mod:`net.graph`); numpy alone on
+        a small dense one.
         """
         spec = EQUATIONS[self.equation]
-        A = self.adjacency_sparse
+        A = self._graph()
         where = f"law ({self.equation}) relies on {spec.theorem}"
         out: list[str] = []
         if spec.assumption == 1:
             if not has_spanning_tree(A):
                 out.append(f"{where}, Assumption 1: {{adjacency}} has no directed spanning tree")
-            if not is_balanced(A):
+            if not self._balanced():
                 out.append(f"{where}, Assumption 1: {{adjacency}} is not balanced "
-                           f"({_degree_mismatch(in_degrees(A), out_degrees(A))})")
+                           f"({_degree_mismatch(self.degree, self._out_degrees())})")
         else:
             if not is_bidirectional(A):
                 i, j = _first_asymmetry(A)
+                # + 0.0: a dense -0.0 reads 0.0, as the CSR matrix (no such entry) does
                 out.append(
                     f"{where}, Assumption 2: {{adjacency}} is not bidirectional "
-                    f"(a_{i + 1}{j + 1} = {A[i, j]} but a_{j + 1}{i + 1} = {A[j, i]})"
+                    f"(a_{i + 1}{j + 1} = {A[i, j] + 0.0} but a_{j + 1}{i + 1} = {A[j, i] + 0.0})"
                 )
             if not is_strongly_connected(A):
                 out.append(f"{where}, Assumption 2: {{adjacency}} is not strongly connected")
@@ -452,8 +579,11 @@ class Law:
     # ------------------------------------------------------------------ the law
     def neighbour_sum(self, Z: ArrayLike) -> Array:
         """``S = A Z``: the undelayed neighbour sums for a fleet state ``Z`` of shape (N, 5)
-        (a sparse product: cost linear in the links)."""
-        return np.asarray(self.adjacency_sparse @ np.asarray(Z, dtype=float))
+        (cost linear in the links; the same bits from a small dense graph as from CSR)."""
+        Z = np.asarray(Z, dtype=float)
+        if self._small:  # type: ignore[attr-defined]
+            return self._links.product(Z)  # type: ignore[attr-defined,no-any-return]
+        return np.asarray(self.adjacency_sparse @ Z)
 
     def fleet_input(self, t: ArrayLike, Z: ArrayLike, S: ArrayLike, tf: Transform) -> Array:
         """The law for every robot: ``u`` (..., N, 3) from states ``Z`` (..., N, 5) and sums
@@ -478,14 +608,15 @@ class Law:
         spec = EQUATIONS[self.equation]
         if spec.pinning:
             return np.zeros(3)
-        A = self.adjacency_sparse
+        A = self._graph()
         if not self.has_delay:
             if not has_spanning_tree(A):
                 return None
             return left_eigenvector(A) @ Z0
-        if not (is_balanced(A) and is_strongly_connected(A)):
+        if not (self._balanced() and is_strongly_connected(A)):
             return None
-        weight = 1.0 + out_degrees(A.multiply(self.tau_sparse))
+        links: _Links = self._links  # type: ignore[attr-defined]
+        weight = 1.0 + self._out_degrees(links.data * self._tau_data)  # type: ignore[attr-defined]
         return weight @ Z0 / weight.sum()
 
     def laplacian(self) -> Array:
@@ -506,9 +637,15 @@ def _degree_mismatch(rows: Array, cols: Array, shown: int = 20) -> str:
     return f"in-degree != out-degree at {first}{more}"
 
 
-def _first_asymmetry(A: sp.csr_matrix) -> tuple[int, int]:
-    """The first ``(i, j)`` in row-major order with ``|a_ij - a_ji| > 1e-12``."""
-    D = sp.coo_matrix(A - A.T)
+def _first_asymmetry(A: Any) -> tuple[int, int]:
+    """The first ``(i, j)`` in row-major order with ``|a_ij - a_ji| > 1e-12`` (a dense
+    matrix or a CSR one)."""
+    if not is_sparse(A):
+        i, j = np.argwhere(np.abs(A - A.T) > 1e-12)[0]
+        return int(i), int(j)
+    from scipy.sparse import coo_matrix
+
+    D = coo_matrix(A - A.T)
     bad = np.abs(D.data) > 1e-12
     rows, cols = D.row[bad], D.col[bad]
     k = int(np.lexsort((cols, rows))[0])

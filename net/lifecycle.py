@@ -11,6 +11,8 @@
   computation.
 * :func:`wait_until`: the one loop that waits for a condition while handling messages,
   with a deadline and the stop flag.
+* :func:`set_process_title` and :func:`fleet_title`: what ``ps`` and ``top`` show for a
+  fleet process (``nhfleet agent 3 <prefix> <endpoint>``), set by :func:`process_main`.
 """
 
 from __future__ import annotations
@@ -33,6 +35,8 @@ __all__ = [
     "StopRequested",
     "die_with_parent",
     "wait_until",
+    "set_process_title",
+    "fleet_title",
     "process_main",
 ]
 
@@ -170,17 +174,88 @@ def wait_until(cond: Callable[[], bool], timeout: float, what: str, stop: StopFl
         pump(0.05)
 
 
+def set_process_title(title: str, keep_args: bool = True) -> bool:
+    """Show ``title`` as this process's command line in ``ps`` and ``top``.
+
+    Uses ``setproctitle``: ``/proc/<pid>/cmdline`` becomes ``title``, followed (with
+    ``keep_args``) by the process's own arguments in parentheses, ``sys.argv[1:]``, so that
+    whatever finds a process by its arguments (``pgrep -f -- '--robot 3'``, a prefix, an
+    endpoint) still does; the kernel's short name (``top``'s default, ``/proc/<pid>/comm``)
+    becomes the first 15 characters of ``title``. Python's ``sys.argv`` is untouched.
+
+    Parameters
+    ----------
+    title : str
+        E.g. ``nhfleet agent 3 nhfleet/case1 tcp/127.0.0.1:7447``.
+    keep_args : bool
+        Append the original arguments.
+
+    Returns
+    -------
+    bool
+        True if the title was set (False without the ``setproctitle`` package).
+    """
+    try:
+        from setproctitle import setproctitle
+    except ImportError:
+        return False
+    if keep_args and len(sys.argv) > 1:
+        title = f"{title} ({' '.join(sys.argv[1:])})"
+    setproctitle(title)
+    return True
+
+
+def fleet_title(role: str, default_endpoints: Sequence[str] = ()
+                ) -> Callable[[argparse.Namespace], str]:
+    """The title maker of a fleet process, for :func:`process_main`'s ``title``.
+
+    Parameters
+    ----------
+    role : str
+        ``agent``, ``emulator``, ``recorder`` or ``router``.
+    default_endpoints : sequence of str
+        The endpoints shown when the command line names none (the router's default).
+
+    Returns
+    -------
+    callable
+        ``args -> "nhfleet <role> [<robot>] <prefix> <endpoint> ..."``: the robot number
+        (``args.robot``, agents), the key prefix (``args.prefix``, else the scenario file
+        ``args.config``) and the endpoints the process connects to (``args.connect``; for
+        the router, those it listens on, ``args.listen``). Several fleets on one host are
+        told apart by their prefix, several routers by their endpoint.
+    """
+
+    def title(args: argparse.Namespace) -> str:
+        parts = ["nhfleet", role]
+        robot = getattr(args, "robot", None)
+        if robot is not None:
+            parts.append(str(robot))
+        if role == "router":
+            return " ".join([*parts, *(getattr(args, "listen", None) or default_endpoints)])
+        where = getattr(args, "prefix", None) or getattr(args, "config", None)
+        if where:
+            parts.append(str(where))
+        return " ".join([*parts, *(getattr(args, "connect", None) or default_endpoints)])
+
+    return title
+
+
 def process_main(
     prog: str,
     description: str,
     add_arguments: Callable[[argparse.ArgumentParser], None],
     run: Callable[[argparse.Namespace], int],
     argv: Sequence[str] | None = None,
+    title: str | Callable[[argparse.Namespace], str] | None = None,
 ) -> int:
     """The ``python -m`` entry point of a fleet process: parse, run, report a bad config.
 
     First of all, a process started by a launcher asks to die with it
-    (:func:`die_with_parent`).
+    (:func:`die_with_parent`). Once the arguments are parsed, the process title that
+    ``ps`` and ``top`` show is set from ``title``: a role (``"agent"``, ``"emulator"``,
+    ``"recorder"``: :func:`fleet_title` of it) or a function of the parsed arguments. A
+    title that cannot be made is no reason to fail.
 
     A :class:`~agents.errors.ConfigError` is printed as one line naming the field (exit
     code 2), never as a traceback.
@@ -189,6 +264,12 @@ def process_main(
     parser = argparse.ArgumentParser(prog=prog, description=description)
     add_arguments(parser)
     args = parser.parse_args(argv)
+    if title is not None:
+        make = fleet_title(title) if isinstance(title, str) else title
+        try:
+            set_process_title(make(args))
+        except Exception as exc:  # cosmetic: say so, run anyway
+            print(f"{prog}: process title not set: {exc}", file=sys.stderr, flush=True)
     try:
         return run(args)
     except ConfigError as exc:

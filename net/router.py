@@ -4,7 +4,10 @@ A zenoh-python session opened in ``mode: "router"`` routes between the fleet's c
 (agents, emulator, recorder, launcher, outside tools). It listens on
 ``tcp/127.0.0.1:7447`` unless told otherwise, can join other routers (``--connect``), and
 takes a Zenoh JSON5 file (``--zenoh-config``) for TLS, authentication and access control.
-It runs until SIGINT/SIGTERM or until the launching parent exits.
+``--secure DIR`` (what ``nhfleet secure init`` wrote) starts it with ``DIR/router/zenoh.json5``
+instead: mutual TLS, the usrpwd dictionary and the fleet's access-control rules; it then
+listens on ``tls/127.0.0.1:7447`` unless told otherwise, and a ``tcp/`` endpoint given is
+turned into ``tls/``. It runs until SIGINT/SIGTERM or until the launching parent exits.
 """
 
 from __future__ import annotations
@@ -14,11 +17,20 @@ import sys
 
 import zenoh
 
-from net.config.runtime import DEFAULT_ROUTER_ENDPOINT
+from net.config.fields import config_error
+from net.config.runtime import (
+    DEFAULT_ROUTER_ENDPOINT,
+    IDENTITY_CONFIG,
+    ROUTER_IDENTITY,
+    ROUTER_USERS,
+    check_identity_files,
+    read_security_manifest,
+    secure_endpoint,
+)
 from net.lifecycle import StopFlag, process_main
 from net.session import zenoh_config
 
-__all__ = ["add_arguments", "run", "main"]
+__all__ = ["add_arguments", "run", "main", "listen_endpoints", "router_config_file"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -30,13 +42,49 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="other router or peer to connect to (repeatable)")
     parser.add_argument("--zenoh-config", default=None, metavar="FILE",
                         help="Zenoh JSON5 configuration to start from")
+    parser.add_argument("--secure", default=None, metavar="DIR",
+                        help="TLS, usrpwd and access control of DIR (`nhfleet secure init`)")
+
+
+def listen_endpoints(args: argparse.Namespace) -> list[str]:
+    """Where the router listens: ``--listen`` or the default, ``tls/`` when secured."""
+    listen = list(getattr(args, "listen", None) or [DEFAULT_ROUTER_ENDPOINT])
+    if getattr(args, "secure", None):
+        listen = [secure_endpoint(e) for e in listen]
+    return listen
+
+
+def router_config_file(args: argparse.Namespace) -> str | None:
+    """The Zenoh file the router starts from: ``DIR/router/zenoh.json5`` when secured.
+
+    Raises
+    ------
+    ConfigError
+        If ``--secure`` is combined with ``--zenoh-config`` or its directory lacks the
+        router's files (the message names ``nhfleet secure init`` as the fix).
+    """
+    if not getattr(args, "secure", None):
+        return args.zenoh_config
+    where = "--secure"
+    if args.zenoh_config:
+        raise config_error("command line", where, (
+            "cannot be combined with --zenoh-config (the router's configuration is "
+            f"{args.secure}/{ROUTER_IDENTITY}/{IDENTITY_CONFIG}; edit that file instead)"))
+    read_security_manifest(args.secure, where)
+    config = check_identity_files(args.secure, ROUTER_IDENTITY, where)
+    if not (config.parent / ROUTER_USERS).is_file():
+        raise config_error("command line", where, (
+            f"{args.secure} has no {ROUTER_IDENTITY}/{ROUTER_USERS}; write one with "
+            "`nhfleet secure init CONFIG --out DIR`"))
+    return str(config)
 
 
 def run(args: argparse.Namespace) -> int:
     """Open the router session and keep it until told to stop."""
     stop = StopFlag()
-    listen = args.listen or [DEFAULT_ROUTER_ENDPOINT]
-    conf = zenoh_config("router", args.connect or (), listen, config_file=args.zenoh_config)
+    listen = listen_endpoints(args)
+    conf = zenoh_config("router", args.connect or (), listen,
+                        config_file=router_config_file(args))
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
@@ -52,7 +100,8 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``python -m net.router``."""
     return process_main("python -m net.router", "The fleet's Zenoh router.",
-                        add_arguments, run, argv)
+                        add_arguments, run, argv,
+                        title=lambda a: " ".join(["nhfleet router", *listen_endpoints(a)]))
 
 
 if __name__ == "__main__":

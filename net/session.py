@@ -1,7 +1,11 @@
 """Zenoh session helpers shared by the fleet processes.
 
 * :func:`zenoh_config` builds a session configuration with explicit endpoints; multicast
-  scouting is off whenever an endpoint is given (a fleet never discovers strangers).
+  scouting is off whenever an endpoint is given (a fleet never discovers strangers). With
+  security on (``[runtime] security_dir``, ``--secure``) the file it starts from is the
+  process's identity's ``DIR/<identity>/zenoh.json5`` (:func:`net.config.runtime.resolve_run`
+  puts it in ``RuntimeConfig.zenoh_config``): mutual TLS and usrpwd credentials, with the
+  certificate paths re-pointed at wherever the directory is now.
 * :func:`state_publisher_options`, :func:`put_options`: the quality of service of the
   contract (reliable, blocking congestion control: the only losses are the emulator's).
 * :class:`Mailbox` is the hand-off from Zenoh callbacks: the callback only appends a
@@ -17,6 +21,7 @@ import json
 import queue
 import time
 from collections.abc import Iterable, Sequence
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import zenoh
@@ -28,6 +33,7 @@ __all__ = [
     "LEASE_MS",
     "zenoh_config",
     "open_session",
+    "relocate_security_files",
     "Mail",
     "Mailbox",
     "MessageQueue",
@@ -59,7 +65,9 @@ def zenoh_config(
         Endpoints such as ``tcp/127.0.0.1:7447``.
     config_file : str, optional
         A Zenoh JSON5 configuration file to start from (TLS, authentication, ...);
-        ``mode`` and the endpoints given here override its values.
+        ``mode`` and the endpoints given here override its values. An identity's file of an
+        ``nhfleet secure init`` directory has its files re-pointed at that directory
+        (:func:`relocate_security_files`), so the directory may be moved or mounted anywhere.
     multicast : bool
         Keep multicast scouting on (off by default: endpoints are explicit).
     lease_ms : int or None
@@ -71,6 +79,8 @@ def zenoh_config(
     if mode not in ("client", "peer", "router"):
         raise ValueError(f"zenoh mode must be client, peer or router, got {mode!r}")
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    if config_file:
+        relocate_security_files(conf, config_file)
     conf.insert_json5("mode", json.dumps(mode))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
@@ -85,6 +95,42 @@ def zenoh_config(
         # keep-alives 4 per lease (Zenoh's ratio): a busy but live process is never dropped
         conf.insert_json5("transport/link/tx/keep_alive", "4")
     return conf
+
+
+def relocate_security_files(conf: zenoh.Config, config_file: str | Path) -> int:
+    """Point the certificate, key and dictionary paths of ``conf`` at ``config_file``'s folder.
+
+    ``nhfleet secure init`` writes absolute paths (what a stock client reads) and, under
+    ``metadata/nhfleet/files``, each path relative to the configuration file; this inserts
+    the latter, resolved against where the file is now. A file without that metadata is
+    left alone.
+
+    Parameters
+    ----------
+    conf : zenoh.Config
+        The configuration read from ``config_file``.
+    config_file : str or Path
+        Where it was read from.
+
+    Returns
+    -------
+    int
+        How many paths were re-pointed.
+    """
+    try:
+        meta = json.loads(conf.get_json("metadata"))
+    except (ValueError, zenoh.ZError):
+        return 0
+    files = meta.get("nhfleet", {}).get("files") if isinstance(meta, dict) else None
+    if not isinstance(files, dict):
+        return 0
+    base = Path(config_file).resolve().parent
+    count = 0
+    for key, rel in files.items():
+        if isinstance(key, str) and isinstance(rel, str):
+            conf.insert_json5(key, json.dumps(str((base / rel).resolve())))
+            count += 1
+    return count
 
 
 def state_publisher_options() -> dict[str, Any]:
@@ -105,7 +151,22 @@ def put_options() -> dict[str, Any]:
 
 
 def open_session(connect: Sequence[str], config_file: str | None = None) -> zenoh.Session:
-    """A client session of the fleet's router (use it in a ``with`` block)."""
+    """A client session of the fleet's router (use it in a ``with`` block).
+
+    Parameters
+    ----------
+    connect : sequence of str
+        The router's endpoints (``tls/...`` when secured).
+    config_file : str, optional
+        A Zenoh JSON5 file; with security on, the process's identity's
+        ``DIR/<identity>/zenoh.json5`` (``RuntimeConfig.zenoh_config`` after
+        :func:`net.config.runtime.resolve_run`).
+
+    Raises
+    ------
+    zenoh.ZError
+        If the router refuses the session (no or wrong credentials or certificate).
+    """
     return zenoh.open(zenoh_config("client", connect, config_file=config_file))
 
 

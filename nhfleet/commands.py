@@ -76,6 +76,10 @@ COMMANDS: tuple[Command, ...] = (
             "write a scenario: N robots, a graph that meets the law's assumptions"),
     Command("compose", "nhfleet.compose",
             "write a docker-compose file: one container per fleet process"),
+    Command("secure", "nhfleet.secure",
+            "write certificates, credentials and access rules for a fleet"),
+    Command("recover", "nhfleet.recover",
+            "rebuild trajectory.npz and summary.json of a crashed run from its recording"),
     *FLEET.values(),
 )
 

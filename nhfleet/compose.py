@@ -7,6 +7,11 @@ service per robot, all from the image built by ``docker/Dockerfile``. Every serv
 ``nhfleet run`` starts as local processes, so a fleet splits across hosts by giving each
 host the services it runs (``--services``, ``--robots``) and the router's address
 (``--connect``).
+
+With ``--secure DIR`` (or ``[runtime] security_dir``) the directory is mounted read-only at
+``/fleet/secure`` in every service, the router listens on ``tls/0.0.0.0:7447`` with it and
+every process connects to ``tls/router:7447`` as its own identity; the certificates must
+name the router's host (``nhfleet secure init ... --host router``).
 """
 
 from __future__ import annotations
@@ -16,7 +21,14 @@ import json
 from pathlib import Path
 from typing import Any
 
-from net.config.runtime import add_run_arguments, resolve_run, run_arguments_of
+from agents.errors import ConfigError
+from net.config.runtime import (
+    add_run_arguments,
+    read_security_manifest,
+    resolve_run,
+    run_arguments_of,
+    secure_endpoint,
+)
 from nhfleet.commands import FLEET
 
 __all__ = ["compose_file", "add_arguments", "run", "parse_robots"]
@@ -25,6 +37,10 @@ __all__ = ["compose_file", "add_arguments", "run", "parse_robots"]
 SCENARIO_IN_CONTAINER = "/fleet/scenario.toml"
 #: Port the router listens on inside the compose network.
 ROUTER_PORT = 7447
+#: Where every service sees the security directory of ``--secure`` (read-only).
+SECURE_IN_CONTAINER = "/fleet/secure"
+#: The router's host name inside the compose network.
+ROUTER_HOST = "router"
 
 
 def parse_robots(text: str, n: int) -> list[int]:
@@ -49,29 +65,48 @@ def compose_file(
     """The Compose document for the fleet of ``args`` (the shared run options), to be
     written at ``out`` (host paths in volumes are relative to it)."""
     scenario, rc = resolve_run(args)
-    config = Path(args.config).resolve()
-    try:
-        host_config = "./" + str(config.relative_to(out.resolve().parent))
-    except ValueError:
-        host_config = str(config)
-    connect = list(args.connect) if args.connect else [f"tcp/router:{ROUTER_PORT}"]
+
+    def host_path(path: str | Path) -> str:
+        resolved = Path(path).resolve()
+        try:
+            return "./" + str(resolved.relative_to(out.resolve().parent))
+        except ValueError:
+            return str(resolved)
+
+    connect = list(args.connect) if args.connect else [f"tcp/{ROUTER_HOST}:{ROUTER_PORT}"]
     shared = argparse.Namespace(**vars(args))
     shared.connect = connect
     shared.prefix = rc.prefix
+    mounts = [f"{host_path(args.config)}:{SCENARIO_IN_CONTAINER}:ro"]
+    secure: list[str] = []
+    if rc.security_dir:
+        hosts = read_security_manifest(rc.security_dir).get("hosts", [])
+        if ROUTER_HOST not in hosts and not args.connect:
+            raise ConfigError(
+                f"[runtime] security_dir: the certificates of {rc.security_dir} do not name "
+                f"the host {ROUTER_HOST!r} that the services connect to; write them with "
+                f"`nhfleet secure init CONFIG --out DIR --host {ROUTER_HOST}`")
+        shared.connect = [secure_endpoint(e) for e in connect]
+        shared.secure = SECURE_IN_CONTAINER
+        shared.zenoh_config = None
+        mounts.append(f"{host_path(rc.security_dir)}:{SECURE_IN_CONTAINER}:ro")
+        secure = ["--secure", SECURE_IN_CONTAINER]
     common = run_arguments_of(shared)
     common[0] = SCENARIO_IN_CONTAINER  # run_arguments_of gives the host path
-    mount = f"{host_config}:{SCENARIO_IN_CONTAINER}:ro"
+    if secure:  # run_arguments_of resolves paths on this host
+        common[common.index("--secure") + 1] = SECURE_IN_CONTAINER
 
     def service(command: list[str], volumes: tuple[str, ...] = (), **extra: Any) -> dict:
         return {"image": image, "command": ["nhfleet", *command], "init": True,
-                "restart": "no", "volumes": [mount, *volumes], **extra}
+                "restart": "no", "volumes": [*mounts, *volumes], **extra}
 
     doc: dict[str, Any] = {"name": f"nhfleet-{scenario.name}", "services": {}}
     svc = doc["services"]
     deps = {"router": {"condition": "service_started"}} if "router" in services else {}
     if "router" in services:
+        proto = "tls" if secure else "tcp"
         svc["router"] = service([FLEET["router"].name, "--listen",
-                                 f"tcp/0.0.0.0:{ROUTER_PORT}"],
+                                 f"{proto}/0.0.0.0:{ROUTER_PORT}", *secure],
                                 ports=[f"{ROUTER_PORT}:{ROUTER_PORT}"])
     if "emulator" in services:
         svc["emulator"] = service([FLEET["emulator"].name, *common], depends_on=deps)

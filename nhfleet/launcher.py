@@ -36,12 +36,12 @@ from net.config.runtime import (
     run_arguments_of,
 )
 from net.config.scenario import warn_unproven
-from net.lifecycle import PARENT_ENV, process_main
+from net.lifecycle import PARENT_ENV, process_main, set_process_title
 from net.scheduling import yield_cpu
 from net.session import Mailbox, zenoh_config
 from net.wire import Keys, WireError, decode
 from nhfleet.commands import FLEET
-from nhfleet.runfiles import read_summary
+from nhfleet.runfiles import RECORDING_DB, read_summary
 
 __all__ = ["Child", "Fleet", "add_arguments", "run", "main", "client_endpoint"]
 
@@ -335,13 +335,18 @@ def run(args: argparse.Namespace) -> int:
     warn_unproven(scenario, "nhfleet run")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    for stale in ("trajectory.npz", "summary.json"):
+    # an earlier run's files, its journal among them, must not pass for this run's
+    for stale in ("trajectory.npz", "summary.json", *(RECORDING_DB + s
+                                                      for s in ("", "-wal", "-shm"))):
         (out / stale).unlink(missing_ok=True)
     if args.no_router:
         connect = list(rc.connect)
     else:
-        listen = list(args.listen or rc.listen)
-        connect = list(args.connect) if args.connect else [client_endpoint(e) for e in listen]
+        listen = list(rc.listen)  # --listen or [runtime] listen; tls/ when secured
+        connect = list(rc.connect) if args.connect else [client_endpoint(e) for e in listen]
+    # what ps and top show: the scenario, the fleet's prefix, the router's endpoint
+    set_process_title(" ".join(["nhfleet run", scenario.name, rc.prefix,
+                                *(connect if args.no_router else listen)]))
     child_args = argparse.Namespace(**vars(args))
     child_args.connect = connect
     child_args.prefix = rc.prefix
@@ -365,15 +370,20 @@ def run(args: argparse.Namespace) -> int:
             rargs = ["-m", FLEET["router"].module]
             for e in listen:
                 rargs += ["--listen", e]
-            if rc.zenoh_config:
+            if rc.security_dir:  # rc.zenoh_config is then the launcher's own identity
+                rargs += ["--secure", rc.security_dir]
+            elif rc.zenoh_config:
                 rargs += ["--zenoh-config", rc.zenoh_config]
             router = fleet.start("router", rargs)
         _wait_for_router(connect[0], router)
         _refuse_prefix_in_use(rc.prefix, connect, rc.zenoh_config)
         say(f"nhfleet run: {scenario.name}, {scenario.n} robots, {rc.clock} clock, "
             f"{rc.hold} hold, period {rc.period_s} s, prefix {rc.prefix}, via {connect[0]}")
-        fleet.start("emulator", ["-m", FLEET["emulator"].module, *common])
-        fleet.start("recorder", ["-m", FLEET["recorder"].module, *common, "--out", str(out)])
+        secured = bool(rc.security_dir)  # each connects as its own identity
+        fleet.start("emulator", ["-m", FLEET["emulator"].module, *common,
+                                 *(["--identity", "emulator"] if secured else [])])
+        fleet.start("recorder", ["-m", FLEET["recorder"].module, *common, "--out", str(out),
+                                 *(["--identity", "recorder"] if secured else [])])
         for i in range(1, scenario.n + 1):
             fleet.start(f"agent-{i}", ["-m", FLEET["agent"].module, *common, "--robot", str(i)])
         if rc.clock == "realtime":
@@ -384,6 +394,7 @@ def run(args: argparse.Namespace) -> int:
         with zenoh.open(conf) as session:
             subs = [session.declare_subscriber(keys.recorder_status, progress.mail)]
             recorder = fleet.children["recorder"]
+            lost_agents: set[str] = set()
             next_line = time.time()
             while recorder.alive():
                 recorder.wait(0.1)
@@ -391,7 +402,15 @@ def run(args: argparse.Namespace) -> int:
                 if time.time() >= next_line:
                     say(progress.line(scenario.duration, time.time() - wall0))
                     next_line = time.time() + args.progress_interval
-                bad = [(n, c) for n, c in fleet.failed() if n != "recorder"]
+                failed = [(n, c) for n, c in fleet.failed() if n != "recorder"]
+                # a robot that dies is the emulator's to handle ([faults]): the fleet goes
+                # on without it; a dead router or emulator ends the run
+                for name, c in failed:
+                    if name.startswith("agent-") and name not in lost_agents:
+                        lost_agents.add(name)
+                        say(f"nhfleet run: {name} exited with code {c}; the fleet goes on "
+                            f"without it (see {fleet.logs / (name + '.log')})")
+                bad = [(n, c) for n, c in failed if not n.startswith("agent-")]
                 if bad:
                     say(f"nhfleet run: {bad[0][0]} exited with code {bad[0][1]}; stopping "
                         f"(see {fleet.logs / (bad[0][0] + '.log')})")
@@ -399,6 +418,10 @@ def run(args: argparse.Namespace) -> int:
             progress.pump()
             for s in subs:
                 s.undeclare()
+            died = recorder.proc.poll()
+            if died is not None and died not in (0, 3):  # 3: it wrote an incomplete run
+                say(f"nhfleet run: the recorder exited with code {died}; stopping the fleet "
+                    f"(see {fleet.logs / 'recorder.log'})")
         code = 0 if recorder.proc.poll() == 0 else 1
     except (KeyboardInterrupt, _Terminated) as exc:
         interrupted = exc.signum if isinstance(exc, _Terminated) else signal.SIGINT
@@ -428,6 +451,10 @@ def _report_run(out: Path, fleet: Fleet, say: Any, wall: float, time_scale: floa
     summary_path = out / "summary.json"
     if not summary_path.exists():
         print(f"nhfleet run: no recording was written; see {fleet.logs}", file=sys.stderr)
+        if (out / RECORDING_DB).is_file():
+            print(f"nhfleet run: the samples committed before the recorder stopped are in "
+                  f"{out / RECORDING_DB}; rebuild the run directory with: nhfleet recover "
+                  f"{out}", file=sys.stderr)
         return code or 1
     try:
         s = read_summary(out)

@@ -24,15 +24,44 @@ the robots' clock keys): ``recording.max_publish_lag_s`` and ``recording.late_pe
 A message the recorder cannot make sense of, whatever it holds, is counted as malformed
 and dropped: a status or statistics map with fields of unexpected types is read as if
 those fields were missing.
+
+Crash safety. As it goes, the recorder appends every sample it files to an SQLite
+database, ``DIR/recording.sqlite`` (:class:`Journal`: WAL mode, one transaction per
+:data:`FLUSH_INTERVAL_S` of wall time, rows batched with ``executemany``), with the agents'
+latest statuses, the emulator's latest (or final) statistics, the ``go``'s ``t0_wall``,
+the resolved scenario, the runtime configuration and the recording's counters. A recorder
+or launcher that dies (``kill -9``) loses at most the last interval:
+``nhfleet recover DIR`` (:meth:`Recording.from_sqlite`, then :meth:`Recording.write`,
+the same code as a normal end) rebuilds ``trajectory.npz`` and ``summary.json`` from it.
+
+Tables of ``recording.sqlite`` (text values are JSON; the vectors are blobs of float64 in
+the byte order of ``meta`` ``float_format``, e.g. ``<f8``, bit for bit: an SQLite REAL
+would turn ``-0.0`` into ``0.0``):
+
+* ``samples(robot, seq, t, z, q, u, nu, tw, saturated)``: one row per filed sample (``tw``
+  NULL if the sample had none);
+* ``agent_status(robot, ord, status)``: each robot's latest status (``ord``: arrival order);
+* ``netstats(id, final, stats)``: the emulator's latest statistics (final once it sent them);
+* ``counters(name, value)``: ``messages``, ``duplicates``, ``out_of_range``,
+  ``malformed``, ``inits``;
+* ``meta(key, value)``: ``schema``, ``source``, ``scenario_toml`` (the scenario file's
+  text), ``config`` (the resolved scenario), ``runtime``, ``n``, ``K``, ``float_format``,
+  ``t0_wall``, ``emulator_status``, ``malformed_examples``, ``flushed_wall`` (the last
+  commit) and ``end`` (what the recorder concluded, once it wrote its files).
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
+import json
 import math
+import sqlite3
 import sys
 import time
+import tomllib
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -40,21 +69,40 @@ import numpy as np
 import zenoh
 
 from net.checks import MalformedLog
-from net.config.runtime import RuntimeConfig, add_run_arguments, resolve_run
-from net.config.scenario import Scenario
+from net.config.runtime import (
+    RuntimeConfig,
+    add_run_arguments,
+    load_runtime,
+    resolve_run,
+    with_duration,
+)
+from net.config.scenario import Scenario, parse_scenario
 from net.lifecycle import StopFlag, process_main
 from net.scheduling import yield_cpu
 from net.session import Mailbox, open_session, put_options
 from net.wire import Init, Keys, Status, WireError, decode, parse, parse_robot_key, parse_state
-from nhfleet.runfiles import SCHEMA_VERSION, last_complete_row, write_run, write_summary
+from nhfleet.runfiles import (
+    RECORDING_DB,
+    SCHEMA_VERSION,
+    last_complete_row,
+    to_json,
+    write_run,
+    write_summary,
+)
 
-__all__ = ["Recording", "gap_ranges", "count_of", "publish_lag", "add_arguments", "run",
-           "main"]
+__all__ = ["Recording", "Journal", "DB_NAME", "FLUSH_INTERVAL_S", "gap_ranges", "count_of",
+           "publish_lag", "add_arguments", "run", "main"]
 
 #: Wall seconds between the recorder's progress reports on ``<prefix>/recorder/status``.
 PROGRESS_INTERVAL_S = 0.5
 #: How long the recorder waits for the emulator's final statistics after the last sample.
 STATS_TIMEOUT_S = 10.0
+#: The crash-safe recording in a run directory (see the module's docstring).
+DB_NAME = RECORDING_DB
+#: Wall seconds between two commits of :data:`DB_NAME` (at most: the loss on a crash).
+FLUSH_INTERVAL_S = 0.5
+#: Version of the layout of :data:`DB_NAME`.
+DB_SCHEMA = 1
 
 
 def count_of(value: Any) -> int:
@@ -109,7 +157,29 @@ def gap_ranges(received: np.ndarray) -> list[list[int]]:
 
 
 class Recording:
-    """Samples of a run filed by robot and sequence number."""
+    """Samples of a run filed by robot and sequence number.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The run's resolved scenario.
+    rc : RuntimeConfig
+        Its runtime configuration (period, clock, prefix).
+
+    Attributes
+    ----------
+    journal : Journal or None
+        Where each filed sample is also appended (:meth:`open_journal`); None: memory only.
+    recovered_from : Path or None
+        The database this recording was rebuilt from (:meth:`from_sqlite`).
+    ended : dict or None
+        For a recovered recording, what the recorder concluded when it wrote its files
+        (``complete``, ``reason``); None if it never did (it crashed).
+    flushed_wall : float or None
+        For a recovered recording, the wall time (Unix s) of the recorder's last commit.
+    journal_error : str or None
+        Why the journal stopped, if writing it failed (the recording goes on in memory).
+    """
 
     def __init__(self, scenario: Scenario, rc: RuntimeConfig) -> None:
         self.sc, self.rc = scenario, rc
@@ -132,6 +202,11 @@ class Recording:
         self.inits = 0
         self.messages = 0
         self.t0_wall: float | None = None
+        self.journal: Journal | None = None
+        self.recovered_from: Path | None = None
+        self.ended: dict[str, Any] | None = None
+        self.flushed_wall: float | None = None
+        self.journal_error: str | None = None
 
     @property
     def malformed(self) -> int:
@@ -210,8 +285,119 @@ class Recording:
         self.u[k, i] = sample.u
         self.nu[k, i] = sample.nu
         # parse_state checked that tw is a finite number and saturated a bool when present
-        self.tw[k, i] = float(sample.tw) if sample.tw is not None else np.nan
-        self.saturated[k, i] = sample.saturated is True
+        tw = float(sample.tw) if sample.tw is not None else None
+        self.tw[k, i] = np.nan if tw is None else tw
+        saturated = sample.saturated is True
+        self.saturated[k, i] = saturated
+        if self.journal is not None:
+            # the bytes of the filed rows: a recovered run is this one, bit for bit
+            self.journal.add((robot, k, float(sample.t), self.z[k, i].tobytes(),
+                              self.q[k, i].tobytes(), self.u[k, i].tobytes(),
+                              self.nu[k, i].tobytes(), tw, int(saturated)))
+
+    def open_journal(self, path: str | Path, interval_s: float = FLUSH_INTERVAL_S) -> Journal:
+        """Append every sample filed from now on to the database ``path`` (see :class:`Journal`).
+
+        Parameters
+        ----------
+        path : str or Path
+            The database to create (one of an earlier run there is replaced).
+        interval_s : float
+            Wall seconds between two commits, at most.
+
+        Returns
+        -------
+        Journal
+            The open journal, also :attr:`journal`.
+        """
+        self.journal = Journal(path, self, interval_s)
+        return self.journal
+
+    @classmethod
+    def from_sqlite(cls, path: str | Path) -> Recording:
+        """The recording a recorder had committed to ``path`` (its ``recording.sqlite``).
+
+        Every sample up to the recorder's last commit is filed again, bit for bit, with the
+        counters, statuses and statistics of that commit, so that :meth:`write` gives the
+        files the recorder would have written then.
+
+        Parameters
+        ----------
+        path : str or Path
+            A database written by :class:`Journal`.
+
+        Returns
+        -------
+        Recording
+            With :attr:`recovered_from` set, and :attr:`ended` (None if the recorder never
+            wrote its files) and :attr:`flushed_wall` (wall time of the last commit).
+
+        Raises
+        ------
+        ValueError
+            If ``path`` is missing, not an SQLite database, not a recording of this layout,
+            or its scenario cannot be rebuilt; the message names the file.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise ValueError(f"{path}: no such file (no recording to recover)")
+        try:
+            # read-only: a crashed recorder's WAL is read as it is, nothing is created
+            db = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
+        except sqlite3.Error as exc:
+            raise ValueError(f"{path}: cannot be opened ({exc})") from None
+        try:
+            with contextlib.closing(db):
+                return cls._from_db(db, path)
+        except sqlite3.Error as exc:
+            raise ValueError(f"{path}: not a readable recording ({exc})") from None
+        except (KeyError, TypeError, ValueError, json.JSONDecodeError) as exc:
+            detail = exc.args[0] if isinstance(exc, ValueError) and exc.args else repr(exc)
+            raise ValueError(f"{path}: not a usable recording ({detail})") from None
+
+    @classmethod
+    def _from_db(cls, db: sqlite3.Connection, path: Path) -> Recording:
+        """:meth:`from_sqlite` on an open database (any failure propagates)."""
+        meta = {k: json.loads(v) for k, v in db.execute("SELECT key, value FROM meta")}
+        if meta.get("schema") != DB_SCHEMA:
+            raise ValueError(f"layout {meta.get('schema')!r}, expected {DB_SCHEMA}")
+        scenario = _scenario_from(meta)
+        rec = cls(scenario, _runtime_from(meta["runtime"], scenario))
+        if (rec.n, rec.K) != (meta["n"], meta["K"]):
+            raise ValueError(f"the rebuilt scenario has N = {rec.n}, K = {rec.K}; the "
+                             f"recording N = {meta['n']}, K = {meta['K']}")
+        dtype = np.dtype(meta["float_format"])
+        cur = db.execute("SELECT robot, seq, z, q, u, nu, tw, saturated FROM samples")
+        while rows := cur.fetchmany(65536):
+            robot, seq, z, q, u, nu, tw, sat = zip(*rows, strict=True)
+            i = np.asarray(robot, dtype=np.int64) - 1
+            k = np.asarray(seq, dtype=np.int64)
+            if ((i < 0) | (i >= rec.n) | (k < 0) | (k > rec.K)).any():
+                raise ValueError(f"a sample outside robots 1..{rec.n}, seq 0..{rec.K}")
+            rec.z[k, i] = _vectors(z, 5, dtype, "z")
+            rec.q[k, i] = _vectors(q, 5, dtype, "q")
+            rec.u[k, i] = _vectors(u, 3, dtype, "u")
+            rec.nu[k, i] = _vectors(nu, 3, dtype, "nu")
+            rec.tw[k, i] = np.array(tw, dtype=float)  # NULL (None): NaN
+            rec.saturated[k, i] = np.asarray(sat, dtype=bool)
+            rec.received[k, i] = True
+        counters = dict(db.execute("SELECT name, value FROM counters"))
+        rec.messages = int(counters.get("messages", int(rec.received.sum())))
+        rec.duplicates = int(counters.get("duplicates", 0))
+        rec.out_of_range = int(counters.get("out_of_range", 0))
+        rec.inits = int(counters.get("inits", 0))
+        rec.bad.count = int(counters.get("malformed", 0))
+        rec.bad.examples = [str(e) for e in meta.get("malformed_examples", [])]
+        for robot, status in db.execute("SELECT robot, status FROM agent_status ORDER BY ord"):
+            rec.agent_status[str(robot)] = json.loads(status)
+        for (stats,) in db.execute("SELECT stats FROM netstats"):
+            rec.netstats = json.loads(stats)
+        rec.t0_wall = meta.get("t0_wall")
+        rec.emulator_status = meta.get("emulator_status")
+        rec.ended = meta.get("end")
+        rec.flushed_wall = meta.get("flushed_wall")
+        rec.recovered_from = path
+        return rec
 
     def agents_done(self) -> bool:
         """Every robot has sent a final status (done, stopped or error)."""
@@ -326,6 +512,11 @@ class Recording:
             "t0_wall": self.t0_wall,
             **self.timing(),
         }
+        if self.journal_error is not None:
+            recording["journal_error"] = self.journal_error
+        if self.recovered_from is not None:
+            recording["recovered"] = True
+            recording["recovered_from"] = str(self.recovered_from)
         extra = {
             "producer": {"kind": "network", "model": "plant", "clock": self.rc.clock,
                          "hold": self.rc.hold, "period_s": h, "time_scale": self.rc.time_scale,
@@ -360,20 +551,273 @@ class Recording:
         return summary
 
 
+# --- the crash-safe journal: recording.sqlite --------------------------------------------
+
+_DB_TABLES = """
+CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE samples (robot INTEGER NOT NULL, seq INTEGER NOT NULL, t REAL NOT NULL,
+                      z BLOB NOT NULL, q BLOB NOT NULL, u BLOB NOT NULL, nu BLOB NOT NULL,
+                      tw REAL, saturated INTEGER NOT NULL);
+CREATE TABLE agent_status (robot INTEGER PRIMARY KEY, ord INTEGER NOT NULL,
+                           status TEXT NOT NULL);
+CREATE TABLE netstats (id INTEGER PRIMARY KEY CHECK (id = 1), final INTEGER NOT NULL,
+                       stats TEXT NOT NULL);
+CREATE TABLE counters (name TEXT PRIMARY KEY, value INTEGER NOT NULL);
+"""
+_INSERT_SAMPLE = "INSERT INTO samples VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)"
+_UPSERT_STATUS = ("INSERT INTO agent_status VALUES (?, ?, ?) "
+                  "ON CONFLICT(robot) DO UPDATE SET status = excluded.status")
+_SET_META = "INSERT OR REPLACE INTO meta VALUES (?, ?)"
+
+
+def _dumps(value: Any) -> str:
+    """``value`` as strict JSON text (what other processes sent may hold anything)."""
+    return json.dumps(to_json(value), allow_nan=False, separators=(",", ":"))
+
+
+class Journal:
+    """The crash-safe copy of a :class:`Recording`: an SQLite database appended as it goes.
+
+    Rows are batched in memory and written with ``executemany``, one transaction per
+    ``interval_s`` of wall time (checked on every :meth:`tick` and every few hundred
+    samples, so a steady stream of samples cannot delay it), in WAL mode with
+    ``synchronous = NORMAL``: a commit is a write to the WAL file, no ``fsync``, and what
+    is committed survives the death of the process. Each commit also stores the counters,
+    the statuses and statistics that changed, so that the database at any commit is a
+    consistent recording (:meth:`Recording.from_sqlite`).
+
+    Parameters
+    ----------
+    path : str or Path
+        The database to create; one left there by an earlier run is removed first.
+    rec : Recording
+        The recording it copies (its scenario and configuration are stored at once).
+    interval_s : float
+        Wall seconds between two commits, at most.
+
+    Raises
+    ------
+    sqlite3.Error, OSError
+        If the database cannot be created.
+    """
+
+    #: Samples between two looks at the clock while samples stream in.
+    CHECK_EVERY = 256
+
+    def __init__(self, path: str | Path, rec: Recording,
+                 interval_s: float = FLUSH_INTERVAL_S) -> None:
+        self.path, self.rec, self.interval_s = Path(path), rec, float(interval_s)
+        for suffix in ("", "-wal", "-shm", "-journal"):
+            Path(f"{self.path}{suffix}").unlink(missing_ok=True)
+        self.db: sqlite3.Connection | None = sqlite3.connect(self.path, isolation_level=None)
+        self.db.execute("PRAGMA journal_mode = WAL")
+        self.db.execute("PRAGMA synchronous = NORMAL")
+        self.db.executescript(_DB_TABLES)
+        self._rows: list[tuple[Any, ...]] = []
+        self._check_at = self.CHECK_EVERY
+        self._statuses: dict[str, Any] = {}  # robot -> the status map last written
+        self._seen: dict[str, Any] = {}  # meta key -> the object last written
+        self.commits = 0
+        self.rows_written = 0
+        sc, rc = rec.sc, rec.rc
+        try:
+            text: str | None = Path(sc.source).read_text() if sc.source else None
+        except (OSError, UnicodeDecodeError):
+            text = None  # rebuilt from the resolved configuration instead
+        with self.db:  # raises: a recorder that cannot keep its journal says so at once
+            self.db.execute("BEGIN")
+            self.db.executemany(_SET_META, [
+                ("schema", _dumps(DB_SCHEMA)), ("created_wall", _dumps(time.time())),
+                ("source", _dumps(sc.source)), ("scenario_toml", _dumps(text)),
+                ("config", _dumps(sc.raw)), ("runtime", _dumps(rc.to_json())),
+                ("n", _dumps(rec.n)), ("K", _dumps(rec.K)),
+                ("float_format", _dumps(rec.z.dtype.str))])
+        self._last = time.monotonic()
+
+    def add(self, row: tuple[Any, ...]) -> None:
+        """Queue one sample row ``(robot, seq, t, z, q, u, nu, tw, saturated)``."""
+        rows = self._rows
+        rows.append(row)
+        if len(rows) >= self._check_at:
+            self._check_at = len(rows) + self.CHECK_EVERY
+            self.tick()
+
+    def tick(self) -> None:
+        """Commit if the last commit is ``interval_s`` old."""
+        if time.monotonic() - self._last >= self.interval_s:
+            self.flush()
+
+    def flush(self) -> None:
+        """Commit every queued sample and whatever else changed, in one transaction.
+
+        A failure (a full disk) is said once on stderr and stops the journal; the recording
+        goes on in memory and is written at the end as usual.
+        """
+        if self.db is None:
+            return
+        rows, self._rows = self._rows, []
+        self._check_at = self.CHECK_EVERY
+        self._last = time.monotonic()
+        rec = self.rec
+        changed = [(int(r), n, _dumps(st)) for n, (r, st) in enumerate(rec.agent_status.items())
+                   if self._statuses.get(r) is not st]
+        meta: list[tuple[str, str]] = [("flushed_wall", _dumps(time.time()))]
+        for key, value in (("t0_wall", rec.t0_wall), ("emulator_status", rec.emulator_status),
+                           ("malformed_examples", rec.bad.examples[:])):
+            if self._seen.get(key, ()) != value:
+                meta.append((key, _dumps(value)))
+        stats = []
+        if rec.netstats is not None and self._seen.get("netstats") is not rec.netstats:
+            stats = [(1, int(bool(rec.netstats.get("final"))), _dumps(rec.netstats))]
+        counters = [("messages", rec.messages), ("duplicates", rec.duplicates),
+                    ("out_of_range", rec.out_of_range), ("malformed", rec.malformed),
+                    ("inits", rec.inits)]
+        ok = self._transaction([
+            (_INSERT_SAMPLE, rows), (_UPSERT_STATUS, changed),
+            ("INSERT OR REPLACE INTO netstats VALUES (?, ?, ?)", stats), (_SET_META, meta),
+            ("INSERT OR REPLACE INTO counters VALUES (?, ?)", counters)])
+        if ok:
+            self.rows_written += len(rows)
+            for robot, st in rec.agent_status.items():
+                self._statuses[robot] = st
+            self._seen.update(t0_wall=rec.t0_wall, emulator_status=rec.emulator_status,
+                              malformed_examples=rec.bad.examples[:], netstats=rec.netstats)
+
+    def _transaction(self, steps: list[tuple[str, list[tuple[Any, ...]]]]) -> bool:
+        """Run ``executemany`` for every (statement, rows) in one transaction."""
+        db = self.db
+        if db is None:
+            return False
+        try:
+            db.execute("BEGIN")
+            for statement, rows in steps:
+                if rows:
+                    db.executemany(statement, rows)
+            db.execute("COMMIT")
+        except sqlite3.Error as exc:
+            self._fail(f"{self.path}: {exc}")
+            return False
+        self.commits += 1
+        return True
+
+    def _fail(self, why: str) -> None:
+        print(f"recorder: warning: the crash-safe recording stopped ({why}); the run is "
+              "still recorded in memory and written at the end", file=sys.stderr, flush=True)
+        self.rec.journal_error = why
+        self.rec.journal = None
+        self.close(flush=False)
+
+    def finish(self, complete: bool, reason: str) -> None:
+        """Commit the rest and what the recorder concluded (``complete``, ``reason``)."""
+        self.flush()
+        self._transaction([(_SET_META, [("end", _dumps(
+            {"complete": complete, "reason": reason, "wall": time.time()}))])])
+
+    def close(self, flush: bool = True) -> None:
+        """Commit what is queued (unless ``flush`` is false) and close; idempotent."""
+        if self.db is None:
+            return
+        if flush:
+            self.flush()
+        db, self.db = self.db, None
+        with contextlib.suppress(sqlite3.Error):
+            db.close()
+
+
+def _vectors(blobs: tuple[Any, ...], width: int, dtype: np.dtype, name: str) -> np.ndarray:
+    """Rows of ``width`` floats from one blob per sample (a blob of another size is refused)."""
+    try:
+        joined = b"".join(blobs)
+    except TypeError:
+        raise ValueError(f"a sample's {name} is not a blob") from None
+    if len(joined) != len(blobs) * width * dtype.itemsize:
+        raise ValueError(f"a sample's {name} is not {width} floats")
+    return np.frombuffer(joined, dtype=dtype).astype(float).reshape(-1, width)
+
+
+def _scenario_documents(meta: dict[str, Any]) -> Iterator[dict[str, Any]]:
+    """TOML documents to rebuild the recorded scenario from, the most faithful first.
+
+    The scenario file's text as the recorder read it; then the resolved configuration, with
+    its derived fields removed, its initial state given as ``z`` and then as ``q`` (one of
+    the two was the given one and rebuilds both exactly).
+    """
+    text = meta.get("scenario_toml")
+    if isinstance(text, str):
+        try:
+            yield tomllib.loads(text)
+        except tomllib.TOMLDecodeError:
+            pass
+    config = meta["config"]
+    doc = copy.deepcopy(config)
+    law = doc.get("law")
+    if isinstance(law, dict):
+        law.pop("theorem", None)
+        law.pop("assumption_violations", None)
+    initial = doc.pop("initial", None)
+    for key in ("z", "q"):
+        if isinstance(initial, dict) and key in initial:
+            yield {**doc, "initial": {key: initial[key]}}
+
+
+def _scenario_from(meta: dict[str, Any]) -> Scenario:
+    """The recorded scenario, rebuilt; its resolved configuration must be the recorded one."""
+    config = meta["config"]
+    source = meta.get("source") or "<recording>"
+    law = config.get("law") if isinstance(config.get("law"), dict) else {}
+    allow = law.get("enforce_assumptions") is False
+    duration = float(config["scenario"]["duration_s"])
+    why = "no scenario in the recording"
+    for doc in _scenario_documents(meta):
+        try:
+            sc = parse_scenario(doc, source, allow_unproven=allow)
+            if sc.duration != duration:
+                sc = with_duration(sc, duration)
+        except ValueError as exc:  # ConfigError, SingularStateError, AssumptionError
+            why = str(exc)
+            continue
+        if json.loads(_dumps(sc.raw)) == config:
+            return sc
+        why = "the scenario file differs from the recorded configuration"
+    raise ValueError(f"cannot rebuild the scenario: {why}")
+
+
+def _runtime_from(runtime: dict[str, Any], scenario: Scenario) -> RuntimeConfig:
+    """The recorded runtime configuration (its network part is the scenario's)."""
+    names = ("clock", "time_scale", "hold", "period_s", "prefix", "connect", "listen",
+             "zenoh_config", "rtol", "atol", "start_timeout_s")
+    return load_runtime(scenario).with_overrides(**{k: runtime.get(k) for k in names})
+
+
 def record(scenario: Scenario, rc: RuntimeConfig, out_dir: str | Path, session: zenoh.Session,
            stop: StopFlag) -> int:
-    """Record one run into ``out_dir``."""
+    """Record one run into ``out_dir``.
+
+    The samples go to ``out_dir/recording.sqlite`` as they come (:class:`Journal`), and
+    ``trajectory.npz`` and ``summary.json`` are written at the end. Returns 0 if the
+    recording is complete, 3 if not, 1 if the run directory cannot be written.
+    """
     keys = Keys(rc.prefix)
     rec = Recording(scenario, rc)
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        journal = rec.open_journal(out / DB_NAME)
+    except (OSError, sqlite3.Error) as exc:
+        print(f"recorder: cannot write {out / DB_NAME}: {exc}", file=sys.stderr, flush=True)
+        return 1
     mail = Mailbox()
     watched = (keys.all_states, keys.all_status, keys.emulator_stats, keys.emulator_status,
                keys.control_stop, keys.clock(1))  # every go carries the same t0_wall
     with contextlib.ExitStack() as declared:
+        declared.callback(journal.close)  # whatever happens, commit what was filed
         for k in watched:
             declared.enter_context(session.declare_subscriber(k, mail))
         declared.enter_context(session.liveliness().declare_token(keys.recorder_alive))
         complete, reason = _record_until_done(rec, keys, mail, session, rc, stop)
+        journal.flush()  # a crash while writing the files leaves the whole run here
         summary = rec.write(out_dir, complete, reason)
+        journal.finish(complete, reason)
     print(f"recorder: wrote {out_dir} ({summary['recording']['samples_received']} of "
           f"{summary['recording']['samples_expected']} samples, {reason})", flush=True)
     return 0 if complete else 3
@@ -401,6 +845,8 @@ def _record_until_done(rec: Recording, keys: Keys, mail: Mailbox, session: zenoh
             file(item.key, item.payload)
             for more in mail.drain():
                 file(more.key, more.payload)
+        if rec.journal is not None:
+            rec.journal.tick()
         if now >= next_progress:
             report = rec.progress_report()
             status = Status(state=report.pop("state"), t=report.pop("t"), extra=report)
@@ -443,7 +889,7 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``python -m nhfleet.recorder``."""
     return process_main("python -m nhfleet.recorder", "Record a networked run.",
-                        add_arguments, run, argv)
+                        add_arguments, run, argv, title="recorder")
 
 
 if __name__ == "__main__":

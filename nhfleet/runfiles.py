@@ -14,7 +14,9 @@ margin     (T, N, 2)    ``|sin(beta2-beta1)|`` and ``|sin beta1 sin beta2|``
 robots     (N,)         robot numbers 1..N
 ========== ============ =====================================================
 
-Networked runs add ``received`` (T, N), ``saturated`` (T, N) and ``publish_wall_s`` (T, N).
+Networked runs add ``received`` (T, N), ``saturated`` (T, N) and ``publish_wall_s`` (T, N),
+and ``DIR/recording.sqlite`` (:data:`RECORDING_DB`), the recorder's crash-safe journal from
+which ``nhfleet recover DIR`` rebuilds both files (see :mod:`nhfleet.recorder`).
 
 ``DIR/summary.json``: the resolved config and the figures of :func:`summarize`, as strict
 JSON (RFC 8259): a non-finite number is written as ``null``, never as a bare ``NaN`` or
@@ -44,13 +46,15 @@ from agents.chained import singular_margins
 from agents.law import consensus_components
 from net.config.scenario import Scenario
 
-__all__ = ["SCHEMA_VERSION", "summarize", "last_complete_row", "write_run", "write_summary",
-           "to_json", "read_trajectory", "read_summary", "RunData", "load_run"]
+__all__ = ["SCHEMA_VERSION", "RECORDING_DB", "summarize", "last_complete_row", "write_run",
+           "write_summary", "to_json", "read_trajectory", "read_summary", "RunData", "load_run"]
 
 Array = NDArray[np.float64]
 
 #: Version of the run directory schema; bumped on any incompatible change.
 SCHEMA_VERSION = 1
+#: The networked recorder's crash-safe journal in a run directory (SQLite).
+RECORDING_DB = "recording.sqlite"
 
 
 def _finite_max(a: Array) -> float:

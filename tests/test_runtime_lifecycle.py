@@ -190,7 +190,7 @@ def test_processes_import_only_what_they_need():
         assert proc.returncode == 0, proc.stderr
         return proc.stdout.strip()
 
-    assert imported("agents.process") == "False True"  # the plant integrator needs scipy
+    assert imported("agents.process") == "False False"  # the compiled step needs no scipy
     assert imported("net.emulator, nhfleet.recorder, nhfleet.launcher, net.router") == (
         "False False")
 

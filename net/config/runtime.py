@@ -11,6 +11,7 @@ Layout (every field optional; the CLI flags of ``nhfleet run`` override ``[runti
     connect = ["tcp/127.0.0.1:7447"]   # endpoints the processes connect to
     listen = ["tcp/127.0.0.1:7447"]    # endpoints the embedded router listens on
     zenoh_config = ""           # optional Zenoh JSON5 file (TLS, auth, ...)
+    security_dir = ""           # `nhfleet secure init` output: TLS, usrpwd, access control
     rtol = 1e-10                # agent plant integration tolerances
     atol = 1e-11
     start_timeout_s = 60.0      # how long processes wait for each other at start
@@ -32,13 +33,24 @@ Layout (every field optional; the CLI flags of ``nhfleet run`` override ``[runti
 
 Delays are not here: they are the scenario's ``[delay]`` table, resolved into the per-link
 matrix ``scenario.law.tau``.
+
+Security (off unless ``security_dir`` or ``--secure DIR`` is given): ``DIR`` is what
+``nhfleet secure init`` wrote, a CA, certificates, usrpwd credentials and the router's
+access-control rules for one fleet (its prefix and robots). Every endpoint becomes ``tls/``
+and every process connects with its own identity's Zenoh configuration
+(``DIR/<identity>/zenoh.json5``: ``robot-<i>``, ``emulator``, ``recorder``, ``launcher``,
+``operator``); :func:`resolve_run` puts that file in ``zenoh_config`` and its name in
+``identity``. A relative ``security_dir`` is relative to the working directory, as
+``zenoh_config`` is.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import re
+import sys
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -63,12 +75,128 @@ __all__ = [
     "RuntimeConfig",
     "load_runtime",
     "default_prefix",
+    "SERVICE_IDENTITIES",
+    "ROUTER_IDENTITY",
+    "SECURITY_MANIFEST",
+    "CA_CERTIFICATE",
+    "IDENTITY_CONFIG",
+    "IDENTITY_CERTIFICATE",
+    "IDENTITY_KEY",
+    "ROUTER_USERS",
+    "robot_identity",
+    "secure_endpoint",
+    "identity_config_path",
+    "read_security_manifest",
+    "process_identity",
 ]
 
 #: Where the embedded router listens, and every process connects, unless told otherwise.
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
 #: First chunk of the default prefix: ``nhfleet/<scenario name>``.
 DEFAULT_PREFIX_ROOT = "nhfleet"
+
+# The layout of a security directory (``nhfleet secure init`` writes it, every process reads
+# it): ``fleet.json`` and ``ca.pem`` at the top, one folder per identity holding ``cert.pem``,
+# ``key.pem`` and ``zenoh.json5``; the router's folder also holds ``users.txt``.
+#: The identities of a secured fleet besides the robots' ``robot-<i>``.
+SERVICE_IDENTITIES: tuple[str, ...] = ("emulator", "recorder", "launcher", "operator")
+#: The router's own folder of a security directory.
+ROUTER_IDENTITY = "router"
+#: What the security directory was made for (prefix, robots, identities), JSON.
+SECURITY_MANIFEST = "fleet.json"
+#: The fleet's certificate authority (its certificate only; the key is not kept).
+CA_CERTIFICATE = "ca.pem"
+#: An identity's Zenoh configuration (what ``zenoh.Config.from_file`` reads).
+IDENTITY_CONFIG = "zenoh.json5"
+#: An identity's certificate, signed by the fleet's CA.
+IDENTITY_CERTIFICATE = "cert.pem"
+#: An identity's private key (mode 0600).
+IDENTITY_KEY = "key.pem"
+#: The router's usrpwd dictionary, ``user:password`` per line (mode 0600).
+ROUTER_USERS = "users.txt"
+#: The fix every security-directory error names.
+_SECURE_FIX = "write one with `nhfleet secure init CONFIG --out DIR`"
+#: The identity of a fleet process, by ``nhfleet`` sub-command or by ``python -m`` module.
+_ROLE_OF_COMMAND = {"run": "launcher", "emulator": "emulator", "recorder": "recorder"}
+_ROLE_OF_MODULE = {"nhfleet.launcher": "launcher", "net.emulator": "emulator",
+                   "nhfleet.recorder": "recorder"}
+
+
+def robot_identity(i: int) -> str:
+    """The identity of robot ``i``'s agent in a secured fleet: ``robot-<i>``."""
+    return f"robot-{int(i)}"
+
+
+def secure_endpoint(endpoint: str) -> str:
+    """``endpoint`` with ``tcp/`` turned into ``tls/`` (other protocols unchanged)."""
+    proto, sep, rest = endpoint.partition("/")
+    return f"tls/{rest}" if sep and proto == "tcp" else endpoint
+
+
+def identity_config_path(security_dir: str | Path, identity: str) -> Path:
+    """``<security_dir>/<identity>/zenoh.json5``: the Zenoh configuration of ``identity``."""
+    return Path(security_dir) / identity / IDENTITY_CONFIG
+
+
+def read_security_manifest(security_dir: str | Path, where: str = "[runtime] security_dir",
+                           source: str = "command line") -> dict[str, Any]:
+    """The manifest of a security directory, checked: a directory holding ``fleet.json``
+    (prefix, robots, identities) and ``ca.pem``.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``where`` and ``nhfleet secure init`` as the fix.
+    """
+    d = Path(security_dir)
+    if not d.is_dir():
+        raise config_error(source, where, f"{d} is not a directory; {_SECURE_FIX}")
+    try:
+        manifest = json.loads((d / SECURITY_MANIFEST).read_text())
+    except (OSError, ValueError) as exc:
+        raise config_error(source, where, f"{d / SECURITY_MANIFEST} is missing or unreadable "
+                           f"({exc}); {_SECURE_FIX}") from None
+    ok = (isinstance(manifest, dict) and isinstance(manifest.get("prefix"), str)
+          and type(manifest.get("robots")) is int
+          and isinstance(manifest.get("identities"), list))
+    if not ok:
+        raise config_error(source, where, f"{d / SECURITY_MANIFEST} is not a manifest of "
+                           f"`nhfleet secure init`; {_SECURE_FIX}")
+    if not (d / CA_CERTIFICATE).is_file():
+        raise config_error(source, where, f"{d} has no {CA_CERTIFICATE}; {_SECURE_FIX}")
+    return manifest
+
+
+def check_identity_files(security_dir: str | Path, identity: str,
+                         where: str = "[runtime] security_dir",
+                         source: str = "command line") -> Path:
+    """The Zenoh configuration of ``identity``, once its files are known to be there."""
+    d = Path(security_dir) / identity
+    for name in (IDENTITY_CONFIG, IDENTITY_CERTIFICATE, IDENTITY_KEY):
+        if not (d / name).is_file():
+            raise config_error(source, where, f"{security_dir} has no {identity}/{name}; "
+                               f"{_SECURE_FIX}")
+    return d / IDENTITY_CONFIG
+
+
+def process_identity(args: argparse.Namespace) -> str | None:
+    """The identity a fleet process connects as when security is on.
+
+    ``--identity`` if given; else ``robot-<i>`` for an agent (``--robot i``); else the role
+    of the ``nhfleet`` sub-command or ``python -m`` module (``run``: ``launcher``,
+    ``emulator``, ``recorder``); else None (a command that opens no session).
+    """
+    explicit = getattr(args, "identity", None)
+    if explicit:
+        return str(explicit)
+    robot = getattr(args, "robot", None)
+    if type(robot) is int:
+        return robot_identity(robot)
+    role = _ROLE_OF_COMMAND.get(str(getattr(args, "command", "") or ""))
+    if role:
+        return role
+    spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+    return _ROLE_OF_MODULE.get(str(getattr(spec, "name", "") or ""))
 
 _PREFIX_RE = re.compile(r"^[A-Za-z0-9_.\-]+(/[A-Za-z0-9_.\-]+)*$")
 
@@ -148,6 +276,8 @@ class RuntimeConfig:
     connect: tuple[str, ...] = (DEFAULT_ROUTER_ENDPOINT,)
     listen: tuple[str, ...] = (DEFAULT_ROUTER_ENDPOINT,)
     zenoh_config: str | None = None
+    security_dir: str | None = None
+    identity: str | None = None
     rtol: float = 1e-10
     atol: float = 1e-11
     start_timeout_s: float = 60.0
@@ -179,6 +309,7 @@ class RuntimeConfig:
             "clock": self.clock, "time_scale": self.time_scale, "hold": self.hold,
             "period_s": self.period_s, "prefix": self.prefix, "connect": list(self.connect),
             "listen": list(self.listen), "zenoh_config": self.zenoh_config,
+            "security_dir": self.security_dir, "identity": self.identity,
             "rtol": self.rtol, "atol": self.atol, "start_timeout_s": self.start_timeout_s,
             "network": self.network.to_json(),
         }
@@ -186,7 +317,9 @@ class RuntimeConfig:
 
 def default_prefix(scenario: Scenario) -> str:
     """``nhfleet/<scenario name>`` with characters a key chunk cannot hold replaced."""
-    name = "".join(c if c.isalnum() or c in "_-." else "_" for c in scenario.name) or "fleet"
+    # ASCII only: str.isalnum() is true for '²' or 'é', which a key chunk cannot hold
+    name = "".join(c if (c.isascii() and c.isalnum()) or c in "_-." else "_"
+                   for c in scenario.name) or "fleet"
     return f"{DEFAULT_PREFIX_ROOT}/{name}"
 
 
@@ -203,6 +336,52 @@ def _validate(rc: RuntimeConfig, source: str) -> None:
         validate_prefix(rc.prefix)
     except ValueError as exc:
         raise config_error(source, "[runtime] prefix", str(exc)) from None
+    if rc.security_dir is not None:
+        read_security_manifest(rc.security_dir, source=source)
+        # with security on, zenoh_config is the identity's own file (set by secure_runtime)
+        own = None if rc.identity is None else identity_config_path(rc.security_dir,
+                                                                    rc.identity)
+        if rc.zenoh_config is not None and (own is None or Path(rc.zenoh_config) != own):
+            raise config_error(source, "[runtime] zenoh_config",
+                               "cannot be combined with security_dir (--secure): each "
+                               f"identity's configuration is {rc.security_dir}/<identity>/"
+                               f"{IDENTITY_CONFIG}; edit that file instead")
+
+
+def secure_runtime(rc: RuntimeConfig, scenario: Scenario, identity: str | None,
+                   source: str = "command line") -> RuntimeConfig:
+    """``rc`` made to use its security directory: ``tls/`` endpoints and, for a process
+    that connects (``identity`` given), that identity's Zenoh configuration.
+
+    Raises
+    ------
+    ConfigError
+        If the directory was written for another prefix or number of robots, or lacks the
+        identity's files; the message names ``[runtime] security_dir`` and the fix.
+    """
+    if rc.security_dir is None:
+        return rc
+    where = "[runtime] security_dir"
+    manifest = read_security_manifest(rc.security_dir, where, source)
+    if manifest["prefix"] != rc.prefix or manifest["robots"] != scenario.n:
+        raise config_error(source, where, (
+            f"{rc.security_dir} was written for prefix {manifest['prefix']!r} and "
+            f"{manifest['robots']} robots, this run has prefix {rc.prefix!r} and "
+            f"{scenario.n} robots: write one for this fleet with `nhfleet secure init "
+            f"CONFIG --out DIR --prefix {rc.prefix}`"))
+    config = None
+    if identity is not None:
+        if identity not in manifest["identities"]:
+            raise config_error(source, where, (
+                f"{rc.security_dir} has no identity {identity!r} (it has "
+                f"{', '.join(map(str, manifest['identities']))}); give --identity one of them, "
+                f"or {_SECURE_FIX}"))
+        config = str(check_identity_files(rc.security_dir, identity, where, source))
+    out = replace(rc, identity=identity, zenoh_config=config,
+                  connect=tuple(secure_endpoint(e) for e in rc.connect),
+                  listen=tuple(secure_endpoint(e) for e in rc.listen))
+    _validate(out, source)
+    return out
 
 
 def _network(t: Table, scenario: Scenario) -> NetworkConfig:
@@ -257,8 +436,16 @@ def _network(t: Table, scenario: Scenario) -> NetworkConfig:
     return NetworkConfig(loss, jitter, interval, ge, tuple(outages))
 
 
-def load_runtime(scenario: Scenario) -> RuntimeConfig:
+def load_runtime(scenario: Scenario, check_files: bool = True) -> RuntimeConfig:
     """Validate the scenario's ``[runtime]`` and ``[network]`` tables.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The loaded scenario (its ``raw`` tables are read).
+    check_files : bool
+        Check that ``security_dir`` holds a security directory (``nhfleet secure init``,
+        which writes it, does not).
 
     Raises
     ------
@@ -277,12 +464,14 @@ def load_runtime(scenario: Scenario) -> RuntimeConfig:
         connect=rt.endpoints("connect", (DEFAULT_ROUTER_ENDPOINT,)),
         listen=rt.endpoints("listen", (DEFAULT_ROUTER_ENDPOINT,)),
         zenoh_config=rt.string("zenoh_config", "") or None,
+        security_dir=rt.string("security_dir", "") or None,
         rtol=rt.number("rtol", 1e-10, positive=True),
         atol=rt.number("atol", 1e-11, positive=True),
         start_timeout_s=rt.number("start_timeout_s", 60.0, positive=True),
         network=net,
     )
-    _validate(rc, source)
+    _validate(rc if check_files else replace(rc, security_dir=None, zenoh_config=None),
+              source)
     return rc
 
 
@@ -341,6 +530,12 @@ def add_run_arguments(parser: argparse.ArgumentParser, *, config: bool = True) -
                         help="Zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447")
     parser.add_argument("--zenoh-config", default=None, metavar="FILE",
                         help="Zenoh JSON5 configuration to start from (TLS, auth, ...)")
+    parser.add_argument("--secure", default=None, metavar="DIR",
+                        help="use the TLS certificates, credentials and access rules of DIR "
+                        "(`nhfleet secure init`); default: [runtime] security_dir, else off")
+    parser.add_argument("--identity", default=None, metavar="NAME",
+                        help="with --secure: the identity to connect as (default: robot-<i> "
+                        "for an agent, else the process's role)")
     parser.add_argument("--allow-unproven", action="store_true",
                         help="run even if the graph or gains break the law's theorem")
 
@@ -350,11 +545,17 @@ def resolve_run(args: argparse.Namespace) -> tuple[Scenario, RuntimeConfig]:
     scenario = load_scenario(args.config, allow_unproven=args.allow_unproven)
     if args.duration is not None:
         scenario = with_duration(scenario, args.duration)
+    secure = getattr(args, "secure", None)
     rc = load_runtime(scenario).with_overrides(
         clock=args.clock, time_scale=args.time_scale, hold=args.hold, period_s=args.period,
         prefix=args.prefix, connect=args.connect, zenoh_config=args.zenoh_config,
+        listen=getattr(args, "listen", None),
+        security_dir=None if secure is None else str(Path(secure).resolve()),
     )
     rc.steps(scenario.duration)
+    if rc.security_dir is not None:
+        rc = secure_runtime(replace(rc, security_dir=str(Path(rc.security_dir).resolve())),
+                            scenario, process_identity(args))
     return scenario, rc
 
 
@@ -364,7 +565,9 @@ def run_arguments_of(args: argparse.Namespace) -> list[str]:
     for flag, value in (("--clock", args.clock), ("--time-scale", args.time_scale),
                         ("--hold", args.hold), ("--period", args.period),
                         ("--duration", args.duration), ("--prefix", args.prefix),
-                        ("--zenoh-config", args.zenoh_config)):
+                        ("--zenoh-config", args.zenoh_config),
+                        ("--secure", None if getattr(args, "secure", None) is None
+                         else str(Path(args.secure).resolve()))):
         if value is not None:
             out += [flag, repr(value) if isinstance(value, float) else str(value)]
     for ep in args.connect or ():
@@ -376,4 +579,4 @@ def run_arguments_of(args: argparse.Namespace) -> list[str]:
 
 __all__ += ["min_link_delay", "link_arrays", "DENSE_LINKS_MAX", "with_duration",
             "add_run_arguments", "resolve_run",
-            "run_arguments_of"]
+            "run_arguments_of", "secure_runtime", "check_identity_files"]

@@ -17,10 +17,14 @@ Layout (see ``configs/`` for complete examples)::
     [initial]    z | q  (N x 5)
     [formation]  offsets_m  (N x 2)
 
-Large fleets. With ``[graph] robots = N`` and ``edges`` the graph is built directly as a
-sparse matrix (:class:`agents.law.Law` keeps it sparse) and nothing of size ``N x N`` is
-formed on load: the assumption checks are linear in the links, ``[delay] tau_s`` (common)
-and ``tau_i_s`` (per receiver) are applied to the links alone, and the resolved
+Large fleets. With ``[graph] robots = N`` and ``edges`` for more than
+:data:`net.graph.NUMPY_LIMIT` robots the graph is built directly as a sparse matrix
+(:class:`agents.law.Law` keeps it sparse; ``scipy.sparse`` is imported for it) and nothing
+of size ``N x N`` is formed on load: the assumption checks are linear in the links,
+``[delay] tau_s`` (common) and ``tau_i_s`` (per receiver) are applied to the links alone;
+for at most that many robots the edges fill a dense matrix (at most 2 MB), which
+:class:`agents.law.Law` handles with numpy alone, as a dense ``adjacency_per_s`` (loading a
+small scenario imports no scipy, whichever way its graph is given). In both cases the resolved
 configuration (:attr:`Scenario.raw`, written to ``summary.json``) records the delays as
 given (``tau_s``, or ``tau_i_s`` as N values) instead of an ``N x N`` ``tau_ij_s``; a
 dense ``tau_ij_s`` given with an edge list (itself ``N x N`` in the file) is recorded per
@@ -45,13 +49,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from agents.chained import Transform, q_to_z, require_regular, z_to_q
 from agents.errors import AssumptionError, ConfigError, SingularStateError
 from agents.law import EQUATIONS, PARAMETERS, Law
 from net.config.fields import Table, config_error
+from net.graph import NUMPY_LIMIT
 
 __all__ = ["ConfigError", "Scenario", "load_scenario", "parse_scenario", "warn_unproven",
            "KNOWN_TABLES", "LAW_FIELDS"]
@@ -71,8 +75,9 @@ KNOWN_TABLES: dict[str, set[str]] = {
     "delay": {"tau_s", "tau_i_s", "tau_ij_s", "history"},
     "initial": {"z", "q"},
     "formation": {"offsets_m"},
+    "faults": {"on_robot_lost", "lost_timeout_s"},
     "runtime": {"clock", "time_scale", "hold", "period_s", "prefix", "connect", "listen",
-                "zenoh_config", "rtol", "atol", "start_timeout_s"},
+                "zenoh_config", "security_dir", "rtol", "atol", "start_timeout_s"},
     "network": {"loss_probability", "jitter_s", "stats_interval_s", "gilbert_elliott",
                 "outages"},
 }
@@ -169,8 +174,10 @@ def _gains(law: Table, name: str, n: int) -> Array:
 def _adjacency(graph: Table) -> tuple[Any, Array | None]:
     """``[graph] adjacency_per_s`` (dense N x N) or ``edges`` (``[[i, j, a_ij], ...]``).
 
-    Returns the adjacency (a dense array, or a sparse CSR matrix built straight from the
-    edge list, never dense) and the edge list itself (``None`` for a dense matrix).
+    Returns the adjacency and the edge list itself (``None`` for a dense matrix). The
+    adjacency is a dense array for ``adjacency_per_s``, and for ``edges`` of at most
+    :data:`net.graph.NUMPY_LIMIT` robots (numpy alone); for more robots a sparse CSR matrix
+    built straight from the edge list, never dense (``scipy.sparse`` imported here).
     """
     given = [k for k in ("adjacency_per_s", "edges") if k in graph]
     if not given:
@@ -194,8 +201,13 @@ def _adjacency(graph: Table) -> tuple[Any, Array | None]:
     pairs = i * n + j
     if np.unique(pairs).size != pairs.size:
         raise graph.error("edges", "a link [i, j] is listed twice")
-    A = sp.csr_matrix((E[:, 2], (i, j)), shape=(n, n))
-    return A, E
+    if n <= NUMPY_LIMIT:
+        D = np.zeros((n, n))
+        D[i, j] = E[:, 2]
+        return D, E
+    import scipy.sparse as sp  # a large fleet: the graph stays sparse
+
+    return sp.csr_matrix((E[:, 2], (i, j)), shape=(n, n)), E
 
 
 def _delays(d: Table, n: int) -> tuple[Any, str | None, dict[str, Any]]:
@@ -298,7 +310,8 @@ def parse_scenario(
     if "equation" not in law_t:
         raise law_t.error("equation", f"is required: one of {sorted(EQUATIONS)}")
     equation = law_t.data["equation"]
-    if isinstance(equation, bool) or equation not in EQUATIONS:
+    if isinstance(equation, bool) or not isinstance(equation, int | float) \
+            or equation not in EQUATIONS:
         raise law_t.error("equation", f"must be one of {sorted(EQUATIONS)}, got {equation!r}")
     enforce = law_t.boolean("enforce_assumptions", True) and not allow_unproven
 
