@@ -275,3 +275,11 @@ def process_main(
     except ConfigError as exc:
         print(f"{prog}: config error: {exc}", file=sys.stderr, flush=True)
         return 2
+    except Exception as exc:
+        # a session Zenoh refuses (no router, wrong credentials or certificate, a denied
+        # access) is a one-line error naming the cause, not a traceback
+        if type(exc).__name__ != "ZError":
+            raise
+        print(f"{prog}: Zenoh refused the session: {exc} (check --connect, the router, and "
+              "--secure credentials)", file=sys.stderr, flush=True)
+        return 1

@@ -404,6 +404,20 @@ class Recording:
         return all(self.agent_status.get(str(i), {}).get("state") in ("done", "stopped", "error")
                    for i in range(1, self.n + 1))
 
+    def lost_robots(self) -> list[dict[str, Any]]:
+        """The emulator's record of the robots it declared lost (its final statistics)."""
+        lost = (self.netstats or {}).get("lost_robots")
+        if not isinstance(lost, list):
+            return []
+        return [r for r in lost if isinstance(r, dict) and isinstance(r.get("robot"), int)
+                and 1 <= r["robot"] <= self.n]
+
+    def survivors_in(self, lost: list[dict[str, Any]]) -> bool:
+        """Every robot not in ``lost`` has sent its last sample."""
+        gone = {r["robot"] - 1 for r in lost}
+        keep = [i for i in range(self.n) if i not in gone]
+        return bool(self.received[self.K, keep].all())
+
     @property
     def last_in(self) -> bool:
         """Every robot's last sample has arrived."""
@@ -860,6 +874,12 @@ def _record_until_done(rec: Recording, keys: Keys, mail: Mailbox, session: zenoh
         if last_in_at is not None and now - last_in_at > STATS_TIMEOUT_S:
             return True, ("every robot's last sample; no final network statistics from the "
                           "emulator")
+        lost = rec.lost_robots()
+        if final_stats and lost and rec.survivors_in(lost):
+            names = ", ".join(f"robot {r['robot']} after t = {r.get('t_last_sample_s')} s"
+                              for r in lost)
+            return False, (f"every other robot's last sample and the final network "
+                           f"statistics; lost: {names}")
         if final_stats and not rec.last_in and now - last_msg > 2.0:
             return False, "the emulator ended the run before the last samples"
         if stop.is_set():

@@ -95,6 +95,7 @@ def test_kill_9_of_an_agent_in_lockstep_the_others_go_on_to_the_end(tmp_path) ->
     lost = summary["network"]["lost_robots"]
     assert [r["robot"] for r in lost] == [3] and lost[0]["policy"] == "drop"
     assert lost[0]["t_last_sample_s"] >= (300 - 2) * 0.02 - 1e-9  # 300 puts: init, 0..298
+    assert "lost: robot 3" in summary["recording"]["reason"]
     received = traj["received"]
     others = [0, 1, 3]
     assert received[:, others].all(), "every other robot's recording is complete"
