@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
+from net.checks import is_real, real_or
 from net.config.runtime import (
     DEFAULT_ROUTER_ENDPOINT,
     add_run_arguments,
@@ -70,18 +71,12 @@ def _note_signal(signum: int, frame: Any) -> None:
     """After the fleet is stopped: a late SIGTERM must not cut the summary short."""
 
 
-def _number(value: Any, default: float) -> float:
-    """``value`` if it is a finite real number (not a bool), else ``default``."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        return default
-    return float(value) if math.isfinite(value) else default
+_number = real_or  # ``value`` if it is a finite real number (not a bool), else the default
 
 
 def _count(value: Any) -> str:
     """A count for display: the integer, or ``?`` for anything else."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        return "?"
-    return str(int(value)) if math.isfinite(value) else "?"
+    return str(int(value)) if is_real(value) else "?"
 
 
 def _say(line: str) -> None:

@@ -56,7 +56,6 @@ import argparse
 import contextlib
 import copy
 import json
-import math
 import sqlite3
 import sys
 import time
@@ -68,7 +67,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from net.checks import MalformedLog
+from net.checks import MalformedLog, is_real
 from net.config.runtime import (
     RuntimeConfig,
     add_run_arguments,
@@ -111,11 +110,7 @@ def count_of(value: Any) -> int:
     Status and statistics maps come from other processes: a list, a string or a NaN where
     a count belongs must not stop the recorder.
     """
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        return 0
-    if isinstance(value, float) and not math.isfinite(value):
-        return 0
-    return max(int(value), 0)
+    return max(int(value), 0) if is_real(value) else 0
 
 
 def publish_lag(tw: np.ndarray, t: np.ndarray, t0_wall: float, time_scale: float

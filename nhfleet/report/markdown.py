@@ -12,12 +12,12 @@ every table of every file.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
+from net.checks import is_real
 from nhfleet.report.styles import FIGURES
 from nhfleet.runfiles import RunData
 
@@ -57,7 +57,7 @@ def fmt(value: Any) -> str:
 
 def is_number(v: Any) -> bool:
     """Whether ``v`` is a finite int or float (a bool is not a number here)."""
-    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+    return is_real(v)
 
 
 def table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
