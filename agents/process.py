@@ -53,6 +53,7 @@ from net.wire import (
     Init,
     Keys,
     Lost,
+    Resume,
     Start,
     State,
     Status,
@@ -66,7 +67,7 @@ __all__ = ["Agent", "STATUS_INTERVAL_S", "add_arguments", "run", "main"]
 
 #: Wall seconds between two status reports of a running agent.
 STATUS_INTERVAL_S = 1.0
-_CLOCK_KINDS = ("start", "go", "grant", "lost", "stop")
+_CLOCK_KINDS = ("start", "go", "grant", "lost", "resume", "stop")
 
 
 class _MismatchError(Exception):
@@ -93,7 +94,7 @@ class Agent:
     """The agent process of robot ``robot``; :meth:`run` is its main loop."""
 
     def __init__(self, scenario: Scenario, rc: RuntimeConfig, robot: int,
-                 session: zenoh.Session, stop: StopFlag) -> None:
+                 session: zenoh.Session, stop: StopFlag, resume: bool = False) -> None:
         n = scenario.n
         if not 1 <= robot <= n:
             raise ConfigError(f"--robot must be a robot number 1..{n}, got {robot}")
@@ -124,6 +125,9 @@ class Agent:
         self.wait_s = 0.0
         self.compute_s = 0.0
         self.cpu_at_go: float | None = None  # process CPU time when the periods began
+        #: a restarted process: it continues from the emulator's resume message
+        self.resume = resume
+        self.resumed: Resume | None = None
         #: neighbours the emulator declared lost: robot -> time the policy applies from
         self.lost_neighbours: dict[int, float] = {}
         #: "drop" policy: links to remove at the start of the period at or after the time
@@ -201,6 +205,8 @@ class Agent:
                                    f"{msg.expect!r:.80}")
                     return
                 self.gate.grant(float(msg.t), expect)
+            elif isinstance(msg, Resume):
+                self.resumed = msg
             elif isinstance(msg, Lost):
                 self.lost_neighbours[msg.lost] = msg.t
                 if msg.policy == "drop" and msg.lost in self.core.links:
@@ -324,11 +330,46 @@ class Agent:
             time.sleep(0.1)
         return code
 
+    def _rejoin(self) -> None:
+        """A restarted process: take the clock and the last state, skip to the present.
+
+        The plant is held at its last published state over the periods the process was
+        gone (they are gaps in the recording); it continues at the first period that has
+        not begun yet on the fleet's wall clock.
+        """
+        t_out = self.rc.start_timeout_s
+        self._wait(lambda: self.go is not None and self.resumed is not None, t_out,
+                   "go and resume from the emulator")
+        assert self.go is not None and self.resumed is not None
+        self._check_go(self.go)
+        self._wait(lambda: all(ln.received > 0 for ln in self.core.links.values()), t_out,
+                   "the newest sample of every in-neighbour")
+        h, scale = self.rc.period_s, self.rc.time_scale
+        now_k = math.ceil((time.time() - float(self.go.t0_wall)) * scale / h + 0.25)
+        k = min(max(self.resumed.seq + 1, now_k), self.K)
+        self.core.resume(self.resumed.q, k)
+
     def _run(self) -> int:
         code = 0
         core = self.core
         try:
             t_out = self.rc.start_timeout_s
+            if self.resume:
+                if self.rc.clock != "realtime":
+                    raise _MismatchError(f"robot {self.robot}: --resume needs the realtime "
+                                         "clock (a lockstep fleet cannot wait for a restart)")
+                self._rejoin()
+                self.cpu_at_go = time.process_time()
+                self._status("running", detail=f"resumed at t = {core.t:.2f} s")
+                self.running = True
+                self._run_realtime()
+                self.running = False
+                self._status("done", detail=f"{self.K} periods (resumed)")
+                try:
+                    self._wait(lambda: False, 30.0, "stop")
+                except TimeoutError:
+                    pass
+                return 0
             self._wait(lambda: self.started, t_out, "start from the emulator")
             self.state_pub.put(Init(robot=self.robot, seq=-1, t=0.0, z=_floats(core.z()),
                                     q=_floats(core.q()), tw=time.time()).to_wire())
@@ -419,13 +460,13 @@ class Agent:
         t0_wall = float(self.go.t0_wall)
         scale = self.rc.time_scale
         window = 0.25 * self.rc.period_s / scale
-        for k in range(self.K + 1):
+        while True:
             due = t0_wall + core.t / scale
             now = self._sleep_until(due)
             if now > due + self.rc.period_s / scale:
                 self.overruns += 1
-            self._publish_state(final=k == self.K)
-            if k == self.K:
+            self._publish_state(final=core.k == self.K)
+            if core.k >= self.K:
                 return
             self._sleep_until(time.time() + window)
             if self.pending_drops:
@@ -456,6 +497,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``nhfleet agent`` / ``python -m agents.process``."""
     add_run_arguments(parser)
     parser.add_argument("--robot", type=int, required=True, help="robot number, 1..N")
+    parser.add_argument("--resume", action="store_true",
+                        help="a restarted robot (realtime): continue from the last state the "
+                        "emulator has of it")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -467,7 +511,7 @@ def run(args: argparse.Namespace) -> int:
     if rc.clock == "realtime":
         yield_cpu()
     with open_session(rc.connect, rc.zenoh_config) as session:
-        return Agent(scenario, rc, args.robot, session, stop).run()
+        return Agent(scenario, rc, args.robot, session, stop, resume=args.resume).run()
 
 
 def main(argv: list[str] | None = None) -> int:

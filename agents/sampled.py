@@ -58,7 +58,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from agents import cstep
 from agents.chained import (
@@ -380,6 +380,22 @@ class SampledAgent:
         return control_input(t, z, S, self.degree, p, q, k, self.tf)
 
     # ------------------------------------------------------------------ stepping
+    def resume(self, q: ArrayLike, k: int) -> None:
+        """Continue from plant state ``q`` at period ``k`` (a restarted robot process).
+
+        The input and derivative at ``t_k`` come from the neighbour samples usable then,
+        as :meth:`start` does at ``t = 0``.
+        """
+        self.state = PlantState.from_q(np.asarray(q, dtype=float).reshape(1, 5))
+        self.k = int(k)
+        self._cached = None
+        t = self.t
+        self.advance_links(t)
+        z = self.z()
+        self.u = self._law(t, z, self.neighbour_sum(t))
+        self.zdot = chained_rhs(z, self.u, t, self.tf)
+        self.margins_min = self.margins()
+
     def start(self) -> None:
         """Input and derivative at ``t = 0`` from the delivered history samples."""
         self.advance_links(0.0)

@@ -62,6 +62,7 @@ from net.wire import (
     Keys,
     Lost,
     NetStats,
+    Resume,
     Start,
     State,
     Status,
@@ -143,6 +144,11 @@ class Emulator:
         self.gone: dict[int, float] = {}
         #: robots declared lost: their record in the statistics
         self.lost: dict[int, dict[str, Any]] = {}
+        #: each robot's newest state, and each link's newest delivery put: what a restarted
+        #: robot resumes from (realtime)
+        self.last_state: dict[int, State] = {}
+        self.last_put: dict[tuple[int, int], bytes] = {}
+        self.rejoins: list[dict[str, Any]] = []
         self.alive: set[str] = set()
         # realtime scheduler: (due wall time, tie, link, payload, delay)
         self.t0_wall = 0.0
@@ -185,7 +191,8 @@ class Emulator:
                 self.alive.add(key)
                 parsed = parse_robot_key(self.rc.prefix, key)
                 if parsed is not None and parsed[0] not in self.lost:
-                    self.gone.pop(parsed[0], None)  # back before the timeout: not lost
+                    if self.gone.pop(parsed[0], None) is not None:
+                        self._rejoin(parsed[0])  # back before the timeout: a restart
             else:
                 self._vanished(key)
             return
@@ -217,6 +224,22 @@ class Emulator:
                 and self.inits:
             self.gone.setdefault(parsed[0], time.time())
             self.status_note = f"robot {parsed[0]} vanished before its last sample"
+
+    def _rejoin(self, j: int) -> None:
+        """A restarted robot is back: its clock, its last state, its neighbours' samples."""
+        last = self.last_state.get(j)
+        if self.rc.clock != "realtime" or last is None or self.t0_wall == 0.0:
+            return
+        self._clock(j, Go(robot=j, clock=self.rc.clock, t0_wall=self.t0_wall,
+                          time_scale=self.rc.time_scale, steps=self.K, period=self.h))
+        self._clock(j, Resume(robot=j, seq=last.seq, t=last.t, q=last.q, z=last.z))
+        # what it heard last of each neighbour, again (the newer ones are still scheduled)
+        for (i, sender), payload in self.last_put.items():
+            if i == j:
+                self.inbox_pub[(i, sender)].put(payload)
+        self.rejoins.append({"robot": j, "seq": last.seq, "t_s": last.t, "wall": time.time()})
+        self.status_note = f"robot {j} restarted: resumes from t = {last.t} s"
+        print(f"emulator: {self.status_note}", file=sys.stderr, flush=True)
 
     def _declare_lost(self) -> None:
         """Robots gone for ``lost_timeout_s``: the fleet goes on without them, by policy."""
@@ -256,7 +279,9 @@ class Emulator:
             self.link_stats[(link.i, j)].history += 1
             hist = Delivery(sender=j, receiver=link.i, seq=-1, t=0.0, td=0.0, z=msg.z,
                             zdot=zeros, hist=True, q=msg.q, tw=time.time())
-            self.inbox_pub[(link.i, j)].put(hist.to_wire())
+            payload = hist.to_wire()
+            self.inbox_pub[(link.i, j)].put(payload)
+            self.last_put[(link.i, j)] = payload
             self.ledger.sent(link.i, j, 0.0)
 
     def _on_state(self, msg: State, arrival: float) -> None:
@@ -268,6 +293,7 @@ class Emulator:
             self.sequence_gaps[j] = self.sequence_gaps.get(j, 0) + seq - self.last_seq[j] - 1
         self.last_seq[j] = seq
         self.latest_t[j] = t
+        self.last_state[j] = msg
         if seq >= self.K:
             self.finished.add(j)
         tw = float(msg.tw) if isinstance(msg.tw, float) else arrival
@@ -333,6 +359,7 @@ class Emulator:
                 left = due - time.time()
             _, _, key, payload, delay = heapq.heappop(heap)
             self.inbox_pub[key].put(payload)
+            self.last_put[key] = payload
             late = (time.time() - due) * self.rc.time_scale
             st = self.link_stats[key]
             st.delivered += 1
@@ -412,6 +439,7 @@ class Emulator:
             "scheduling": self.scheduling,
             "faults": self.faults.to_json(),
             "lost_robots": [self.lost[j] for j in sorted(self.lost)],
+            "restarts": self.rejoins,
         }
 
     def _publish_stats(self, final: bool) -> None:

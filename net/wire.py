@@ -55,6 +55,7 @@ __all__ = [
     "Grant",
     "Stop",
     "Lost",
+    "Resume",
     "Status",
     "NetStats",
     "MESSAGES",
@@ -281,6 +282,18 @@ class Lost(Message):
 
 
 @dataclass(frozen=True)
+class Resume(Message):
+    """A restarted robot's last published state, from which it continues (realtime)."""
+
+    KIND: ClassVar[str] = "resume"
+    robot: int = _f("int", "robot i")
+    seq: int = _f("int", "the seq of its last sample before the restart")
+    t: float = _f("float", "that sample's time, s")
+    q: Vec = _f(5, "its plant state then")
+    z: Vec = _f(5, "its chained-form state then")
+
+
+@dataclass(frozen=True)
 class Status(Message):
     """A process's life cycle and counters (agents, emulator, recorder)."""
 
@@ -304,8 +317,8 @@ class NetStats(Message):
 
 #: Every message class by kind.
 MESSAGES: dict[str, type[Message]] = {
-    cls.KIND: cls for cls in (Init, State, Delivery, Start, Go, Grant, Stop, Lost, Status,
-                              NetStats)
+    cls.KIND: cls for cls in (Init, State, Delivery, Start, Go, Grant, Stop, Lost, Resume,
+                              Status, NetStats)
 }
 
 

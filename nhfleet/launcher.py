@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
+from agents.errors import ConfigError
 from net.checks import is_real, real_or
 from net.config.runtime import (
     DEFAULT_ROUTER_ENDPOINT,
@@ -47,6 +48,8 @@ from nhfleet.runfiles import RECORDING_DB, read_summary
 __all__ = ["Child", "Fleet", "add_arguments", "run", "main", "client_endpoint"]
 
 
+#: How many times ``--restart`` restarts one robot's process.
+MAX_RESTARTS = 3
 #: Signals that stop a run like Ctrl-C does (SIGINT stays Python's KeyboardInterrupt).
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
 
@@ -148,11 +151,13 @@ class Fleet:
         self.logs.mkdir(parents=True, exist_ok=True)
         self.children: dict[str, Child] = {}
 
-    def start(self, name: str, argv: list[str]) -> Child:
+    def start(self, name: str, argv: list[str], append: bool = False) -> Child:
         env = dict(os.environ)
         env[PARENT_ENV] = str(os.getpid())
         env.setdefault("PYTHONUNBUFFERED", "1")
-        log = open(self.logs / f"{name}.log", "wb")  # closed in Fleet.stop_all
+        if name in self.children:  # a restart: the old log stays, the new one follows it
+            self.children[name].log.close()
+        log = open(self.logs / f"{name}.log", "ab" if append else "wb")  # closed in stop_all
         proc = subprocess.Popen([sys.executable, *argv], stdout=log, stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL, env=env, start_new_session=True)
         child = Child(name, proc, log)
@@ -318,6 +323,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-router", action="store_true",
                         help="start no router: connect every process to --connect")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    parser.add_argument("--restart", action="store_true",
+                        help=f"realtime: restart a robot process that dies (up to "
+                        f"{MAX_RESTARTS} times each); it resumes from its last state")
     parser.add_argument("--progress-interval", type=float, default=1.0, metavar="SECONDS",
                         help="wall seconds between progress lines")
 
@@ -327,6 +335,10 @@ def run(args: argparse.Namespace) -> int:
     import zenoh
 
     scenario, rc = resolve_run(args)
+    if args.restart and rc.clock != "realtime":
+        raise ConfigError("--restart needs --clock realtime: a restarted robot continues on "
+                          "the fleet's wall clock (a lockstep fleet goes on without a lost "
+                          "robot, per [faults] on_robot_lost)")
     warn_unproven(scenario, "nhfleet run")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -390,6 +402,7 @@ def run(args: argparse.Namespace) -> int:
             subs = [session.declare_subscriber(keys.recorder_status, progress.mail)]
             recorder = fleet.children["recorder"]
             lost_agents: set[str] = set()
+            restarts: dict[int, int] = {}
             next_line = time.time()
             while recorder.alive():
                 recorder.wait(0.1)
@@ -401,10 +414,19 @@ def run(args: argparse.Namespace) -> int:
                 # a robot that dies is the emulator's to handle ([faults]): the fleet goes
                 # on without it; a dead router or emulator ends the run
                 for name, c in failed:
-                    if name.startswith("agent-") and name not in lost_agents:
-                        lost_agents.add(name)
-                        say(f"nhfleet run: {name} exited with code {c}; the fleet goes on "
-                            f"without it (see {fleet.logs / (name + '.log')})")
+                    if not name.startswith("agent-") or name in lost_agents:
+                        continue
+                    robot = int(name.split("-", 1)[1])
+                    if args.restart and restarts.get(robot, 0) < MAX_RESTARTS:
+                        restarts[robot] = restarts.get(robot, 0) + 1
+                        say(f"nhfleet run: {name} exited with code {c}; restarting it "
+                            f"({restarts[robot]} of {MAX_RESTARTS})")
+                        fleet.start(name, ["-m", FLEET["agent"].module, *common,
+                                           "--robot", str(robot), "--resume"], append=True)
+                        continue
+                    lost_agents.add(name)
+                    say(f"nhfleet run: {name} exited with code {c}; the fleet goes on "
+                        f"without it (see {fleet.logs / (name + '.log')})")
                 bad = [(n, c) for n, c in failed if not n.startswith("agent-")]
                 if bad:
                     say(f"nhfleet run: {bad[0][0]} exited with code {bad[0][1]}; stopping "
