@@ -140,6 +140,7 @@ def test_restart_a_killed_agent_resumes_from_its_last_state(tmp_path) -> None:
                 assert hit.wait(120)
                 os.kill(_agent_pid(prefix, 3), signal.SIGKILL)
         output, _ = proc.communicate(timeout=180)
+        assert proc.returncode in (0, 1), output
     finally:
         if proc.poll() is None:
             proc.kill()
