@@ -78,6 +78,8 @@ COMMANDS: tuple[Command, ...] = (
             "write a docker-compose file: one container per fleet process"),
     Command("secure", "nhfleet.secure",
             "write certificates, credentials and access rules for a fleet"),
+    Command("soak", "nhfleet.soak",
+            "a long realtime run under loss, link flaps and killed robots, with a report"),
     Command("recover", "nhfleet.recover",
             "rebuild trajectory.npz and summary.json of a crashed run from its recording"),
     *FLEET.values(),
