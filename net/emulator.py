@@ -35,6 +35,7 @@ import argparse
 import heapq
 import itertools
 import math
+import random
 import sys
 import time
 from array import array
@@ -80,6 +81,41 @@ _EARLY_S = 0.001
 _POLL_S = 0.0002
 
 
+class Reservoir:
+    """A distribution's exact count, mean, min and max, and a bounded sample for percentiles.
+
+    Up to ``cap`` values are kept as they come; past that each new value replaces a random
+    kept one with probability ``cap / count`` (reservoir sampling, a stream seeded per
+    link, so a run's statistics are reproducible), so a fleet running for hours keeps a
+    fixed memory per link while short runs (the paper's cases) keep every value.
+    """
+
+    CAP = 4096
+
+    def __init__(self, seed: int = 0) -> None:
+        self.values = array("d")
+        self.count = 0
+        self.total = 0.0
+        self.low = math.inf
+        self.high = -math.inf
+        self._rng = random.Random(seed)
+
+    def append(self, x: float) -> None:
+        self.count += 1
+        self.total += x
+        self.low = min(self.low, x)
+        self.high = max(self.high, x)
+        if len(self.values) < self.CAP:
+            self.values.append(x)
+        else:
+            k = self._rng.randrange(self.count)
+            if k < self.CAP:
+                self.values[k] = x
+
+    def __len__(self) -> int:
+        return self.count
+
+
 @dataclass
 class LinkStats:
     """Counts and delay samples of one link ``sender -> receiver``."""
@@ -91,21 +127,24 @@ class LinkStats:
     dropped_outage: int = 0
     history: int = 0
     undelivered_at_end: int = 0
-    delay_minus_configured: array = field(default_factory=lambda: array("d"))
-    lateness: array = field(default_factory=lambda: array("d"))
+    delay_minus_configured: Reservoir = field(default_factory=lambda: Reservoir(1))
+    lateness: Reservoir = field(default_factory=lambda: Reservoir(2))
 
     @property
     def dropped(self) -> int:
         return self.dropped_loss + self.dropped_burst + self.dropped_outage
 
 
-def _dist(values: array) -> dict[str, Any] | None:
-    if not len(values):
+def _dist(*parts: Reservoir) -> dict[str, Any] | None:
+    """count, mean, min, max (exact) and p50, p99, abs_p99 (from the kept samples)."""
+    count = sum(p.count for p in parts)
+    if not count:
         return None
-    a = np.asarray(values)
-    return {"count": int(a.size), "mean": float(a.mean()), "min": float(a.min()),
-            "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
-            "max": float(a.max()), "abs_p99": float(np.percentile(np.abs(a), 99))}
+    a = np.concatenate([np.asarray(p.values) for p in parts])
+    return {"count": int(count), "mean": sum(p.total for p in parts) / count,
+            "min": min(p.low for p in parts), "p50": float(np.percentile(a, 50)),
+            "p99": float(np.percentile(a, 99)), "max": max(p.high for p in parts),
+            "abs_p99": float(np.percentile(np.abs(a), 99))}
 
 
 class Emulator:
@@ -404,7 +443,8 @@ class Emulator:
     def stats(self, final: bool) -> dict[str, Any]:
         links = []
         tot = LinkStats()
-        all_err, all_late = array("d"), array("d")
+        all_err: list[Reservoir] = []
+        all_late: list[Reservoir] = []
         # listed by sender, then receiver, as schema v1 always did
         for (i, j), link in sorted(self.links.items(), key=lambda kv: (kv[0][1], kv[0][0])):
             s = self.link_stats[(i, j)]
@@ -421,8 +461,8 @@ class Emulator:
                          "history", "undelivered_at_end"):
                 setattr(tot, name, getattr(tot, name) + getattr(s, name))
             if final:
-                all_err += s.delay_minus_configured
-                all_late += s.lateness
+                all_err.append(s.delay_minus_configured)
+                all_late.append(s.lateness)
         return {
             "final": final, "clock": self.rc.clock, "t": max(self.latest_t.values()),
             "wall_s": time.time() - self.started_wall, "lookahead_s": self.lookahead,
@@ -431,8 +471,8 @@ class Emulator:
                        "dropped_outage": tot.dropped_outage, "history": tot.history,
                        "undelivered_at_end": tot.undelivered_at_end,
                        "messages_in": self.messages_in},
-            "delay_minus_configured_s": _dist(all_err) if final else None,
-            "lateness_s": _dist(all_late) if final else None,
+            "delay_minus_configured_s": _dist(*all_err) if final else None,
+            "lateness_s": _dist(*all_late) if final else None,
             "malformed": self.malformed.count, "malformed_examples": self.malformed.examples,
             "sequence_gaps": {str(k): v for k, v in self.sequence_gaps.items()},
             "links": links, "network": self.rc.network.to_json(), "note": self.status_note,
