@@ -10,5 +10,9 @@ COPY agents agents
 COPY net net
 COPY nhfleet nhfleet
 COPY configs configs
-RUN pip install .
+# a C compiler for the agents' compiled period (agents/_cstep.c), removed after the build;
+# without it the install still succeeds and agents fall back to the slower scipy path
+RUN apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev \
+    && pip install . \
+    && apt-get purge -y gcc libc6-dev && apt-get autoremove -y && rm -rf /var/lib/apt/lists/*
 CMD ["nhfleet", "--help"]
