@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import heapq
 import math
+import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -197,6 +198,9 @@ class LockstepRun:
     delivered: dict[tuple[int, int], int] = field(default_factory=dict)
     dropped: dict[tuple[int, int], int] = field(default_factory=dict)
     saturated_periods: int = 0
+    #: CPU seconds of every ``SampledAgent.step`` call, and the right-hand-side evaluations
+    step_cpu_s: list[float] = field(default_factory=list)
+    nfev: int = 0
 
 
 def simulate_lockstep(scenario: Scenario, rc: RuntimeConfig, *, step: str | None = None,
@@ -260,8 +264,12 @@ def simulate_lockstep(scenario: Scenario, rc: RuntimeConfig, *, step: str | None
         if k < K:
             for a in agents:
                 a.advance_links(a.t)
-                if not a.step():
+                c0 = time.process_time()
+                ok = a.step()
+                run.step_cpu_s.append(time.process_time() - c0)
+                if not ok:
                     run.saturated_periods += 1
             if on_period is not None:
                 on_period(k, agents)
+    run.nfev = sum(a.nfev for a in agents)
     return run

@@ -31,6 +31,7 @@ figures across runs. ``--quick`` runs a reduced version of every section (< 2 mi
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -43,7 +44,9 @@ from typing import Any
 
 import numpy as np
 
+from net.config.runtime import load_runtime
 from net.config.scenario import load_scenario
+from net.lockstep import simulate_lockstep
 from nhfleet.reference import solve_reference
 
 __all__ = ["run_bench", "run_all", "step_cost", "add_arguments", "run", "SECTIONS"]
@@ -103,8 +106,8 @@ def step_cost(config: str | Path, *, hold: str = "foh", duration: float = 2.0,
               period: float = 0.02, steps: Sequence[str] = ("c", "python")) -> dict[str, Any]:
     """CPU time per robot-period of each step implementation on a scenario, in-process.
 
-    The fleet runs under the lockstep delivery rule without a network (as
-    ``tests/runtime_helpers.lockstep_in_process``); only :meth:`SampledAgent.step` is
+    The fleet runs under the lockstep rules without a network
+    (:func:`net.lockstep.simulate_lockstep`); only :meth:`SampledAgent.step` is
     timed, with :func:`time.process_time`.
 
     Parameters
@@ -125,45 +128,23 @@ def step_cost(config: str | Path, *, hold: str = "foh", duration: float = 2.0,
         trajectories.
     """
     from agents.cstep import _IMPORT_ERROR, available
-    from agents.sampled import Sample, SampledAgent
 
     sc = load_scenario(Path(config))
-    A, tau, law = sc.law.adjacency, sc.law.tau, sc.law
+    sc = dataclasses.replace(sc, duration=duration)
+    rc = dataclasses.replace(load_runtime(sc), hold=hold, period_s=period)
     result: dict[str, Any] = {"config": str(config), "hold": hold, "period_s": period}
     trajectories = []
     for name in steps:
         if name == "c" and not available():
             result[name] = {"available": False, "why": _IMPORT_ERROR}
             continue
-        agents = [SampledAgent(i + 1, A[i], law.p[i], law.q[i], law.k[i], sc.transform,
-                               sc.q0[i], None if sc.offsets is None else sc.offsets[i],
-                               hold=hold, period=period, nu_limit=sc.nu_limit, step=name)
-                  for i in range(sc.n)]
-        for i, j in zip(*np.nonzero(A > 0), strict=True):
-            agents[i].deliver(j + 1, Sample(0.0, 0.0, tuple(agents[j].z()), (0.0,) * 5, -1))
-        for a in agents:
-            a.start()
-        K = round(duration / period)
-        cpu: list[float] = []
-        Z = np.empty((K + 1, sc.n, 5))
-        for k in range(K + 1):
-            for j, a in enumerate(agents):
-                Z[k, j] = a.z()
-                for i in np.flatnonzero(A[:, j] > 0):
-                    agents[i].deliver(j + 1, Sample(a.t + tau[i, j], a.t, tuple(Z[k, j]),
-                                                    tuple(a.zdot), k))
-            if k < K:
-                for a in agents:
-                    a.advance_links(a.t)
-                    c0 = time.process_time()
-                    a.step()
-                    cpu.append(time.process_time() - c0)
-        ms = 1e3 * np.asarray(cpu)
+        # the lockstep rules of the networked fleet, in one process (net.lockstep)
+        run = simulate_lockstep(sc, rc, step=name)
+        ms = 1e3 * np.asarray(run.step_cpu_s)
         result[name] = {"available": True, "median_ms": float(np.median(ms)),
                         "mean_ms": float(ms.mean()), "p90_ms": float(np.percentile(ms, 90)),
-                        "nfev_per_period": sum(a.nfev for a in agents) / max(len(cpu), 1),
-                        "periods": len(cpu)}
-        trajectories.append(Z)
+                        "nfev_per_period": run.nfev / max(ms.size, 1), "periods": int(ms.size)}
+        trajectories.append(run.z)
     if len(trajectories) >= 2:
         result["max_abs_dz"] = float(np.abs(trajectories[0] - trajectories[1]).max())
     return result
