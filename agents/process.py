@@ -67,6 +67,8 @@ __all__ = ["Agent", "STATUS_INTERVAL_S", "add_arguments", "run", "main"]
 
 #: Wall seconds between two status reports of a running agent.
 STATUS_INTERVAL_S = 1.0
+#: Wall seconds between two readings of the agent's memory for its status.
+MEMORY_INTERVAL_S = 10.0
 _CLOCK_KINDS = ("start", "go", "grant", "lost", "resume", "stop")
 
 
@@ -125,6 +127,8 @@ class Agent:
         self.wait_s = 0.0
         self.compute_s = 0.0
         self.cpu_at_go: float | None = None  # process CPU time when the periods began
+        self._memory_cache: tuple[float, float] = (-1.0, -1.0)
+        self._memory_at = -math.inf
         #: a restarted process: it continues from the emulator's resume message
         self.resume = resume
         self.resumed: Resume | None = None
@@ -278,8 +282,17 @@ class Agent:
         )
         self.state_pub.put(msg.to_wire())
 
+    def _memory(self, final: bool) -> tuple[float, float]:
+        """PSS and RSS, MB, read at most every :data:`MEMORY_INTERVAL_S` (and at the end):
+        the kernel walks every mapping to answer, ~1 ms, too much for every status."""
+        now = time.time()
+        if final or now - self._memory_at >= MEMORY_INTERVAL_S:
+            self._memory_cache, self._memory_at = _memory_mb(), now
+        return self._memory_cache
+
     def _status(self, state: str, detail: str = "") -> None:
         core = self.core
+        pss, rss = self._memory(final=state != "running")
         self.session.put(self.keys.status(self.robot), Status(
             robot=self.robot, state=state, detail=detail, t=core.t, seq=core.k, extra=dict(
             hold=self.rc.hold, clock=self.rc.clock, saturated_periods=core.saturated_periods,
@@ -287,7 +300,7 @@ class Agent:
             malformed_examples=self.malformed.examples, overruns=self.overruns,
             nfev=core.nfev, wait_s=self.wait_s, compute_s=self.compute_s,
             cpu_s=0.0 if self.cpu_at_go is None else time.process_time() - self.cpu_at_go,
-            periods=core.k, pss_mb=_memory_mb("Pss"), rss_mb=_memory_mb("Rss"),
+            periods=core.k, pss_mb=pss, rss_mb=rss,
             budget_periods=core.budget_periods, held_periods=core.held_periods,
             nonfinite_periods=core.nonfinite_periods + self.unpublishable,
             stale_periods=core.stale_periods, stale=[int(j) for j in core.stale],
@@ -349,46 +362,41 @@ class Agent:
         k = min(max(self.resumed.seq + 1, now_k), self.K)
         self.core.resume(self.resumed.q, k)
 
+    def _join(self) -> None:
+        """The start of a run: ``start``, our ``init``, ``go``, every neighbour's history."""
+        core, t_out = self.core, self.rc.start_timeout_s
+        self._wait(lambda: self.started, t_out, "start from the emulator")
+        self.state_pub.put(Init(robot=self.robot, seq=-1, t=0.0, z=_floats(core.z()),
+                                q=_floats(core.q()), tw=time.time()).to_wire())
+        self._wait(lambda: self.go is not None, t_out, "go from the emulator")
+        assert self.go is not None
+        self._check_go(self.go)
+        self._wait(lambda: all(ln.received > 0 for ln in core.links.values()),
+                   t_out, "the history of every in-neighbour")
+        core.advance_links(0.0)
+        core.start()
+
     def _run(self) -> int:
         code = 0
         core = self.core
         try:
-            t_out = self.rc.start_timeout_s
             if self.resume:
                 if self.rc.clock != "realtime":
                     raise _MismatchError(f"robot {self.robot}: --resume needs the realtime "
                                          "clock (a lockstep fleet cannot wait for a restart)")
                 self._rejoin()
-                self.cpu_at_go = time.process_time()
-                self._status("running", detail=f"resumed at t = {core.t:.2f} s")
-                self.running = True
-                self._run_realtime()
-                self.running = False
-                self._status("done", detail=f"{self.K} periods (resumed)")
-                try:
-                    self._wait(lambda: False, 30.0, "stop")
-                except TimeoutError:
-                    pass
-                return 0
-            self._wait(lambda: self.started, t_out, "start from the emulator")
-            self.state_pub.put(Init(robot=self.robot, seq=-1, t=0.0, z=_floats(core.z()),
-                                    q=_floats(core.q()), tw=time.time()).to_wire())
-            self._wait(lambda: self.go is not None, t_out, "go from the emulator")
-            assert self.go is not None
-            self._check_go(self.go)
-            self._wait(lambda: all(ln.received > 0 for ln in core.links.values()),
-                       t_out, "the history of every in-neighbour")
-            core.advance_links(0.0)
-            core.start()
+            else:
+                self._join()
             self.cpu_at_go = time.process_time()
-            self._status("running")
+            resumed = f" (resumed at t = {core.t:.2f} s)" if self.resume else ""
+            self._status("running", detail=resumed.strip(" ()"))
             self.running = True
             if self.rc.clock == "lockstep":
                 self._run_lockstep()
             else:
                 self._run_realtime()
             self.running = False
-            self._status("done", detail=f"{self.K} periods")
+            self._status("done", detail=f"{self.K} periods{resumed}")
             try:  # hold the session (and the last puts) until the emulator ends the run
                 self._wait(lambda: False, 30.0, "stop")
             except TimeoutError:
@@ -477,20 +485,22 @@ class Agent:
             self._step()
 
 
-def _memory_mb(field: str) -> float:
-    """This process's proportional (``Pss``) or resident (``Rss``) memory, MB (Linux; else -1).
+def _memory_mb() -> tuple[float, float]:
+    """This process's proportional and resident memory (PSS, RSS), MB (Linux; else -1).
 
     PSS counts a page shared by k processes as 1/k: the memory a fleet of agents really
     costs per agent, where RSS counts the shared interpreter and libraries in full.
     """
+    found = {"Pss": -1.0, "Rss": -1.0}
     try:
         with open("/proc/self/smaps_rollup") as fh:
             for line in fh:
-                if line.startswith(field + ":"):
-                    return int(line.split()[1]) / 1024.0
+                key = line.split(":", 1)[0]
+                if key in found:
+                    found[key] = int(line.split()[1]) / 1024.0
     except OSError:
         pass
-    return -1.0
+    return found["Pss"], found["Rss"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
