@@ -36,7 +36,6 @@ __all__ = [
     "relocate_security_files",
     "Mail",
     "Mailbox",
-    "MessageQueue",
     "state_publisher_options",
     "put_options",
 ]
@@ -227,6 +226,3 @@ class Mailbox:
             except queue.Empty:
                 return
 
-
-#: The former name of :class:`Mailbox`.
-MessageQueue = Mailbox

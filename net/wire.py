@@ -488,12 +488,6 @@ _CHECKS: dict[Any, Callable[[Any], bool]] = {
 }
 
 
-def _field_ok(want: Any, value: Any) -> bool:
-    """Whether ``value`` has the type ``want`` of :data:`_REQUIRED` / :data:`_OPTIONAL`."""
-    check = _CHECKS.get(want) if isinstance(want, str) else None
-    return check(value) if check is not None else _vector(want)(value)
-
-
 #: Per kind, the compiled checks: (wire name, check, required).
 _COMPILED: dict[str, list[tuple[str, Callable[[Any], bool], bool]]] = {
     kind: [(w, _CHECKS[spec] if isinstance(spec, str) else _vector(spec), req)
