@@ -46,13 +46,15 @@ def _agent_pid(prefix: str, robot: int) -> int:
 
 
 def _run_and_hit(tmp_path, policy: str, clock: str, duration: float, sig: int,
-                 after_samples: int) -> tuple[dict, float, np.lib.npyio.NpzFile]:
+                 after_samples: int, lost_timeout_s: float = 0.5, *extra: str
+                 ) -> tuple[dict, float, np.lib.npyio.NpzFile]:
     """Run a fleet; send ``sig`` to robot 3 once it has published ``after_samples``."""
     cfg = write_config(tmp_path, "paper-case1-eq22", scenario={"duration_s": duration},
-                       faults={"on_robot_lost": policy, "lost_timeout_s": 0.5})
+                       faults={"on_robot_lost": policy, "lost_timeout_s": lost_timeout_s})
     port, prefix = free_port(), unique_prefix(f"fault-{policy}")
     out = tmp_path / "run"
-    proc = subprocess.Popen(fleet_command(cfg, out, port, prefix, "--clock", clock, "--quiet"),
+    proc = subprocess.Popen(fleet_command(cfg, out, port, prefix, "--clock", clock, "--quiet",
+                                          *extra),
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
     seen, hit = [0], threading.Event()
@@ -119,36 +121,10 @@ def test_a_hung_agent_is_noticed_and_held(tmp_path) -> None:
 def test_restart_a_killed_agent_resumes_from_its_last_state(tmp_path) -> None:
     """--restart: the robot rejoins from the state it last published (held over the gap),
     its neighbours' newest samples re-delivered, and runs to the end with the fleet."""
-    cfg = write_config(tmp_path, "paper-case1-eq22", scenario={"duration_s": 10.0},
-                       faults={"lost_timeout_s": 8.0})
-    port, prefix = free_port(), unique_prefix("restart")
-    out = tmp_path / "run"
-    proc = subprocess.Popen(fleet_command(cfg, out, port, prefix, "--clock", "realtime",
-                                          "--restart", "--quiet"),
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
-    seen, hit = [0], threading.Event()
-    try:
-        wait_for_port(port)
-        with zenoh.open(plain_client_config(port)) as session:
-            def count(_sample: zenoh.Sample) -> None:
-                seen[0] += 1
-                if seen[0] == 150:
-                    hit.set()
-
-            with session.declare_subscriber(f"{prefix}/robot/3/state", count):
-                assert hit.wait(120)
-                os.kill(_agent_pid(prefix, 3), signal.SIGKILL)
-        output, _ = proc.communicate(timeout=180)
-        assert proc.returncode in (0, 1), output
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        kill_all(prefix, f"127.0.0.1:{port}")
-    s = json.loads((out / "summary.json").read_text())
+    s, _, traj = _run_and_hit(tmp_path, "hold", "realtime", 10.0, signal.SIGKILL, 150, 8.0,
+                              "--restart")
     assert s["network"]["lost_robots"] == []
     assert [r["robot"] for r in s["network"]["restarts"]] == [3]
-    traj = np.load(out / "trajectory.npz")
     got = traj["received"][:, 2]
     assert got[-1] and traj["received"][:, [0, 1, 3]].all()
     gaps = s["recording"]["gaps"]["3"]
