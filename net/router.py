@@ -7,13 +7,19 @@ takes a Zenoh JSON5 file (``--zenoh-config``) for TLS, authentication and access
 ``--secure DIR`` (what ``nhfleet secure init`` wrote) starts it with ``DIR/router/zenoh.json5``
 instead: mutual TLS, the usrpwd dictionary and the fleet's access-control rules; it then
 listens on ``tls/127.0.0.1:7447`` unless told otherwise, and a ``tcp/`` endpoint given is
-turned into ``tls/``. It runs until SIGINT/SIGTERM or until the launching parent exits.
+turned into ``tls/``. It runs until SIGINT/SIGTERM or until the launching parent exits;
+with ``--exit-after-fleet PREFIX`` also until the fleet under ``PREFIX`` has come and gone
+(its recorder's liveliness token was seen, then no token is left under the prefix), so a
+router that no launcher stops (a Compose service, a split fleet's site) ends with its fleet.
+Routers mesh by connecting to each other (``--connect tcp/OTHER:7447``): each site has its
+own router and its processes connect to the nearest one; Zenoh routes between them.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import threading
 
 import zenoh
 
@@ -30,7 +36,8 @@ from net.config.runtime import (
 from net.lifecycle import StopFlag, process_main
 from net.session import zenoh_config
 
-__all__ = ["add_arguments", "run", "main", "listen_endpoints", "router_config_file"]
+__all__ = ["add_arguments", "run", "main", "listen_endpoints", "router_config_file",
+           "FleetWatch"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -44,6 +51,43 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Zenoh JSON5 configuration to start from")
     parser.add_argument("--secure", default=None, metavar="DIR",
                         help="TLS, usrpwd and access control of DIR (`nhfleet secure init`)")
+    parser.add_argument("--exit-after-fleet", default=None, metavar="PREFIX",
+                        help="exit once the fleet under PREFIX has ended (its recorder was "
+                        "seen, then no process of it is left)")
+
+
+class FleetWatch:
+    """Liveliness of one fleet's processes, seen from the router's own session.
+
+    ``done`` is true once the recorder's token has been seen and no token under the prefix
+    is left: every process of the fleet has ended (or died: the link lease removes a hung
+    one's tokens within seconds).
+    """
+
+    def __init__(self, session: zenoh.Session, prefix: str) -> None:
+        self._lock = threading.Lock()
+        self._alive: set[str] = set()
+        self._recorder = f"{prefix}/recorder/alive"
+        self._seen_recorder = False
+        self._sub = session.liveliness().declare_subscriber(f"{prefix}/**", self._event,
+                                                            history=True)
+
+    def _event(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        with self._lock:  # a set update only: nothing blocking inside a Zenoh callback
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(key)
+                self._seen_recorder |= key == self._recorder
+            else:
+                self._alive.discard(key)
+
+    @property
+    def done(self) -> bool:
+        with self._lock:
+            return self._seen_recorder and not self._alive
+
+    def close(self) -> None:
+        self._sub.undeclare()  # a declared subscriber can keep the interpreter from exiting
 
 
 def listen_endpoints(args: argparse.Namespace) -> list[str]:
@@ -92,8 +136,14 @@ def run(args: argparse.Namespace) -> int:
         return 1
     with session:
         print(f"router listening on {', '.join(listen)}", flush=True)
+        prefix = getattr(args, "exit_after_fleet", None)
+        watch = FleetWatch(session, prefix) if prefix else None
         while not stop.wait(0.5):
-            pass
+            if watch is not None and watch.done:
+                print(f"router: the fleet {prefix} has ended; exiting", flush=True)
+                break
+        if watch is not None:
+            watch.close()
     return 0
 
 

@@ -328,12 +328,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         f"{MAX_RESTARTS} times each); it resumes from its last state")
     parser.add_argument("--progress-interval", type=float, default=1.0, metavar="SECONDS",
                         help="wall seconds between progress lines")
+    # a split fleet: this host runs part of it and joins the rest (nhfleet.split)
+    parser.add_argument("--only", default=None, metavar="ROLES",
+                        help="run only these of router,emulator,recorder,agents here "
+                        "(comma-separated); the others run elsewhere, reached via --connect")
+    parser.add_argument("--robots", default=None, metavar="LIST",
+                        help="run only these robots' agents here, e.g. 1-50 or 1-3,7 "
+                        "(alone: --only agents)")
+    parser.add_argument("--mesh", action="append", default=None, metavar="ENDPOINT",
+                        help="the router started here also connects to this router "
+                        "(repeatable): one router per site, meshed")
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the fleet; return 0 if the recording is complete."""
     import zenoh
 
+    if getattr(args, "only", None) or getattr(args, "robots", None):
+        from nhfleet.split import run_split  # part of a fleet on this host
+
+        return run_split(args)
     scenario, rc = resolve_run(args)
     if args.restart and rc.clock != "realtime":
         raise ConfigError("--restart needs --clock realtime: a restarted robot continues on "
@@ -381,6 +395,10 @@ def run(args: argparse.Namespace) -> int:
                 rargs += ["--secure", rc.security_dir]
             elif rc.zenoh_config:
                 rargs += ["--zenoh-config", rc.zenoh_config]
+            for e in getattr(args, "mesh", None) or ():
+                rargs += ["--connect", e]
+            # ends with the fleet by itself too (what a router no launcher stops needs)
+            rargs += ["--exit-after-fleet", rc.prefix]
             router = fleet.start("router", rargs)
         _wait_for_router(connect[0], router)
         _refuse_prefix_in_use(rc.prefix, connect, rc.zenoh_config)
