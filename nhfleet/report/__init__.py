@@ -1,8 +1,9 @@
 """Reports of run directories: one run's figures and ``report.md``, comparisons, the paper.
 
 Every tool reads a run through :func:`nhfleet.runfiles.load_run` (reference and networked
-runs alike) and draws through :mod:`~nhfleet.report.figures`, the only module of the
-project that imports matplotlib, and only when something is drawn.
+runs alike) and draws through :mod:`~nhfleet.report.figures` and
+:mod:`~nhfleet.report.animation`, the only modules of the project that import matplotlib,
+and only when something is drawn.
 
 =============================== ========================================================
 module                          what
@@ -14,6 +15,9 @@ module                          what
 :mod:`~nhfleet.report.paper`    :func:`write_paper`, :data:`PAPER_CASES`: the paper's
                                 Figs. 3-7 and 9-13 and their index (``nhfleet paper``)
 :mod:`~nhfleet.report.figures`  every figure (matplotlib)
+:mod:`.animation`               the fleet's animation, GIF or MP4 (``nhfleet animate``)
+:mod:`.html`                    one self-contained HTML page of a run or of the paper
+                                (``--html``)
 :mod:`~nhfleet.report.markdown` the text of ``report.md``, tables, :func:`fmt`
 :mod:`~nhfleet.report.styles`   file names and run line styles, shared by figures and text
 =============================== ========================================================

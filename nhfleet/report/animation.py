@@ -181,6 +181,10 @@ class FleetAnimation:
         FigureCanvasAgg(self.fig)
         self.ax = self.fig.add_subplot()
         self._build()
+        self.draw_frame(len(self.times) - 1)  # the widest clock text and the full extent
+        self.fig.canvas.draw()
+        # the layout is solved once: re-solving it on each frame cost most of the time
+        self.fig.set_layout_engine("none")
 
     # --- construction ------------------------------------------------------------------
 

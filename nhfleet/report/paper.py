@@ -173,9 +173,15 @@ def add_paper_arguments(p: argparse.ArgumentParser) -> None:
                    help="integrate the transformed system (4), as the paper, or the plants (2)")
     p.add_argument("--configs", default=None,
                    help="directory of the paper-*.toml configs (default: the shipped ones)")
+    p.add_argument("--html", action="store_true",
+                   help="also write DIR/report.html: the index with every figure inline")
 
 
 def paper_main(args: argparse.Namespace) -> int:
     """Run ``nhfleet paper``."""
     write_paper(args.out, model=args.model, configs_dir=args.configs)
+    if getattr(args, "html", False):
+        from nhfleet.report.html import write_paper_html
+
+        print(f"wrote {write_paper_html(args.out)}")
     return 0

@@ -69,9 +69,18 @@ def write_report(run_dir: str | Path) -> Path:
 def add_report_arguments(p: argparse.ArgumentParser) -> None:
     """CLI arguments of ``nhfleet report``."""
     p.add_argument("run_dir", help="directory with trajectory.npz and summary.json")
+    p.add_argument("--html", action="store_true",
+                   help="also write DIR/report.html: one self-contained page (figures, "
+                   "animation, tables, network statistics, assumption checks, scenario)")
 
 
 def report_main(args: argparse.Namespace) -> int:
     """Run ``nhfleet report``; a missing run directory is exit code 2 (:mod:`nhfleet.cli`)."""
+    if getattr(args, "html", False):
+        from nhfleet.report.html import write_run_html  # markdown-it only for the page
+
+        page = write_run_html(args.run_dir)  # the figures and report.md too
+        print(f"wrote {page.with_name('report.md')}\nwrote {page}")
+        return 0
     print(f"wrote {write_report(args.run_dir)}")
     return 0
