@@ -7,11 +7,15 @@
 #   EXTRA_CA_CERTS  PEM text of extra CA certificates the build must trust (a re-signing
 #                   proxy's); trusted by pip during the build only. Never put them in the repo:
 #                   --build-arg EXTRA_CA_CERTS="$(cat /usr/local/share/ca-certificates/*.crt)"
+#   PINS            requirements text (name==version lines) to install instead of
+#                   docker/constraints.txt: the tests pass their own venv's, so that the
+#                   image runs exactly what the host run it is compared with runs
 ARG BASE_IMAGE=python:3.11-slim
 
 # --- build: a venv with the project and its pinned dependencies, the C step compiled ---
 FROM ${BASE_IMAGE} AS build
 ARG EXTRA_CA_CERTS=""
+ARG PINS=""
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 DEBIAN_FRONTEND=noninteractive
 # the host's extra CAs, for this stage only (the runtime stage starts from the base again)
 RUN if [ -n "$EXTRA_CA_CERTS" ]; then \
@@ -19,26 +23,29 @@ RUN if [ -n "$EXTRA_CA_CERTS" ]; then \
         && printf '%s\n' "$EXTRA_CA_CERTS" > /usr/local/share/ca-certificates/build-extra.crt \
         && update-ca-certificates >/dev/null; \
     fi
-# a C compiler for the agents' compiled period (agents/_cstep.c): in this stage only; the
-# debootstrap base of the tests has it already, the official slim image does not
-RUN if ! command -v gcc >/dev/null; then \
-        apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev \
-        && rm -rf /var/lib/apt/lists/*; \
-    fi
+# a C compiler and Python's headers for the agents' compiled period (agents/_cstep.c), in
+# this stage only; the official image has its headers, Debian's python3 needs python3-dev
+RUN pkgs="gcc libc6-dev"; \
+    python3 -c "import os, sysconfig; os.stat(sysconfig.get_paths()['include'] + '/Python.h')" \
+        2>/dev/null || pkgs="$pkgs python3-dev"; \
+    apt-get update && apt-get install -y --no-install-recommends $pkgs \
+    && rm -rf /var/lib/apt/lists/*
 RUN python3 -m venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH \
     PIP_CERT=/etc/ssl/certs/ca-certificates.crt REQUESTS_CA_BUNDLE=/etc/ssl/certs/ca-certificates.crt
 WORKDIR /src
 # dependencies first (their layer is reused while only the project's code changes)
 COPY docker/constraints.txt docker/constraints.txt
-RUN grep -v '^#' docker/constraints.txt > /tmp/requirements.txt \
+RUN if [ -n "$PINS" ]; then printf '%s\n' "$PINS"; else grep -v '^#' docker/constraints.txt; fi \
+        > /tmp/requirements.txt \
     && pip install --quiet -r /tmp/requirements.txt
 COPY pyproject.toml README.md ./
 COPY agents agents
 COPY net net
 COPY nhfleet nhfleet
+# the compiled step must be there (outside /src, whose agents/ would shadow the install)
 RUN pip install --quiet --no-deps . \
-    && python -c "import agents._cstep" \
+    && cd / && python -c "import agents._cstep" \
     && pip check
 
 # --- runtime: the base, the venv, a non-root user ---

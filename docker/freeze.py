@@ -2,9 +2,10 @@
 
 ``python docker/freeze.py [--check]`` starts from ``[project] dependencies`` of
 ``pyproject.toml`` (runtime dependencies only, no extras), walks the installed
-distributions' ``Requires-Dist`` transitively and pins each to the version installed here. The image installs with ``pip install -c
-docker/constraints.txt``, so containers run the same numpy, scipy and Zenoh as the host's
-``.venv``: lockstep bit identity between a host run and a Compose run depends on it.
+distributions' ``Requires-Dist`` transitively and pins each to the version installed here.
+The image installs exactly these (``docker/Dockerfile``), so containers run the same numpy,
+scipy and Zenoh as the host's ``.venv``: lockstep bit identity between a host run and a
+Compose run depends on it.
 ``--check`` exits 1 (and says which) if the file no longer matches this environment.
 """
 

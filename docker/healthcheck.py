@@ -8,6 +8,7 @@ healthy, 1 not.
 
 from __future__ import annotations
 
+import itertools
 import socket
 import sys
 from pathlib import Path
@@ -35,7 +36,7 @@ def fleet_commands() -> list[list[str]]:
 
 def listen_port(args: list[str]) -> int | None:
     """The TCP/TLS port of a router command's first ``--listen``."""
-    for flag, value in zip(args, args[1:], strict=False):
+    for flag, value in itertools.pairwise(args):
         if flag == "--listen" and value.split("/", 1)[0] in ("tcp", "tls"):
             try:
                 return int(value.split("#")[0].rsplit(":", 1)[1])

@@ -1,12 +1,39 @@
-"""A docker-compose file for a fleet: one container per process, Zenoh between them.
+"""A Docker Compose file for a fleet: one container per process, Zenoh between them.
 
-``nhfleet compose CONFIG --out FILE`` writes a Compose file (JSON, which Compose reads as
-YAML) with a ``router`` service, the ``emulator``, the ``recorder`` and one ``agent-i``
-service per robot, all from the image built by ``docker/Dockerfile``. Every service runs an
-``nhfleet`` sub-command that is startable on its own given an endpoint, exactly what
-``nhfleet run`` starts as local processes, so a fleet splits across hosts by giving each
+``nhfleet compose CONFIG --out FILE [--up]`` writes a Compose file (JSON, which Compose reads
+as YAML) with a ``router`` service, the ``emulator``, the ``recorder`` and one ``agent-i``
+service per robot, all from the image of ``docker/Dockerfile``. Every service runs the
+``nhfleet`` sub-command that ``nhfleet run`` starts as a local process, with the same
+arguments (:data:`nhfleet.commands.FLEET`), so a fleet splits across hosts by giving each
 host the services it runs (``--services``, ``--robots``) and the router's address
 (``--connect``).
+
+What the file guarantees:
+
+* **It ends by itself**, with the recorder's status: agents and the emulator end at the end
+  of the run, the recorder once it has written it, and the router (``--exit-after-fleet``)
+  when no process of the fleet is left, so ``docker compose -f FILE up`` returns;
+  ``nhfleet compose --up`` runs it detached, waits for the recorder, returns its status
+  (0: complete recording) and prints where the run landed.
+* **Health-checked start-up**: the router has a health check (its port accepts TCP) and
+  every other service waits for ``service_healthy``; a Zenoh client that starts first
+  would die with ``Unable to connect``.
+* **No pulls**: ``pull_policy: never``; from a checkout the first service has a ``build:``
+  section (``docker/Dockerfile``), so a missing image is built, never fetched.
+* **Ports only where a split needs them**: a file with the whole fleet publishes nothing
+  (two fleets, or a host ``nhfleet run``, live side by side); a file holding the router but
+  not every service publishes its port (``--publish``, default ``7447`` on every interface).
+* **One run, one directory and one project**: the recorder writes to ``--run-dir`` (default
+  ``runs/<scenario>-<clock>-<stamp>`` beside the file, created beforehand and writable for
+  the container's user) and the project is named after that run, so files never overwrite
+  each other's recording nor share containers or networks.
+* **Zenoh configuration and security directory mounted** read-only into every service,
+  the router included (``/fleet/zenoh.json5``, ``/fleet/secure``).
+* **Non-root**: the image's user ``nhfleet`` (uid 10001), or the invoking user's uid:gid
+  when that is not root, so the recording belongs to them.
+* ``init: true`` (a signal reaches the process, not a PID 1 that ignores it); the emulator
+  may ask for ``SCHED_FIFO`` (``cap_add: SYS_NICE``, ``rtprio`` limit 1); the recorder's
+  stop grace period exceeds its own wait for the emulator's final statistics.
 
 With ``--secure DIR`` (or ``[runtime] security_dir``) the directory is mounted read-only at
 ``/fleet/secure`` in every service, the router listens on ``tls/0.0.0.0:7447`` with it and
@@ -18,6 +45,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
+import re
+import secrets
+import shutil
+import subprocess
+import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -31,16 +66,44 @@ from net.config.runtime import (
 )
 from nhfleet.commands import FLEET
 
-__all__ = ["compose_file", "add_arguments", "run", "parse_robots"]
+__all__ = [
+    "compose_file",
+    "add_arguments",
+    "run",
+    "parse_robots",
+    "run_stack",
+    "SCENARIO_IN_CONTAINER",
+    "RUN_IN_CONTAINER",
+    "ZENOH_CONFIG_IN_CONTAINER",
+    "SECURE_IN_CONTAINER",
+    "IMAGE_UID",
+    "RECORDER_STOP_GRACE_S",
+]
 
 #: Where every service sees the scenario file (mounted read-only from the host).
 SCENARIO_IN_CONTAINER = "/fleet/scenario.toml"
+#: Where the recorder writes the run (the host's run directory, mounted read-write).
+RUN_IN_CONTAINER = "/fleet/run"
+#: Where every service sees the ``--zenoh-config`` file (read-only).
+ZENOH_CONFIG_IN_CONTAINER = "/fleet/zenoh.json5"
 #: Port the router listens on inside the compose network.
 ROUTER_PORT = 7447
 #: Where every service sees the security directory of ``--secure`` (read-only).
 SECURE_IN_CONTAINER = "/fleet/secure"
 #: The router's host name inside the compose network.
 ROUTER_HOST = "router"
+#: The image's non-root user (docker/Dockerfile).
+IMAGE_UID = 10001
+#: Docker's stop timeout for the recorder, s: above the recorder's own wait for the
+#: emulator's final statistics (``nhfleet.recorder.STATS_TIMEOUT_S``, 10 s), so a stop
+#: lets it write the run instead of killing it at Docker's default 10 s.
+RECORDER_STOP_GRACE_S = 25
+#: The health check of docker/Dockerfile, run every second while the fleet starts.
+HEALTHCHECK = {"test": ["CMD", "python3", "/opt/nhfleet/healthcheck.py"],
+               "interval": "1s", "timeout": "3s", "retries": 60, "start_period": "2s"}
+#: Where the Dockerfile is, relative to a checkout (``build:`` only when it exists).
+_REPO = Path(__file__).resolve().parents[1]
+_SERVICES = ("router", "emulator", "recorder", "agents")
 
 
 def parse_robots(text: str, n: int) -> list[int]:
@@ -58,27 +121,68 @@ def parse_robots(text: str, n: int) -> list[int]:
     return sorted(set(out))
 
 
+def _slug(text: str) -> str:
+    """``text`` as a Compose project name chunk: lower-case letters, digits, '-'."""
+    return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-") or "fleet"
+
+
+def _stamp() -> str:
+    """A run's stamp: UTC time and 4 random hex digits (two files in one second differ)."""
+    return time.strftime("%Y%m%d-%H%M%S", time.gmtime()) + "-" + secrets.token_hex(2)
+
+
 def compose_file(
     args: argparse.Namespace, image: str, services: set[str], robots: list[int] | None,
-    out: Path,
+    out: Path, run_dir: Path | None = None, project: str | None = None,
+    publish: str | None = None, build: bool = True, user: str | None = None,
 ) -> dict[str, Any]:
-    """The Compose document for the fleet of ``args`` (the shared run options), to be
-    written at ``out`` (host paths in volumes are relative to it)."""
+    """The Compose document for the fleet of ``args`` (the shared run options).
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        The shared run options (:func:`net.config.runtime.add_run_arguments`).
+    image : str
+        The image every service runs.
+    services : set of str
+        Which of router, emulator, recorder, agents this file runs.
+    robots : list of int or None
+        The agents this file runs (None: all).
+    out : Path
+        Where the file will be written (host paths in volumes are relative to it).
+    run_dir : Path, optional
+        The recorder's host directory (default ``runs/<scenario>-<clock>-<stamp>``).
+    project : str, optional
+        The Compose project name (default ``nhfleet-<scenario>-<clock>-<stamp>``).
+    publish : str, optional
+        ``[ADDR:]PORT`` to publish the router's port on, ``"none"`` for none; default:
+        ``7447`` if the file holds the router but not every service, else none.
+    build : bool
+        Give the first service a ``build:`` section when ``docker/Dockerfile`` is there.
+    user : str, optional
+        ``uid:gid`` the services run as (default: the image's user).
+    """
     scenario, rc = resolve_run(args)
+    base = out.resolve().parent
 
     def host_path(path: str | Path) -> str:
         resolved = Path(path).resolve()
         try:
-            return "./" + str(resolved.relative_to(out.resolve().parent))
+            return "./" + str(resolved.relative_to(base))
         except ValueError:
             return str(resolved)
 
+    stamp = _stamp()
+    name = f"{_slug(scenario.name)}-{rc.clock}-{stamp}"
+    run_dir = run_dir if run_dir is not None else base / "runs" / name
+    project = _slug(project) if project else f"nhfleet-{name}"
     connect = list(args.connect) if args.connect else [f"tcp/{ROUTER_HOST}:{ROUTER_PORT}"]
     shared = argparse.Namespace(**vars(args))
     shared.connect = connect
     shared.prefix = rc.prefix
     mounts = [f"{host_path(args.config)}:{SCENARIO_IN_CONTAINER}:ro"]
     secure: list[str] = []
+    router_conf: list[str] = []
     if rc.security_dir:
         hosts = read_security_manifest(rc.security_dir).get("hosts", [])
         if ROUTER_HOST not in hosts and not args.connect:
@@ -91,33 +195,76 @@ def compose_file(
         shared.zenoh_config = None
         mounts.append(f"{host_path(rc.security_dir)}:{SECURE_IN_CONTAINER}:ro")
         secure = ["--secure", SECURE_IN_CONTAINER]
+        router_conf = secure
+    elif rc.zenoh_config:
+        # the host path means nothing in a container: mount the file, in every service
+        if not Path(rc.zenoh_config).is_file():
+            raise ConfigError(f"--zenoh-config: {rc.zenoh_config} is not a file")
+        mounts.append(f"{host_path(rc.zenoh_config)}:{ZENOH_CONFIG_IN_CONTAINER}:ro")
+        shared.zenoh_config = ZENOH_CONFIG_IN_CONTAINER
+        router_conf = ["--zenoh-config", ZENOH_CONFIG_IN_CONTAINER]
     common = run_arguments_of(shared)
     common[0] = SCENARIO_IN_CONTAINER  # run_arguments_of gives the host path
     if secure:  # run_arguments_of resolves paths on this host
         common[common.index("--secure") + 1] = SECURE_IN_CONTAINER
+    if rc.zenoh_config and not secure:
+        common[common.index("--zenoh-config") + 1] = ZENOH_CONFIG_IN_CONTAINER
+
+    dockerfile = _REPO / "docker" / "Dockerfile"
+    build_section = ({"context": host_path(_REPO),
+                      "dockerfile": str(dockerfile.relative_to(_REPO))}
+                     if build and dockerfile.is_file() else None)
 
     def service(command: list[str], volumes: tuple[str, ...] = (), **extra: Any) -> dict:
-        return {"image": image, "command": ["nhfleet", *command], "init": True,
-                "restart": "no", "volumes": [*mounts, *volumes], **extra}
+        svc: dict[str, Any] = {"image": image, "pull_policy": "never", "command": command,
+                               "init": True, "restart": "no",
+                               "volumes": [*mounts, *volumes], **extra}
+        if user:
+            svc["user"] = user
+        return svc
 
-    doc: dict[str, Any] = {"name": f"nhfleet-{scenario.name}", "services": {}}
+    doc: dict[str, Any] = {"name": project, "services": {}}
     svc = doc["services"]
-    deps = {"router": {"condition": "service_started"}} if "router" in services else {}
+    deps = {"router": {"condition": "service_healthy"}} if "router" in services else {}
     if "router" in services:
         proto = "tls" if secure else "tcp"
-        svc["router"] = service([FLEET["router"].name, "--listen",
-                                 f"{proto}/0.0.0.0:{ROUTER_PORT}", *secure],
-                                ports=[f"{ROUTER_PORT}:{ROUTER_PORT}"])
+        rcmd = [FLEET["router"].name, "--listen", f"{proto}/0.0.0.0:{ROUTER_PORT}",
+                *router_conf, "--exit-after-fleet", rc.prefix]
+        split = services != set(_SERVICES) or (robots is not None
+                                                and len(robots) < scenario.n)
+        if publish is None:
+            publish = str(ROUTER_PORT) if split else "none"
+        extra: dict[str, Any] = {"healthcheck": HEALTHCHECK}
+        if publish != "none":
+            extra["ports"] = [f"{publish}:{ROUTER_PORT}"]
+        svc["router"] = service(rcmd, **extra)
     if "emulator" in services:
-        svc["emulator"] = service([FLEET["emulator"].name, *common], depends_on=deps)
+        # SCHED_FIFO for the realtime emulator: the capability for a root process, the
+        # rtprio limit for the non-root user (capabilities do not reach it)
+        svc["emulator"] = service([FLEET["emulator"].name, *common], depends_on=deps,
+                                  cap_add=["SYS_NICE"], ulimits={"rtprio": 1})
     if "recorder" in services:
-        svc["recorder"] = service([FLEET["recorder"].name, *common, "--out", "/runs/out"],
-                                  depends_on=deps, volumes=("./runs:/runs",))
+        svc["recorder"] = service(
+            [FLEET["recorder"].name, *common, "--out", RUN_IN_CONTAINER],
+            depends_on=deps, volumes=(f"{host_path(run_dir)}:{RUN_IN_CONTAINER}",),
+            stop_grace_period=f"{RECORDER_STOP_GRACE_S}s")
     if "agents" in services:
         for i in robots or range(1, scenario.n + 1):
             svc[f"agent-{i}"] = service([FLEET["agent"].name, *common, "--robot", str(i)],
                                         depends_on=deps)
+    if build_section and svc:
+        next(iter(svc.values()))["build"] = build_section
+    doc["x-nhfleet"] = {"run_dir": str(run_dir.resolve()), "prefix": rc.prefix,
+                        "clock": rc.clock, "time_scale": rc.time_scale,
+                        "duration_s": scenario.duration}
     return doc
+
+
+def _prepare_run_dir(run_dir: Path, user: str | None) -> None:
+    """Create the run directory before Docker would (as root), writable for the services."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if user is None and os.geteuid() == 0:
+        os.chown(run_dir, IMAGE_UID, IMAGE_UID)  # the image's user writes the recording
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -131,19 +278,114 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(split a fleet across hosts)")
     parser.add_argument("--robots", default=None,
                         help="the agents this file runs, e.g. 1-50 (default: all)")
+    parser.add_argument("--run-dir", default=None, metavar="DIR",
+                        help="where the recorder writes the run (default "
+                        "runs/<scenario>-<clock>-<stamp> beside the file)")
+    parser.add_argument("--project", default=None,
+                        help="Compose project name (default nhfleet-<scenario>-<clock>-<stamp>)")
+    parser.add_argument("--publish", default=None, metavar="[ADDR:]PORT",
+                        help="publish the router's port on the host there, or 'none' "
+                        "(default: 7447 for a file with the router but not the whole fleet, "
+                        "else none)")
+    parser.add_argument("--no-build", action="store_true",
+                        help="no build: section (the image must exist; it is never pulled)")
+    parser.add_argument("--up", action="store_true",
+                        help="run the file: up, wait for the recorder, down; exit with the "
+                        "recorder's status and print where the run landed")
+
+
+def _docker_compose(path: Path, *args: str, **kw: Any) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(["docker", "compose", "-f", str(path), *args], text=True,
+                          stdin=subprocess.DEVNULL, **kw)
+
+
+def run_stack(path: Path, doc: dict[str, Any], timeout: float | None = None,
+              say: Any = print) -> int:
+    """``up -d``, wait for the recorder (or every service), keep the logs, ``down``.
+
+    Returns the recorder's exit status (0: complete recording), or the first non-zero
+    status of a file without a recorder. The stack's logs go to ``RUN_DIR/logs/compose.log``.
+    """
+    from nhfleet.launcher import _final_lines, _late_warning  # the launcher's own report
+    from nhfleet.runfiles import read_summary
+
+    if shutil.which("docker") is None:
+        raise SystemExit("nhfleet compose --up: no docker CLI on PATH")
+    meta = doc.get("x-nhfleet", {})
+    run_dir = Path(meta.get("run_dir", "."))
+    t0 = time.time()
+    up = _docker_compose(path, "up", "-d", capture_output=True)
+    if up.returncode != 0:
+        say(f"nhfleet compose: `docker compose up` failed:\n{up.stderr.strip()}")
+        _docker_compose(path, "down", "--remove-orphans", capture_output=True)
+        return up.returncode or 1
+    t_up = time.time() - t0
+    say(f"nhfleet compose: {len(doc['services'])} containers up in {t_up:.1f} s "
+        f"(project {doc['name']}); waiting for the run")
+    services = list(doc["services"])
+    code = 0
+    try:
+        if "recorder" in doc["services"]:
+            w = _docker_compose(path, "wait", "recorder", capture_output=True, timeout=timeout)
+            code = int(w.stdout.split()[-1]) if w.stdout.split() else (w.returncode or 1)
+        # the rest end by themselves (the router once the fleet is gone): wait for them
+        rest = _docker_compose(path, "wait", *services, capture_output=True, timeout=60)
+        if "recorder" not in doc["services"]:
+            codes = [int(c) for c in rest.stdout.split() if c.lstrip("-").isdigit()]
+            code = next((c for c in codes if c != 0), 0)
+    except subprocess.TimeoutExpired:
+        say("nhfleet compose: the stack did not end in time; stopping it")
+        code = code or 1
+    finally:
+        logs = _docker_compose(path, "logs", "--no-color", "--timestamps",
+                               capture_output=True)
+        if run_dir.is_dir():
+            (run_dir / "logs").mkdir(exist_ok=True)
+            (run_dir / "logs" / "compose.log").write_text(logs.stdout + logs.stderr)
+        _docker_compose(path, "down", "--remove-orphans", "--timeout", "30",
+                        capture_output=True)
+    wall = time.time() - t0
+    if (run_dir / "summary.json").is_file():
+        summary = read_summary(run_dir)
+        lines, _ = _final_lines(summary, run_dir, wall)
+        for line in lines:
+            say(line)
+        warning = _late_warning(summary, float(meta.get("time_scale", 1.0)))
+        if warning:
+            print(warning.replace("nhfleet run:", "nhfleet compose:"), file=sys.stderr)
+    say(f"nhfleet compose: the run landed in {run_dir} (status {code}; logs "
+        f"{run_dir / 'logs' / 'compose.log'}; up {t_up:.1f} s, wall {wall:.1f} s)")
+    return code
 
 
 def run(args: argparse.Namespace) -> int:
-    """Write the Compose file."""
+    """Write the Compose file (and with ``--up`` run it)."""
     services = {s.strip() for s in args.services.split(",") if s.strip()}
-    unknown = services - {"router", "emulator", "recorder", "agents"}
+    unknown = services - set(_SERVICES)
     if unknown:
         raise SystemExit(f"nhfleet compose: unknown --services {sorted(unknown)}")
     scenario, _ = resolve_run(args)
-    robots = parse_robots(args.robots, scenario.n) if args.robots else None
-    doc = compose_file(args, args.image, services, robots, Path(args.out))
-    Path(args.out).write_text(json.dumps(doc, indent=2) + "\n")
-    print(f"wrote {args.out}: {len(doc['services'])} services; build the image with "
-          "`docker build -f docker/Dockerfile -t nhfleet:latest .`, then "
-          f"`docker compose -f {args.out} up`")
-    return 0
+    try:
+        robots = parse_robots(args.robots, scenario.n) if args.robots else None
+    except ValueError as exc:
+        raise SystemExit(f"nhfleet compose: {exc}") from None
+    user = None if os.geteuid() == 0 else f"{os.getuid()}:{os.getgid()}"
+    out = Path(args.out)
+    doc = compose_file(args, args.image, services, robots, out,
+                       run_dir=Path(args.run_dir).resolve() if args.run_dir else None,
+                       project=args.project, publish=args.publish,
+                       build=not args.no_build, user=user)
+    if "recorder" in services:
+        _prepare_run_dir(Path(doc["x-nhfleet"]["run_dir"]), user)
+    out.write_text(json.dumps(doc, indent=2) + "\n")
+    print(f"wrote {out}: {len(doc['services'])} services, project {doc['name']}, run "
+          f"directory {doc['x-nhfleet']['run_dir']}")
+    if not args.up:
+        print(f"run it with `nhfleet compose ... --up` or `docker compose -f {out} up` "
+              "(it ends by itself with the run)")
+        return 0
+    duration = float(doc["x-nhfleet"]["duration_s"])
+    scale = float(doc["x-nhfleet"]["time_scale"])
+    # generous: lockstep is not paced by the wall clock, a slow host is still not stuck
+    timeout = max(300.0, 10 * duration / scale) if math.isfinite(duration) else None
+    return run_stack(out, doc, timeout=timeout)

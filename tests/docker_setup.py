@@ -45,6 +45,8 @@ __all__ = [
     "image_inputs",
     "content_hash",
     "host_ca_certificates",
+    "venv_pins",
+    "host_reference_run",
 ]
 
 REPO = Path(__file__).resolve().parents[1]
@@ -66,7 +68,7 @@ HOST_CA_DIR = Path("/usr/local/share/ca-certificates")
 _APT_ENV = {"DEBIAN_FRONTEND": "noninteractive"}
 
 
-class Unavailable(RuntimeError):
+class Unavailable(RuntimeError):  # noqa: N818 - reads as a skip reason
     """The engine cannot be set up here; the message says why."""
 
 
@@ -164,7 +166,7 @@ def start_dockerd(timeout: float = 60.0) -> int | None:
     if not _is_root():
         raise Unavailable("no Docker engine answers and starting dockerd needs root")
     STATE.mkdir(parents=True, exist_ok=True)
-    log = open(STATE / "dockerd.log", "ab")  # noqa: SIM115 - kept open by the daemon
+    log = open(STATE / "dockerd.log", "ab")
     proc = subprocess.Popen(["dockerd", "--storage-driver=overlay2"], stdout=log,
                             stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                             start_new_session=True)  # not in our process group: no Ctrl-C
@@ -249,9 +251,9 @@ def ensure_base(ref: str = BASE_IMAGE) -> bool:
     with tempfile.TemporaryDirectory(dir=STATE, prefix="rootfs-") as tmp:
         rootfs = Path(tmp) / "rootfs"
         # python3-venv and pip: the Dockerfile installs the project into a venv (PEP 668);
-        # gcc/libc6-dev: the agents' compiled step (the image build removes nothing then)
+        # its build stage adds the compiler and headers, so the runtime stays small
         _run(["debootstrap", "--variant=minbase",
-              "--include=python3,python3-venv,python3-pip,ca-certificates,gcc,libc6-dev",
+              "--include=python3,python3-venv,python3-pip,ca-certificates",
               "bookworm", str(rootfs), _debian_mirror()], timeout=1200)
         tar = subprocess.Popen(["tar", "-C", str(rootfs), "-c", "."], stdout=subprocess.PIPE)
         imp = subprocess.run(["docker", "import", "-", ref], stdin=tar.stdout,
@@ -299,6 +301,21 @@ def host_ca_certificates() -> str:
     return "".join(p.read_text() for p in sorted(HOST_CA_DIR.rglob("*.crt")))
 
 
+def venv_pins(repo: Path = REPO) -> str:
+    """``name==version`` lines of this venv's runtime dependencies (docker/freeze.py).
+
+    The image of the tests installs exactly these: its lockstep trajectories are compared
+    bit for bit with runs of this venv, and a fresh clone's venv may resolve newer
+    versions than the committed ``docker/constraints.txt``.
+    """
+    sys.path.insert(0, str(repo / "docker"))
+    try:
+        import freeze  # docker/freeze.py
+    finally:
+        sys.path.pop(0)
+    return "".join(f"{n}=={v}\n" for n, v in freeze.runtime_closure().items())
+
+
 def content_hash(repo: Path = REPO, *extra: str) -> str:
     """SHA-256 over the image's files (paths and bytes) and ``extra`` strings."""
     h = hashlib.sha256()
@@ -317,13 +334,16 @@ def ensure_image(base: str = BASE_IMAGE, repo: Path = REPO) -> tuple[str, bool]:
     """
     base_id = _image_id(base) or base
     certs = host_ca_certificates()
-    tag = f"nhfleet:test-{content_hash(repo, base_id, certs)[:16]}"
+    pins = venv_pins(repo)
+    tag = f"nhfleet:test-{content_hash(repo, base_id, certs, pins)[:16]}"
     if _image_id(tag):
         return tag, True
     cmd = ["docker", "build", "-q", "-f", str(repo / "docker" / "Dockerfile"), "-t", tag,
            "--build-arg", f"BASE_IMAGE={base}"]
     if certs:  # public certificates: fine in the build history, never in the repo
         cmd += ["--build-arg", f"EXTRA_CA_CERTS={certs}"]
+    if pins:
+        cmd += ["--build-arg", f"PINS={pins}"]
     env = {**os.environ, "DOCKER_BUILDKIT": "0"}  # no buildx here: the legacy builder
     _run([*cmd, str(repo)], timeout=1200, env=env)
     return tag, False
@@ -368,6 +388,28 @@ def tear_down(engine: Engine | None) -> None:
         stop_dockerd(engine.started_pid)
 
 
+# --- the host run that container and namespace runs are compared with --------------------
+
+def host_reference_run(base: Path, config: Path, *extra: str, name: str = "host") -> Path:
+    """``nhfleet run CONFIG`` on this host, once per test session (cached under ``base``).
+
+    ``base`` is the session's shared temporary folder (``tmp_path_factory.getbasetemp()``),
+    so the Docker and the namespace tests compare with one and the same host run.
+    """
+    sys.path.insert(0, str(REPO / "tests"))
+    try:
+        from runtime_helpers import run_fleet
+    finally:
+        sys.path.pop(0)
+    key = hashlib.sha256(" ".join([str(config), *extra]).encode()).hexdigest()[:10]
+    out = base / f"{name}-{key}"
+    if not (out / "trajectory.npz").is_file():
+        res = run_fleet(config, out, *extra, tag=name)
+        if res.returncode != 0:
+            raise AssertionError(f"the host run failed:\n{res.stdout}\n{res.stderr}")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """``up``: set up and print the :class:`Engine` as JSON; ``down``: stop our dockerd."""
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -388,3 +430,4 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+

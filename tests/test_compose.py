@@ -1,31 +1,34 @@
-"""`nhfleet compose`: every service is a valid `nhfleet` process that works on its own.
+"""`nhfleet compose` without an engine: the file's structure and the one process table.
 
-No Docker engine runs here, so the generated service commands are run as local processes
-(the compose network's `router` host and container paths mapped to loopback and tmp
-paths) and the recording they produce is checked.
+What the file does on a real Docker engine is tests/test_docker.py; here, what needs no
+engine: every service command parses, the commands are exactly those `nhfleet run` starts
+(captured from a real run), the per-run names, ports and mounts.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
-from runtime_helpers import CONFIGS, REPO, free_port, processes_with, unique_prefix, wait_for_port
+from runtime_helpers import CONFIGS, REPO, free_port, kill_all, unique_prefix
 
 from nhfleet.cli import build_parser, main
-from nhfleet.compose import SCENARIO_IN_CONTAINER, parse_robots
-from nhfleet.runfiles import read_summary, read_trajectory
+from nhfleet.commands import FLEET
+from nhfleet.compose import (
+    RUN_IN_CONTAINER,
+    SCENARIO_IN_CONTAINER,
+    ZENOH_CONFIG_IN_CONTAINER,
+    parse_robots,
+)
 
 CONFIG = CONFIGS / "paper-case1-eq22.toml"
 
 
-def _compose(tmp_path: Path, *extra: str) -> dict:
-    out = tmp_path / "compose.json"
+def _compose(tmp_path: Path, *extra: str, name: str = "compose.json") -> dict:
+    out = tmp_path / name
     assert main(["compose", str(CONFIG), "--out", str(out), *extra]) == 0
     return json.loads(out.read_text())
 
@@ -35,16 +38,21 @@ def test_one_service_per_process_and_each_command_parses(tmp_path: Path) -> None
     services = doc["services"]
     assert set(services) == {"router", "emulator", "recorder", *(f"agent-{i}" for i in range(1, 5))}
     for name, svc in services.items():
-        cmd = svc["command"]
-        assert cmd[0] == "nhfleet"
-        args = build_parser(cmd[1:]).parse_args(cmd[1:])  # SystemExit on a bad command
-        assert args.command == cmd[1]
+        cmd = svc["command"]  # the image's entry point is `nhfleet`
+        args = build_parser(cmd).parse_args(cmd)  # SystemExit on a bad command
+        assert args.command == cmd[0]
+        assert svc["pull_policy"] == "never" and svc["init"] is True
         if name != "router":
             assert args.config == SCENARIO_IN_CONTAINER
             assert args.connect == ["tcp/router:7447"]
             assert args.clock == "realtime"
+            assert svc["depends_on"] == {"router": {"condition": "service_healthy"}}
             assert any(v.endswith(f":{SCENARIO_IN_CONTAINER}:ro") for v in svc["volumes"])
     assert services["agent-3"]["command"][-2:] == ["--robot", "3"]
+    assert "healthcheck" in services["router"]
+    assert "ports" not in services["router"]  # the whole fleet in one file: nothing published
+    assert services["emulator"]["cap_add"] == ["SYS_NICE"]
+    assert "build" in next(iter(services.values()))
 
 
 def test_split_across_hosts(tmp_path: Path) -> None:
@@ -53,47 +61,82 @@ def test_split_across_hosts(tmp_path: Path) -> None:
     assert set(doc["services"]) == {"agent-2", "agent-3"}
     cmd = doc["services"]["agent-2"]["command"]
     assert cmd[cmd.index("--connect") + 1] == "tcp/fleet-core.example:7447"
+    assert "depends_on" not in doc["services"]["agent-2"] or \
+        doc["services"]["agent-2"]["depends_on"] == {}
+    core = _compose(tmp_path, "--services", "router,emulator,recorder", name="core.json")
+    assert core["services"]["router"]["ports"] == ["7447:7447"]  # a split needs the port
+    local = _compose(tmp_path, "--services", "router,emulator,recorder", "--publish",
+                     "127.0.0.1:7999", name="core2.json")
+    assert local["services"]["router"]["ports"] == ["127.0.0.1:7999:7447"]
     assert parse_robots("1-2,4", 4) == [1, 2, 4]
     with pytest.raises(ValueError, match=r"numbered 1\.\.4"):
         parse_robots("3-5", 4)
 
 
-def test_generated_commands_run_a_fleet(tmp_path: Path) -> None:
-    doc = _compose(tmp_path, "--duration", "1.0")
-    port = free_port()
-    run_dir = tmp_path / "run"
-    prefix = unique_prefix("compose")
+def test_each_file_its_own_project_and_run_directory(tmp_path: Path) -> None:
+    a = _compose(tmp_path, name="a.json")
+    b = _compose(tmp_path, name="b.json")
+    assert a["name"] != b["name"]
+    assert a["x-nhfleet"]["run_dir"] != b["x-nhfleet"]["run_dir"]
+    for doc in (a, b):
+        run_dir = Path(doc["x-nhfleet"]["run_dir"])
+        assert run_dir.is_dir()  # made before Docker would make it (as root)
+        rec = doc["services"]["recorder"]
+        assert any(v.endswith(f":{RUN_IN_CONTAINER}") for v in rec["volumes"])
 
-    def local(cmd: list[str]) -> list[str]:
-        mapped = []
-        for a in cmd[1:]:
-            a = a.replace("tcp/router:7447", f"tcp/127.0.0.1:{port}")
-            a = a.replace("tcp/0.0.0.0:7447", f"tcp/127.0.0.1:{port}")
-            a = a.replace(SCENARIO_IN_CONTAINER, str(CONFIG)).replace("/runs/out", str(run_dir))
-            mapped.append(a)
-        if "--prefix" in mapped:
-            mapped[mapped.index("--prefix") + 1] = prefix
-        return [sys.executable, "-m", "nhfleet", *mapped]
 
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    procs: list[subprocess.Popen[bytes]] = []
+def test_zenoh_config_mounted_into_every_service(tmp_path: Path) -> None:
+    zconf = tmp_path / "zenoh.json5"
+    zconf.write_text('{ metadata: { site: "compose-test" } }\n')
+    doc = _compose(tmp_path, "--zenoh-config", str(zconf))
+    for svc in doc["services"].values():
+        assert f"./zenoh.json5:{ZENOH_CONFIG_IN_CONTAINER}:ro" in svc["volumes"]
+        cmd = svc["command"]
+        assert cmd[cmd.index("--zenoh-config") + 1] == ZENOH_CONFIG_IN_CONTAINER
+
+
+_CAPTURE = """
+import json, sys
+from nhfleet import launcher
+seen = []
+start = launcher.Fleet.start
+def recording_start(self, name, argv, append=False):
+    seen.append([name, list(argv)])
+    return start(self, name, argv, append)
+launcher.Fleet.start = recording_start
+code = launcher.main(sys.argv[2:])
+open(sys.argv[1], "w").write(json.dumps(seen))
+sys.exit(code)
+"""
+
+
+def test_compose_runs_exactly_the_launchers_commands(tmp_path: Path) -> None:
+    """One process table: a real `nhfleet run`'s children, captured, against the file."""
+    zconf = tmp_path / "zenoh.json5"
+    zconf.write_text('{ metadata: { site: "table-test" } }\n')
+    port, prefix = free_port(), unique_prefix("table")
+    opts = ["--duration", "0.4", "--prefix", prefix, "--zenoh-config", str(zconf)]
+    out, seen = tmp_path / "run", tmp_path / "seen.json"
     try:
-        names = ["router", "emulator", "recorder", *(f"agent-{i}" for i in range(1, 5))]
-        for name in names:
-            procs.append(subprocess.Popen(local(doc["services"][name]["command"]), env=env,
-                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
-            if name == "router":
-                wait_for_port(port)
-        assert procs[2].wait(timeout=120) == 0, "the recorder did not finish cleanly"
+        res = subprocess.run([sys.executable, "-c", _CAPTURE, str(seen), str(CONFIG), "--out",
+                              str(out), "--listen", f"tcp/127.0.0.1:{port}", "--quiet", *opts],
+                             cwd=REPO, capture_output=True, text=True, timeout=120)
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-        for pid in processes_with(prefix):
-            os.kill(pid, 9)
-    rec = read_summary(run_dir)["recording"]
-    assert rec["complete"], rec
-    traj = read_trajectory(run_dir)
-    assert traj["z"].shape[1:] == (4, 5)
-    assert traj["t"][-1] == pytest.approx(1.0)
-    assert np.isfinite(traj["z"]).all()
+        kill_all(prefix, f"127.0.0.1:{port}")
+    assert res.returncode == 0, res.stderr
+    launched = dict(json.loads(seen.read_text()))
+    doc = _compose(tmp_path, *opts)
+
+    def as_container(arg: str) -> str:
+        return {str(CONFIG.resolve()): SCENARIO_IN_CONTAINER, str(out): RUN_IN_CONTAINER,
+                str(zconf): ZENOH_CONFIG_IN_CONTAINER,
+                f"tcp/127.0.0.1:{port}": "tcp/router:7447"}.get(arg, arg)
+
+    assert set(launched) == set(doc["services"])
+    for name, argv in launched.items():
+        role = "agent" if name.startswith("agent-") else name
+        assert argv[:2] == ["-m", FLEET[role].module]
+        mapped = [as_container(a) for a in argv[2:]]
+        if role == "router":  # the router listens on every interface of its container
+            mapped[mapped.index("--listen") + 1] = "tcp/0.0.0.0:7447"
+        assert doc["services"][name]["command"] == [FLEET[role].name, *mapped], name
