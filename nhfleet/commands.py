@@ -82,6 +82,10 @@ COMMANDS: tuple[Command, ...] = (
             "a long realtime run under loss, link flaps and killed robots, with a report"),
     Command("recover", "nhfleet.recover",
             "rebuild trajectory.npz and summary.json of a crashed run from its recording"),
+    Command("animate", "nhfleet.animate",
+            "animate a run: robots, wheels, trails, links, clock (GIF or MP4)"),
+    Command("export", "nhfleet.foxglove.export",
+            "export a run for Foxglove: MCAP with well-known schemas, and a layout"),
     *FLEET.values(),
 )
 
