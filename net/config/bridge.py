@@ -1,0 +1,162 @@
+"""The ``[[bridge]]`` tables of a scenario: robots driven on a real vehicle over MAVLink.
+
+Each table makes ``nhfleet run`` start one bridge process (``bridge.process``) for its
+robot; ``nhfleet bridge CONFIG --robot I`` reads the same table, its flags overriding it::
+
+    [[bridge]]
+    robot = 1                          # required, 1..N, one table per robot
+    mavlink = "tcp:127.0.0.1:5760"     # required: a pymavlink connection string
+    profile = "ardupilot-rover"        # or "px4"
+    rate_hz = 10.0                     # setpoint stream rate (PX4: > 2 Hz)
+    arm = false                        # arm the vehicle from the bridge (never by default)
+    signing_key = ""                   # MAVLink 2 signing key file (32 bytes, or 64 hex)
+    feedback = false                   # measured pose back into the agent
+    scale_m_per_m = 1.0                # vehicle metres per simulated metre
+    max_speed_m_s = 1.0                # clamp of |velocity| sent
+    max_yaw_rate_rad_s = 1.0           # clamp of |yaw rate| sent
+    stale_after_s = 0.2                # commands older than this stop the vehicle
+    ready_timeout_s = 120.0            # how long to wait for the vehicle to be ready
+    geofence_circle_m = [0.0, 0.0, 20.0]          # north, east, radius in vehicle NED
+    geofence_polygon_m = [[0, 0], [0, 10], [10, 10]]   # or a polygon (north, east)
+    geofence_margin_m = 0.5
+    geofence_lookahead_s = 2.0
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from net.config.fields import Table, config_error
+
+__all__ = ["BRIDGE_KEYS", "BRIDGE_PROFILES", "BridgeConfig", "parse_bridges", "load_bridges",
+           "bridge_of"]
+
+#: The profiles a bridge knows (``bridge.profiles``; repeated here: config imports no bridge).
+BRIDGE_PROFILES: tuple[str, ...] = ("ardupilot-rover", "px4")
+#: The fields of a ``[[bridge]]`` table.
+BRIDGE_KEYS: set[str] = {
+    "robot", "mavlink", "profile", "rate_hz", "arm", "signing_key", "feedback",
+    "scale_m_per_m", "max_speed_m_s", "max_yaw_rate_rad_s", "stale_after_s",
+    "ready_timeout_s", "geofence_circle_m", "geofence_polygon_m", "geofence_margin_m",
+    "geofence_lookahead_s",
+}
+
+
+@dataclass(frozen=True)
+class BridgeConfig:
+    """One bridge (see the module docstring for the fields and their defaults)."""
+
+    robot: int
+    mavlink: str
+    profile: str = "ardupilot-rover"
+    rate_hz: float = 10.0
+    arm: bool = False
+    signing_key: str = ""
+    feedback: bool = False
+    scale_m_per_m: float = 1.0
+    max_speed_m_s: float = 1.0
+    max_yaw_rate_rad_s: float = 1.0
+    stale_after_s: float = 0.2
+    ready_timeout_s: float = 120.0
+    geofence_circle_m: tuple[float, float, float] | None = None
+    geofence_polygon_m: tuple[tuple[float, float], ...] | None = None
+    geofence_margin_m: float = 0.0
+    geofence_lookahead_s: float = 2.0
+
+    def to_json(self) -> dict[str, Any]:
+        """The resolved table, as ``summary.json`` records it."""
+        out = dict(self.__dict__)
+        for k in ("geofence_circle_m", "geofence_polygon_m"):
+            if out[k] is not None:
+                out[k] = np.asarray(out[k], dtype=float).tolist()
+        return out
+
+
+def _one(t: Table, n: int) -> BridgeConfig:
+    t.refuse_unknown(BRIDGE_KEYS)
+    robot = t.integer("robot", lo=1, hi=n)
+    mavlink = t.string("mavlink")
+    if not mavlink.strip():
+        raise t.error("mavlink", "must be a pymavlink connection string such as "
+                      "'tcp:127.0.0.1:5760', 'udpin:0.0.0.0:14550' or '/dev/ttyUSB0,57600'")
+    prof = t.string("profile", "ardupilot-rover", choices=BRIDGE_PROFILES)
+    rate = t.number("rate_hz", 10.0, positive=True)
+    if prof == "px4" and rate <= 2.0:
+        raise t.error("rate_hz", f"PX4 leaves offboard below 2 Hz: give more than 2, got "
+                      f"{rate:g}")
+    if rate > 50.0:
+        raise t.error("rate_hz", f"must be at most 50 Hz (a setpoint stream, not a servo "
+                      f"loop), got {rate:g}")
+    circle = polygon = None
+    if "geofence_circle_m" in t and "geofence_polygon_m" in t:
+        raise t.error("geofence_polygon_m", "give geofence_circle_m or geofence_polygon_m, "
+                      "not both")
+    if "geofence_circle_m" in t:
+        c = t.matrix("geofence_circle_m", (3,))
+        if not c[2] > 0:
+            raise t.error("geofence_circle_m", f"is [north, east, radius] with radius > 0 m, "
+                          f"got radius {c[2]:g}")
+        circle = (float(c[0]), float(c[1]), float(c[2]))
+    if "geofence_polygon_m" in t:
+        p = t.matrix("geofence_polygon_m", (None, 2))
+        if p.shape[0] < 3:
+            raise t.error("geofence_polygon_m", "needs at least 3 [north, east] vertices")
+        polygon = tuple((float(a), float(b)) for a, b in p)
+    return BridgeConfig(
+        robot=robot, mavlink=mavlink, profile=prof, rate_hz=rate,
+        arm=t.boolean("arm", False), signing_key=t.string("signing_key", ""),
+        feedback=t.boolean("feedback", False),
+        scale_m_per_m=t.number("scale_m_per_m", 1.0, positive=True),
+        max_speed_m_s=t.number("max_speed_m_s", 1.0, positive=True),
+        max_yaw_rate_rad_s=t.number("max_yaw_rate_rad_s", 1.0, positive=True),
+        stale_after_s=t.number("stale_after_s", 0.2, positive=True, hi=0.5),
+        ready_timeout_s=t.number("ready_timeout_s", 120.0, positive=True),
+        geofence_circle_m=circle, geofence_polygon_m=polygon,
+        geofence_margin_m=t.number("geofence_margin_m", 0.0, nonneg=True),
+        geofence_lookahead_s=t.number("geofence_lookahead_s", 2.0, nonneg=True),
+    )
+
+
+def parse_bridges(value: Any, source: str, n: int) -> tuple[BridgeConfig, ...]:
+    """Validate the ``bridge`` entry of a scenario document (absent: no bridge).
+
+    Raises
+    ------
+    ConfigError
+        Naming the file, ``[[bridge]] #k`` and the field, with the fix.
+    """
+    if value is None:
+        return ()
+    if isinstance(value, dict):
+        raise config_error(source, "[bridge]", "must be an array of tables: write "
+                           "[[bridge]] (one per bridged robot), not [bridge]")
+    if not isinstance(value, list):
+        raise config_error(source, "[bridge]", f"must be [[bridge]] tables, got {value!r:.60}")
+    out: list[BridgeConfig] = []
+    seen: set[int] = set()
+    for k, data in enumerate(value, start=1):
+        t = Table(source, f"[[bridge]] #{k}", data)
+        b = _one(t, n)
+        if b.robot in seen:
+            raise t.error("robot", f"robot {b.robot} has two [[bridge]] tables: one vehicle "
+                          "per robot")
+        seen.add(b.robot)
+        out.append(b)
+    return tuple(out)
+
+
+def load_bridges(scenario: Any) -> tuple[BridgeConfig, ...]:
+    """The bridges of a loaded :class:`net.config.scenario.Scenario` (from its ``raw``)."""
+    return parse_bridges(scenario.raw.get("bridge"), scenario.source or scenario.name,
+                         scenario.n)
+
+
+def bridge_of(scenario: Any, robot: int) -> BridgeConfig | None:
+    """Robot ``robot``'s ``[[bridge]]`` table, or None."""
+    for b in load_bridges(scenario):
+        if b.robot == robot:
+            return b
+    return None

@@ -1,0 +1,375 @@
+"""The MAVLink bridge process against the emulated vehicles of tests/vehicles.py.
+
+Each test runs one real bridge process (``python -m bridge.process``), a Zenoh router (this
+process's session in router mode) on which the test publishes robot 1's states as its agent
+would, and one emulated vehicle in a thread; it asserts on what the vehicle received and
+did: mask, frame, rate, signs, clamping, scaling, the watchdog stop, the latched emergency
+stop, the geofence, signing, PX4's offboard rules, and the .tlog.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import pytest
+import vehicles
+import zenoh
+from runtime_helpers import REPO, free_port, unique_prefix
+from vehicles import GUIDED, HOLD, PX4, PX4_HOLD, PX4_OFFBOARD, ROVER, Vehicle
+
+from net.session import zenoh_config
+from net.wire import Estop, Keys, State
+
+CONFIG = REPO / "configs" / "paper-case1-eq22.toml"
+L_R = 0.5  # [robot] l_r_m of that scenario
+MAV = vehicles.mavlink
+
+
+def closed_form(q: tuple[float, ...], nu: tuple[float, ...]) -> tuple[float, float, float]:
+    """forward, left, theta_dot of Eq. (2) in the body frame, derived by hand (independent of
+    bridge.frames): forward = -2 l nu1 s1 s2, left = l nu1 sin(b1 + b2), nu1 sin(b2 - b1)."""
+    b1, b2, nu1 = q[3], q[4], nu[0]
+    return (-2 * L_R * nu1 * math.sin(b1) * math.sin(b2), L_R * nu1 * math.sin(b1 + b2),
+            nu1 * math.sin(b2 - b1))
+
+
+def command_for(forward: float, yaw_rate: float, theta: float = 0.3
+                ) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """A state (q, nu) whose body velocity is ``forward`` m/s and ``yaw_rate`` rad/s with no
+    lateral part: beta1 = pi/2 - a, beta2 = pi/2 + a (left = l nu1 sin(pi) = 0)."""
+    # forward = -2 l nu1 cos^2 a and yaw = nu1 sin(2a), so yaw / forward = -tan(a) / l
+    assert yaw_rate != 0.0 and forward != 0.0
+    a = math.atan(-yaw_rate * L_R / forward)
+    nu1 = yaw_rate / math.sin(2 * a)
+    return (0.0, 0.0, theta, math.pi / 2 - a, math.pi / 2 + a), (nu1, 0.0, 0.0)
+
+
+class FakeFleet:
+    """A Zenoh router in this process and robot 1's states, published as its agent would."""
+
+    def __init__(self, tag: str) -> None:
+        self.port, self.prefix = free_port(), unique_prefix(tag)
+        self.keys = Keys(self.prefix)
+        self.session = zenoh.open(zenoh_config("router",
+                                               listen=[f"tcp/127.0.0.1:{self.port}"]))
+        self.q: tuple[float, ...] = (0.0, 0.0, 0.0, 1.0, 2.0)
+        self.nu: tuple[float, ...] = (0.0, 0.0, 0.0)
+        self.seq = 0
+        self.publishing = threading.Event()
+        self.last_put = 0.0
+        self.statuses: list[dict[str, Any]] = []
+        self._stop = threading.Event()
+        self._sub = self.session.declare_subscriber(self.keys.bridge_status(1), self._status)
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _status(self, sample: zenoh.Sample) -> None:
+        self.statuses.append(msgpack.unpackb(sample.payload.to_bytes()))
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            if self.publishing.is_set():
+                s = State(robot=1, seq=self.seq, t=self.seq * 0.02, z=(0.0,) * 5, q=self.q,
+                          zdot=(0.0,) * 5, u=(0.0,) * 3, nu=self.nu, tw=time.time())
+                self.session.put(self.keys.state(1), s.to_wire())
+                self.last_put = time.time()
+                self.seq += 1
+            time.sleep(0.02)
+
+    def command(self, q: tuple[float, ...], nu: tuple[float, ...]) -> None:
+        self.q, self.nu = q, nu
+        self.publishing.set()
+
+    def estop(self, engaged: bool) -> None:
+        self.session.put(self.keys.control_estop, Estop(engaged=engaged, reason="test")
+                         .to_wire())
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2)
+        self._sub.undeclare()
+        self.session.close()
+
+
+def start_bridge(fleet: FakeFleet, vehicle: Vehicle, tmp: Path, *extra: str
+                 ) -> subprocess.Popen[str]:
+    cmd = [sys.executable, "-m", "bridge.process", str(CONFIG), "--robot", "1",
+           "--mavlink", f"tcp:127.0.0.1:{vehicle.port}", "--connect",
+           f"tcp/127.0.0.1:{fleet.port}", "--prefix", fleet.prefix, "--clock", "realtime",
+           "--tlog", str(tmp / "bridge-1.tlog"), *extra]
+    return subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+
+
+def finish(proc: subprocess.Popen[str], timeout: float = 10.0) -> str:
+    if proc.poll() is None:
+        proc.terminate()
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    return out
+
+
+def wait_for(cond, timeout: float, what: str, proc: subprocess.Popen[str] | None = None
+             ) -> None:
+    deadline = time.time() + timeout
+    while not cond():
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"bridge exited ({proc.returncode}) waiting for {what}:\n"
+                                 f"{finish(proc)}")
+        if time.time() > deadline:
+            out = finish(proc) if proc is not None else ""
+            raise AssertionError(f"timed out waiting for {what}\n{out}")
+        time.sleep(0.02)
+
+
+@pytest.fixture
+def fleet(request):
+    f = FakeFleet(request.node.name[:20])
+    yield f
+    f.close()
+
+
+def _port() -> int:
+    return free_port()
+
+
+# ------------------------------------------------------------------ ArduPilot Rover
+def test_rover_waits_for_ekf_then_guided_mask_frame_signs_rate_and_watchdog(fleet, tmp_path
+                                                                           ) -> None:
+    q, nu = command_for(0.8, 0.3)
+    fwd, left, yaw = closed_form(q, nu)
+    assert abs(fwd - 0.8) < 1e-9 and abs(left) < 1e-9 and abs(yaw - 0.3) < 1e-9
+    with Vehicle(_port(), ROVER, ekf_delay_s=2.0) as v:
+        fleet.command(q, nu)
+        proc = start_bridge(fleet, v, tmp_path, "--arm")
+        try:
+            wait_for(lambda: len(v.accepted()) >= 40, 25, "40 accepted setpoints", proc)
+            wait_for(lambda: len(v.gcs_heartbeats) >= 4, 5, "GCS heartbeats", proc)
+            # the agent dies: the states stop
+            fleet.publishing.clear()
+            time.sleep(0.05)
+            last_state = fleet.last_put
+            wait_for(lambda: v.first_mode_after(HOLD, last_state) is not None, 3, "HOLD", proc)
+            time.sleep(0.5)
+        finally:
+            out = finish(proc)
+    ready_at = v.t0 + v.ekf_delay_s
+    arms = [c for c in v.commands if c.command == MAV.MAV_CMD_COMPONENT_ARM_DISARM]
+    # never asked to arm before the EKF and pre-arm were good, and never refused
+    assert arms and all(c.tw >= ready_at for c in arms), out
+    assert all(c.result == MAV.MAV_RESULT_ACCEPTED for c in arms)
+    modes = [c for c in v.commands if c.command == MAV.MAV_CMD_DO_SET_MODE]
+    assert modes[0].params[:2] == (1.0, float(GUIDED))
+    driving = [s for s in v.accepted() if s.tw < last_state and abs(s.vx) > 0]
+    assert len(driving) >= 30
+    for s in driving:
+        assert s.frame == MAV.MAV_FRAME_BODY_NED and s.type_mask == 1511
+        assert s.vy == 0.0 and s.vz == 0.0
+        assert s.vx == pytest.approx(0.8, abs=1e-6)  # forward
+        assert s.yaw_rate == pytest.approx(-0.3, abs=1e-6)  # CCW theta_dot -> NED yaw rate
+    gaps = [b.tw - a.tw for a, b in zip(driving, driving[1:], strict=False)]
+    assert statistics.median(gaps) == pytest.approx(0.1, abs=0.02)  # 10 Hz
+    hb = v.gcs_heartbeats
+    assert statistics.median(b - a for a, b in zip(hb, hb[1:], strict=False)) == \
+        pytest.approx(1.0, abs=0.1)
+    # what the vehicle did: speed towards 0.8 m/s, turning clockwise seen from above (NED
+    # yaw decreasing) at ~95 % of the rate
+    moving = [p for p in v.track if p.tw < last_state and p.armed and p.mode == GUIDED]
+    assert max(p.speed for p in moving) > 0.7
+    assert moving[-1].yaw_rate == pytest.approx(-0.95 * 0.3, abs=0.02)
+    # watchdog: a zero velocity, then HOLD, within 0.5 s of the last state; nothing else
+    stale_at = last_state + 0.2
+    hold_at = v.first_mode_after(HOLD, last_state)
+    assert hold_at is not None and hold_at - last_state < 0.5, hold_at - last_state
+    after = [s for s in v.setpoints if s.tw > stale_at + 0.02]
+    assert all(s.vx == 0.0 and s.yaw_rate == 0.0 for s in after), after[:3]
+    zero = [s for s in v.setpoints if s.tw > last_state and s.vx == 0.0]
+    assert zero and zero[0].tw <= hold_at + 0.05
+    # the .tlog holds both directions and mavlogdump reads it
+    tlog = tmp_path / "bridge-1.tlog"
+    dump = subprocess.run([sys.executable, str(Path(sys.executable).parent / "mavlogdump.py"),
+                           "--types", "HEARTBEAT,SET_POSITION_TARGET_LOCAL_NED", str(tlog)],
+                          capture_output=True, text=True, timeout=60)
+    assert dump.returncode == 0, dump.stderr
+    assert "SET_POSITION_TARGET_LOCAL_NED" in dump.stdout and "HEARTBEAT" in dump.stdout
+    assert "waiting for" in out and "EKF" in out, out
+
+
+def test_rover_not_ready_is_never_armed_or_driven_and_says_what_it_waits_for(fleet, tmp_path
+                                                                            ) -> None:
+    with Vehicle(_port(), ROVER, ekf_delay_s=1e9) as v:
+        fleet.command(*command_for(0.5, 0.2))
+        proc = start_bridge(fleet, v, tmp_path, "--arm", "--ready-timeout", "3")
+        try:
+            code = proc.wait(15)
+        finally:
+            out = finish(proc)
+    assert code == 1, out
+    assert not [c for c in v.commands if c.command == MAV.MAV_CMD_COMPONENT_ARM_DISARM]
+    assert not v.setpoints
+    assert "EKF_STATUS_REPORT flag 0x10" in out and "pre-arm" in out, out
+    assert fleet.statuses and "0x10" in fleet.statuses[-1]["detail"]
+
+
+def test_rover_clamps_keep_curvature_scale_applies_lateral_is_reported(fleet, tmp_path
+                                                                      ) -> None:
+    # a command far beyond the limits (nu1 ~ hundreds of rad/s, as near the singular sets)
+    q, nu = command_for(40.0, 30.0)
+    q = (*q[:3], q[3] + 0.3, q[4])  # and with a lateral part
+    fwd, left, yaw = closed_form(q, nu)
+    assert abs(left) > 1.0
+    with Vehicle(_port(), ROVER, ekf_delay_s=0.5) as v:
+        fleet.command(q, nu)
+        proc = start_bridge(fleet, v, tmp_path, "--arm", "--scale", "0.5", "--max-speed",
+                            "0.7", "--max-yaw-rate", "0.4")
+        try:
+            wait_for(lambda: len(v.accepted()) >= 15, 20, "setpoints", proc)
+            wait_for(lambda: fleet.statuses and fleet.statuses[-1].get("stream", {}).get(
+                "setpoints", 0) >= 10, 5, "a status with figures", proc)
+            s = v.accepted()[-1]
+        finally:
+            out = finish(proc)
+    # curvature kept: sent yaw / sent speed = commanded yaw / commanded (scaled) forward
+    # (a Rover drops the lateral part first: its speed is the forward one alone)
+    k = min(0.7 / abs(0.5 * fwd), 0.4 / abs(yaw))
+    assert k < 0.05
+    assert s.vx == pytest.approx(0.5 * fwd * k, rel=1e-6), out
+    assert s.yaw_rate == pytest.approx(-yaw * k, rel=1e-6)
+    assert s.vy == 0.0
+    assert abs(s.vx) <= 0.7 + 1e-6 and abs(s.yaw_rate) <= 0.4 + 1e-6  # float32
+    st = fleet.statuses[-1]["stream"]
+    assert st["clamped_fraction"] == pytest.approx(1.0)
+    assert st["lateral_unfollowed_max_m_s"] == pytest.approx(0.5 * abs(left), rel=1e-6)
+    assert st["diff_speed_max_m_s"] > 1.0 and st["diff_yaw_rate_max_rad_s"] > 10.0
+
+
+def test_estop_is_latched_until_cleared(fleet, tmp_path) -> None:
+    with Vehicle(_port(), ROVER, ekf_delay_s=0.5) as v:
+        fleet.command(*command_for(0.6, 0.2))
+        proc = start_bridge(fleet, v, tmp_path, "--arm")
+        try:
+            wait_for(lambda: len(v.accepted()) >= 10, 20, "driving", proc)
+            t_stop = time.time()
+            fleet.estop(True)
+            wait_for(lambda: v.first_mode_after(HOLD, t_stop) is not None, 2, "HOLD", proc)
+            hold_at = v.first_mode_after(HOLD, t_stop)
+            time.sleep(2.0)  # states keep coming: the latch holds
+            t_clear = time.time()
+            assert v.mode == HOLD
+            fleet.estop(False)
+            wait_for(lambda: any(s.tw > t_clear and s.vx > 0 for s in v.accepted()), 6,
+                     "driving again after the clear", proc)
+        finally:
+            out = finish(proc)
+    assert hold_at - t_stop < 0.5, out
+    during = [s for s in v.setpoints if t_stop + 0.05 < s.tw < t_clear]
+    assert all(s.vx == 0.0 and s.yaw_rate == 0.0 for s in during)
+    assert all(p.mode == HOLD for p in v.track if hold_at + 0.05 < p.tw < t_clear)
+
+
+def test_geofence_stops_the_vehicle_before_it_leaves(fleet, tmp_path) -> None:
+    with Vehicle(_port(), ROVER, ekf_delay_s=0.5) as v:
+        fleet.command(*command_for(1.0, 0.01))
+        proc = start_bridge(fleet, v, tmp_path, "--arm", "--max-speed", "1.5",
+                            "--geofence-circle", "0", "0", "4.0")
+        try:
+            wait_for(lambda: v.mode == HOLD, 25, "HOLD at the geofence", proc)
+            time.sleep(3.0)  # let it coast to a stop
+        finally:
+            out = finish(proc)
+    far = max(math.hypot(p.north, p.east) for p in v.track)
+    assert 1.0 < far < 4.0, (far, out)
+    assert "geofence" in out
+
+
+# ------------------------------------------------------------------ signing
+def _key(tmp: Path, byte: int) -> tuple[Path, bytes]:
+    key = bytes(range(byte, byte + 32))
+    path = tmp / f"key{byte}.hex"
+    path.write_text(key.hex() + "\n")
+    return path, key
+
+
+def test_signing_outgoing_signed_incoming_unsigned_and_wrong_rejected(fleet, tmp_path
+                                                                     ) -> None:
+    path, key = _key(tmp_path, 1)
+    with Vehicle(_port(), ROVER, ekf_delay_s=0.5, signing_key=key, rogue_every_s=0.5) as v:
+        fleet.command(*command_for(0.5, 0.2))
+        proc = start_bridge(fleet, v, tmp_path, "--arm", "--signing-key", str(path))
+        try:
+            wait_for(lambda: len(v.accepted()) >= 10 and v.rogue_sent >= 6, 20,
+                     "signed driving", proc)
+            wait_for(lambda: fleet.statuses and fleet.statuses[-1]["signing"][
+                "rejected_incoming"] >= 4, 5, "rejections counted", proc)
+        finally:
+            out = finish(proc)
+    assert v.rejected == 0  # every message of the bridge was signed with the key
+    assert "ROGUE" not in out  # never relayed: rejected before it reached the bridge
+    assert fleet.statuses[-1]["signing"]["enabled"] is True
+
+
+def test_signing_with_the_wrong_key_drives_nothing(fleet, tmp_path) -> None:
+    path, _ = _key(tmp_path, 1)
+    _, other = _key(tmp_path, 100)
+    with Vehicle(_port(), ROVER, ekf_delay_s=0.3, signing_key=other) as v:
+        fleet.command(*command_for(0.5, 0.2))
+        proc = start_bridge(fleet, v, tmp_path, "--arm", "--signing-key", str(path),
+                            "--ready-timeout", "3")
+        try:
+            proc.wait(15)
+        finally:
+            out = finish(proc)
+    assert v.rejected > 0 and not v.setpoints and not v.commands
+    assert "a HEARTBEAT from the vehicle" in out
+    assert fleet.statuses[-1]["signing"]["rejected_incoming"] > 0
+
+
+# ------------------------------------------------------------------ PX4
+def test_px4_streams_before_offboard_local_ned_lateral_honoured(fleet, tmp_path) -> None:
+    q, nu = command_for(0.6, 0.25)
+    q = (*q[:3], q[3] + 0.4, q[4])  # a lateral part, which a holonomic base follows
+    fwd, left, yaw = closed_form(q, nu)
+    with Vehicle(_port(), PX4, ekf_delay_s=0.5, yaw0=0.7) as v:
+        fleet.command(q, nu)
+        proc = start_bridge(fleet, v, tmp_path, "--profile", "px4", "--arm", "--rate", "5",
+                            "--max-speed", "2", "--max-yaw-rate", "1")
+        try:
+            wait_for(lambda: v.mode == PX4_OFFBOARD and v.armed, 20, "offboard, armed", proc)
+            time.sleep(3.0)
+            fleet.publishing.clear()
+            t_last = fleet.last_put
+            wait_for(lambda: v.mode == PX4_HOLD, 3, "HOLD", proc)
+        finally:
+            out = finish(proc)
+    first = v.setpoints[0].tw
+    offboard = [c for c in v.commands if c.command == MAV.MAV_CMD_DO_SET_MODE
+                and c.params[1] == 6.0]
+    assert offboard and offboard[0].tw - first > 1.0, out  # streamed for > 1 s first
+    assert v.first_mode_after(PX4_HOLD, t_last) - t_last < 0.5
+    sent = [s for s in v.setpoints if s.tw < t_last and (s.vx or s.vy)]
+    gaps = [b.tw - a.tw for a, b in zip(sent, sent[1:], strict=False)]
+    assert max(gaps) < 0.5 and statistics.median(gaps) == pytest.approx(0.2, abs=0.03)
+    for s in sent[-5:]:
+        assert s.frame == MAV.MAV_FRAME_LOCAL_NED and s.type_mask == 1479
+        # the body velocity rotated by the vehicle's yaw: FRD (fwd, -left) -> NED
+        yaw_v = next(p.yaw for p in reversed(v.track) if p.tw <= s.tw)
+        back_fwd = math.cos(yaw_v) * s.vx + math.sin(yaw_v) * s.vy
+        back_right = -math.sin(yaw_v) * s.vx + math.cos(yaw_v) * s.vy
+        assert back_fwd == pytest.approx(fwd, abs=0.03)
+        assert back_right == pytest.approx(-left, abs=0.03)
+        assert s.yaw_rate == pytest.approx(-yaw, abs=1e-6)
+    # the vehicle moved sideways as commanded: its velocity has a body-right component
+    p = [p for p in v.track if p.tw < t_last][-1]
+    right = -math.sin(p.yaw) * p.v_north + math.cos(p.yaw) * p.v_east
+    assert right == pytest.approx(-left, abs=0.1)
