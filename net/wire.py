@@ -15,6 +15,9 @@ key                                    put by         payload ``kind``
 ``<prefix>/emulator/status``           emulator       ``status``
 ``<prefix>/recorder/status``           recorder       ``status``
 ``<prefix>/control/stop``              launcher/user  ``stop``
+``<prefix>/control/estop``             operator       ``estop`` (latched until cleared)
+``<prefix>/robot/<i>/bridge/status``   bridge i       ``status`` (MAVLink bridge)
+``<prefix>/robot/<i>/bridge/pose``     bridge i       ``pose`` (the vehicle's measured pose)
 =====================================  =============  ===============================
 
 Liveliness tokens (not payloads): ``<prefix>/robot/<i>/alive``, ``<prefix>/emulator/alive``,
@@ -58,6 +61,8 @@ __all__ = [
     "Resume",
     "Status",
     "NetStats",
+    "Pose",
+    "Estop",
     "MESSAGES",
     "encode",
     "decode",
@@ -315,10 +320,38 @@ class NetStats(Message):
     links: list[dict[str, Any]] | None = _f("list", "one entry per link", optional=True)
 
 
+@dataclass(frozen=True)
+class Pose(Message):
+    """Robot ``robot``'s vehicle as measured (MAVLink bridge, ``--feedback``).
+
+    ``pose`` is in the simulation's frame (x east, y north, theta counter-clockwise,
+    continuous), mapped from the vehicle's local NED through the anchor fixed when the
+    bridge started driving; ``ned`` is what the vehicle reported.
+    """
+
+    KIND: ClassVar[str] = "pose"
+    robot: int = _f("int", "robot i (must match the key)")
+    tw: float = _f("float", "wall-clock time of the measurement (Unix s)")
+    pose: Vec = _f(3, "measured x m, y m, theta rad in the simulation's frame")
+    ned: Vec = _f(3, "the vehicle's north m, east m, yaw rad (clockwise from north)")
+    t: float | None = _f("float", "simulated time of tw on the realtime clock, s",
+                         optional=True)
+
+
+@dataclass(frozen=True)
+class Estop(Message):
+    """The fleet-wide emergency stop: every bridge stops its vehicle (zero velocity, HOLD)
+    and stays stopped until an ``estop`` with ``engaged = false`` clears it."""
+
+    KIND: ClassVar[str] = "estop"
+    engaged: bool = _f("bool", "true: stop and latch; false: clear the latch")
+    reason: str | None = _f("str", "why", optional=True)
+
+
 #: Every message class by kind.
 MESSAGES: dict[str, type[Message]] = {
     cls.KIND: cls for cls in (Init, State, Delivery, Start, Go, Grant, Stop, Lost, Resume,
-                              Status, NetStats)
+                              Status, NetStats, Pose, Estop)
 }
 
 
@@ -384,6 +417,28 @@ class Keys:
     def alive(self, i: int) -> str:
         """Robot ``i``'s liveliness token."""
         return f"{self.prefix}/robot/{int(i)}/alive"
+
+    def bridge_status(self, i: int) -> str:
+        """Robot ``i``'s MAVLink bridge's status and statistics."""
+        return f"{self.prefix}/robot/{int(i)}/bridge/status"
+
+    def bridge_pose(self, i: int) -> str:
+        """Robot ``i``'s vehicle's measured pose (bridge ``--feedback``)."""
+        return f"{self.prefix}/robot/{int(i)}/bridge/pose"
+
+    def bridge_alive(self, i: int) -> str:
+        """Robot ``i``'s bridge's liveliness token."""
+        return f"{self.prefix}/robot/{int(i)}/bridge/alive"
+
+    @property
+    def all_bridges(self) -> str:
+        """Every bridge's status and pose."""
+        return f"{self.prefix}/robot/*/bridge/*"
+
+    @property
+    def control_estop(self) -> str:
+        """The fleet-wide emergency stop (:class:`Estop`)."""
+        return f"{self.prefix}/control/estop"
 
     @property
     def all_states(self) -> str:

@@ -54,6 +54,7 @@ from numpy.typing import NDArray
 from agents.chained import Transform, q_to_z, require_regular, z_to_q
 from agents.errors import AssumptionError, ConfigError, SingularStateError
 from agents.law import EQUATIONS, PARAMETERS, Law
+from net.config.bridge import BRIDGE_KEYS, parse_bridges
 from net.config.fields import Table, config_error
 from net.graph import NUMPY_LIMIT
 
@@ -80,6 +81,8 @@ KNOWN_TABLES: dict[str, set[str]] = {
                 "zenoh_config", "security_dir", "rtol", "atol", "start_timeout_s"},
     "network": {"loss_probability", "jitter_s", "stats_interval_s", "gilbert_elliott",
                 "outages"},
+    # [[bridge]]: an array of tables, validated by net.config.bridge on load
+    "bridge": BRIDGE_KEYS,
 }
 
 
@@ -306,6 +309,7 @@ def parse_scenario(
 
     A, edge_list = _adjacency(table("graph"))
     n = A.shape[0]
+    parse_bridges(data.get("bridge"), source, n)  # [[bridge]] tables, refused on load
 
     if "equation" not in law_t:
         raise law_t.error("equation", f"is required: one of {sorted(EQUATIONS)}")
