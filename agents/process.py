@@ -29,6 +29,7 @@ so a crashed agent's last counters are known.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import sys
 import time
@@ -40,6 +41,7 @@ import zenoh
 from agents.errors import ConfigError, StopRequested
 from agents.sampled import Sample, SampledAgent
 from net.checks import MalformedLog, is_int
+from net.config.bridge import bridge_of
 from net.config.runtime import RuntimeConfig, add_run_arguments, resolve_run
 from net.config.scenario import Scenario
 from net.lifecycle import StopFlag, process_main, wait_until
@@ -53,6 +55,7 @@ from net.wire import (
     Init,
     Keys,
     Lost,
+    Pose,
     Resume,
     Start,
     State,
@@ -63,7 +66,7 @@ from net.wire import (
     parse_robot_key,
 )
 
-__all__ = ["Agent", "STATUS_INTERVAL_S", "add_arguments", "run", "main"]
+__all__ = ["Agent", "PoseFeedback", "STATUS_INTERVAL_S", "add_arguments", "run", "main"]
 
 #: Wall seconds between two status reports of a running agent.
 STATUS_INTERVAL_S = 1.0
@@ -74,6 +77,40 @@ _CLOCK_KINDS = ("start", "go", "grant", "lost", "resume", "stop")
 
 class _MismatchError(Exception):
     """The emulator's ``go`` disagrees with this agent's configuration."""
+
+
+class PoseFeedback:
+    """The newest measured pose of this robot's vehicle (``--feedback``, a MAVLink bridge).
+
+    The subscriber callback only keeps the newest payload (no queue: an older pose is
+    worthless once a newer one is in); the agent decodes it at the start of a period
+    (:meth:`Agent._apply_feedback`). Kept apart from the mailbox and its deliveries.
+    """
+
+    def __init__(self) -> None:
+        self.payload: bytes | None = None
+        self.applied = 0
+        self.malformed = 0
+        self.last_tw = -math.inf
+        self.age_max_s = 0.0
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        self.payload = sample.payload.to_bytes()  # one reference swap: no lock needed
+
+    def take(self, robot: int) -> Pose | None:
+        """The newest pose not applied yet, or None."""
+        payload = self.payload
+        if payload is None:
+            return None
+        msg = Pose.from_wire(payload)
+        if isinstance(msg, WireError) or msg.robot != robot:
+            self.payload = None
+            self.malformed += 1
+            return None
+        if msg.tw <= self.last_tw:
+            return None
+        self.last_tw = float(msg.tw)
+        return msg
 
 
 def _floats(a: Any) -> tuple[float, ...]:
@@ -144,6 +181,32 @@ class Agent:
         self.unpublishable = 0  # samples whose state was not finite: last finite one sent
         self._last_finite: tuple[tuple[float, ...], tuple[float, ...]] | None = None
         self._saturated_last = False
+        #: measured poses of a bridged vehicle (``--feedback``), None: simulated only
+        self.feedback: PoseFeedback | None = None
+
+    # ---------------------------------------------------------------- feedback
+    def _feedback_subscription(self) -> contextlib.AbstractContextManager[Any]:
+        """The subscriber to ``robot/<i>/bridge/pose`` (``--feedback``), else nothing."""
+        if self.feedback is None:
+            return contextlib.nullcontext()
+        return self.session.declare_subscriber(self.keys.bridge_pose(self.robot),
+                                               self.feedback)
+
+    def _apply_feedback(self) -> None:
+        """At the start of a period: the measured (x, y, theta) in place of the simulated
+        ones (the steering angles stay modelled)."""
+        assert self.feedback is not None
+        pose = self.feedback.take(self.robot)
+        if pose is None:
+            return
+        self.core.set_pose(*pose.pose)
+        self.feedback.applied += 1
+        self.feedback.age_max_s = max(self.feedback.age_max_s, time.time() - float(pose.tw))
+
+    def _feedback_status(self) -> dict[str, Any]:
+        fb = self.feedback
+        return {} if fb is None else {"feedback": {
+            "applied": fb.applied, "malformed": fb.malformed, "age_max_s": fb.age_max_s}}
 
     # ---------------------------------------------------------------- messages
     def _handle(self, mail: Mail) -> None:
@@ -308,6 +371,7 @@ class Agent:
             noncausal_periods=core.noncausal_periods,
             lost_neighbours={str(j): t for j, t in self.lost_neighbours.items()},
             dropped_links=sorted(self.dropped_received),
+            **self._feedback_status(),
         )).to_wire(), **put_options())
         self.next_status = time.time() + STATUS_INTERVAL_S
 
@@ -338,6 +402,7 @@ class Agent:
             self.session.declare_subscriber(ks.inbox_all(self.robot), self.mail),
             self.session.declare_subscriber(ks.clock(self.robot), self.mail),
             self.session.liveliness().declare_token(ks.alive(self.robot)),
+            self._feedback_subscription(),
         ):
             code = self._run()
             time.sleep(0.1)
@@ -473,6 +538,8 @@ class Agent:
             now = self._sleep_until(due)
             if now > due + self.rc.period_s / scale:
                 self.overruns += 1
+            if self.feedback is not None:
+                self._apply_feedback()
             self._publish_state(final=core.k == self.K)
             if core.k >= self.K:
                 return
@@ -510,6 +577,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true",
                         help="a restarted robot (realtime): continue from the last state the "
                         "emulator has of it")
+    parser.add_argument("--feedback", action="store_true",
+                        help="realtime: use the measured pose of this robot's vehicle "
+                        "(<prefix>/robot/<i>/bridge/pose, a MAVLink bridge) in place of the "
+                        "simulated x, y, theta at the start of each period")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -520,8 +591,17 @@ def run(args: argparse.Namespace) -> int:
     scenario, rc = resolve_run(args)
     if rc.clock == "realtime":
         yield_cpu()
+    # --feedback, or this robot's [[bridge]] table asks for it (nhfleet run starts both)
+    table = bridge_of(scenario, args.robot)
+    feedback = getattr(args, "feedback", False) or (table is not None and table.feedback)
+    if feedback and rc.clock != "realtime":
+        raise ConfigError("--feedback needs --clock realtime: a measured pose belongs to the "
+                          "wall clock")
     with open_session(rc.connect, rc.zenoh_config) as session:
-        return Agent(scenario, rc, args.robot, session, stop, resume=args.resume).run()
+        agent = Agent(scenario, rc, args.robot, session, stop, resume=args.resume)
+        if feedback:
+            agent.feedback = PoseFeedback()
+        return agent.run()
 
 
 def main(argv: list[str] | None = None) -> int:

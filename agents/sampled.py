@@ -396,6 +396,19 @@ class SampledAgent:
         self.zdot = chained_rhs(z, self.u, t, self.tf)
         self.margins_min = self.margins()
 
+    def set_pose(self, x: float, y: float, theta: float) -> None:
+        """Replace the plant's ``(x, y, theta)`` by measured ones (a MAVLink bridge's
+        feedback), at the start of a period; the steering angles stay modelled.
+
+        ``theta`` is taken within ``pi`` of the current heading (the chained form (3) is
+        not periodic in it).
+        """
+        x_new = self.state.x.copy()
+        th = float(x_new[0, 2])
+        x_new[0, :3] = (x, y, th + (theta - th + math.pi) % (2.0 * math.pi) - math.pi)
+        # a new state object: the compiled step's cached values belong to the old one
+        self.state = PlantState(x_new, self.state.chart.copy(), self.state.k.copy())
+
     def start(self) -> None:
         """Input and derivative at ``t = 0`` from the delivered history samples."""
         self.advance_links(0.0)

@@ -467,8 +467,8 @@ class Bridge:
         if self.cfg.arm and not v.armed:
             self._arm(now)
         self._set_anchor()
-        armed = "armed" if v.armed else ("disarmed: waiting for the vehicle to be armed (by "
-                                         "its operator, or --arm)")
+        armed = "armed" if v.armed else "disarmed: arming (--arm)" if self.cfg.arm else (
+            "disarmed: waiting for the vehicle to be armed by its operator (or pass --arm)")
         self._set_phase("driving", f"{self._mode_name()}, {armed}")
 
     def _arm(self, now: float) -> None:

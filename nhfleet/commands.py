@@ -57,6 +57,9 @@ FLEET: dict[str, Command] = {c.role: c for c in (  # type: ignore[misc]
     Command("recorder", "nhfleet.recorder", "record a networked run into a run directory",
             role="recorder"),
     Command("agent", "agents.process", "one robot agent", role="agent"),
+    Command("bridge", "bridge.process",
+            "the MAVLink bridge of one robot to its ArduPilot Rover or PX4 vehicle",
+            role="bridge"),
 )}
 
 #: Every sub-command of ``nhfleet``.

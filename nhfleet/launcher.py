@@ -179,6 +179,7 @@ class Fleet:
 
     def stop_all(self, recorder_grace: float = 10.0) -> None:
         """Agents, then the emulator (final statistics), the recorder (flush), the router."""
+        self.stop_group(self.group("bridge-"), 5.0)  # first: each puts its vehicle in HOLD
         self.stop_group(self.group("agent-"), 5.0)
         self.stop_group(self.group("emulator"), 5.0)
         rec = self.group("recorder")
@@ -192,6 +193,33 @@ class Fleet:
     def failed(self) -> list[tuple[str, int]]:
         return [(n, c.proc.returncode) for n, c in self.children.items()
                 if c.proc.poll() is not None and c.proc.returncode not in (0,)]
+
+
+def _start_bridges(fleet: Fleet, scenario: Any, common: list[str], out: Path,
+                   clock: str) -> None:
+    """One MAVLink bridge process per ``[[bridge]]`` table (``bridge.process``), each with
+    its .tlog in the run directory."""
+    from net.config.bridge import load_bridges
+
+    bridges = load_bridges(scenario)
+    if bridges and clock != "realtime":
+        raise ConfigError("[[bridge]] tables drive vehicles on the wall clock: run with "
+                          "--clock realtime (or [runtime] clock = \"realtime\")")
+    for b in bridges:
+        fleet.start(f"bridge-{b.robot}", ["-m", FLEET["bridge"].module, *common, "--robot",
+                                          str(b.robot), "--tlog",
+                                          str(out / f"bridge-{b.robot}.tlog")])
+
+
+def _report_bridges(fleet: Fleet, failed: list[tuple[str, Any]], said: set[str],
+                    say: Any) -> None:
+    """Say once that a bridge exited early: its vehicle is no longer driven (the bridge
+    stopped it, or the vehicle's own failsafe does), the simulated fleet goes on."""
+    for name, code in failed:
+        if name.startswith("bridge-") and name not in said:
+            said.add(name)
+            say(f"nhfleet run: {name} exited with code {code}; robot {name[7:]}'s vehicle is "
+                f"no longer driven, the fleet goes on (see {fleet.logs / (name + '.log')})")
 
 
 def _require_free(endpoint: str) -> None:
@@ -411,6 +439,7 @@ def run(args: argparse.Namespace) -> int:
                                  *(["--identity", "recorder"] if secured else [])])
         for i in range(1, scenario.n + 1):
             fleet.start(f"agent-{i}", ["-m", FLEET["agent"].module, *common, "--robot", str(i)])
+        _start_bridges(fleet, scenario, common, out, rc.clock)
         if rc.clock == "realtime":
             yield_cpu()  # after the children are started: they do not inherit it
         keys = Keys(rc.prefix)
@@ -420,6 +449,7 @@ def run(args: argparse.Namespace) -> int:
             subs = [session.declare_subscriber(keys.recorder_status, progress.mail)]
             recorder = fleet.children["recorder"]
             lost_agents: set[str] = set()
+            reported_bridges: set[str] = set()
             restarts: dict[int, int] = {}
             next_line = time.time()
             while recorder.alive():
@@ -445,7 +475,8 @@ def run(args: argparse.Namespace) -> int:
                     lost_agents.add(name)
                     say(f"nhfleet run: {name} exited with code {c}; the fleet goes on "
                         f"without it (see {fleet.logs / (name + '.log')})")
-                bad = [(n, c) for n, c in failed if not n.startswith("agent-")]
+                _report_bridges(fleet, failed, reported_bridges, say)  # the fleet goes on
+                bad = [(n, c) for n, c in failed if not n.startswith(("agent-", "bridge-"))]
                 if bad:
                     say(f"nhfleet run: {bad[0][0]} exited with code {bad[0][1]}; stopping "
                         f"(see {fleet.logs / (bad[0][0] + '.log')})")

@@ -67,6 +67,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from bridge.record import BridgeRecord
 from net.checks import MalformedLog, is_real
 from net.config.runtime import (
     RuntimeConfig,
@@ -202,6 +203,8 @@ class Recording:
         self.ended: dict[str, Any] | None = None
         self.flushed_wall: float | None = None
         self.journal_error: str | None = None
+        #: the MAVLink bridges' statuses and measured poses ([[bridge]] tables)
+        self.bridges = BridgeRecord(rc.prefix)
 
     @property
     def malformed(self) -> int:
@@ -226,6 +229,9 @@ class Recording:
 
     def handle(self, keys: Keys, key: str, payload: bytes) -> None:
         """File one message (never raises on a bad payload)."""
+        if self.bridges.wants(key):
+            self.bridges.handle(key, payload, self.t0_wall, self.rc.time_scale)
+            return
         if key == keys.emulator_stats:
             msg = decode(payload, ("netstats",))
             if isinstance(msg, WireError):
@@ -537,8 +543,11 @@ class Recording:
             "agents": self.agent_status,
             "emulator_status": self.emulator_status,
         }
+        bridges = self.bridges.summary(t, self.q[rows])
+        if bridges is not None:
+            extra["bridges"] = bridges
         arrays = {"received": self.received[rows], "saturated": self.saturated[rows],
-                  "publish_wall_s": self.tw[rows]}
+                  "publish_wall_s": self.tw[rows], **self.bridges.arrays()}
         try:
             return write_run(out_dir, self.sc, t, self.z[rows], self.q[rows], self.nu[rows],
                              self.u[rows], extra_summary=extra, extra_arrays=arrays)
@@ -817,7 +826,8 @@ def record(scenario: Scenario, rc: RuntimeConfig, out_dir: str | Path, session: 
         return 1
     mail = Mailbox()
     watched = (keys.all_states, keys.all_status, keys.emulator_stats, keys.emulator_status,
-               keys.control_stop, keys.clock(1))  # every go carries the same t0_wall
+               keys.control_stop, keys.clock(1),  # every go carries the same t0_wall
+               keys.all_bridges)
     with contextlib.ExitStack() as declared:
         declared.callback(journal.close)  # whatever happens, commit what was filed
         for k in watched:
