@@ -151,8 +151,12 @@ class Emulator:
     """The emulator process's state; :meth:`run` is its main loop."""
 
     def __init__(self, scenario: Scenario, rc: RuntimeConfig, session: zenoh.Session,
-                 stop: StopFlag) -> None:
+                 stop: StopFlag, resume: bool = False) -> None:
         self.sc, self.rc, self.session, self.stop = scenario, rc, session, stop
+        #: a restarted emulator of a realtime run in progress (see :meth:`_resume`)
+        self.resume = resume
+        #: resumed: robots whose first sample since the restart has come
+        self._resumed_robots: set[int] = set()
         self.keys = Keys(rc.prefix)
         self.n = scenario.n
         self.K = rc.steps(scenario.duration)
@@ -325,6 +329,14 @@ class Emulator:
 
     def _on_state(self, msg: State, arrival: float) -> None:
         j, seq, t = msg.robot, msg.seq, float(msg.t)
+        if self.resume and j not in self._resumed_robots:
+            self._resumed_robots.add(j)
+            self.last_seq[j] = seq - 1  # what came before the restart is not a gap here
+            if isinstance(msg.tw, float):
+                # the agents publish on t0_wall + t / time_scale plus a lag >= 0: the
+                # smallest estimate is the closest (the old emulator's go is gone)
+                est = msg.tw - t / self.rc.time_scale
+                self.t0_wall = est if self.t0_wall == 0.0 else min(self.t0_wall, est)
         if seq <= self.last_seq[j]:
             self.malformed(f"robot {j}: repeated or old seq {seq}")
             return
@@ -480,6 +492,7 @@ class Emulator:
             "faults": self.faults.to_json(),
             "lost_robots": [self.lost[j] for j in sorted(self.lost)],
             "restarts": self.rejoins,
+            "emulator_resumed": self.resume,
         }
 
     def _publish_stats(self, final: bool) -> None:
@@ -504,11 +517,42 @@ class Emulator:
             time.sleep(0.2)  # let the last puts leave before the session closes
         return code
 
+    def _resume(self) -> None:
+        """Carry on a realtime run whose emulator died: no start, no go; the fleet runs on.
+
+        The agents kept their clock and held their neighbours' last values meanwhile; the
+        deliveries that were in flight are lost with the old process. From each robot's
+        next sample on, everything goes on as before; a robot with no liveliness token
+        now is treated as gone (the fleet's ``[faults]`` policy applies after
+        ``lost_timeout_s``), and every robot counts as started.
+        """
+        settle = time.time() + 0.2  # the liveliness history: the tokens there are now
+        while time.time() < settle:
+            self._pump(settle - time.time())
+        self.inits = set(range(1, self.n + 1))
+        now = time.time()
+        for i in range(1, self.n + 1):
+            if self.keys.alive(i) not in self.alive:
+                self.gone.setdefault(i, now)
+        self.status_note = ("restarted: carries on the running fleet (deliveries in flight "
+                            "at the crash were lost)")
+        print(f"emulator: {self.status_note}", file=sys.stderr, flush=True)
+        sys.setswitchinterval(2e-4)
+        self.scheduling = claim_cpu()
+        self._status("running", detail=self.status_note)
+        self._realtime_loop()
+
     def _run(self) -> int:
         ks = self.keys
         code = 0
         robots = range(1, self.n + 1)
         try:
+            if self.resume:
+                if self.rc.clock != "realtime":
+                    raise TimeoutError("emulator: --resume needs the realtime clock (a "
+                                       "lockstep run cannot go on without its clock)")
+                self._resume()
+                return self._finish(len(self.finished) == self.n, 0)
             need = {ks.alive(i) for i in robots} | {ks.recorder_alive}
             self._status("waiting", detail="for robots and recorder")
             self._wait_until(lambda: need <= self.alive, self.rc.start_timeout_s,
@@ -539,6 +583,11 @@ class Emulator:
             print(str(exc), file=sys.stderr, flush=True)
             self.status_note = str(exc)
             complete, code = False, 1
+        return self._finish(complete, code)
+
+    def _finish(self, complete: bool, code: int) -> int:
+        """Final statistics and everyone's stop; return the exit code."""
+        robots = range(1, self.n + 1)
         self._publish_stats(final=True)
         reason = "end of run" if complete else (self.status_note or self.stop.reason
                                                 or "stopped")
@@ -556,6 +605,9 @@ class Emulator:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``nhfleet emulator`` / ``python -m net.emulator``."""
     add_run_arguments(parser)
+    parser.add_argument("--resume", action="store_true",
+                        help="a restarted emulator: carry on a running realtime fleet "
+                        "(no start, no go)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -563,7 +615,8 @@ def run(args: argparse.Namespace) -> int:
     stop = StopFlag()
     scenario, rc = resolve_run(args)
     with open_session(rc.connect, rc.zenoh_config) as session:
-        return Emulator(scenario, rc, session, stop).run()
+        return Emulator(scenario, rc, session, stop,
+                        resume=bool(getattr(args, "resume", False))).run()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -205,6 +205,8 @@ class Recording:
         self.journal_error: str | None = None
         #: the MAVLink bridges' statuses and measured poses ([[bridge]] tables)
         self.bridges = BridgeRecord(rc.prefix)
+        #: restarts of the recorder process, each resumed from the journal
+        self.restarts: list[dict[str, Any]] = []
 
     @property
     def malformed(self) -> int:
@@ -296,7 +298,8 @@ class Recording:
                               self.q[k, i].tobytes(), self.u[k, i].tobytes(),
                               self.nu[k, i].tobytes(), tw, int(saturated)))
 
-    def open_journal(self, path: str | Path, interval_s: float = FLUSH_INTERVAL_S) -> Journal:
+    def open_journal(self, path: str | Path, interval_s: float = FLUSH_INTERVAL_S,
+                     append: bool = False) -> Journal:
         """Append every sample filed from now on to the database ``path`` (see :class:`Journal`).
 
         Parameters
@@ -305,13 +308,16 @@ class Recording:
             The database to create (one of an earlier run there is replaced).
         interval_s : float
             Wall seconds between two commits, at most.
+        append : bool
+            Keep the database there and append to it (a restarted recorder, after
+            :meth:`resume_from`).
 
         Returns
         -------
         Journal
             The open journal, also :attr:`journal`.
         """
-        self.journal = Journal(path, self, interval_s)
+        self.journal = Journal(path, self, interval_s, append=append)
         return self.journal
 
     @classmethod
@@ -364,6 +370,13 @@ class Recording:
             raise ValueError(f"layout {meta.get('schema')!r}, expected {DB_SCHEMA}")
         scenario = _scenario_from(meta)
         rec = cls(scenario, _runtime_from(meta["runtime"], scenario))
+        rec._load(db, meta)
+        rec.recovered_from = path
+        return rec
+
+    def _load(self, db: sqlite3.Connection, meta: dict[str, Any]) -> None:
+        """File again what the database ``db`` (its ``meta`` table read) had committed."""
+        rec = self
         if (rec.n, rec.K) != (meta["n"], meta["K"]):
             raise ValueError(f"the rebuilt scenario has N = {rec.n}, K = {rec.K}; the "
                              f"recording N = {meta['n']}, K = {meta['K']}")
@@ -397,8 +410,33 @@ class Recording:
         rec.emulator_status = meta.get("emulator_status")
         rec.ended = meta.get("end")
         rec.flushed_wall = meta.get("flushed_wall")
-        rec.recovered_from = path
-        return rec
+        rec.restarts = [r for r in meta.get("restarts", []) if isinstance(r, dict)]
+
+    def resume_from(self, path: str | Path) -> None:
+        """Carry on the recording a crashed recorder of this run had committed to ``path``.
+
+        What it had filed comes back bit for bit, with its counters, statuses and
+        statistics; the samples put while no recorder ran are gaps (``recording.gaps``),
+        and the restart is listed in ``recording.restarts``.
+
+        Raises
+        ------
+        ValueError
+            If ``path`` is not a recording of this run (other N or K, another layout).
+        """
+        path = Path(path)
+        try:
+            db = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
+            with contextlib.closing(db):
+                meta = {k: json.loads(v) for k, v in db.execute("SELECT key, value FROM meta")}
+                if meta.get("schema") != DB_SCHEMA:
+                    raise ValueError(f"layout {meta.get('schema')!r}, expected {DB_SCHEMA}")
+                self._load(db, meta)
+        except sqlite3.Error as exc:
+            raise ValueError(f"{path}: not a readable recording ({exc})") from None
+        self.restarts.append({"wall": time.time(), "flushed_wall": self.flushed_wall,
+                              "samples_recovered": int(self.received.sum())})
+        self.flushed_wall = None
 
     def agents_done(self) -> bool:
         """Every robot has sent a final status (done, stopped or error)."""
@@ -529,6 +567,8 @@ class Recording:
         }
         if self.journal_error is not None:
             recording["journal_error"] = self.journal_error
+        if self.restarts:
+            recording["restarts"] = self.restarts
         if self.recovered_from is not None:
             recording["recovered"] = True
             recording["recovered_from"] = str(self.recovered_from)
@@ -612,6 +652,9 @@ class Journal:
         The recording it copies (its scenario and configuration are stored at once).
     interval_s : float
         Wall seconds between two commits, at most.
+    append : bool
+        Open the database there and append to it (a restarted recorder whose ``rec``
+        holds what it had committed) instead of creating it.
 
     Raises
     ------
@@ -623,20 +666,28 @@ class Journal:
     CHECK_EVERY = 256
 
     def __init__(self, path: str | Path, rec: Recording,
-                 interval_s: float = FLUSH_INTERVAL_S) -> None:
+                 interval_s: float = FLUSH_INTERVAL_S, append: bool = False) -> None:
         self.path, self.rec, self.interval_s = Path(path), rec, float(interval_s)
-        for suffix in ("", "-wal", "-shm", "-journal"):
-            Path(f"{self.path}{suffix}").unlink(missing_ok=True)
+        if not append:
+            for suffix in ("", "-wal", "-shm", "-journal"):
+                Path(f"{self.path}{suffix}").unlink(missing_ok=True)
         self.db: sqlite3.Connection | None = sqlite3.connect(self.path, isolation_level=None)
         self.db.execute("PRAGMA journal_mode = WAL")
         self.db.execute("PRAGMA synchronous = NORMAL")
-        self.db.executescript(_DB_TABLES)
         self._rows: list[tuple[Any, ...]] = []
         self._check_at = self.CHECK_EVERY
         self._statuses: dict[str, Any] = {}  # robot -> the status map last written
         self._seen: dict[str, Any] = {}  # meta key -> the object last written
         self.commits = 0
         self.rows_written = 0
+        self._last = time.monotonic()
+        if append:  # the rows, statuses and meta there are rec's already
+            with self.db:
+                self.db.execute("BEGIN")
+                self.db.executemany(_SET_META, [("restarts", _dumps(rec.restarts)),
+                                                ("end", "null")])
+            return
+        self.db.executescript(_DB_TABLES)
         sc, rc = rec.sc, rec.rc
         try:
             text: str | None = Path(sc.source).read_text() if sc.source else None
@@ -808,21 +859,33 @@ def _runtime_from(runtime: dict[str, Any], scenario: Scenario) -> RuntimeConfig:
 
 
 def record(scenario: Scenario, rc: RuntimeConfig, out_dir: str | Path, session: zenoh.Session,
-           stop: StopFlag) -> int:
+           stop: StopFlag, resume: bool = False) -> int:
     """Record one run into ``out_dir``.
 
     The samples go to ``out_dir/recording.sqlite`` as they come (:class:`Journal`), and
     ``trajectory.npz`` and ``summary.json`` are written at the end. Returns 0 if the
     recording is complete, 3 if not, 1 if the run directory cannot be written.
+
+    ``resume``: a restarted recorder of a run in progress; it carries on from what the
+    journal there holds (:meth:`Recording.resume_from`), or starts afresh if there is none.
     """
     keys = Keys(rc.prefix)
     rec = Recording(scenario, rc)
     out = Path(out_dir)
+    db_path = out / DB_NAME
+    append = resume and db_path.is_file()
     try:
         out.mkdir(parents=True, exist_ok=True)
-        journal = rec.open_journal(out / DB_NAME)
+        if append:
+            rec.resume_from(db_path)
+            print(f"recorder: restarted; resumed from {db_path} "
+                  f"({int(rec.received.sum())} samples recovered)", file=sys.stderr, flush=True)
+        journal = rec.open_journal(db_path, append=append)
+    except ValueError as exc:
+        print(f"recorder: cannot resume: {exc}", file=sys.stderr, flush=True)
+        return 1
     except (OSError, sqlite3.Error) as exc:
-        print(f"recorder: cannot write {out / DB_NAME}: {exc}", file=sys.stderr, flush=True)
+        print(f"recorder: cannot write {db_path}: {exc}", file=sys.stderr, flush=True)
         return 1
     mail = Mailbox()
     watched = (keys.all_states, keys.all_status, keys.emulator_stats, keys.emulator_status,
@@ -899,6 +962,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``nhfleet recorder`` / ``python -m nhfleet.recorder``."""
     add_run_arguments(parser)
     parser.add_argument("--out", required=True, help="run directory to write")
+    parser.add_argument("--resume", action="store_true",
+                        help="a restarted recorder: carry on from DIR/recording.sqlite")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -908,7 +973,8 @@ def run(args: argparse.Namespace) -> int:
     if rc.clock == "realtime":
         yield_cpu()  # samples are filed by sequence number: the recorder is not time-critical
     with open_session(rc.connect, rc.zenoh_config) as session:
-        return record(scenario, rc, args.out, session, stop)
+        return record(scenario, rc, args.out, session, stop,
+                      resume=bool(getattr(args, "resume", False)))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -45,10 +45,23 @@ def _agent_pid(prefix: str, robot: int) -> int:
     raise LookupError(f"no agent {robot} running under {prefix}")
 
 
+def _role_pid(prefix: str, role: str) -> int:
+    """The emulator's or the recorder's process (by its title, ``nhfleet <role> <prefix>``)."""
+    for pid in processes_with(prefix):
+        try:
+            cmd = open(f"/proc/{pid}/cmdline").read().replace("\0", " ")
+        except OSError:
+            continue
+        if cmd.startswith(f"nhfleet {role} "):
+            return pid
+    raise LookupError(f"no {role} running under {prefix}")
+
+
 def _run_and_hit(tmp_path, policy: str, clock: str, duration: float, sig: int,
-                 after_samples: int, lost_timeout_s: float = 0.5, *extra: str
-                 ) -> tuple[dict, float, np.lib.npyio.NpzFile]:
-    """Run a fleet; send ``sig`` to robot 3 once it has published ``after_samples``."""
+                 after_samples: int, lost_timeout_s: float = 0.5, *extra: str,
+                 target: str = "agent") -> tuple[dict, float, np.lib.npyio.NpzFile]:
+    """Run a fleet; send ``sig`` to robot 3 (or to the ``target`` process) once robot 3
+    has published ``after_samples``."""
     cfg = write_config(tmp_path, "paper-case1-eq22", scenario={"duration_s": duration},
                        faults={"on_robot_lost": policy, "lost_timeout_s": lost_timeout_s})
     port, prefix = free_port(), unique_prefix(f"fault-{policy}")
@@ -69,7 +82,7 @@ def _run_and_hit(tmp_path, policy: str, clock: str, duration: float, sig: int,
 
             with session.declare_subscriber(f"{prefix}/robot/3/state", count):
                 assert hit.wait(120), "robot 3 never got that far"
-                pid = _agent_pid(prefix, 3)
+                pid = _agent_pid(prefix, 3) if target == "agent" else _role_pid(prefix, target)
                 hit_at[0] = time.time()
                 os.kill(pid, sig)
         output, _ = proc.communicate(timeout=180)
@@ -133,3 +146,35 @@ def test_restart_a_killed_agent_resumes_from_its_last_state(tmp_path) -> None:
     # it continued from the plant state of its last sample before the kill, held
     assert np.array_equal(traj["q"][last_missing + 1, 2], traj["q"][first_missing - 1, 2])
     assert np.all(np.isfinite(traj["z"][-1]))
+
+
+def test_restart_a_killed_emulator_the_fleet_runs_on(tmp_path) -> None:
+    """--restart and kill -9 of the emulator: the agents run on (holding their neighbours'
+    last values), the restarted emulator carries on from their next samples, and the
+    recording (states go to the recorder directly) is complete."""
+    s, _, traj = _run_and_hit(tmp_path, "hold", "realtime", 8.0, signal.SIGKILL, 120, 8.0,
+                              "--restart", target="emulator")
+    assert s["network"]["emulator_resumed"] is True
+    assert s["network"]["lost_robots"] == []
+    assert traj["received"].all(), s["recording"]["reason"]
+    assert s["network"]["totals"]["delivered"] > 0  # the new emulator carried the fleet
+    assert np.all(np.isfinite(traj["z"][-1]))
+    # the fleet still converges after the outage of every link
+    assert np.ptp(traj["z"][-1], axis=0).max() < np.ptp(traj["z"][0], axis=0).max()
+
+
+def test_restart_a_killed_recorder_carries_on_from_its_journal(tmp_path) -> None:
+    """--restart and kill -9 of the recorder: the new one reopens recording.sqlite, keeps
+    every sample committed before the kill (bit for bit), and the samples put while no
+    recorder ran are gaps."""
+    s, _, traj = _run_and_hit(tmp_path, "hold", "realtime", 8.0, signal.SIGKILL, 150, 8.0,
+                              "--restart", target="recorder")
+    rec = s["recording"]
+    assert len(rec["restarts"]) == 1
+    assert rec["restarts"][0]["samples_recovered"] >= 4 * 100  # committed >= 1 s before
+    received = traj["received"]
+    assert received[-1].all(), "every robot's last sample"
+    assert received[:50].all(), "what came before the kill was kept"
+    for robot, gaps in rec["gaps"].items():
+        assert len(gaps) <= 1, (robot, gaps)  # one hole: the time no recorder ran
+    assert not rec["complete"] or not rec["gaps"]
