@@ -9,6 +9,7 @@ stop, the geofence, signing, PX4's offboard rules, and the .tlog.
 
 from __future__ import annotations
 
+import itertools
 import math
 import statistics
 import subprocess
@@ -178,10 +179,10 @@ def test_rover_waits_for_ekf_then_guided_mask_frame_signs_rate_and_watchdog(flee
         assert s.vy == 0.0 and s.vz == 0.0
         assert s.vx == pytest.approx(0.8, abs=1e-6)  # forward
         assert s.yaw_rate == pytest.approx(-0.3, abs=1e-6)  # CCW theta_dot -> NED yaw rate
-    gaps = [b.tw - a.tw for a, b in zip(driving, driving[1:], strict=False)]
+    gaps = [b.tw - a.tw for a, b in itertools.pairwise(driving)]
     assert statistics.median(gaps) == pytest.approx(0.1, abs=0.02)  # 10 Hz
     hb = v.gcs_heartbeats
-    assert statistics.median(b - a for a, b in zip(hb, hb[1:], strict=False)) == \
+    assert statistics.median(b - a for a, b in itertools.pairwise(hb)) == \
         pytest.approx(1.0, abs=0.1)
     # what the vehicle did: speed towards 0.8 m/s, turning clockwise seen from above (NED
     # yaw decreasing) at ~95 % of the rate
@@ -358,7 +359,7 @@ def test_px4_streams_before_offboard_local_ned_lateral_honoured(fleet, tmp_path)
     assert offboard and offboard[0].tw - first > 1.0, out  # streamed for > 1 s first
     assert v.first_mode_after(PX4_HOLD, t_last) - t_last < 0.5
     sent = [s for s in v.setpoints if s.tw < t_last and (s.vx or s.vy)]
-    gaps = [b.tw - a.tw for a, b in zip(sent, sent[1:], strict=False)]
+    gaps = [b.tw - a.tw for a, b in itertools.pairwise(sent)]
     assert max(gaps) < 0.5 and statistics.median(gaps) == pytest.approx(0.2, abs=0.03)
     for s in sent[-5:]:
         assert s.frame == MAV.MAV_FRAME_LOCAL_NED and s.type_mask == 1479
