@@ -350,7 +350,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         f"else {DEFAULT_ROUTER_ENDPOINT})")
     parser.add_argument("--no-router", action="store_true",
                         help="start no router: connect every process to --connect")
-    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    parser.add_argument("--quiet", action="store_true",
+                        help="no progress lines and no live view")
+    parser.add_argument("--foxglove", nargs="?", type=int, const=8765, default=None,
+                        metavar="PORT", help="stream the fleet live over the Foxglove "
+                        "WebSocket protocol on 127.0.0.1:PORT (default 8765)")
     parser.add_argument("--restart", action="store_true",
                         help=f"realtime: restart a robot process that dies (up to "
                         f"{MAX_RESTARTS} times each); it resumes from its last state")
@@ -447,6 +451,10 @@ def run(args: argparse.Namespace) -> int:
         conf = zenoh_config("client", connect, config_file=rc.zenoh_config)
         with zenoh.open(conf) as session:
             subs = [session.declare_subscriber(keys.recorder_status, progress.mail)]
+            # the live view (a terminal, no --quiet) and --foxglove; else the plain lines
+            from nhfleet.live import open_display
+
+            display = open_display(args, scenario, rc, session, say)
             recorder = fleet.children["recorder"]
             lost_agents: set[str] = set()
             reported_bridges: set[str] = set()
@@ -455,7 +463,8 @@ def run(args: argparse.Namespace) -> int:
             while recorder.alive():
                 recorder.wait(0.1)
                 progress.pump()
-                if time.time() >= next_line:
+                display.pump()
+                if time.time() >= next_line and not display.shows_progress():
                     say(progress.line(scenario.duration, time.time() - wall0))
                     next_line = time.time() + args.progress_interval
                 failed = [(n, c) for n, c in fleet.failed() if n != "recorder"]
@@ -482,6 +491,7 @@ def run(args: argparse.Namespace) -> int:
                         f"(see {fleet.logs / (bad[0][0] + '.log')})")
                     break
             progress.pump()
+            display.close()
             for s in subs:
                 s.undeclare()
             died = recorder.proc.poll()

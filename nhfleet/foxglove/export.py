@@ -41,8 +41,7 @@ def export_mcap(run_dir: str | Path, out: str | Path, every: int = 1) -> dict[st
     import foxglove
 
     from nhfleet.foxglove.layout import layout_path, write_layout
-    from nhfleet.foxglove.scene import FleetChannels
-    from nhfleet.report.animation import links_of, outages_of
+    from nhfleet.foxglove.scene import FleetChannels, links_of, outages_of
     from nhfleet.runfiles import load_run, to_json
 
     run = load_run(run_dir)

@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["WORLD", "frame_of", "STATE_SCHEMA", "NETSTATS_SCHEMA", "FleetChannels",
-           "quaternion_z"]
+__all__ = ["WORLD", "frame_of", "links_of", "outages_of", "STATE_SCHEMA", "NETSTATS_SCHEMA",
+           "FleetChannels", "quaternion_z"]
 
 #: The fixed frame of every pose.
 WORLD = "world"
@@ -60,6 +60,32 @@ def frame_of(robot: int) -> str:
 def quaternion_z(angle: float) -> tuple[float, float, float, float]:
     """``(x, y, z, w)`` of a rotation by ``angle`` about the z axis."""
     return 0.0, 0.0, math.sin(0.5 * angle), math.cos(0.5 * angle)
+
+
+def links_of(config: Any, n: int) -> list[tuple[int, int]]:
+    """The graph's links ``(i, j)`` (robot ``i`` hears robot ``j``, 1-based) from a config."""
+    graph = config.get("graph", {}) if isinstance(config, dict) else {}
+    out: list[tuple[int, int]] = []
+    if "adjacency_per_s" in graph:
+        a = np.asarray(graph["adjacency_per_s"], dtype=float)
+        if a.shape == (n, n):
+            out = [(int(i) + 1, int(j) + 1) for i, j in np.argwhere(a > 0) if i != j]
+    elif "edges" in graph:
+        out = [(int(e[0]), int(e[1])) for e in graph["edges"] if float(e[2]) > 0]
+    return out
+
+
+def outages_of(config: Any) -> list[tuple[int, int, float, float]]:
+    """``[network.outages]`` of a config as ``(receiver, sender, start_s, end_s)``."""
+    net = config.get("network", {}) if isinstance(config, dict) else {}
+    out = []
+    for o in net.get("outages", []) if isinstance(net, dict) else []:
+        try:
+            out.append((int(o["receiver"]), int(o["sender"]), float(o["start_s"]),
+                        float(o["end_s"])))
+        except (KeyError, TypeError, ValueError):
+            continue
+    return out
 
 
 def _rgba(color: Sequence[float], alpha: float = 1.0) -> Any:

@@ -31,12 +31,12 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Polygon
 from numpy.typing import NDArray
 
+from nhfleet.foxglove.scene import links_of, outages_of
 from nhfleet.report.figures import robot_colors
 from nhfleet.report.markdown import title
 from nhfleet.runfiles import RunData
 
-__all__ = ["FleetAnimation", "frame_times", "robot_outline", "links_of", "outages_of",
-           "save_animation"]
+__all__ = ["FleetAnimation", "frame_times", "robot_outline", "save_animation"]
 
 Array = NDArray[np.float64]
 
@@ -95,32 +95,6 @@ def robot_outline(q: Array, l_r: float) -> dict[str, Array]:
         c = p + side * l_r * e1
         d = np.array([-math.sin(th + beta), math.cos(th + beta)])  # rolling direction
         out[f"wheel{k}"] = np.array([c - 0.5 * _WHEEL * l_r * d, c + 0.5 * _WHEEL * l_r * d])
-    return out
-
-
-def links_of(config: Any, n: int) -> list[tuple[int, int]]:
-    """The graph's links ``(i, j)`` (robot ``i`` hears robot ``j``, 1-based) from a config."""
-    graph = config.get("graph", {}) if isinstance(config, dict) else {}
-    out: list[tuple[int, int]] = []
-    if "adjacency_per_s" in graph:
-        a = np.asarray(graph["adjacency_per_s"], dtype=float)
-        if a.shape == (n, n):
-            out = [(int(i) + 1, int(j) + 1) for i, j in np.argwhere(a > 0) if i != j]
-    elif "edges" in graph:
-        out = [(int(e[0]), int(e[1])) for e in graph["edges"] if float(e[2]) > 0]
-    return out
-
-
-def outages_of(config: Any) -> list[tuple[int, int, float, float]]:
-    """``[network.outages]`` of a config as ``(receiver, sender, start_s, end_s)``."""
-    net = config.get("network", {}) if isinstance(config, dict) else {}
-    out = []
-    for o in net.get("outages", []) if isinstance(net, dict) else []:
-        try:
-            out.append((int(o["receiver"]), int(o["sender"]), float(o["start_s"]),
-                        float(o["end_s"])))
-        except (KeyError, TypeError, ValueError):
-            continue
     return out
 
 
