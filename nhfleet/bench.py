@@ -15,6 +15,11 @@ Sections (each with its goal or baseline beside it; ``--json FILE`` writes them 
     on the lockstep clock: simulated seconds per wall second from ``go`` to the last
     sample, and the whole command; beside them the Zenoh round trip measured in the same
     run, the floor of a barrier per period.
+``floor``
+    CPU per period of a bare 50 Hz loop doing what an agent does besides its law (sleep to
+    the period, take 1 or 4 messages, put one), without and with a Zenoh session: the
+    least a robot process of this stack costs, beside the 0.2 ms goal, and the fleet size
+    it allows on this machine's cores.
 ``emulator``
     Deliveries per second at saturation against raw publish/subscribe of the same payload
     through the same router.
@@ -52,7 +57,7 @@ from nhfleet.reference import solve_reference
 __all__ = ["run_bench", "run_all", "step_cost", "add_arguments", "run", "SECTIONS"]
 
 #: The sections of ``nhfleet bench``, in the order they run.
-SECTIONS = ("step", "realtime", "lockstep", "emulator", "reference", "plant")
+SECTIONS = ("step", "floor", "realtime", "lockstep", "emulator", "reference", "plant")
 #: Realtime capacity goals (issue: 100 robot processes at 50 Hz on 2 cores).
 PERIOD_S = 0.02
 GOAL_LAG_P99_MS = 0.1 * PERIOD_S * 1e3
@@ -254,6 +259,30 @@ def lockstep_section(tmp: Path, quick: bool, big: int, say: Any = print
     return {"zenoh_rtt": floor, "runs": runs}
 
 
+def floor_section(quick: bool, say: Any = print) -> dict[str, Any]:
+    """The messaging floor of one robot process (see :func:`messaging_floor`)."""
+    from nhfleet.bench_fleet import messaging_floor
+
+    r = messaging_floor(seconds=4.0 if quick else 15.0)
+    cores = os.cpu_count() or 1
+    say("floor: CPU per 20 ms period of a bare robot-like process (no law); goal of a "
+        "whole agent <= 0.2 ms")
+    for name in ("sleep_only", "fan_in_1", "fan_in_4"):
+        x = r.get(name, {})
+        say(f"  {name:12s} {_f(x.get('cpu_ms_per_period'), 7, 3)} ms "
+            f"({x.get('received', 0)} messages taken)")
+    floor = r.get("fan_in_4", {}).get("cpu_ms_per_period")
+    if isinstance(floor, float) and floor > 0:
+        # robots whose floors alone fill every core (no law, emulator, router, recorder)
+        r["robots_per_machine_at_floor"] = int(cores * r["period_s"] * 1e3 / floor)
+        say(f"  at this floor, {cores} cores carry at most "
+            f"{r['robots_per_machine_at_floor']} robot processes at 50 Hz, before the law, "
+            "the emulator, the router and the recorder")
+    r["goal_ms"] = 0.2
+    r["passed"] = _le(floor, 0.2)
+    return r
+
+
 def emulator_section(quick: bool, say: Any = print) -> dict[str, Any]:
     """The emulator's saturation throughput beside raw pub/sub (same router, payload)."""
     from nhfleet.bench_fleet import emulator_saturation
@@ -293,6 +322,8 @@ def run_all(quick: bool = False, sections: Sequence[str] = SECTIONS,
             c, p = r.get("c", {}), r.get("python", {})
             say(f"  {name:28s} compiled {_f(c.get('median_ms'), 7, 4)} ms, scipy "
                 f"{_f(p.get('median_ms'), 7, 3)} ms, |dz| {r.get('max_abs_dz', float('nan')):.1e}")
+    if "floor" in sections:
+        out["floor"] = floor_section(quick, say)
     if "realtime" in sections:
         sz = sizes or ((4, 16) if quick else (4, 16, 32, 64, 100, 128, 200))
         out["realtime"] = realtime_section(sz, duration or (5.0 if quick else 60.0), tmp, say)

@@ -11,6 +11,9 @@ through a router, as a floor to compare with, measured in the same call.
   floor of a lockstep barrier per period.
 * :func:`emulator_saturation`: deliveries per second the emulator sustains against raw
   publish/subscribe of the same payload through the same router.
+* :func:`messaging_floor`: CPU per period of a bare 50 Hz loop that does what an agent does
+  besides its law (sleep to the period, take ``D`` messages, publish one), with and without
+  a Zenoh session: the least any robot process of this stack can cost.
 """
 
 from __future__ import annotations
@@ -29,7 +32,8 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-__all__ = ["fleet_run", "zenoh_round_trip", "emulator_saturation", "PAYLOAD_BYTES"]
+__all__ = ["fleet_run", "zenoh_round_trip", "emulator_saturation", "messaging_floor",
+           "PAYLOAD_BYTES"]
 
 #: Size of a payload like a robot's ``state`` message, bytes.
 PAYLOAD_BYTES = 330
@@ -318,10 +322,93 @@ def _drive_fleet(port: int, config: str, prefix: str, seconds: float) -> None:
             tok.undeclare()
 
 
+# ---------------------------------------------------------------------- messaging floor
+def _feed(port: int, prefix: str, fan_in: int, period: float, seconds: float) -> None:
+    """Put ``fan_in`` state-sized payloads on ``<prefix>/in/<j>`` every ``period`` s."""
+    from net.session import state_publisher_options
+
+    with _client(port) as session:
+        pubs = [session.declare_publisher(f"{prefix}/in/{j}", **state_publisher_options())
+                for j in range(fan_in)]
+        t0, k = time.time(), 0
+        while time.time() - t0 < seconds:
+            k += 1
+            for j, pub in enumerate(pubs):
+                pub.put(_state_payload(j + 1, k))
+            time.sleep(max(0.0, t0 + k * period - time.time()))
+
+
+def _bare(port: int, prefix: str, period: float, seconds: float, out: str) -> None:
+    """An agent without its law: each period sleep to the boundary, decode what came, put
+    one state; write the CPU seconds per period of the whole process (every thread).
+    ``port`` 0: the same loop with no Zenoh session at all."""
+    import contextlib
+
+    import msgpack
+
+    from net.session import Mailbox, state_publisher_options
+
+    mail = Mailbox()
+    with contextlib.ExitStack() as stack:
+        put = None
+        if port:
+            session = stack.enter_context(_client(port))
+            stack.enter_context(session.declare_subscriber(f"{prefix}/in/*", mail))
+            put = session.declare_publisher(f"{prefix}/out", **state_publisher_options()).put
+        time.sleep(1.0)  # settle: declarations, the feeder's first period
+        cpu0, t0, k, got = time.process_time(), time.time(), 0, 0
+        while time.time() - t0 < seconds:
+            k += 1
+            time.sleep(max(0.0, t0 + k * period - time.time()))
+            for item in mail.drain():
+                msgpack.unpackb(item.payload)
+                got += 1
+            payload = _state_payload(1, k)
+            if put is not None:
+                put(payload)
+        cpu = time.process_time() - cpu0
+    Path(out).write_text(json.dumps({"cpu_ms_per_period": 1e3 * cpu / k, "periods": k,
+                                     "received": got}))
+
+
+def messaging_floor(seconds: float = 10.0, fan_ins: tuple[int, ...] = (1, 4),
+                    period: float = 0.02) -> dict[str, Any]:
+    """CPU per period of a bare robot-like process at ``1 / period`` Hz.
+
+    ``sleep_only``: the loop alone, no Zenoh; ``fan_in_<D>``: a Zenoh client through a
+    router taking ``D`` state-sized messages per period (from a feeder process) and putting
+    one. An agent adds its law and bookkeeping to this; no robot process of this stack
+    (one Python process and one Zenoh session per robot) costs less.
+    """
+    port, prefix = _free_port(), f"nhbench/{uuid.uuid4().hex[:8]}"
+    router = _router(port)
+    tmp = Path(tempfile.mkdtemp(prefix="nhbench-floor-"))
+    out: dict[str, Any] = {"period_s": period, "seconds": seconds}
+    me = [sys.executable, "-m", "nhfleet.bench_fleet"]
+    try:
+        for name, d in (("sleep_only", None), *((f"fan_in_{d}", d) for d in fan_ins)):
+            res = tmp / f"{name}.json"
+            feeder = None
+            if d:
+                feeder = subprocess.Popen([*me, "feed", str(port), prefix, str(d), str(period),
+                                           str(seconds + 3.0)])
+            subprocess.run([*me, "bare", str(port if d is not None else 0), prefix,
+                            str(period), str(seconds), str(res)], check=True,
+                           timeout=seconds + 60)
+            if feeder is not None:
+                feeder.kill()
+                feeder.wait()
+            out[name] = json.loads(res.read_text())
+    finally:
+        router.kill()
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Helper processes of the benchmarks (``python -m nhfleet.bench_fleet ROLE ...``)."""
     parser = argparse.ArgumentParser(prog="python -m nhfleet.bench_fleet")
-    parser.add_argument("role", choices=("pong", "sink", "drive-raw", "drive-fleet"))
+    parser.add_argument("role", choices=("pong", "sink", "drive-raw", "drive-fleet", "feed",
+                                         "bare"))
     parser.add_argument("rest", nargs="*")
     args = parser.parse_args(argv)
     r = args.rest
@@ -332,6 +419,10 @@ def main(argv: list[str] | None = None) -> int:
         _sink(int(r[0]), r[1], float(r[2]), r[3])
     elif args.role == "drive-raw":
         _drive_raw(int(r[0]), r[1], float(r[2]))
+    elif args.role == "feed":
+        _feed(int(r[0]), r[1], int(r[2]), float(r[3]), float(r[4]))
+    elif args.role == "bare":
+        _bare(int(r[0]), r[1], float(r[2]), float(r[3]), r[4])
     else:
         _drive_fleet(int(r[0]), r[1], r[2], float(r[3]))
     return 0
