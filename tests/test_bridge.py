@@ -374,3 +374,94 @@ def test_px4_streams_before_offboard_local_ned_lateral_honoured(fleet, tmp_path)
     p = [p for p in v.track if p.tw < t_last][-1]
     right = -math.sin(p.yaw) * p.v_north + math.cos(p.yaw) * p.v_east
     assert right == pytest.approx(-left, abs=0.1)
+
+
+# ------------------------------------------------------------------ more of the life cycle
+def test_a_refused_arm_is_reported_and_retried_never_forced(fleet, tmp_path) -> None:
+    with Vehicle(_port(), ROVER, ekf_delay_s=0.3, refuse_arming=2) as v:
+        fleet.command(*command_for(0.5, 0.2))
+        proc = start_bridge(fleet, v, tmp_path, "--arm")
+        try:
+            wait_for(lambda: v.armed and len(v.accepted()) > 5, 20, "armed", proc)
+            wait_for(lambda: fleet.statuses[-1]["arming"]["refusals"], 4, "refusals", proc)
+        finally:
+            out = finish(proc)
+    arms = [c for c in v.commands if c.command == MAV.MAV_CMD_COMPONENT_ARM_DISARM]
+    assert [c.result for c in arms] == [4, 4, 0], arms
+    assert all(c.params[0] == 1.0 for c in arms)  # a normal arm: checks never overridden
+    assert all(c.params[1] == 0.0 for c in arms)  # (21196 in param2 would force it)
+    assert "Accels/Gyros inconsistent" in out
+    assert "Accels/Gyros inconsistent" in fleet.statuses[-1]["arming"]["refusals"][0]
+
+
+def test_without_arm_the_bridge_waits_for_the_operator_and_never_arms(fleet, tmp_path
+                                                                    ) -> None:
+    with Vehicle(_port(), ROVER, ekf_delay_s=0.3) as v:
+        fleet.command(*command_for(0.5, 0.2))
+        proc = start_bridge(fleet, v, tmp_path)
+        try:
+            wait_for(lambda: v.mode == GUIDED and len(v.accepted()) > 10, 20, "streaming",
+                     proc)
+            assert not v.armed and all(p.speed == 0.0 for p in v.track)
+            v.armed = True  # the operator arms it (a switch, a ground station)
+            wait_for(lambda: v.track[-1].speed > 0.2, 5, "moving once armed", proc)
+        finally:
+            out = finish(proc)
+    assert not [c for c in v.commands if c.command == MAV.MAV_CMD_COMPONENT_ARM_DISARM]
+    assert "waiting for the vehicle to be armed by its operator" in out
+
+
+def test_a_pilot_taking_over_is_left_alone(fleet, tmp_path) -> None:
+    with Vehicle(_port(), ROVER, ekf_delay_s=0.3) as v:
+        fleet.command(*command_for(0.5, 0.2))
+        proc = start_bridge(fleet, v, tmp_path, "--arm")
+        try:
+            wait_for(lambda: len(v.accepted()) > 10, 20, "driving", proc)
+            t_manual = time.time()
+            v._set_mode(vehicles.MANUAL, t_manual)  # the pilot flips to MANUAL
+            wait_for(lambda: fleet.statuses[-1]["phase"] == "released", 4, "released", proc)
+            time.sleep(1.5)
+        finally:
+            out = finish(proc)
+    later = [c for c in v.commands if c.tw > t_manual and c.command == MAV.MAV_CMD_DO_SET_MODE
+             and c.params[1] == float(GUIDED)]
+    assert not later, out  # never took GUIDED back
+    assert not [s for s in v.setpoints if s.tw > t_manual + 1.2]  # and stopped streaming
+    assert "without the bridge asking" in out
+
+
+def test_estop_before_driving_keeps_the_vehicle_still(fleet, tmp_path) -> None:
+    with Vehicle(_port(), ROVER, ekf_delay_s=0.3) as v:
+        proc = start_bridge(fleet, v, tmp_path, "--arm")
+        try:
+            wait_for(lambda: fleet.statuses and fleet.statuses[-1]["phase"] == "waiting-fleet",
+                     20, "ready", proc)
+            fleet.estop(True)
+            time.sleep(0.3)
+            fleet.command(*command_for(0.5, 0.2))
+            time.sleep(2.5)
+        finally:
+            out = finish(proc)
+    assert not [s for s in v.setpoints if s.vx != 0.0], out
+    assert not v.armed and fleet.statuses[-1]["safety"]["estop_engaged"] is True
+
+
+def test_the_robots_last_sample_ends_the_bridge_with_the_vehicle_in_hold(fleet, tmp_path
+                                                                       ) -> None:
+    with Vehicle(_port(), ROVER, ekf_delay_s=0.3) as v:
+        fleet.command(*command_for(0.5, 0.2))
+        proc = start_bridge(fleet, v, tmp_path, "--arm")
+        try:
+            wait_for(lambda: len(v.accepted()) > 10, 20, "driving", proc)
+            fleet.publishing.clear()
+            time.sleep(0.05)
+            s = State(robot=1, seq=fleet.seq + 1, t=99.0, z=(0.0,) * 5, q=fleet.q,
+                      zdot=(0.0,) * 5, u=(0.0,) * 3, nu=fleet.nu, last=True, tw=time.time())
+            t_last = time.time()
+            fleet.session.put(fleet.keys.state(1), s.to_wire())
+            code = proc.wait(10)
+        finally:
+            out = finish(proc)
+    assert code == 0, out
+    assert v.first_mode_after(HOLD, t_last) - t_last < 0.5
+    assert fleet.statuses[-1]["state"] == "done"

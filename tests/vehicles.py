@@ -117,6 +117,9 @@ class Vehicle(threading.Thread):
 
     Parameters
     ----------
+    refuse_arming : int
+        Refuse this many arm requests even once ready (COMMAND_ACK 4 and a STATUSTEXT, as a
+        real one does for a failing check).
     port : int
         TCP port on 127.0.0.1 to serve (one client, as SITL's 5760).
     kind : {"rover", "px4"}
@@ -138,7 +141,7 @@ class Vehicle(threading.Thread):
                  boot_s: float = 0.3, signing_key: bytes | None = None,
                  rogue_every_s: float | None = None, yaw0: float = 0.0, north0: float = 0.0,
                  east0: float = 0.0, speed_max: float = 2.0, dt: float = 0.02,
-                 offboard_loss_s: float = 1.0) -> None:
+                 offboard_loss_s: float = 1.0, refuse_arming: int = 0) -> None:
         super().__init__(daemon=True, name=f"vehicle-{kind}-{port}")
         self.kind = kind
         self.port = port
@@ -151,6 +154,7 @@ class Vehicle(threading.Thread):
         self.ekf_delay_s, self.boot_s = ekf_delay_s, boot_s
         self.speed_max, self.dt = speed_max, dt
         self.offboard_loss_s = offboard_loss_s
+        self.refuse_arming = refuse_arming  # ready, yet refuse this many arm requests
         self.north, self.east, self.yaw = north0, east0, yaw0
         self.speed = 0.0  # rover: signed forward speed
         self.accel = 0.0
@@ -329,7 +333,11 @@ class Vehicle(threading.Thread):
         result = mavlink.MAV_RESULT_UNSUPPORTED
         if c == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
             if msg.param1 == 1:
-                if self.ready:
+                if self.ready and self.refuse_arming > 0:
+                    self.refuse_arming -= 1
+                    result = mavlink.MAV_RESULT_FAILED
+                    self._text("PreArm: Accels/Gyros inconsistent", 3)
+                elif self.ready:
                     self.armed, result = True, mavlink.MAV_RESULT_ACCEPTED
                 else:
                     result = mavlink.MAV_RESULT_FAILED
