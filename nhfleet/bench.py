@@ -263,7 +263,7 @@ def floor_section(quick: bool, say: Any = print) -> dict[str, Any]:
     """The messaging floor of one robot process (see :func:`messaging_floor`)."""
     from nhfleet.bench_fleet import messaging_floor
 
-    r = messaging_floor(seconds=4.0 if quick else 15.0)
+    r = messaging_floor(seconds=2.0 if quick else 15.0)
     cores = os.cpu_count() or 1
     say("floor: CPU per 20 ms period of a bare robot-like process (no law); goal of a "
         "whole agent <= 0.2 ms")

@@ -15,12 +15,18 @@ def test_bench_json_has_every_section_and_field(tmp_path) -> None:
     out = tmp_path / "bench.json"
     proc = subprocess.run(
         [*NHFLEET, "bench", "--quick", "--sizes", "4", "--duration", "1", "--lockstep-n", "4",
-         "--sections", "realtime,lockstep,emulator,reference", "--json", str(out)],
+         "--sections", "floor,realtime,lockstep,emulator,reference", "--json", str(out)],
         capture_output=True, text=True, timeout=600, cwd=REPO)
     assert proc.returncode == 0, proc.stderr[-3000:]
     doc = json.loads(out.read_text())
-    assert {"machine", "realtime", "lockstep", "emulator", "reference"} <= set(doc)
+    assert {"machine", "floor", "realtime", "lockstep", "emulator", "reference"} <= set(doc)
     assert doc["machine"]["cpus"] >= 1
+    floor = doc["floor"]
+    for name in ("sleep_only", "fan_in_1", "fan_in_4"):
+        assert floor[name]["cpu_ms_per_period"] > 0 and floor[name]["periods"] > 10
+    # the bare loop really took the feeder's messages: about 4 per period
+    assert floor["fan_in_4"]["received"] >= 2 * floor["fan_in_4"]["periods"]
+    assert floor["sleep_only"]["received"] == 0
     row = doc["realtime"][0]
     assert REALTIME_KEYS <= set(row) and row["n"] == 4
     # a real run happened: every sample in, nothing lost, CPU and memory measured
