@@ -39,12 +39,11 @@ COPY docker/constraints.txt docker/constraints.txt
 RUN if [ -n "$PINS" ]; then printf '%s\n' "$PINS"; else grep -v '^#' docker/constraints.txt; fi \
         > /tmp/requirements.txt \
     && pip install --quiet -r /tmp/requirements.txt
-COPY pyproject.toml README.md ./
-COPY agents agents
-COPY net net
-COPY nhfleet nhfleet
-# the compiled step must be there (outside /src, whose agents/ would shadow the install)
-RUN pip install --quiet --no-deps . \
+# the whole context (.dockerignore keeps out host state, tests, docs and secrets): the
+# packages pyproject.toml lists are installed, whatever they are; a dependency added
+# there but not pinned yet is installed too (-c: pinned where a pin exists)
+COPY . .
+RUN pip install --quiet -c /tmp/requirements.txt . \
     && cd / && python -c "import agents._cstep" \
     && pip check
 
@@ -53,8 +52,8 @@ FROM ${BASE_IMAGE}
 ENV PATH=/opt/venv/bin:$PATH PYTHONUNBUFFERED=1 MPLBACKEND=Agg \
     MPLCONFIGDIR=/tmp/matplotlib HOME=/tmp
 COPY --from=build /opt/venv /opt/venv
-COPY configs /opt/nhfleet/configs
-COPY docker/healthcheck.py /opt/nhfleet/healthcheck.py
+COPY --from=build /src/configs /opt/nhfleet/configs
+COPY --from=build /src/docker/healthcheck.py /opt/nhfleet/healthcheck.py
 # uid/gid 10001: `nhfleet compose` makes the run directory writable for it (or runs the
 # services as the invoking host user)
 RUN groupadd --system --gid 10001 nhfleet \

@@ -31,9 +31,11 @@ What the file guarantees:
   the router included (``/fleet/zenoh.json5``, ``/fleet/secure``).
 * **Non-root**: the image's user ``nhfleet`` (uid 10001), or the invoking user's uid:gid
   when that is not root, so the recording belongs to them.
-* ``init: true`` (a signal reaches the process, not a PID 1 that ignores it); the emulator
-  may ask for ``SCHED_FIFO`` (``cap_add: SYS_NICE``, ``rtprio`` limit 1); the recorder's
-  stop grace period exceeds its own wait for the emulator's final statistics.
+* ``init: true`` (a signal reaches the process, not a PID 1 that ignores it); the realtime
+  emulator may take ``SCHED_FIFO`` (``cap_add: SYS_NICE``; as the container's root, the one
+  service that is, since Docker gives added capabilities to root only; ``--no-sched-fifo``
+  keeps it non-root); the recorder's stop grace period exceeds its own wait for the
+  emulator's final statistics.
 
 With ``--secure DIR`` (or ``[runtime] security_dir``) the directory is mounted read-only at
 ``/fleet/secure`` in every service, the router listens on ``tls/0.0.0.0:7447`` with it and
@@ -72,6 +74,7 @@ __all__ = [
     "run",
     "parse_robots",
     "run_stack",
+    "wait_exited",
     "SCENARIO_IN_CONTAINER",
     "RUN_IN_CONTAINER",
     "ZENOH_CONFIG_IN_CONTAINER",
@@ -135,6 +138,7 @@ def compose_file(
     args: argparse.Namespace, image: str, services: set[str], robots: list[int] | None,
     out: Path, run_dir: Path | None = None, project: str | None = None,
     publish: str | None = None, build: bool = True, user: str | None = None,
+    sched_fifo: bool = True, cpu_rt_runtime_us: int | None = None,
 ) -> dict[str, Any]:
     """The Compose document for the fleet of ``args`` (the shared run options).
 
@@ -161,6 +165,13 @@ def compose_file(
         Give the first service a ``build:`` section when ``docker/Dockerfile`` is there.
     user : str, optional
         ``uid:gid`` the services run as (default: the image's user).
+    sched_fifo : bool
+        Realtime clock: let the emulator take ``SCHED_FIFO`` (``CAP_SYS_NICE``, as the
+        container's root); False keeps it as non-root as the others, at normal priority.
+    cpu_rt_runtime_us : int, optional
+        Realtime clock: the emulator container's real-time budget per second, µs, where
+        the kernel has real-time group scheduling (cgroup v1): without one ``SCHED_FIFO``
+        is refused there and the emulator falls back to ``nice -5``.
     """
     scenario, rc = resolve_run(args)
     base = out.resolve().parent
@@ -239,10 +250,21 @@ def compose_file(
             extra["ports"] = [f"{publish}:{ROUTER_PORT}"]
         svc["router"] = service(rcmd, **extra)
     if "emulator" in services:
-        # SCHED_FIFO for the realtime emulator: the capability for a root process, the
-        # rtprio limit for the non-root user (capabilities do not reach it)
-        svc["emulator"] = service([FLEET["emulator"].name, *common], depends_on=deps,
-                                  cap_add=["SYS_NICE"], ulimits={"rtprio": 1})
+        emu: dict[str, Any] = {}
+        if rc.clock == "realtime" and sched_fifo:
+            # SCHED_FIFO needs CAP_SYS_NICE in the process, and Docker (20.10) gives added
+            # capabilities to root only; an rtprio ulimit would do for a non-root user but
+            # needs CAP_SYS_RESOURCE in dockerd, which many hosts (VMs, CI) lack. So the
+            # realtime emulator, which writes nothing and mounts only read-only files, runs
+            # as the container's root with that one extra capability
+            emu = {"cap_add": ["SYS_NICE"], "user": "0:0"}
+            if cpu_rt_runtime_us:
+                # cgroup v1 with real-time group scheduling gives a container no real-time
+                # time at all: SCHED_FIFO fails unless the container gets a budget (and
+                # dockerd one to share out, `dockerd --cpu-rt-runtime=...`)
+                emu.update(cpu_rt_runtime=int(cpu_rt_runtime_us), cpu_rt_period=1_000_000)
+        svc["emulator"] = service([FLEET["emulator"].name, *common], depends_on=deps)
+        svc["emulator"].update(emu)
     if "recorder" in services:
         svc["recorder"] = service(
             [FLEET["recorder"].name, *common, "--out", RUN_IN_CONTAINER],
@@ -287,6 +309,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="publish the router's port on the host there, or 'none' "
                         "(default: 7447 for a file with the router but not the whole fleet, "
                         "else none)")
+    parser.add_argument("--no-sched-fifo", action="store_true",
+                        help="realtime: run the emulator as non-root too, without SCHED_FIFO")
+    parser.add_argument("--cpu-rt-runtime", type=int, default=None, metavar="US",
+                        help="realtime: the emulator's real-time budget per second (µs), "
+                        "for SCHED_FIFO on cgroup-v1 hosts; dockerd needs --cpu-rt-runtime")
     parser.add_argument("--no-build", action="store_true",
                         help="no build: section (the image must exist; it is never pulled)")
     parser.add_argument("--up", action="store_true",
@@ -297,6 +324,42 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _docker_compose(path: Path, *args: str, **kw: Any) -> subprocess.CompletedProcess[str]:
     return subprocess.run(["docker", "compose", "-f", str(path), *args], text=True,
                           stdin=subprocess.DEVNULL, **kw)
+
+
+def _states(path: Path) -> dict[str, tuple[str, int]]:
+    """``{service: (state, exit code)}`` of a project's containers, running or exited."""
+    res = _docker_compose(path, "ps", "-a", "--format", "json", capture_output=True)
+    text = res.stdout.strip()
+    if res.returncode != 0 or not text:
+        return {}
+    # one JSON object per line (Compose >= 2.21) or one array (older v2)
+    rows = json.loads(text) if text.startswith("[") else [json.loads(ln) for ln in
+                                                          text.splitlines() if ln.strip()]
+    return {r["Service"]: (str(r.get("State", "")), int(r.get("ExitCode", 0) or 0))
+            for r in rows}
+
+
+def wait_exited(path: Path, services: list[str], timeout: float | None) -> dict[str, int]:
+    """Wait until every one of ``services`` has exited; their exit codes.
+
+    Polls ``docker compose ps -a`` (``docker compose wait`` reports nothing for a container
+    that exited before it was called, which a short run's recorder may well have).
+
+    Raises
+    ------
+    subprocess.TimeoutExpired
+        If they have not all exited after ``timeout`` s.
+    """
+    deadline = math.inf if timeout is None else time.monotonic() + timeout
+    while True:
+        states = _states(path)
+        done = {s: states[s][1] for s in services
+                if s in states and states[s][0] in ("exited", "dead")}
+        if len(done) == len(services):
+            return done
+        if time.monotonic() > deadline:
+            raise subprocess.TimeoutExpired(f"docker compose -f {path} wait", timeout or 0.0)
+        time.sleep(0.5)
 
 
 def run_stack(path: Path, doc: dict[str, Any], timeout: float | None = None,
@@ -326,13 +389,11 @@ def run_stack(path: Path, doc: dict[str, Any], timeout: float | None = None,
     code = 0
     try:
         if "recorder" in doc["services"]:
-            w = _docker_compose(path, "wait", "recorder", capture_output=True, timeout=timeout)
-            code = int(w.stdout.split()[-1]) if w.stdout.split() else (w.returncode or 1)
+            code = wait_exited(path, ["recorder"], timeout)["recorder"]
         # the rest end by themselves (the router once the fleet is gone): wait for them
-        rest = _docker_compose(path, "wait", *services, capture_output=True, timeout=60)
+        codes = wait_exited(path, services, 60.0 if "recorder" in services else timeout)
         if "recorder" not in doc["services"]:
-            codes = [int(c) for c in rest.stdout.split() if c.lstrip("-").isdigit()]
-            code = next((c for c in codes if c != 0), 0)
+            code = next((c for c in codes.values() if c != 0), 0)
     except subprocess.TimeoutExpired:
         say("nhfleet compose: the stack did not end in time; stopping it")
         code = code or 1
@@ -374,7 +435,9 @@ def run(args: argparse.Namespace) -> int:
     doc = compose_file(args, args.image, services, robots, out,
                        run_dir=Path(args.run_dir).resolve() if args.run_dir else None,
                        project=args.project, publish=args.publish,
-                       build=not args.no_build, user=user)
+                       build=not args.no_build, user=user,
+                       sched_fifo=not args.no_sched_fifo,
+                       cpu_rt_runtime_us=args.cpu_rt_runtime)
     if "recorder" in services:
         _prepare_run_dir(Path(doc["x-nhfleet"]["run_dir"]), user)
     out.write_text(json.dumps(doc, indent=2) + "\n")

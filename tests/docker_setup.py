@@ -47,6 +47,8 @@ __all__ = [
     "host_ca_certificates",
     "venv_pins",
     "host_reference_run",
+    "rt_group_scheduling",
+    "EMULATOR_RT_RUNTIME_US",
 ]
 
 REPO = Path(__file__).resolve().parents[1]
@@ -60,9 +62,6 @@ BASE_IMAGE = "local/debian:bookworm"
 COMPOSE_GO = "compose-go==2.40.3"
 #: Where the docker CLI looks for plugins system-wide.
 PLUGIN_DIR = Path("/usr/local/lib/docker/cli-plugins")
-#: Files and folders that make up the image (the Dockerfile's COPY sources).
-IMAGE_SOURCES = ("docker", "pyproject.toml", "README.md", "agents", "net", "nhfleet",
-                 "configs", ".dockerignore")
 #: Host folder of extra CA certificates (a re-signing proxy's CA, on machines like CI's).
 HOST_CA_DIR = Path("/usr/local/share/ca-certificates")
 _APT_ENV = {"DEBIAN_FRONTEND": "noninteractive"}
@@ -79,6 +78,7 @@ class Engine:
     image: str
     base: str
     started_pid: int | None  # our dockerd, or None if an engine was already running
+    rt_budget: bool = False  # our dockerd shares out real-time time (--cpu-rt-runtime)
     timings_s: dict[str, float] = field(default_factory=dict)
     skipped: list[str] = field(default_factory=list)  # steps found done already
 
@@ -159,6 +159,25 @@ def _engine_answers() -> bool:
                           timeout=20).returncode == 0
 
 
+#: Real-time time per second our dockerd may share out to containers, µs (cgroup v1).
+DOCKERD_RT_RUNTIME_US = 900_000
+#: What the realtime tests give the emulator's container of it, µs per second.
+EMULATOR_RT_RUNTIME_US = 400_000
+_ROOT_RT = Path("/sys/fs/cgroup/cpu/cpu.rt_runtime_us")
+
+
+def rt_group_scheduling() -> bool:
+    """True if the kernel has real-time group scheduling on cgroup v1 with time to share.
+
+    There a container gets no real-time time unless dockerd has a budget and the container
+    asks for part of it; elsewhere (cgroup v2) SCHED_FIFO needs only CAP_SYS_NICE.
+    """
+    try:
+        return int(_ROOT_RT.read_text()) >= DOCKERD_RT_RUNTIME_US
+    except (OSError, ValueError):
+        return False
+
+
 def start_dockerd(timeout: float = 60.0) -> int | None:
     """Start dockerd in the background unless an engine answers; return its PID or None."""
     if _engine_answers():
@@ -167,7 +186,10 @@ def start_dockerd(timeout: float = 60.0) -> int | None:
         raise Unavailable("no Docker engine answers and starting dockerd needs root")
     STATE.mkdir(parents=True, exist_ok=True)
     log = open(STATE / "dockerd.log", "ab")
-    proc = subprocess.Popen(["dockerd", "--storage-driver=overlay2"], stdout=log,
+    cmd = ["dockerd", "--storage-driver=overlay2"]
+    if rt_group_scheduling():
+        cmd.append(f"--cpu-rt-runtime={DOCKERD_RT_RUNTIME_US}")
+    proc = subprocess.Popen(cmd, stdout=log,
                             stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                             start_new_session=True)  # not in our process group: no Ctrl-C
     log.close()
@@ -267,10 +289,17 @@ def ensure_base(ref: str = BASE_IMAGE) -> bool:
 
 
 def _ignored(rel: str, patterns: list[str]) -> bool:
-    parts = rel.split("/")
+    """Whether ``.dockerignore`` keeps ``rel`` (a path from the context's root) out.
+
+    Docker's rules as this file uses them: ``**/NAME`` matches at any depth, any other
+    pattern from the root only (``build`` is the top-level folder, not ``x/build``).
+    """
+    name = rel.rsplit("/", 1)[-1]
     for pat in patterns:
-        bare = pat.removeprefix("**/")
-        if fnmatch.fnmatch(rel, pat) or any(fnmatch.fnmatch(p, bare) for p in parts):
+        if pat.startswith("**/"):
+            if fnmatch.fnmatchcase(name, pat[3:]):
+                return True
+        elif rel.count("/") == pat.count("/") and fnmatch.fnmatchcase(rel, pat):
             return True
     return False
 
@@ -284,13 +313,14 @@ def _dockerignore(repo: Path) -> list[str]:
 
 
 def image_inputs(repo: Path = REPO) -> list[Path]:
-    """Every file of the build context that goes into the image, sorted."""
+    """Every file of the build context (the repo less ``.dockerignore``), sorted."""
     patterns = _dockerignore(repo)
     out: list[Path] = []
-    for name in IMAGE_SOURCES:
-        top = repo / name
-        files = [top] if top.is_file() else sorted(p for p in top.rglob("*") if p.is_file())
-        out += [p for p in files if not _ignored(p.relative_to(repo).as_posix(), patterns)]
+    for top, dirs, files in os.walk(repo):
+        rel_top = Path(top).relative_to(repo).as_posix()
+        rel = "" if rel_top == "." else rel_top + "/"
+        dirs[:] = sorted(d for d in dirs if not _ignored(rel + d, patterns))  # prune
+        out += [Path(top) / f for f in files if not _ignored(rel + f, patterns)]
     return sorted(out)
 
 
@@ -376,10 +406,11 @@ def set_up() -> Engine:
     try:
         step("base", ensure_base)
         tag, _ = step("image", ensure_image)
+        return Engine(image=tag, base=BASE_IMAGE, started_pid=pid, timings_s=times,
+                      skipped=skipped, rt_budget=pid is not None and rt_group_scheduling())
     except BaseException:
-        stop_dockerd(pid)
+        stop_dockerd(pid)  # ours: do not leave it behind a failed set-up
         raise
-    return Engine(tag, BASE_IMAGE, pid, times, skipped)
 
 
 def tear_down(engine: Engine | None) -> None:

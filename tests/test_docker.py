@@ -28,10 +28,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from docker_setup import STATE, Engine, Unavailable, host_reference_run, set_up, tear_down
+from docker_setup import (
+    EMULATOR_RT_RUNTIME_US,
+    STATE,
+    Engine,
+    Unavailable,
+    host_reference_run,
+    rt_group_scheduling,
+    set_up,
+    tear_down,
+)
 from runtime_helpers import CONFIGS, NHFLEET, REPO, free_port, kill_all
 
-from nhfleet.compose import IMAGE_UID, RECORDER_STOP_GRACE_S, RUN_IN_CONTAINER
+from nhfleet.compose import IMAGE_UID, RECORDER_STOP_GRACE_S, RUN_IN_CONTAINER, wait_exited
 from nhfleet.recorder import STATS_TIMEOUT_S
 from nhfleet.runfiles import read_summary, read_trajectory
 
@@ -107,6 +116,26 @@ def _down(path: Path) -> None:
     _dc(path, "down", "--remove-orphans", "--timeout", "5", timeout=120)
 
 
+def test_constraints_pin_every_runtime_dependency() -> None:
+    """docker/constraints.txt (what a user's image installs) pins every runtime dependency
+    of pyproject.toml, each within its specifier (no engine needed)."""
+    import tomllib
+
+    from packaging.requirements import Requirement
+
+    pins = {}
+    for line in (REPO / "docker" / "constraints.txt").read_text().splitlines():
+        if line and not line.startswith("#"):
+            name, _, version = line.partition("==")
+            pins[name.lower().replace("_", "-")] = version
+    deps = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"]
+    for dep in map(Requirement, deps):
+        key = dep.name.lower().replace("_", "-")
+        assert key in pins, f"{dep.name} is not pinned: run `python docker/freeze.py`"
+        assert dep.specifier.contains(pins[key], prereleases=True), (
+            f"{dep.name}=={pins[key]} does not meet {dep}: run `python docker/freeze.py`")
+
+
 def test_image_runs_nhfleet_as_a_non_root_user(engine: Engine) -> None:
     def run(*args: str) -> subprocess.CompletedProcess[str]:
         return subprocess.run(["docker", "run", "--rm", *args], capture_output=True, text=True,
@@ -165,6 +194,10 @@ def test_case1_lockstep_in_containers_is_bit_identical_to_the_host(
         assert "Unable to connect" not in fg_out
         for svc in _containers(slow_path).values():
             assert not svc["HostConfig"]["PortBindings"]  # nothing published
+            assert svc["HostConfig"]["Init"] is True
+            # lockstep: every service, the emulator too, as the image's non-root user
+            assert svc["Config"]["User"] == ("nhfleet" if os.geteuid() == 0
+                                             else f"{os.getuid()}:{os.getgid()}")
     finally:
         _down(slow_path)
     assert via_up.returncode == 0, up_out + up_err
@@ -185,9 +218,10 @@ def test_case1_lockstep_in_containers_is_bit_identical_to_the_host(
 
 def test_case2_realtime_in_containers_converges(engine: Engine, tmp_path: Path) -> None:
     """Plain ``docker compose up`` of a realtime run returns by itself; the engine's view
-    of each container: init, non-root, SYS_NICE and rtprio for the emulator, the recorder's
-    stop grace above its own wait; the emulator got SCHED_FIFO; the run converges."""
-    path, doc = _write(tmp_path, "rt.json", CASE2, engine.image, "--clock", "realtime")
+    of each container: init, non-root, SYS_NICE for the emulator, the recorder's stop grace
+    above its own wait; the emulator got SCHED_FIFO; the run converges."""
+    rt = ["--cpu-rt-runtime", str(EMULATOR_RT_RUNTIME_US)] if engine.rt_budget else []
+    path, doc = _write(tmp_path, "rt.json", CASE2, engine.image, "--clock", "realtime", *rt)
     t0 = time.monotonic()
     res = subprocess.run(_compose_cmd(path, "up", "--no-color"), capture_output=True,
                          text=True, timeout=300, stdin=subprocess.DEVNULL)
@@ -196,12 +230,13 @@ def test_case2_realtime_in_containers_converges(engine: Engine, tmp_path: Path) 
         assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-2000:]
         cs = _containers(path)
         assert {s: c["State"]["ExitCode"] for s, c in cs.items()} == dict.fromkeys(cs, 0)
-        for c in cs.values():
+        for name, c in cs.items():
             assert c["HostConfig"]["Init"] is True
-            assert c["Config"]["User"] in ("", "nhfleet") or os.geteuid() != 0
-        emu = cs["emulator"]["HostConfig"]
-        assert "CAP_SYS_NICE" in emu["CapAdd"] or "SYS_NICE" in emu["CapAdd"]
-        assert {"Name": "rtprio", "Hard": 1, "Soft": 1} in emu["Ulimits"]
+            if name != "emulator":  # the image's user (or the invoking user's uid:gid)
+                assert c["Config"]["User"] in ("", "nhfleet") or os.geteuid() != 0
+        # the realtime emulator alone: root of its container with CAP_SYS_NICE only
+        assert cs["emulator"]["Config"]["User"] == "0:0"
+        assert {"CAP_SYS_NICE", "SYS_NICE"} & set(cs["emulator"]["HostConfig"]["CapAdd"])
         assert cs["recorder"]["Config"]["StopTimeout"] == RECORDER_STOP_GRACE_S
         assert RECORDER_STOP_GRACE_S > STATS_TIMEOUT_S
     finally:
@@ -209,7 +244,10 @@ def test_case2_realtime_in_containers_converges(engine: Engine, tmp_path: Path) 
     run_dir = Path(doc["x-nhfleet"]["run_dir"])
     s = read_summary(run_dir)
     assert s["recording"]["complete"], s["recording"]
-    assert s["network"]["scheduling"] == "SCHED_FIFO"  # rtprio 1 for a non-root user
+    if engine.rt_budget or not rt_group_scheduling():
+        assert s["network"]["scheduling"] == "SCHED_FIFO"
+    else:  # an engine not ours, on cgroup v1: it may have no real-time time to give
+        assert s["network"]["scheduling"] in ("SCHED_FIFO", "nice -5")
     z = read_trajectory(run_dir)["z"]
     start, end = np.abs(z[0]).max(), np.abs(z[-1]).max()
     assert end < 0.05 * start, (start, end)  # law (31): every robot to the origin
@@ -235,8 +273,9 @@ def test_split_router_in_containers_agents_on_the_host(
             [*NHFLEET, "run", str(CASE1), "--out", str(tmp_path / "agents"), "--robots", "1-4",
              "--connect", f"tcp/127.0.0.1:{port}", "--progress-interval", "10"],
             capture_output=True, text=True, timeout=300, cwd=REPO)
-        wait = _dc(path, "wait", "recorder", timeout=120)
-        assert wait.stdout.split()[-1] == "0", wait.stdout + wait.stderr
+        assert wait_exited(path, ["recorder"], timeout=120) == {"recorder": 0}
+        # the router ends with the fleet: the whole stack is gone by itself
+        assert set(wait_exited(path, list(doc["services"]), timeout=30).values()) == {0}
     finally:
         kill_all(f"127.0.0.1:{port}")
         _down(path)
