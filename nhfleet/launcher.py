@@ -195,6 +195,19 @@ class Fleet:
                 if c.proc.poll() is not None and c.proc.returncode not in (0,)]
 
 
+def _restart_service(fleet: Fleet, name: str, code: int, restarts: dict[str, int],
+                     say: Any, argv: list[str]) -> bool:
+    """Restart the fleet process ``name`` (with ``--resume``) unless it used up its restarts."""
+    done = restarts.get(name, 0)
+    if done >= MAX_RESTARTS:
+        return False
+    restarts[name] = done + 1
+    say(f"nhfleet run: the {name} exited with code {code}; restarting it "
+        f"({done + 1} of {MAX_RESTARTS}); it carries on the running fleet")
+    fleet.start(name, argv, append=True)
+    return True
+
+
 def _start_bridges(fleet: Fleet, scenario: Any, common: list[str], out: Path,
                    clock: str) -> None:
     """One MAVLink bridge process per ``[[bridge]]`` table (``bridge.process``), each with
@@ -357,7 +370,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "WebSocket protocol on 127.0.0.1:PORT (default 8765)")
     parser.add_argument("--restart", action="store_true",
                         help=f"realtime: restart a robot process that dies (up to "
-                        f"{MAX_RESTARTS} times each); it resumes from its last state")
+                        f"{MAX_RESTARTS} times each); it resumes from its last state. The "
+                        "emulator and the recorder are restarted too and carry on the "
+                        "running fleet (the recorder from its journal)")
     parser.add_argument("--progress-interval", type=float, default=1.0, metavar="SECONDS",
                         help="wall seconds between progress lines")
     # a split fleet: this host runs part of it and joins the rest (nhfleet.split)
@@ -459,8 +474,21 @@ def run(args: argparse.Namespace) -> int:
             lost_agents: set[str] = set()
             reported_bridges: set[str] = set()
             restarts: dict[int, int] = {}
+            service_restarts: dict[str, int] = {}
             next_line = time.time()
-            while recorder.alive():
+            while True:
+                recorder = fleet.children["recorder"]
+                if not recorder.alive():
+                    died = recorder.proc.returncode
+                    # a recorder killed mid-run (not one that wrote its files: 0, 3)
+                    # carries on from its journal; the samples put meanwhile are gaps
+                    if not (args.restart and died not in (0, 3) and _restart_service(
+                            fleet, "recorder", died, service_restarts, say,
+                            ["-m", FLEET["recorder"].module, *common, "--out", str(out),
+                             *(["--identity", "recorder"] if secured else []),
+                             "--resume"])):
+                        break
+                    continue
                 recorder.wait(0.1)
                 progress.pump()
                 display.pump()
@@ -486,6 +514,15 @@ def run(args: argparse.Namespace) -> int:
                         f"without it (see {fleet.logs / (name + '.log')})")
                 _report_bridges(fleet, failed, reported_bridges, say)  # the fleet goes on
                 bad = [(n, c) for n, c in failed if not n.startswith(("agent-", "bridge-"))]
+                # an emulator that dies once the fleet runs (realtime) is restarted: the
+                # agents run on, holding their neighbours' last values meanwhile
+                if (args.restart and rc.clock == "realtime" and [n for n, _ in bad] == ["emulator"]
+                        and _number(progress.report.get("samples"), 0.0) > 0
+                        and _restart_service(fleet, "emulator", bad[0][1], service_restarts,
+                                             say, ["-m", FLEET["emulator"].module, *common,
+                                                   *(["--identity", "emulator"] if secured
+                                                     else []), "--resume"])):
+                    continue
                 if bad:
                     say(f"nhfleet run: {bad[0][0]} exited with code {bad[0][1]}; stopping "
                         f"(see {fleet.logs / (bad[0][0] + '.log')})")
