@@ -30,6 +30,7 @@ from net.config.runtime import (
     ROUTER_IDENTITY,
     ROUTER_USERS,
     check_identity_files,
+    identity_config_path,
     read_security_manifest,
     secure_endpoint,
 )
@@ -137,14 +138,31 @@ def run(args: argparse.Namespace) -> int:
     with session:
         print(f"router listening on {', '.join(listen)}", flush=True)
         prefix = getattr(args, "exit_after_fleet", None)
-        watch = FleetWatch(session, prefix) if prefix else None
+        watcher = _watch_session(args, listen) if prefix else None
+        watch = FleetWatch(watcher or session, prefix) if prefix else None
         while not stop.wait(0.5):
             if watch is not None and watch.done:
                 print(f"router: the fleet {prefix} has ended; exiting", flush=True)
                 break
         if watch is not None:
             watch.close()
+        if watcher is not None:
+            watcher.close()
     return 0
+
+
+def _watch_session(args: argparse.Namespace, listen: list[str]) -> zenoh.Session | None:
+    """With access control on (``--secure``), a client session as ``operator``, the identity
+    that may watch the fleet's liveliness: the router's own session is no identity of the
+    rules and hears no token. None (use the router's session) otherwise."""
+    if not getattr(args, "secure", None):
+        return None
+    endpoint = listen[0]
+    for wild in ("0.0.0.0", "[::]"):  # the router's own address, from inside its host
+        endpoint = endpoint.replace(f"/{wild}:", "/127.0.0.1:")
+    conf = zenoh_config("client", [endpoint],
+                        config_file=str(identity_config_path(args.secure, "operator")))
+    return zenoh.open(conf)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -30,7 +30,8 @@ What the file guarantees:
 * **Zenoh configuration and security directory mounted** read-only into every service,
   the router included (``/fleet/zenoh.json5``, ``/fleet/secure``).
 * **Non-root**: the image's user ``nhfleet`` (uid 10001), or the invoking user's uid:gid
-  when that is not root, so the recording belongs to them.
+  when that is not root, so the recording belongs to them; with ``--secure DIR`` the owner
+  of ``DIR`` (its keys are mode 0600), with a warning if that is root.
 * ``init: true`` (a signal reaches the process, not a PID 1 that ignores it); the realtime
   emulator may take ``SCHED_FIFO`` (``cap_add: SYS_NICE``; as the container's root, the one
   service that is, since Docker gives added capabilities to root only; ``--no-sched-fifo``
@@ -285,8 +286,9 @@ def compose_file(
 def _prepare_run_dir(run_dir: Path, user: str | None) -> None:
     """Create the run directory before Docker would (as root), writable for the services."""
     run_dir.mkdir(parents=True, exist_ok=True)
-    if user is None and os.geteuid() == 0:
-        os.chown(run_dir, IMAGE_UID, IMAGE_UID)  # the image's user writes the recording
+    if os.geteuid() == 0:  # the services' user (the image's by default) writes the recording
+        uid, _, gid = (user or f"{IMAGE_UID}:{IMAGE_UID}").partition(":")
+        os.chown(run_dir, int(uid), int(gid or uid))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -431,6 +433,16 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise SystemExit(f"nhfleet compose: {exc}") from None
     user = None if os.geteuid() == 0 else f"{os.getuid()}:{os.getgid()}"
+    _, rc = resolve_run(args)
+    if rc.security_dir:
+        # the keys are mode 0600: the services run as the directory's owner to read them
+        st = Path(rc.security_dir).stat()
+        user = f"{st.st_uid}:{st.st_gid}"
+        if st.st_uid == 0:
+            print(f"nhfleet compose: warning: {rc.security_dir} belongs to root, so the "
+                  "services run as root to read its keys; `chown -R "
+                  f"{IMAGE_UID}:{IMAGE_UID} {rc.security_dir}` (or write it as another "
+                  "user) runs them as that user", file=sys.stderr)
     out = Path(args.out)
     doc = compose_file(args, args.image, services, robots, out,
                        run_dir=Path(args.run_dir).resolve() if args.run_dir else None,

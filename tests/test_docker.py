@@ -285,6 +285,36 @@ def test_split_router_in_containers_agents_on_the_host(
     assert_bit_identical(run_dir, host_case1)
 
 
+def test_secured_stack_tls_and_access_control_in_every_container(
+        engine: Engine, host_case1: Path, tmp_path: Path) -> None:
+    """``--secure``: the security directory mounted into every service, the router's
+    included (mutual TLS, usrpwd, access control); the services run as the directory's
+    owner (here the image's user); the router still ends with the fleet; bit-identical."""
+    secure = tmp_path / "secure"
+    res = subprocess.run([*NHFLEET, "secure", "init", str(CASE1), "--out", str(secure),
+                          "--host", "router"], capture_output=True, text=True, cwd=REPO)
+    assert res.returncode == 0, res.stderr
+    if os.geteuid() == 0:  # give it to the image's user: the services need not be root
+        for p in [secure, *secure.rglob("*")]:
+            os.chown(p, IMAGE_UID, IMAGE_UID)
+    path = tmp_path / "secure.json"
+    up = subprocess.run([*NHFLEET, "compose", str(CASE1), "--out", str(path), "--image",
+                         engine.image, "--secure", str(secure), "--up"],
+                        capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert up.returncode == 0, up.stdout + up.stderr
+    doc = json.loads(path.read_text())
+    for svc in doc["services"].values():
+        assert any(v.endswith(":/fleet/secure:ro") for v in svc["volumes"])
+        assert "--secure" in svc["command"]
+        if os.geteuid() == 0:
+            assert svc["user"] == f"{IMAGE_UID}:{IMAGE_UID}"
+    assert "tls/0.0.0.0:7447" in doc["services"]["router"]["command"]
+    run_dir = Path(doc["x-nhfleet"]["run_dir"])
+    log = (run_dir / "logs" / "compose.log").read_text()
+    assert "has ended; exiting" in log  # the router, through its watcher identity
+    assert_bit_identical(run_dir, host_case1)
+
+
 def test_an_absent_image_is_never_pulled(engine: Engine, tmp_path: Path) -> None:
     path, doc = _write(tmp_path, "absent.json", CASE1, "nhfleet:absent-" + os.urandom(4).hex(),
                        "--no-build")
