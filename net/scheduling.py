@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 import sys
 
-__all__ = ["yield_cpu", "claim_cpu", "SHORT_SLICE_NS"]
+__all__ = ["yield_cpu", "catch_up_cpu", "claim_cpu", "SHORT_SLICE_NS"]
 
 
 def yield_cpu() -> None:
@@ -27,6 +27,30 @@ def yield_cpu() -> None:
         try:
             os.nice(5)
         except OSError:
+            pass
+
+
+def catch_up_cpu(behind: bool) -> None:
+    """A process that yields (:func:`yield_cpu`) but must not fall behind for good.
+
+    ``SCHED_IDLE`` gets only what every normal task leaves: on an overloaded machine
+    that can be nothing for minutes, and a recorder's unread samples then pile up in
+    memory (and its journal stops committing). ``behind``: take a normal, lowest-priority
+    share (``SCHED_OTHER``, nice 19: still below every agent's say on a normal machine,
+    but never starved); otherwise yield again. No privilege is needed either way.
+    """
+    try:  # every thread: Zenoh's, which fill the mailbox, as much as the main one
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    for tid in tids:
+        try:
+            if behind:
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+                os.setpriority(os.PRIO_PROCESS, tid, 19)
+            else:
+                os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
+        except (AttributeError, OSError):
             pass
 
 

@@ -218,6 +218,10 @@ class Mailbox:
         except queue.Empty:
             return None
 
+    def backlog(self) -> int:
+        """Items waiting (approximate, as :meth:`queue.SimpleQueue.qsize`)."""
+        return self._items.qsize()
+
     def drain(self) -> Iterable[Mail]:
         """Every queued item, without waiting."""
         while True:

@@ -55,6 +55,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import copy
+import itertools
 import json
 import sqlite3
 import sys
@@ -78,7 +79,7 @@ from net.config.runtime import (
 )
 from net.config.scenario import Scenario, parse_scenario
 from net.lifecycle import StopFlag, process_main
-from net.scheduling import yield_cpu
+from net.scheduling import catch_up_cpu, yield_cpu
 from net.session import Mailbox, open_session, put_options
 from net.wire import Init, Keys, Status, WireError, decode, parse, parse_robot_key, parse_state
 from nhfleet.runfiles import (
@@ -919,13 +920,24 @@ def _record_until_done(rec: Recording, keys: Keys, mail: Mailbox, session: zenoh
         else:
             rec.handle_safely(keys, key, payload)
 
+    # realtime, the recorder yields the CPU; with more than a second of the fleet's
+    # samples unread it takes a share again, so that an overloaded machine cannot starve
+    # it (memory piling up, the journal not committing) until the run ends
+    high = max(200, int(rec.n * rc.time_scale / rc.period_s))
+    behind = False
     while True:
         item = mail.get(timeout=0.1)
         now = time.time()
+        if rc.clock == "realtime" and (mail.backlog() > high) != behind:
+            if not behind or mail.backlog() < high // 10:
+                behind = not behind
+                catch_up_cpu(behind)
         if item is not None:
             last_msg = now
             file(item.key, item.payload)
-            for more in mail.drain():
+            # at most ``high`` at once: the journal, the status and the backlog check
+            # below must come round even while samples stream in as fast as they are filed
+            for more in itertools.islice(mail.drain(), high):
                 file(more.key, more.payload)
         if rec.journal is not None:
             rec.journal.tick()

@@ -373,5 +373,7 @@ def test_ps_shows_each_process_role_robot_and_prefix(tmp_path):
         args, comm = titles[f"nhfleet agent {i} {prefix} {endpoint}"]
         assert args.endswith(f"--robot {i})") and str(CASE1) in args
         assert comm == f"nhfleet agent {i}"  # top's short name: the first 15 characters
-    assert titles[f"nhfleet router {endpoint}"][0] == f"--listen {endpoint})"
+    # the launcher's router also ends by itself once this fleet is gone
+    assert titles[f"nhfleet router {endpoint}"][0] == (f"--listen {endpoint} "
+                                                       f"--exit-after-fleet {prefix})")
     assert titles[f"nhfleet run paper-case1-eq22 {prefix} {endpoint}"][0].startswith("run ")
