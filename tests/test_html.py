@@ -50,6 +50,7 @@ def test_the_page_needs_no_other_file(run_dir: Path) -> None:
         # images inline; the only links left are to the other reports beside it (none here)
         assert s.startswith("data:") or s.startswith("#"), s
     assert "<script" not in text and "http://" not in text and "https://" not in text
+    assert not (run_dir / "animation.gif").exists()  # drawn for the page, not left behind
 
 
 def test_chromium_renders_every_figure_without_an_error(run_dir: Path, browser: str,

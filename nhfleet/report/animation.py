@@ -298,5 +298,8 @@ def save_animation(run: RunData, path: str | Path, fps: float = 10.0, speed: flo
         writer = mpl_animation.FFMpegWriter(fps=fps, codec="libx264",
                                             extra_args=["-pix_fmt", "yuv420p"])
     path.parent.mkdir(parents=True, exist_ok=True)
+    # the writer renders each frame itself; the animation's own redraw after each frame
+    # (draw_idle, for a window that is not there) would render every frame once more
+    anim_fig.fig.canvas.draw_idle = lambda *args, **kwargs: None  # type: ignore[method-assign]
     anim_fig.animation().save(str(path), writer=writer, dpi=dpi)
     return path

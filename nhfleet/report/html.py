@@ -17,6 +17,7 @@ import base64
 import html
 import json
 import re
+import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -195,7 +196,7 @@ def _scenario_section(run: RunData) -> str:
 
 def write_run_html(run_dir: str | Path, animation: bool = True, fps: float = 8.0,
                    frames: int = 90) -> Path:
-    """Write ``DIR/report.html`` (and the figures, ``report.md``, ``animation.gif``).
+    """Write ``DIR/report.html`` (and the figures and ``report.md`` it shows).
 
     Parameters
     ----------
@@ -224,9 +225,11 @@ def write_run_html(run_dir: str | Path, animation: bool = True, fps: float = 8.0
         from nhfleet.report.animation import save_animation
 
         duration = float(run.t[-1] - run.t[0])
-        gif = save_animation(run, run.path / "animation.gif", fps=fps,
-                             speed=max(duration * fps / frames, 1e-3), dpi=64)
-        uri = _data_uri(gif)
+        # drawn for the page only: an animation.gif of `nhfleet animate` stays as it is
+        with tempfile.TemporaryDirectory() as tmp:
+            gif = save_animation(run, Path(tmp) / "animation.gif", fps=fps,
+                                 speed=max(duration * fps / frames, 1e-3), dpi=64)
+            uri = _data_uri(gif)
         anim = (f"<h2>Animation</h2><figure><img id=\"animation\" src=\"{uri}\" "
                 "alt=\"animation of the fleet\"><figcaption>Bodies with their two steering "
                 "wheels (black) and heading, trails, the graph's links (red dashed: down in "
