@@ -187,6 +187,8 @@ class Link:
         self.bad_data = 0  # other undecodable bytes
         self.sent = 0
         self.received = 0
+        #: wall time of the last mode request: a HEARTBEAT older than it says nothing of it
+        self.mode_sent_at = -float("inf")
         self.tlog_path = None if tlog is None else Path(tlog)
         self._tlog: IO[bytes] | None = None
         if self.tlog_path is not None:
@@ -272,6 +274,7 @@ class Link:
 
     def set_mode(self, params: tuple[float, float, float]) -> None:
         """``MAV_CMD_DO_SET_MODE`` with the profile's params 1..3."""
+        self.mode_sent_at = time.time()
         self.command(mavlink.MAV_CMD_DO_SET_MODE, *params)
 
     def arm(self, arm: bool = True) -> None:

@@ -33,8 +33,11 @@ Safety (:mod:`bridge.safety`), whatever the vehicle does:
 Status (``<prefix>/robot/<I>/bridge/status``, 1 Hz): the phase, what it waits for, the
 vehicle's mode and arming, clamping figures (time clamped, lateral velocity not followed,
 commanded-vs-sent difference), the safety counters and the signing rejections. With
-``--feedback`` the measured pose goes to ``<prefix>/robot/<I>/bridge/pose`` in the
-simulation's frame (:class:`bridge.frames.PoseAnchor`).
+The measured pose goes to ``<prefix>/robot/<I>/bridge/pose`` in the simulation's frame
+(:class:`bridge.frames.PoseAnchor`) once driving begins, for the summary's measured-versus-
+simulated path; with ``--feedback`` it is marked for the agent, which (with its own
+``--feedback``, or ``feedback = true`` in the ``[[bridge]]`` table) uses it in place of its
+simulated ``(x, y, theta)``.
 """
 
 from __future__ import annotations
@@ -85,8 +88,8 @@ TELEMETRY_HZ = 20.0
 #: A vehicle silent this long is a lost link, s (its own failsafes act: GUIDED stops 3 s
 #: after the last setpoint, PX4 after COM_OF_LOSS_T).
 LINK_LOST_S = 3.0
-#: How often a mode or arming request is repeated until the vehicle confirms it, s.
-RETRY_S = 1.0
+#: How often a mode request is repeated until a HEARTBEAT (1 Hz) confirms it, s.
+RETRY_S = 1.5
 #: How long the bridge tries to get the driving mode before it gives up, s.
 ENGAGE_TIMEOUT_S = 15.0
 
@@ -103,9 +106,10 @@ class BridgeOptions:
 
     @property
     def needs_telemetry(self) -> bool:
-        """Whether the bridge needs LOCAL_POSITION_NED and ATTITUDE."""
-        c = self.config
-        return c.feedback or self.geofence is not None or self.profile.needs_attitude
+        """Whether the bridge reads LOCAL_POSITION_NED and ATTITUDE: always, for the
+        measured pose (published for the summary's measured-vs-simulated path; the agent
+        uses it only with ``--feedback``), the geofence and PX4's NED frame."""
+        return True
 
 
 class Bridge:
@@ -173,9 +177,17 @@ class Bridge:
         v = self.link.view
         return "none" if v.custom_mode < 0 else self.prof.mode_name(v.custom_mode)
 
+    def _heard_since_request(self) -> bool:
+        """A HEARTBEAT came after the last mode request (an older one shows the old mode)."""
+        tw = self.link.view.heartbeat_tw
+        return tw is not None and tw > self.link.mode_sent_at
+
     def _in(self, wanted: tuple[float, float, float]) -> bool:
+        """The vehicle reports the mode ``wanted`` asks for, in a HEARTBEAT sent after the
+        last request (so a HOLD asked for is never taken for a pilot's)."""
         v = self.link.view
-        return v.custom_mode >= 0 and self.prof.is_mode(v.custom_mode, wanted)
+        return v.custom_mode >= 0 and self._heard_since_request() and \
+            self.prof.is_mode(v.custom_mode, wanted)
 
     # ---------------------------------------------------------------- fleet messages
     def _pump_fleet(self, now: float) -> None:
@@ -352,13 +364,13 @@ class Bridge:
             if why is not None:
                 self.geofence_reason = why
                 self.geofence_stops += 1
-        if self.cfg.feedback and self.anchor is not None:
+        if self.anchor is not None:
             x, y, theta = self.anchor.to_sim(north, east, v.yaw, self.theta_last)
             self.theta_last = theta
             t = None if self.t0_wall is None else (now - self.t0_wall) * self.rc.time_scale
             self.session.put(self.keys.bridge_pose(self.robot), Pose(
                 robot=self.robot, tw=now, pose=(x, y, theta), ned=(north, east, v.yaw),
-                t=t).to_wire(), **put_options())
+                t=t, feedback=self.cfg.feedback).to_wire(), **put_options())
             self.poses += 1
 
     def _set_anchor(self) -> None:
@@ -431,7 +443,7 @@ class Bridge:
         if self.phase == "engaging":
             self._engage(now)
         elif self.phase == "driving":
-            if not self._in(self.prof.drive_mode) and v.custom_mode >= 0:
+            if self._heard_since_request() and not self._in(self.prof.drive_mode):
                 self.overrides += 1
                 drive = self.prof.mode_name(self._mode_value(self.prof.drive_mode))
                 self._set_phase("released", f"the vehicle left {drive} for "
@@ -632,7 +644,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="MAVLink 2 signing key (32 bytes or 64 hex digits): outgoing "
                         "signed, incoming unsigned or wrongly signed rejected")
     parser.add_argument("--feedback", action="store_true",
-                        help="publish the measured pose for the agent (its --feedback)")
+                        help="mark the measured pose for the agent, which uses it with its own "
+                        "--feedback (both read feedback = true of the [[bridge]] table)")
     parser.add_argument("--scale", type=float, default=None, metavar="M_PER_M",
                         help="vehicle metres per simulated metre (default 1)")
     parser.add_argument("--max-speed", type=float, default=None, metavar="M_S",

@@ -336,6 +336,8 @@ class Pose(Message):
     ned: Vec = _f(3, "the vehicle's north m, east m, yaw rad (clockwise from north)")
     t: float | None = _f("float", "simulated time of tw on the realtime clock, s",
                          optional=True)
+    feedback: bool | None = _f("bool", "true: the agent (with --feedback) uses it in place "
+                               "of its simulated pose", optional=True)
 
 
 @dataclass(frozen=True)

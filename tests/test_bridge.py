@@ -436,14 +436,17 @@ def test_estop_before_driving_keeps_the_vehicle_still(fleet, tmp_path) -> None:
         try:
             wait_for(lambda: fleet.statuses and fleet.statuses[-1]["phase"] == "waiting-fleet",
                      20, "ready", proc)
-            fleet.estop(True)
-            time.sleep(0.3)
+            # the operator's command line (a process of its own, as in the field)
+            subprocess.run([sys.executable, "-m", "bridge.estop", str(CONFIG), "--connect",
+                            f"tcp/127.0.0.1:{fleet.port}", "--prefix", fleet.prefix,
+                            "--reason", "hands off"], cwd=REPO, check=True, timeout=30)
             fleet.command(*command_for(0.5, 0.2))
             time.sleep(2.5)
         finally:
             out = finish(proc)
     assert not [s for s in v.setpoints if s.vx != 0.0], out
     assert not v.armed and fleet.statuses[-1]["safety"]["estop_engaged"] is True
+    assert "EMERGENCY STOP: hands off" in out
 
 
 def test_the_robots_last_sample_ends_the_bridge_with_the_vehicle_in_hold(fleet, tmp_path
