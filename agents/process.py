@@ -107,8 +107,8 @@ class PoseFeedback:
             self.payload = None
             self.malformed += 1
             return None
-        if msg.tw <= self.last_tw:
-            return None
+        if msg.tw <= self.last_tw or msg.feedback is not True:
+            return None  # an old pose, or one its bridge publishes for the record only
         self.last_tw = float(msg.tw)
         return msg
 
