@@ -133,3 +133,16 @@ def test_a_broken_assumption_is_shown(run_dir: Path, tmp_path: Path) -> None:
     section = _checks_section(load_run(dst))
     assert "assumptions fail" in section and "balanced" in section, section
     assert "recorded at run time: []" in section
+
+
+def test_reference_run_page_says_it_has_no_network(tmp_path: Path) -> None:
+    cfg = write_config(tmp_path, "paper-case1-eq17", scenario={"duration_s": 2.0})
+    out = tmp_path / "ref"
+    assert main(["reference", str(cfg), "--out", str(out)]) == 0
+    from nhfleet.report.html import write_run_html
+
+    text = write_run_html(out, animation=False).read_text()
+    assert "a reference run has no network" in text and "<h2>Animation</h2>" not in text
+    # law (17): consensus on z1, z4, z5 at the averages of Eq. (20), checked afresh
+    assert "Theorem 1" in text and "every assumption holds" in text
+    assert text.count("data:image/png;base64,") == 3

@@ -44,8 +44,11 @@ class LiveFoxglove:
         from nhfleet.foxglove.scene import FleetChannels, links_of, outages_of
 
         self.context = foxglove.Context()
-        self.server = foxglove.start_server(name=f"nhfleet {scenario.name}", host=host,
-                                            port=port, context=self.context)
+        try:
+            self.server = foxglove.start_server(name=f"nhfleet {scenario.name}", host=host,
+                                                port=port, context=self.context)
+        except RuntimeError as exc:  # the launcher reports a RuntimeError in one line
+            raise RuntimeError(f"--foxglove {port}: {exc}; give another port") from None
         self.port = int(self.server.port)
         raw = scenario.raw
         self.outages = outages_of(raw)
