@@ -13,6 +13,7 @@ import re
 import select
 import struct
 import subprocess
+import sys
 import termios
 import time
 from pathlib import Path
@@ -214,3 +215,14 @@ def test_foxglove_websocket_stream(config: Path, tmp_path: Path) -> None:
     assert len(got["/graph/edges"]) >= 5
     stats = [json.loads(p) for _, p in got.get("/network/stats", [])]
     assert stats and stats[-1]["totals"]["sent"] > 0
+
+
+def test_the_launcher_side_pulls_in_no_matplotlib() -> None:
+    """The live view and the Foxglove stream run in the launcher, beside the fleet: no
+    matplotlib there, and rich and the SDK only once a view or a server is opened."""
+    code = ("import sys, nhfleet.launcher, nhfleet.live, nhfleet.foxglove.server, "
+            "nhfleet.foxglove.export; "
+            "print(','.join(m for m in ('matplotlib', 'rich', 'foxglove') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=REPO, check=True).stdout.strip()
+    assert out == ""
