@@ -14,7 +14,7 @@ import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
 
-__all__ = ["Command", "COMMANDS", "FLEET", "command"]
+__all__ = ["Command", "COMMANDS", "FLEET", "command", "parse_robots"]
 
 
 @dataclass(frozen=True)
@@ -99,3 +99,22 @@ def command(name: str) -> Command:
         if c.name == name:
             return c
     raise KeyError(name)
+
+
+def parse_robots(text: str, n: int) -> list[int]:
+    """Robot numbers from ``"1-3,7"`` style text, each checked against 1..N.
+
+    What ``nhfleet run --robots`` and ``nhfleet compose --robots`` take: the agents of one
+    part of a split fleet.
+    """
+    out: list[int] = []
+    for part in text.split(","):
+        lo, _, hi = part.strip().partition("-")
+        try:
+            first, last = int(lo), int(hi or lo)
+        except ValueError:
+            raise ValueError(f"--robots {text!r}: use numbers and ranges like 1-3,7") from None
+        if not 1 <= first <= last <= n:
+            raise ValueError(f"--robots {text!r}: robots are numbered 1..{n}")
+        out.extend(range(first, last + 1))
+    return sorted(set(out))

@@ -67,7 +67,7 @@ from net.config.runtime import (
     run_arguments_of,
     secure_endpoint,
 )
-from nhfleet.commands import FLEET
+from nhfleet.commands import FLEET, parse_robots
 
 __all__ = [
     "compose_file",
@@ -108,21 +108,6 @@ HEALTHCHECK = {"test": ["CMD", "python3", "/opt/nhfleet/healthcheck.py"],
 #: Where the Dockerfile is, relative to a checkout (``build:`` only when it exists).
 _REPO = Path(__file__).resolve().parents[1]
 _SERVICES = ("router", "emulator", "recorder", "agents")
-
-
-def parse_robots(text: str, n: int) -> list[int]:
-    """Robot numbers from ``"1-3,7"`` style text, each checked against 1..N."""
-    out: list[int] = []
-    for part in text.split(","):
-        lo, _, hi = part.strip().partition("-")
-        try:
-            first, last = int(lo), int(hi or lo)
-        except ValueError:
-            raise ValueError(f"--robots {text!r}: use numbers and ranges like 1-3,7") from None
-        if not 1 <= first <= last <= n:
-            raise ValueError(f"--robots {text!r}: robots are numbered 1..{n}")
-        out.extend(range(first, last + 1))
-    return sorted(set(out))
 
 
 def _slug(text: str) -> str:
