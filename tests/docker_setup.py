@@ -178,39 +178,58 @@ def rt_group_scheduling() -> bool:
         return False
 
 
-def start_dockerd(timeout: float = 60.0) -> int | None:
-    """Start dockerd in the background unless an engine answers; return its PID or None."""
+def start_dockerd(timeout: float = 60.0) -> tuple[int | None, bool]:
+    """Start dockerd in the background unless an engine answers.
+
+    Returns ``(pid, rt_budget)``: the PID of the dockerd started (None if an engine was
+    running already) and whether it shares out real-time time (``--cpu-rt-runtime``, on
+    cgroup-v1 kernels with real-time group scheduling; tried first, dropped if refused).
+    """
     if _engine_answers():
-        return None
+        return None, False
     if not _is_root():
         raise Unavailable("no Docker engine answers and starting dockerd needs root")
     STATE.mkdir(parents=True, exist_ok=True)
-    log = open(STATE / "dockerd.log", "ab")
+    tries = [True, False] if rt_group_scheduling() else [False]
+    reason = ""
+    for rt in tries:
+        pid, reason = _try_dockerd(rt, timeout)
+        if pid is not None:
+            return pid, rt
+    raise Unavailable(reason)
+
+
+def _try_dockerd(rt: bool, timeout: float) -> tuple[int | None, str]:
+    """One start of dockerd: its PID once it answers, or None and why not."""
     cmd = ["dockerd", "--storage-driver=overlay2"]
-    if rt_group_scheduling():
+    if rt:
         cmd.append(f"--cpu-rt-runtime={DOCKERD_RT_RUNTIME_US}")
-    proc = subprocess.Popen(cmd, stdout=log,
-                            stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                            start_new_session=True)  # not in our process group: no Ctrl-C
-    log.close()
+    with open(STATE / "dockerd.log", "ab") as log:  # the daemon keeps its own copy
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL,
+                                start_new_session=True)  # not our process group: no Ctrl-C
     (STATE / "dockerd.pid").write_text(str(proc.pid))
     deadline = time.time() + timeout
     while time.time() < deadline:
         if proc.poll() is not None:
             tail = (STATE / "dockerd.log").read_text(errors="replace").splitlines()[-5:]
-            raise Unavailable(f"dockerd exited with code {proc.returncode}: "
-                              + " | ".join(tail))
+            return None, f"dockerd exited with code {proc.returncode}: " + " | ".join(tail)
         if _engine_answers():
-            return proc.pid
+            return proc.pid, ""
         time.sleep(0.3)
     stop_dockerd(proc.pid)
-    raise Unavailable(f"dockerd did not answer within {timeout:.0f} s "
-                      f"(see {STATE / 'dockerd.log'})")
+    return None, (f"dockerd did not answer within {timeout:.0f} s "
+                  f"(see {STATE / 'dockerd.log'})")
 
 
 def stop_dockerd(pid: int | None, timeout: float = 30.0) -> None:
     """Stop the dockerd we started (SIGTERM, then SIGKILL), by its PID only."""
     if pid is None:
+        return
+    try:  # a PID file of an earlier boot may name a process that is not ours
+        if b"dockerd" not in Path(f"/proc/{pid}/cmdline").read_bytes():
+            return
+    except OSError:
         return
     try:
         os.kill(pid, signal.SIGTERM)
@@ -399,7 +418,7 @@ def set_up() -> Engine:
     step("packages", ensure_packages)
     step("compose", ensure_compose_plugin)
     t0 = time.monotonic()
-    pid = start_dockerd()
+    pid, rt_budget = start_dockerd()
     times["dockerd"] = round(time.monotonic() - t0, 1)
     if pid is None:
         skipped.append("dockerd")
@@ -407,7 +426,7 @@ def set_up() -> Engine:
         step("base", ensure_base)
         tag, _ = step("image", ensure_image)
         return Engine(image=tag, base=BASE_IMAGE, started_pid=pid, timings_s=times,
-                      skipped=skipped, rt_budget=pid is not None and rt_group_scheduling())
+                      skipped=skipped, rt_budget=rt_budget)
     except BaseException:
         stop_dockerd(pid)  # ours: do not leave it behind a failed set-up
         raise
