@@ -331,9 +331,10 @@ class Bridge:
         self.stream_since = None
         self.engage_at = None
 
-    def _holding(self, now: float) -> None:
-        """While stopped: zero setpoints until HOLD is confirmed, HOLD asked again each
-        second (a lost packet must not leave the vehicle driving)."""
+    def _holding(self, now: float, tick: bool = False) -> None:
+        """While stopped: on each stream tick a zero setpoint until HOLD is confirmed (for
+        2 s at most), HOLD asked again every :data:`RETRY_S` (a lost packet must not leave
+        the vehicle driving)."""
         if self.hold_confirmed:
             return
         if self._in(self.prof.hold_mode):
@@ -341,7 +342,7 @@ class Bridge:
             assert self.halt_at is not None
             self._say(f"vehicle in HOLD {now - self.halt_at:.2f} s after the stop")
             return
-        if self.halt_at is not None and now - self.halt_at < 2.0:
+        if tick and self.halt_at is not None and now - self.halt_at < 2.0:
             self._zero()
         if self._every("hold", RETRY_S, now):
             self.link.set_mode(self.prof.hold_mode)
@@ -592,8 +593,8 @@ class Bridge:
             if now >= next_tick:
                 if self._streaming():
                     self._stream_tick(now)
-                elif self.phase == "stale":
-                    self._holding(now)
+                elif self.halt_reason is not None:
+                    self._holding(now, tick=True)
                 next_tick += 1.0 / self.cfg.rate_hz
                 if next_tick < now:
                     next_tick = now + 1.0 / self.cfg.rate_hz
@@ -613,10 +614,12 @@ class Bridge:
                 self._say(f"{reason}; the vehicle is under its pilot's control: left alone")
             else:
                 self._halt(f"end of the run: {reason}", now)
-                deadline = now + 1.5
+                deadline, tick = now + 1.5, now + 1.0 / self.cfg.rate_hz
                 while not self.hold_confirmed and time.time() < deadline:
                     self._pump_vehicle(time.time())
-                    self._holding(time.time())
+                    self._holding(time.time(), tick=time.time() >= tick)
+                    if time.time() >= tick:
+                        tick += 1.0 / self.cfg.rate_hz
                     time.sleep(0.02)
         self._set_phase("done", reason)
         self._status("done", time.time())

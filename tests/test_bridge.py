@@ -265,7 +265,7 @@ def test_estop_is_latched_until_cleared(fleet, tmp_path) -> None:
             fleet.estop(True)
             wait_for(lambda: v.first_mode_after(HOLD, t_stop) is not None, 2, "HOLD", proc)
             hold_at = v.first_mode_after(HOLD, t_stop)
-            time.sleep(2.0)  # states keep coming: the latch holds
+            time.sleep(1.5)  # states keep coming: the latch holds
             t_clear = time.time()
             assert v.mode == HOLD
             fleet.estop(False)
@@ -276,6 +276,7 @@ def test_estop_is_latched_until_cleared(fleet, tmp_path) -> None:
     assert hold_at - t_stop < 0.5, out
     during = [s for s in v.setpoints if t_stop + 0.05 < s.tw < t_clear]
     assert all(s.vx == 0.0 and s.yaw_rate == 0.0 for s in during)
+    assert len(during) <= 25  # zero setpoints at the stream rate (10 Hz), then none
     assert all(p.mode == HOLD for p in v.track if hold_at + 0.05 < p.tw < t_clear)
 
 
@@ -286,7 +287,7 @@ def test_geofence_stops_the_vehicle_before_it_leaves(fleet, tmp_path) -> None:
                             "--geofence-circle", "0", "0", "4.0")
         try:
             wait_for(lambda: v.mode == HOLD, 25, "HOLD at the geofence", proc)
-            time.sleep(3.0)  # let it coast to a stop
+            time.sleep(2.0)  # let it coast to a stop
         finally:
             out = finish(proc)
     far = max(math.hypot(p.north, p.east) for p in v.track)
