@@ -226,6 +226,13 @@ class Bridge:
                 self.end_reason = f"stop: {msg.reason or 'stop'}"
             elif isinstance(msg, Go):
                 self.t0_wall = float(msg.t0_wall)
+                if abs(float(msg.time_scale) - self.rc.time_scale) > 1e-12:
+                    # every velocity sent would be off by the ratio: refuse to drive
+                    why = (f"the fleet runs at time_scale {msg.time_scale:g}, this bridge "
+                           f"was started with {self.rc.time_scale:g}: start it with the "
+                           "fleet's config and options")
+                    self.errors.append(why)
+                    self.end_reason = why
 
     # ---------------------------------------------------------------- vehicle
     def _pump_vehicle(self, now: float) -> None:
@@ -622,9 +629,9 @@ class Bridge:
                         tick += 1.0 / self.cfg.rate_hz
                     time.sleep(0.02)
         self._set_phase("done", reason)
-        self._status("done", time.time())
+        self._status("error" if self.errors else "done", time.time())
         self.link.flush()
-        return 0
+        return 1 if self.errors else 0
 
 
 # -------------------------------------------------------------------- command line
@@ -662,6 +669,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--geofence-circle", type=float, nargs=3, default=None,
                         metavar=("NORTH", "EAST", "RADIUS"),
                         help="stop before leaving this circle (vehicle local NED, m)")
+    parser.add_argument("--geofence-polygon", default=None, metavar="'N,E N,E N,E ...'",
+                        help="stop before leaving this polygon: its vertices in vehicle local "
+                        "NED, m, in one argument, e.g. '-5,-5 -5,30 30,30 30,-5'")
     parser.add_argument("--geofence-margin", type=float, default=None, metavar="M",
                         help="keep this far inside the geofence (default 0)")
     parser.add_argument("--tlog", default=None, metavar="FILE",
@@ -691,9 +701,14 @@ def options_of(args: argparse.Namespace, scenario: Scenario) -> BridgeOptions:
         changes["arm"] = True
     if args.feedback:
         changes["feedback"] = True
+    if args.geofence_circle is not None and args.geofence_polygon is not None:
+        raise ConfigError("give --geofence-circle or --geofence-polygon, not both")
     if args.geofence_circle is not None:
         changes["geofence_circle_m"] = tuple(args.geofence_circle)
         changes["geofence_polygon_m"] = None
+    if args.geofence_polygon is not None:
+        changes["geofence_polygon_m"] = _polygon(args.geofence_polygon)
+        changes["geofence_circle_m"] = None
     cfg = replace(base, **changes)
     _check(cfg)
     prof = PROFILES[cfg.profile]
@@ -707,6 +722,25 @@ def options_of(args: argparse.Namespace, scenario: Scenario) -> BridgeOptions:
     key = read_signing_key(cfg.signing_key) if cfg.signing_key else None
     tlog = Path(args.tlog) if args.tlog else Path(f"bridge-{cfg.robot}.tlog")
     return BridgeOptions(cfg, prof, tlog, key, fence)
+
+
+def _polygon(text: str) -> tuple[tuple[float, float], ...]:
+    """``--geofence-polygon 'N,E N,E ...'`` as vertices (ConfigError naming the bad one).
+
+    One argument with spaces: argparse takes it as a value even when it starts with ``-``.
+    """
+    out = []
+    for v in text.replace(";", " ").split():
+        try:
+            n, e = (float(x) for x in v.split(","))
+        except ValueError:
+            raise ConfigError(f"--geofence-polygon: {v!r} is not NORTH,EAST (metres)") from None
+        if not (math.isfinite(n) and math.isfinite(e)):
+            raise ConfigError(f"--geofence-polygon: {v!r} is not finite")
+        out.append((n, e))
+    if len(out) < 3:
+        raise ConfigError("--geofence-polygon needs at least 3 vertices")
+    return tuple(out)
 
 
 def _check(cfg: BridgeConfig) -> None:

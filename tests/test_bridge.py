@@ -280,11 +280,12 @@ def test_estop_is_latched_until_cleared(fleet, tmp_path) -> None:
     assert all(p.mode == HOLD for p in v.track if hold_at + 0.05 < p.tw < t_clear)
 
 
-def test_geofence_stops_the_vehicle_before_it_leaves(fleet, tmp_path) -> None:
+@pytest.mark.parametrize("fence", [("--geofence-circle", "0", "0", "4.0"),
+                                   ("--geofence-polygon", "-4,-4 4,-4 4,4 -4,4")])
+def test_geofence_stops_the_vehicle_before_it_leaves(fleet, tmp_path, fence) -> None:
     with Vehicle(_port(), ROVER, ekf_delay_s=0.5) as v:
         fleet.command(*command_for(1.0, 0.01))
-        proc = start_bridge(fleet, v, tmp_path, "--arm", "--max-speed", "1.5",
-                            "--geofence-circle", "0", "0", "4.0")
+        proc = start_bridge(fleet, v, tmp_path, "--arm", "--max-speed", "1.5", *fence)
         try:
             wait_for(lambda: v.mode == HOLD, 25, "HOLD at the geofence", proc)
             time.sleep(2.0)  # let it coast to a stop
@@ -469,3 +470,21 @@ def test_the_robots_last_sample_ends_the_bridge_with_the_vehicle_in_hold(fleet, 
     assert code == 0, out
     assert v.first_mode_after(HOLD, t_last) - t_last < 0.5
     assert fleet.statuses[-1]["state"] == "done"
+
+
+def test_a_fleet_at_another_time_scale_is_refused(fleet, tmp_path) -> None:
+    from net.wire import Go
+
+    with Vehicle(_port(), ROVER, ekf_delay_s=0.3) as v:
+        fleet.command(*command_for(0.5, 0.2))
+        proc = start_bridge(fleet, v, tmp_path, "--arm")
+        try:
+            wait_for(lambda: len(v.accepted()) > 5, 20, "driving", proc)
+            t_go = time.time()
+            fleet.session.put(fleet.keys.clock(1), Go(robot=1, clock="realtime",
+                                                      t0_wall=t_go, time_scale=3.0).to_wire())
+            code = proc.wait(10)
+        finally:
+            out = finish(proc)
+    assert code == 1 and "time_scale 3" in out, out
+    assert v.first_mode_after(HOLD, t_go) - t_go < 0.5
