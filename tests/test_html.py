@@ -139,8 +139,10 @@ def test_reference_run_page_says_it_has_no_network(tmp_path: Path) -> None:
     cfg = write_config(tmp_path, "paper-case1-eq17", scenario={"duration_s": 2.0})
     out = tmp_path / "ref"
     assert main(["reference", str(cfg), "--out", str(out)]) == 0
+    from nhfleet.report import write_report
     from nhfleet.report.html import write_run_html
 
+    write_report(out)
     text = write_run_html(out, animation=False).read_text()
     assert "a reference run has no network" in text and "<h2>Animation</h2>" not in text
     # law (17): consensus on z1, z4, z5 at the averages of Eq. (20), checked afresh

@@ -196,7 +196,11 @@ def _scenario_section(run: RunData) -> str:
 
 def write_run_html(run_dir: str | Path, animation: bool = True, fps: float = 8.0,
                    frames: int = 90) -> Path:
-    """Write ``DIR/report.html`` (and the figures and ``report.md`` it shows).
+    """Write ``DIR/report.html`` around the figures that ``nhfleet report`` drew.
+
+    Call :func:`nhfleet.report.single.write_report` first (``nhfleet report DIR --html``
+    does): the page embeds the PNGs it wrote and the same tables as its ``report.md``; a
+    figure that is not there is left out.
 
     Parameters
     ----------
@@ -213,9 +217,6 @@ def write_run_html(run_dir: str | Path, animation: bool = True, fps: float = 8.0
     Path
         The page.
     """
-    from nhfleet.report.single import write_report
-
-    write_report(run_dir)  # the PNGs and report.md: the page shows the same
     run = load_run(run_dir)
     figures = [f for f in ("z_profiles.png", "paths.png", "actuation.png")
                if (run.path / f).is_file()]

@@ -76,11 +76,9 @@ def add_report_arguments(p: argparse.ArgumentParser) -> None:
 
 def report_main(args: argparse.Namespace) -> int:
     """Run ``nhfleet report``; a missing run directory is exit code 2 (:mod:`nhfleet.cli`)."""
+    print(f"wrote {write_report(args.run_dir)}")
     if getattr(args, "html", False):
         from nhfleet.report.html import write_run_html  # markdown-it only for the page
 
-        page = write_run_html(args.run_dir)  # the figures and report.md too
-        print(f"wrote {page.with_name('report.md')}\nwrote {page}")
-        return 0
-    print(f"wrote {write_report(args.run_dir)}")
+        print(f"wrote {write_run_html(args.run_dir)}")
     return 0
