@@ -148,6 +148,7 @@ class Bridge:
         self.geofence_stops = 0
         self.overrides = 0
         self.arm_requests = 0
+        self.armed_seen = False  # once armed, a disarm is the pilot's: never re-armed
         self.arm_refusals: list[str] = []
         self.link_losses = 0
         self.stale_ticks = 0  # stream ticks with nothing fresh to send (nothing was sent)
@@ -458,7 +459,15 @@ class Bridge:
                                 f"{self._mode_name()} without the bridge asking: not taking "
                                 "it back")
                 self.stream_since = None
-            elif self.cfg.arm and not v.armed:
+            elif self.armed_seen and not v.armed:
+                # disarmed by its pilot or its own failsafe: never re-armed by the bridge
+                self.overrides += 1
+                self._set_phase("released", "the vehicle was disarmed without the bridge "
+                                "asking: not arming it again")
+                self.stream_since = None
+            elif v.armed:
+                self.armed_seen = True
+            elif self.cfg.arm:
                 self._arm(now)
 
     @staticmethod
@@ -484,7 +493,9 @@ class Bridge:
             if self._every("mode", RETRY_S, now):
                 self.link.set_mode(self.prof.drive_mode)
             return
-        if self.cfg.arm and not v.armed:
+        if v.armed:
+            self.armed_seen = True
+        elif self.cfg.arm and not self.armed_seen:
             self._arm(now)
         self._set_anchor()
         armed = "armed" if v.armed else "disarmed: arming (--arm)" if self.cfg.arm else (

@@ -413,23 +413,28 @@ def test_without_arm_the_bridge_waits_for_the_operator_and_never_arms(fleet, tmp
     assert "waiting for the vehicle to be armed by its operator" in out
 
 
-def test_a_pilot_taking_over_is_left_alone(fleet, tmp_path) -> None:
+@pytest.mark.parametrize("takeover", ["mode", "disarm"])
+def test_a_pilot_taking_over_is_left_alone(fleet, tmp_path, takeover) -> None:
     with Vehicle(_port(), ROVER, ekf_delay_s=0.3) as v:
         fleet.command(*command_for(0.5, 0.2))
         proc = start_bridge(fleet, v, tmp_path, "--arm")
         try:
-            wait_for(lambda: len(v.accepted()) > 10, 20, "driving", proc)
+            wait_for(lambda: v.armed and len(v.accepted()) > 10, 20, "driving", proc)
             t_manual = time.time()
-            v._set_mode(vehicles.MANUAL, t_manual)  # the pilot flips to MANUAL
+            if takeover == "mode":
+                v._set_mode(vehicles.MANUAL, t_manual)  # the pilot flips to MANUAL
+            else:
+                v.armed = False  # the pilot disarms it (a switch on the RC)
             wait_for(lambda: fleet.statuses[-1]["phase"] == "released", 4, "released", proc)
             time.sleep(1.5)
         finally:
             out = finish(proc)
-    later = [c for c in v.commands if c.tw > t_manual and c.command == MAV.MAV_CMD_DO_SET_MODE
-             and c.params[1] == float(GUIDED)]
-    assert not later, out  # never took GUIDED back
+    later = [c for c in v.commands if c.tw > t_manual and c.command in (
+        MAV.MAV_CMD_DO_SET_MODE, MAV.MAV_CMD_COMPONENT_ARM_DISARM)]
+    assert not later, (later, out)  # never took GUIDED back, never re-armed
     assert not [s for s in v.setpoints if s.tw > t_manual + 1.2]  # and stopped streaming
     assert "without the bridge asking" in out
+    assert not v.armed or takeover == "mode"
 
 
 def test_estop_before_driving_keeps_the_vehicle_still(fleet, tmp_path) -> None:
