@@ -493,3 +493,31 @@ def test_a_fleet_at_another_time_scale_is_refused(fleet, tmp_path) -> None:
             out = finish(proc)
     assert code == 1 and "time_scale 3" in out, out
     assert v.first_mode_after(HOLD, t_go) - t_go < 0.5
+
+
+def test_a_lost_link_leaves_the_vehicle_to_its_own_3s_stop_then_reengages(fleet, tmp_path
+                                                                        ) -> None:
+    with Vehicle(_port(), ROVER, ekf_delay_s=0.3) as v:
+        fleet.command(*command_for(0.8, 0.1))
+        proc = start_bridge(fleet, v, tmp_path, "--arm")
+        try:
+            wait_for(lambda: v.armed and v.track[-1].speed > 0.6, 20, "driving", proc)
+            t_down = time.time()
+            last_sp = v.accepted()[-1].tw
+            v.link_down.set()
+            wait_for(lambda: fleet.statuses[-1]["phase"] == "link-lost", 6, "link-lost", proc)
+            time.sleep(max(0.0, last_sp + 4.7 - time.time()))
+            slow = next(p.speed for p in v.track if p.tw >= last_sp + 4.5)
+            v.link_down.clear()
+            t_up = time.time()
+            wait_for(lambda: any(s.tw > t_up and s.vx > 0 for s in v.accepted()), 10,
+                     "driving again", proc)
+        finally:
+            out = finish(proc)
+    # the vehicle itself: drives on ~3 s, says so, stops (below 0.05 m/s at +4.5 s)
+    said = [t for t, text in v.texts_sent if "target not received last 3secs" in text]
+    assert said and 2.8 < said[0] - last_sp < 3.3, said
+    assert slow < 0.05, slow
+    assert "link-lost" in out and t_down < t_up
+    at_up = next(p for p in v.track if p.tw >= t_up)
+    assert at_up.mode == GUIDED and at_up.armed  # still armed and in GUIDED, as on SITL

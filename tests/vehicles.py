@@ -177,6 +177,8 @@ class Vehicle(threading.Thread):
         self.rogue_sent = 0
         self.stream_start: float | None = None  # px4: continuous setpoints since
         self._quit = threading.Event()
+        #: a radio out of range: nothing sent, everything received dropped
+        self.link_down = threading.Event()
         self.t0 = time.time()
         self.errors: list[str] = []
 
@@ -214,6 +216,11 @@ class Vehicle(threading.Thread):
         try:
             while not self._quit.is_set():
                 now = time.time()
+                if self.link_down.is_set():
+                    self._drain()
+                    self._physics_due(now)
+                    time.sleep(0.002)
+                    continue
                 self._receive(now)
                 if self.kind == ROVER and self.mode == INITIALISING and \
                         now - self.t0 >= self.boot_s:
@@ -247,10 +254,24 @@ class Vehicle(threading.Thread):
         except Exception as exc:  # recorded: a test asserts there is none
             self.errors.append(f"{type(exc).__name__}: {exc}")
 
+    def _drain(self) -> None:
+        """The link is down: what the ground station sends is lost."""
+        while True:
+            try:
+                if self.conn.recv_msg() is None:
+                    return
+            except Exception:
+                return
+
+    def _physics_due(self, now: float) -> None:
+        if not self.track or now - self.track[-1].tw >= self.dt:
+            self._physics(now)
+
     # ------------------------------------------------------------------ sending
     def _text(self, text: str, severity: int = 6) -> None:
         self.texts_sent.append((time.time(), text))
-        self.conn.mav.statustext_send(severity, text.encode()[:50])
+        if not self.link_down.is_set():
+            self.conn.mav.statustext_send(severity, text.encode()[:50])
 
     def _heartbeat(self) -> None:
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
@@ -460,10 +481,13 @@ class Vehicle(threading.Thread):
         self._delay.append((now, want_v))
         while len(self._delay) > 1 and self._delay[1][0] <= now - 0.2:
             self._delay.popleft()
-        v_cmd = self._delay[0][1]
+        # the dead time is the speed controller's; a stop (timeout, HOLD) brakes at once
+        v_cmd = self._delay[0][1] if driving else 0.0
         if abs(v_cmd) < 1e-6:
-            # braking from a zero target: to < 0.05 m/s in ~2 s, never into reverse
-            self.speed *= math.exp(-dt / 0.67)
+            # braking from a zero target, never into reverse: from 1 m/s below 0.05 m/s
+            # 1.55 s after the stop (SITL: at +4.5 s of the last setpoint, the stop at 2.9 s;
+            # "about 2 s" after a zero setpoint)
+            self.speed *= math.exp(-dt / 0.45)
             self.accel = 0.0
         else:
             zeta, wn = 0.375, 1.88
