@@ -315,6 +315,26 @@ def test_secured_stack_tls_and_access_control_in_every_container(
     assert_bit_identical(run_dir, host_case1)
 
 
+def test_up_reports_late_periods_as_the_launcher_does(engine: Engine, tmp_path: Path) -> None:
+    """``--up`` ends with the launcher's summary lines and, for a realtime run that could
+    not keep up (here 25x the wall clock), the launcher's late-periods warning."""
+    from nhfleet.launcher import _late_warning
+
+    path = tmp_path / "fast.json"
+    up = subprocess.run([*NHFLEET, "compose", str(CASE1), "--out", str(path), "--image",
+                         engine.image, "--clock", "realtime", "--time-scale", "25",
+                         "--duration", "10", "--up"],
+                        capture_output=True, text=True, cwd=REPO, timeout=300)
+    run_dir = Path(json.loads(path.read_text())["x-nhfleet"]["run_dir"])
+    assert f"the run landed in {run_dir}" in up.stdout, up.stdout + up.stderr
+    assert "wrote " in up.stdout and "trajectory.npz and summary.json" in up.stdout
+    expected = _late_warning(read_summary(run_dir), 25.0)
+    if expected is None:  # it kept up after all: then no warning either
+        assert "warning" not in up.stderr, up.stderr
+    else:
+        assert expected.replace("nhfleet run:", "nhfleet compose:") in up.stderr, up.stderr
+
+
 def test_an_absent_image_is_never_pulled(engine: Engine, tmp_path: Path) -> None:
     path, doc = _write(tmp_path, "absent.json", CASE1, "nhfleet:absent-" + os.urandom(4).hex(),
                        "--no-build")
