@@ -160,6 +160,11 @@ def compose_file(
         is refused there and the emulator falls back to ``nice -5``.
     """
     scenario, rc = resolve_run(args)
+    if scenario.raw.get("bridge"):
+        raise ConfigError("[[bridge]] tables: nhfleet compose writes no MAVLink bridge "
+                          "services (a bridge needs its vehicle's link, a serial port or "
+                          "UDP, on its host); run the bridged robots with `nhfleet run "
+                          "CONFIG --robots LIST --connect ...` on the vehicles' host")
     base = out.resolve().parent
 
     def host_path(path: str | Path) -> str:

@@ -210,9 +210,10 @@ def _restart_service(fleet: Fleet, name: str, code: int, restarts: dict[str, int
 
 
 def _start_bridges(fleet: Fleet, scenario: Any, common: list[str], out: Path,
-                   clock: str) -> None:
+                   clock: str, robots: list[int] | None = None) -> None:
     """One MAVLink bridge process per ``[[bridge]]`` table (``bridge.process``), each with
-    its .tlog in the run directory."""
+    its .tlog in the run directory; only those of ``robots`` if given (a split fleet's part
+    runs the bridges of its own agents)."""
     from net.config.bridge import load_bridges
 
     bridges = load_bridges(scenario)
@@ -220,6 +221,8 @@ def _start_bridges(fleet: Fleet, scenario: Any, common: list[str], out: Path,
         raise ConfigError("[[bridge]] tables drive vehicles on the wall clock: run with "
                           "--clock realtime (or [runtime] clock = \"realtime\")")
     for b in bridges:
+        if robots is not None and b.robot not in robots:
+            continue
         fleet.start(f"bridge-{b.robot}", ["-m", FLEET["bridge"].module, *common, "--robot",
                                           str(b.robot), "--tlog",
                                           str(out / f"bridge-{b.robot}.tlog")])
@@ -692,6 +695,8 @@ def run_split(args: argparse.Namespace) -> int:
             for i in robots:
                 fleet.start(f"agent-{i}", ["-m", FLEET["agent"].module, *common,
                                            "--robot", str(i)])
+            # a vehicle's MAVLink bridge runs beside its agent
+            _start_bridges(fleet, scenario, common, out, rc.clock, robots)
         keys = Keys(rc.prefix)
         progress = _Progress(keys)
         conf = zenoh_config("client", connect, config_file=rc.zenoh_config)
