@@ -9,7 +9,8 @@ TCP only. Every part is started with ``nhfleet run --only`` / ``--robots``:
 * a second router on host 4, meshed with the first (each connects to the other), its
   agents connected to it: paper Case 2 realtime converges with a complete recording.
 
-Needs root and iproute2 (``ip netns``); skipped with the reason otherwise.
+Needs root and iproute2 (``ip netns``); skipped with the reason otherwise. The same parts
+on loopback (no root needed) must match a whole run too.
 """
 
 from __future__ import annotations
@@ -206,3 +207,44 @@ def test_two_meshed_routers_realtime_converges(hosts: Hosts, tmp_path: Path) -> 
     assert end < 0.05 * start, (start, end)
     print(f"\nCase 2 realtime, two meshed routers over 4 namespaces: {wall:.1f} s wall; "
           f"|z| {start:.2f} -> {end:.2e}")
+
+
+def test_parts_on_loopback_match_the_whole_run(tmp_path: Path) -> None:
+    """The split flags without namespaces (no root needed): four parts of one fleet, each a
+    `nhfleet run`, on loopback; lockstep bit-identical to the whole fleet in one run; bad
+    --only/--robots refused with the fix."""
+    from runtime_helpers import NHFLEET, free_port, run_fleet
+
+    from agents.errors import ConfigError
+    from nhfleet.launcher import parse_only
+
+    assert parse_only(None, "1-2") == {"agents"}
+    assert parse_only("router,agents", "3-4") == {"router", "agents"}
+    with pytest.raises(ConfigError, match="subset of router,emulator,recorder,agents"):
+        parse_only("router,bogus", None)
+    with pytest.raises(ConfigError, match="add agents to --only"):
+        parse_only("router", "1-2")
+
+    whole = tmp_path / "whole"
+    res = run_fleet(CASE1, whole, "--duration", "2", "--quiet", tag="whole")
+    assert res.returncode == 0, res.stderr
+    port, prefix = free_port(), f"nhtest/parts-{uuid.uuid4().hex[:8]}"
+    router = f"tcp/127.0.0.1:{port}"
+    common = ["--duration", "2", "--prefix", prefix, "--quiet"]
+    parts = {
+        "router": ["--only", "router", "--listen", router],
+        "core": ["--only", "emulator,recorder", "--connect", router],
+        "agents-1-2": ["--robots", "1-2", "--connect", router],
+        "agents-3-4": ["--robots", "3-4", "--connect", router],
+    }
+    procs = {}
+    for name, flags in parts.items():
+        with open(tmp_path / f"{name}.log", "wb") as log:
+            procs[name] = subprocess.Popen(
+                [*NHFLEET, "run", str(CASE1), "--out", str(tmp_path / name), *flags, *common],
+                stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=REPO)
+    _finish(procs, tmp_path, prefix, timeout=120)
+    a, b = read_trajectory(tmp_path / "core"), read_trajectory(whole)
+    for key in sorted(set(b) - WALL_ARRAYS):
+        assert a[key].tobytes() == b[key].tobytes(), key
+    assert "has ended; exiting" in (tmp_path / "router" / "logs" / "router.log").read_text()
