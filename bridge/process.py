@@ -149,6 +149,8 @@ class Bridge:
         self.overrides = 0
         self.arm_requests = 0
         self.armed_seen = False  # once armed, a disarm is the pilot's: never re-armed
+        self._arm_sent_at = math.inf
+        self._armed_at = -math.inf  # when the bridge learnt it was armed (ACK or HEARTBEAT)
         self.arm_refusals: list[str] = []
         self.link_losses = 0
         self.stale_ticks = 0  # stream ticks with nothing fresh to send (nothing was sent)
@@ -459,15 +461,15 @@ class Bridge:
                                 f"{self._mode_name()} without the bridge asking: not taking "
                                 "it back")
                 self.stream_since = None
-            elif self.armed_seen and not v.armed:
+            elif self.armed_seen and not v.armed and (v.heartbeat_tw or 0.0) > self._armed_at:
                 # disarmed by its pilot or its own failsafe: never re-armed by the bridge
                 self.overrides += 1
                 self._set_phase("released", "the vehicle was disarmed without the bridge "
                                 "asking: not arming it again")
                 self.stream_since = None
             elif v.armed:
-                self.armed_seen = True
-            elif self.cfg.arm:
+                self.armed_seen, self._armed_at = True, v.heartbeat_tw or now
+            elif self.cfg.arm and not self.armed_seen:
                 self._arm(now)
 
     @staticmethod
@@ -494,7 +496,7 @@ class Bridge:
                 self.link.set_mode(self.prof.drive_mode)
             return
         if v.armed:
-            self.armed_seen = True
+            self.armed_seen, self._armed_at = True, v.heartbeat_tw or now
         elif self.cfg.arm and not self.armed_seen:
             self._arm(now)
         self._set_anchor()
@@ -503,8 +505,15 @@ class Bridge:
         self._set_phase("driving", f"{self._mode_name()}, {armed}")
 
     def _arm(self, now: float) -> None:
+        """Ask to arm every 2 s until it is accepted; once the vehicle accepted (its ACK
+        comes before the HEARTBEAT that shows it armed), never again."""
+        ack = self.link.view.acks.get(mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
+        if ack is not None and ack[0] == mavlink.MAV_RESULT_ACCEPTED and \
+                ack[1] >= self._arm_sent_at:
+            self.armed_seen, self._armed_at = True, ack[1]
+            return
         if self._every("arm", 2.0, now):
-            ack = self.link.view.acks.get(mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
+            self._arm_sent_at = now
             if ack is not None and ack[0] != mavlink.MAV_RESULT_ACCEPTED and \
                     ack[1] > now - 2.5:
                 texts = [t for tw, t in self.link.view.texts if tw > now - 3.0]

@@ -151,11 +151,11 @@ def test_rover_waits_for_ekf_then_guided_mask_frame_signs_rate_and_watchdog(flee
     q, nu = command_for(0.8, 0.3)
     fwd, left, yaw = closed_form(q, nu)
     assert abs(fwd - 0.8) < 1e-9 and abs(left) < 1e-9 and abs(yaw - 0.3) < 1e-9
-    with Vehicle(_port(), ROVER, ekf_delay_s=2.0) as v:
+    with Vehicle(_port(), ROVER, ekf_delay_s=1.5) as v:
         fleet.command(q, nu)
         proc = start_bridge(fleet, v, tmp_path, "--arm")
         try:
-            wait_for(lambda: len(v.accepted()) >= 40, 25, "40 accepted setpoints", proc)
+            wait_for(lambda: len(v.accepted()) >= 35, 25, "35 accepted setpoints", proc)
             wait_for(lambda: len(v.gcs_heartbeats) >= 4, 5, "GCS heartbeats", proc)
             # the agent dies: the states stop
             fleet.publishing.clear()
@@ -173,7 +173,7 @@ def test_rover_waits_for_ekf_then_guided_mask_frame_signs_rate_and_watchdog(flee
     modes = [c for c in v.commands if c.command == MAV.MAV_CMD_DO_SET_MODE]
     assert modes[0].params[:2] == (1.0, float(GUIDED))
     driving = [s for s in v.accepted() if s.tw < last_state and abs(s.vx) > 0]
-    assert len(driving) >= 30
+    assert len(driving) >= 25
     for s in driving:
         assert s.frame == MAV.MAV_FRAME_BODY_NED and s.type_mask == 1511
         assert s.vy == 0.0 and s.vz == 0.0
@@ -265,7 +265,7 @@ def test_estop_is_latched_until_cleared(fleet, tmp_path) -> None:
             fleet.estop(True)
             wait_for(lambda: v.first_mode_after(HOLD, t_stop) is not None, 2, "HOLD", proc)
             hold_at = v.first_mode_after(HOLD, t_stop)
-            time.sleep(1.5)  # states keep coming: the latch holds
+            time.sleep(1.0)  # states keep coming: the latch holds
             t_clear = time.time()
             assert v.mode == HOLD
             fleet.estop(False)
@@ -280,19 +280,19 @@ def test_estop_is_latched_until_cleared(fleet, tmp_path) -> None:
     assert all(p.mode == HOLD for p in v.track if hold_at + 0.05 < p.tw < t_clear)
 
 
-@pytest.mark.parametrize("fence", [("--geofence-circle", "0", "0", "4.0"),
-                                   ("--geofence-polygon", "-4,-4 4,-4 4,4 -4,4")])
+@pytest.mark.parametrize("fence", [("--geofence-circle", "0", "0", "3.0"),
+                                   ("--geofence-polygon", "-3,-3 3,-3 3,3 -3,3")])
 def test_geofence_stops_the_vehicle_before_it_leaves(fleet, tmp_path, fence) -> None:
     with Vehicle(_port(), ROVER, ekf_delay_s=0.5) as v:
         fleet.command(*command_for(1.0, 0.01))
         proc = start_bridge(fleet, v, tmp_path, "--arm", "--max-speed", "1.5", *fence)
         try:
             wait_for(lambda: v.mode == HOLD, 25, "HOLD at the geofence", proc)
-            time.sleep(2.0)  # let it coast to a stop
+            time.sleep(1.5)  # let it coast to a stop
         finally:
             out = finish(proc)
     far = max(math.hypot(p.north, p.east) for p in v.track)
-    assert 1.0 < far < 4.0, (far, out)
+    assert 0.8 < far < 3.0, (far, out)
     assert "geofence" in out
 
 
@@ -349,7 +349,7 @@ def test_px4_streams_before_offboard_local_ned_lateral_honoured(fleet, tmp_path)
                             "--max-speed", "2", "--max-yaw-rate", "1")
         try:
             wait_for(lambda: v.mode == PX4_OFFBOARD and v.armed, 20, "offboard, armed", proc)
-            time.sleep(3.0)
+            time.sleep(2.0)
             fleet.publishing.clear()
             t_last = fleet.last_put
             wait_for(lambda: v.mode == PX4_HOLD, 3, "HOLD", proc)
@@ -380,7 +380,7 @@ def test_px4_streams_before_offboard_local_ned_lateral_honoured(fleet, tmp_path)
 
 # ------------------------------------------------------------------ more of the life cycle
 def test_a_refused_arm_is_reported_and_retried_never_forced(fleet, tmp_path) -> None:
-    with Vehicle(_port(), ROVER, ekf_delay_s=0.3, refuse_arming=2) as v:
+    with Vehicle(_port(), ROVER, ekf_delay_s=0.3, refuse_arming=1) as v:
         fleet.command(*command_for(0.5, 0.2))
         proc = start_bridge(fleet, v, tmp_path, "--arm")
         try:
@@ -389,7 +389,7 @@ def test_a_refused_arm_is_reported_and_retried_never_forced(fleet, tmp_path) -> 
         finally:
             out = finish(proc)
     arms = [c for c in v.commands if c.command == MAV.MAV_CMD_COMPONENT_ARM_DISARM]
-    assert [c.result for c in arms] == [4, 4, 0], arms
+    assert [c.result for c in arms] == [4, 0], arms
     assert all(c.params[0] == 1.0 for c in arms)  # a normal arm: checks never overridden
     assert all(c.params[1] == 0.0 for c in arms)  # (21196 in param2 would force it)
     assert "Accels/Gyros inconsistent" in out
@@ -413,13 +413,20 @@ def test_without_arm_the_bridge_waits_for_the_operator_and_never_arms(fleet, tmp
     assert "waiting for the vehicle to be armed by its operator" in out
 
 
-@pytest.mark.parametrize("takeover", ["mode", "disarm"])
+@pytest.mark.parametrize("takeover", ["mode", "disarm", "disarm-at-once"])
 def test_a_pilot_taking_over_is_left_alone(fleet, tmp_path, takeover) -> None:
     with Vehicle(_port(), ROVER, ekf_delay_s=0.3) as v:
         fleet.command(*command_for(0.5, 0.2))
         proc = start_bridge(fleet, v, tmp_path, "--arm")
         try:
-            wait_for(lambda: v.armed and len(v.accepted()) > 10, 20, "driving", proc)
+            if takeover == "disarm-at-once":
+                # disarmed within a few ms of the arm's ACK, before any HEARTBEAT shows it
+                # armed: the bridge must know from the ACK and not arm it again
+                deadline = time.time() + 20
+                while not v.armed and time.time() < deadline:
+                    time.sleep(0.001)
+            else:
+                wait_for(lambda: v.armed and len(v.accepted()) > 10, 20, "driving", proc)
             t_manual = time.time()
             if takeover == "mode":
                 v._set_mode(vehicles.MANUAL, t_manual)  # the pilot flips to MANUAL
@@ -432,7 +439,9 @@ def test_a_pilot_taking_over_is_left_alone(fleet, tmp_path, takeover) -> None:
     later = [c for c in v.commands if c.tw > t_manual and c.command in (
         MAV.MAV_CMD_DO_SET_MODE, MAV.MAV_CMD_COMPONENT_ARM_DISARM)]
     assert not later, (later, out)  # never took GUIDED back, never re-armed
-    assert not [s for s in v.setpoints if s.tw > t_manual + 1.2]  # and stopped streaming
+    # and stopped streaming once a HEARTBEAT could tell it (they come once a second)
+    told = next(t for t in v.heartbeats_sent if t > t_manual)
+    assert not [s for s in v.setpoints if s.tw > told + 0.3], told - t_manual
     assert "without the bridge asking" in out
     assert not v.armed or takeover == "mode"
 

@@ -170,6 +170,7 @@ class Vehicle(threading.Thread):
         self.track: list[TrackPoint] = []
         self.texts_sent: list[tuple[float, str]] = []
         self.gcs_heartbeats: list[float] = []
+        self.heartbeats_sent: list[float] = []
         self.intervals: dict[int, float] = {32: 0.25, 30: 0.25}  # msg id -> s
         self.modes: list[tuple[float, int]] = []
         self.rejected = 0  # incoming messages refused for their signature
@@ -283,6 +284,7 @@ class Vehicle(threading.Thread):
             mavlink.MAV_AUTOPILOT_PX4
         self.conn.mav.heartbeat_send(mavlink.MAV_TYPE_GROUND_ROVER, autopilot, base,
                                      self.mode, state)
+        self.heartbeats_sent.append(time.time())
 
     def _sys_status(self) -> None:
         prearm = mavlink.MAV_SYS_STATUS_PREARM_CHECK
