@@ -45,7 +45,7 @@ from net.config.bridge import bridge_of
 from net.config.runtime import RuntimeConfig, add_run_arguments, resolve_run
 from net.config.scenario import Scenario
 from net.lifecycle import StopFlag, process_main, wait_until
-from net.lockstep import Gate
+from net.lockstep import TIME_EPS, Gate
 from net.scheduling import yield_cpu
 from net.session import Mail, Mailbox, open_session, put_options, state_publisher_options
 from net.wire import (
@@ -150,7 +150,7 @@ class Agent:
             foh_horizon=2.0 * rc.period_s + 2.0 * rc.network.jitter_s,
         )
         self.K = rc.steps(scenario.duration)
-        self.mail = Mailbox()
+        self.mail = Mailbox(wakes=self._wakes)
         self.gate = Gate()
         self.started = False
         self.go: Go | None = None
@@ -302,6 +302,17 @@ class Agent:
 
         wait_until(cond, timeout, what, self.stop, pump, who=f"robot {self.robot}",
                    stopped=stopped)
+
+    def _wakes(self, key: str) -> bool:
+        """Whether a message on ``key`` wakes the agent (a Zenoh thread asks, see Mailbox).
+
+        A running lockstep agent waits for its grant, which the emulator sends after the
+        deliveries it announces: those need not wake it one by one (three or four wake-ups
+        a period saved), unless the grant is in and only deliveries are missing.
+        """
+        if not self.running or self.rc.clock != "lockstep" or "/inbox/" not in key:
+            return True
+        return self.gate.t >= self.core.t - TIME_EPS
 
     def _granted(self, t: float) -> bool:
         received = {j: link.received for j, link in self.core.links.items()}

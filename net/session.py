@@ -19,8 +19,9 @@ from __future__ import annotations
 
 import json
 import queue
+import threading
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -191,25 +192,37 @@ class Mailbox:
     :meth:`drain`.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, wakes: Callable[[str], bool] | None = None) -> None:
         self._items: queue.SimpleQueue[Mail] = queue.SimpleQueue()
+        #: with ``wakes``: an item whose key it refuses waits quietly for the next one it
+        #: accepts (or the owner's timeout) instead of waking a :meth:`get` (a wake-up
+        #: costs tens of microseconds of CPU here; a lockstep agent needs only its grant)
+        self._wakes = wakes
+        self._bell = threading.Event()
 
     def __call__(self, sample: zenoh.Sample) -> None:
         """Subscriber callback: copy the key and payload out and return at once."""
-        self._items.put(Mail(str(sample.key_expr), sample.payload.to_bytes(), time.time()))
+        self._put(Mail(str(sample.key_expr), sample.payload.to_bytes(), time.time()))
 
     def liveliness(self, sample: zenoh.Sample) -> None:
         """Liveliness-subscriber callback: a token appeared (+1) or went away (-1)."""
         alive = 1 if sample.kind == zenoh.SampleKind.PUT else -1
-        self._items.put(Mail(str(sample.key_expr), b"", time.time(), alive))
+        self._put(Mail(str(sample.key_expr), b"", time.time(), alive))
 
     def put(self, mail: Mail) -> None:
         """Queue an item by hand (a test, or a process feeding itself)."""
+        self._put(mail)
+
+    def _put(self, mail: Mail) -> None:
         self._items.put(mail)
+        if self._wakes is not None and (mail.alive or self._wakes(mail.key)):
+            self._bell.set()
 
     def get(self, timeout: float | None = None) -> Mail | None:
         """Next item, or None after ``timeout`` s (``0``: do not wait)."""
         try:
+            if self._wakes is not None:
+                return self._get_rung(timeout)
             if timeout is None:
                 return self._items.get()
             if timeout <= 0:
@@ -217,6 +230,19 @@ class Mailbox:
             return self._items.get(timeout=timeout)
         except queue.Empty:
             return None
+
+    def _get_rung(self, timeout: float | None) -> Mail:
+        """:meth:`get` when only some keys wake: an item at once, else wait for the bell."""
+        try:
+            return self._items.get_nowait()
+        except queue.Empty:
+            pass
+        if timeout is None or timeout > 0:
+            # the bell may ring between the look above and this wait: it stays set, so
+            # the wait returns at once; it is cleared only before the queue is looked at
+            if self._bell.wait(timeout):
+                self._bell.clear()
+        return self._items.get_nowait()
 
     def backlog(self) -> int:
         """Items waiting (approximate, as :meth:`queue.SimpleQueue.qsize`)."""
