@@ -1,0 +1,52 @@
+"""``net.session.Mailbox``: what wakes its owner, and that nothing queued is ever lost."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from net.session import Mail, Mailbox
+
+
+def _mail(key: str) -> Mail:
+    return Mail(key, b"x", time.time())
+
+
+def test_a_plain_mailbox_wakes_on_every_item() -> None:
+    box = Mailbox()
+    threading.Timer(0.05, box.put, args=(_mail("a/inbox/1"),)).start()
+    t0 = time.perf_counter()
+    assert box.get(timeout=2.0).key == "a/inbox/1"
+    assert time.perf_counter() - t0 < 1.5
+
+
+def test_items_it_refuses_wait_quietly_for_one_it_accepts() -> None:
+    box = Mailbox(wakes=lambda key: "/inbox/" not in key)
+    # queued before the owner looks: returned at once, waking or not
+    box.put(_mail("a/inbox/1"))
+    assert box.get(timeout=2.0).key == "a/inbox/1"
+    # arriving while the owner waits: a delivery does not end the wait ...
+    threading.Timer(0.05, box.put, args=(_mail("a/inbox/2"),)).start()
+    t0 = time.perf_counter()
+    assert box.get(timeout=0.4).key == "a/inbox/2"  # found when the wait times out
+    assert time.perf_counter() - t0 >= 0.35
+    # ... a clock message does, and whatever came before it is still there, in order
+    def later() -> None:
+        box.put(_mail("a/inbox/3"))
+        box.put(_mail("a/clock"))
+
+    threading.Timer(0.05, later).start()
+    t0 = time.perf_counter()
+    got = [box.get(timeout=2.0).key]
+    assert time.perf_counter() - t0 < 1.5
+    got += [m.key for m in box.drain()]
+    assert got == ["a/inbox/3", "a/clock"]
+    assert box.get(timeout=0) is None and box.backlog() == 0
+
+
+def test_a_liveliness_event_always_wakes() -> None:
+    box = Mailbox(wakes=lambda key: False)
+    threading.Timer(0.05, box.put, args=(Mail("a/alive", b"", time.time(), -1),)).start()
+    t0 = time.perf_counter()
+    assert box.get(timeout=2.0).alive == -1
+    assert time.perf_counter() - t0 < 1.5
