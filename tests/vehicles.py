@@ -6,6 +6,7 @@ Each is a thread serving MAVLink 2 on a pymavlink connection (``tcpin:127.0.0.1:
 SITL serves TCP 5760) and integrating a planar vehicle at 50 Hz. What the notes measured on
 a real ArduRover SITL, and the emulator does:
 
+* it boots when its first client connects (as SITL waits for one on 5760);
 * HEARTBEAT at 1 Hz: type 10 (ground rover), autopilot 3 (PX4: 12), custom mode 16
   (initialising) for ``boot_s``, then MANUAL (0);
 * the EKF: "EKF3 IMU0 origin set" at half of ``ekf_delay_s``, "EKF3 IMU0 is using GPS" and
@@ -180,7 +181,8 @@ class Vehicle(threading.Thread):
         self._quit = threading.Event()
         #: a radio out of range: nothing sent, everything received dropped
         self.link_down = threading.Event()
-        self.t0 = time.time()
+        self.t0 = time.time()  # boot: when the first client connects
+        self.booted: float | None = None
         self.errors: list[str] = []
 
     # ------------------------------------------------------------------ life cycle
@@ -217,6 +219,15 @@ class Vehicle(threading.Thread):
         try:
             while not self._quit.is_set():
                 now = time.time()
+                if self.booted is None:
+                    # SITL waits for its first client on 5760 before it boots: so does this
+                    self.conn.recv_msg()
+                    if self.conn.port is None:
+                        self.t0 = now
+                        time.sleep(0.005)
+                        continue
+                    self.booted = self.t0 = now
+                    next_step = now
                 if self.link_down.is_set():
                     self._drain()
                     self._physics_due(now)
