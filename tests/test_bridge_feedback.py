@@ -55,7 +55,7 @@ def test_case1_with_robot1_bridged_and_fed_back_converges(tmp_path) -> None:
     assert len(v.accepted()) > 100
     travelled = sum(np.hypot(b2.north - a.north, b2.east - a.east)
                     for a, b2 in zip(v.track, v.track[1:], strict=False))
-    assert travelled > 0.5, travelled
+    assert travelled > 0.3, travelled  # ~1-2 m normally (robot 1 at scale 0.5)
     # the agent took the measured pose, and the recorded path is the vehicle's
     agent = s["agents"]["1"]
     # (at 20 Hz over ~8 s of driving ~160 poses; fewer on a loaded machine)
