@@ -213,8 +213,13 @@ def compose_file(
         common[common.index("--zenoh-config") + 1] = ZENOH_CONFIG_IN_CONTAINER
 
     dockerfile = _REPO / "docker" / "Dockerfile"
+    # the build arguments come from the environment of `docker compose` (its interpolation):
+    # NHFLEET_BASE_IMAGE for a base other than the official image (offline: a local one),
+    # EXTRA_CA_CERTS for a proxy's CA; both unset, the Dockerfile's defaults
     build_section = ({"context": host_path(_REPO),
-                      "dockerfile": str(dockerfile.relative_to(_REPO))}
+                      "dockerfile": str(dockerfile.relative_to(_REPO)),
+                      "args": {"BASE_IMAGE": "${NHFLEET_BASE_IMAGE:-python:3.11-slim}",
+                               "EXTRA_CA_CERTS": "${EXTRA_CA_CERTS:-}"}}
                      if build and dockerfile.is_file() else None)
 
     def service(command: list[str], volumes: tuple[str, ...] = (), **extra: Any) -> dict:
