@@ -430,8 +430,8 @@ def test_compose_mounts_the_directory_and_secures_every_service(tmp_path: Path) 
     assert main([*base, "--secure", str(named)]) == 0
     services = json.loads(out.read_text())["services"]
     for name, svc in services.items():
-        cmd = svc["command"]
-        args = build_parser(cmd[1:]).parse_args(cmd[1:])
+        cmd = svc["command"]  # the image's entry point is nhfleet: the sub-command first
+        args = build_parser(cmd).parse_args(cmd)
         assert args.secure == "/fleet/secure", name
         assert any(v.endswith(":/fleet/secure:ro") for v in svc["volumes"]), name
         if name == "router":
