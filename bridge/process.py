@@ -276,7 +276,9 @@ class Bridge:
         return missing
 
     def _request_streams(self, now: float) -> None:
-        """Ask for the messages the bridge reads, again every 5 s while one is missing."""
+        """Ask for the messages the bridge reads at its rates: once (a vehicle streams
+        them at its own default rate already, a few Hz), then every 5 s while one is
+        missing."""
         v = self.link.view
         wanted = {mavlink.MAVLINK_MSG_ID_SYS_STATUS: (1.0, v.prearm_ok is None)}
         if self.prof.uses_ekf_report:
@@ -288,7 +290,8 @@ class Bridge:
             wanted[mavlink.MAVLINK_MSG_ID_ATTITUDE] = (
                 dt, v.attitude_tw is None or now - v.attitude_tw > 1.0)
         for mid, (interval, missing) in wanted.items():
-            if missing and self._every(f"interval-{mid}", 5.0, now):
+            key = f"interval-{mid}"
+            if (missing or key not in self._last_request) and self._every(key, 5.0, now):
                 self.link.message_interval(mid, interval)
 
     # ---------------------------------------------------------------- commands
