@@ -239,6 +239,18 @@ def _report_bridges(fleet: Fleet, failed: list[tuple[str, Any]], said: set[str],
                 f"no longer driven, the fleet goes on (see {fleet.logs / (name + '.log')})")
 
 
+def _shut_down(fleet: Fleet, previous: dict[int, Any]) -> None:
+    """Stop every process in order; a second signal meanwhile kills them at once. Then the
+    signals the run caught are only noted, so that the launcher can still write its report."""
+    try:
+        fleet.stop_all()
+    except (KeyboardInterrupt, _Terminated):  # a second signal: stop waiting
+        for c in fleet.children.values():
+            c.signal(signal.SIGKILL)
+    for sig in previous:
+        signal.signal(sig, _note_signal)
+
+
 def _require_free(endpoint: str) -> None:
     """Refuse to start the embedded router where something already listens."""
     addr = _tcp_address(endpoint)
@@ -545,13 +557,7 @@ def run(args: argparse.Namespace) -> int:
     except RuntimeError as exc:
         print(f"nhfleet run: {exc}", file=sys.stderr, flush=True)
     finally:
-        try:
-            fleet.stop_all()
-        except (KeyboardInterrupt, _Terminated):  # a second signal: stop waiting
-            for c in fleet.children.values():
-                c.signal(signal.SIGKILL)
-        for sig in previous:
-            signal.signal(sig, _note_signal)
+        _shut_down(fleet, previous)
     try:
         code = _report_run(out, fleet, say, time.time() - wall0, rc.time_scale, code)
     finally:
@@ -726,13 +732,7 @@ def run_split(args: argparse.Namespace) -> int:
     except RuntimeError as exc:
         print(f"nhfleet run: {exc}", file=sys.stderr, flush=True)
     finally:
-        try:
-            fleet.stop_all()
-        except (KeyboardInterrupt, _Terminated):
-            for c in fleet.children.values():
-                c.signal(signal.SIGKILL)
-        for sig in previous:
-            signal.signal(sig, _note_signal)
+        _shut_down(fleet, previous)
     try:
         if "recorder" in roles:
             code = _report_run(out, fleet, say, time.time() - wall0, rc.time_scale, code)
