@@ -83,6 +83,8 @@ __all__ = ["BridgeOptions", "Bridge", "add_arguments", "run", "main", "options_o
 
 #: Wall seconds between two status reports.
 STATUS_INTERVAL_S = 1.0
+#: How long a starting bridge waits for the other bridges' latched emergency stop, s.
+ESTOP_QUERY_S = 1.0
 #: Rate of LOCAL_POSITION_NED and ATTITUDE asked for when the bridge needs them, Hz.
 TELEMETRY_HZ = 20.0
 #: A vehicle silent this long is a lost link, s (its own failsafes act: GUIDED stops 3 s
@@ -589,11 +591,31 @@ class Bridge:
             self.session.declare_subscriber(ks.clock(self.robot), self.mail),
             self.session.declare_subscriber(ks.control_stop, self.mail),
             self.session.declare_subscriber(ks.control_estop, self.mail),
+            # the latch outlives the put that engaged it: every bridge answers for it, so
+            # one started (or restarted) later obeys an emergency stop still engaged
+            self.session.declare_queryable(ks.control_estop, self._answer_estop),
             self.session.liveliness().declare_token(ks.bridge_alive(self.robot)),
         ):
+            self._ask_estop()
             code = self._loop()
             time.sleep(0.1)
         return code
+
+    def _answer_estop(self, query: zenoh.Query) -> None:
+        """Queryable: the emergency stop, if this bridge holds it engaged (else no reply)."""
+        if self.estop.engaged:
+            query.reply(self.keys.control_estop,
+                        Estop(engaged=True, reason=self.estop.reason).to_wire())
+
+    def _ask_estop(self) -> None:
+        """At start: take an emergency stop that the fleet's other bridges hold engaged."""
+        try:
+            for reply in self.session.get(self.keys.control_estop, timeout=ESTOP_QUERY_S):
+                if reply.ok is not None:
+                    self._handle(self.keys.control_estop, reply.ok.payload.to_bytes(),
+                                 time.time())
+        except zenoh.ZError as exc:  # no answer is no estop; say why once
+            self._say(f"could not ask for a latched emergency stop: {exc}")
 
     def _loop(self) -> int:
         now = time.time()

@@ -465,6 +465,35 @@ def test_estop_before_driving_keeps_the_vehicle_still(fleet, tmp_path) -> None:
     assert "EMERGENCY STOP: hands off" in out
 
 
+def test_a_bridge_started_after_the_estop_obeys_it(fleet, tmp_path) -> None:
+    """The latch outlives the put that engaged it: a bridge started (or restarted) later
+    asks the running ones and keeps its vehicle still until the estop is cleared."""
+    with Vehicle(_port(), ROVER, ekf_delay_s=0.3) as first, \
+            Vehicle(_port(), ROVER, ekf_delay_s=0.3) as late:
+        a = start_bridge(fleet, first, tmp_path, "--arm")
+        b = None
+        try:
+            wait_for(lambda: fleet.statuses and fleet.statuses[-1]["phase"] == "waiting-fleet",
+                     20, "ready", a)
+            fleet.session.put(fleet.keys.control_estop,
+                              Estop(engaged=True, reason="hands off").to_wire())
+            wait_for(lambda: fleet.statuses[-1]["safety"]["estop_engaged"] is True, 10,
+                     "the estop", a)
+            fleet.command(*command_for(0.5, 0.2))
+            (tmp_path / "late").mkdir()
+            b = start_bridge(fleet, late, tmp_path / "late", "--arm")
+            time.sleep(6.0)  # ready after the EKF delay; without the latch it drives in ~1 s
+            assert not [s for s in late.setpoints if s.vx != 0.0]
+            assert not late.armed
+            # cleared: the late one drives
+            fleet.session.put(fleet.keys.control_estop,
+                              Estop(engaged=False, reason="clear").to_wire())
+            wait_for(lambda: any(s.vx != 0.0 for s in late.setpoints), 20, "driving", b)
+        finally:
+            out = finish(a) + (finish(b) if b is not None else "")
+    assert "EMERGENCY STOP: hands off" in out
+
+
 def test_the_robots_last_sample_ends_the_bridge_with_the_vehicle_in_hold(fleet, tmp_path
                                                                        ) -> None:
     with Vehicle(_port(), ROVER, ekf_delay_s=0.3) as v:
