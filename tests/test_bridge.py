@@ -440,7 +440,10 @@ def test_a_pilot_taking_over_is_left_alone(fleet, tmp_path, takeover) -> None:
         MAV.MAV_CMD_DO_SET_MODE, MAV.MAV_CMD_COMPONENT_ARM_DISARM)]
     assert not later, (later, out)  # never took GUIDED back, never re-armed
     # and stopped streaming once a HEARTBEAT could tell it (they come once a second)
-    told = next(t for t in v.heartbeats_sent if t > t_manual)
+    # (the first HEARTBEAT that shows the takeover: one sent at the very moment of the
+    # switch may still carry the mode or arm state of before)
+    told = next(t for t, mode, armed in v.heartbeats_sent if t > t_manual and (
+        mode == vehicles.MANUAL if takeover == "mode" else not armed))
     assert not [s for s in v.setpoints if s.tw > told + 0.3], told - t_manual
     assert "without the bridge asking" in out
     assert not v.armed or takeover == "mode"

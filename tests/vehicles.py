@@ -171,7 +171,8 @@ class Vehicle(threading.Thread):
         self.track: list[TrackPoint] = []
         self.texts_sent: list[tuple[float, str]] = []
         self.gcs_heartbeats: list[float] = []
-        self.heartbeats_sent: list[float] = []
+        #: (wall time, custom_mode, armed) of every HEARTBEAT sent
+        self.heartbeats_sent: list[tuple[float, int, bool]] = []
         self.intervals: dict[int, float] = {32: 0.25, 30: 0.25}  # msg id -> s
         self.modes: list[tuple[float, int]] = []
         self.rejected = 0  # incoming messages refused for their signature
@@ -293,9 +294,11 @@ class Vehicle(threading.Thread):
             mavlink.MAV_STATE_STANDBY if self.ready else mavlink.MAV_STATE_BOOT)
         autopilot = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA if self.kind == ROVER else \
             mavlink.MAV_AUTOPILOT_PX4
+        mode = self.mode  # read once: a test may flip it from another thread meanwhile
         self.conn.mav.heartbeat_send(mavlink.MAV_TYPE_GROUND_ROVER, autopilot, base,
-                                     self.mode, state)
-        self.heartbeats_sent.append(time.time())
+                                     mode, state)
+        armed = bool(base & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        self.heartbeats_sent.append((time.time(), mode, armed))
 
     def _sys_status(self) -> None:
         prearm = mavlink.MAV_SYS_STATUS_PREARM_CHECK
