@@ -9,7 +9,8 @@ from __future__ import annotations
 import os
 import sys
 
-__all__ = ["yield_cpu", "catch_up_cpu", "claim_cpu", "SHORT_SLICE_NS"]
+__all__ = ["yield_cpu", "yield_cpu_recoverably", "can_leave_idle", "catch_up_cpu", "claim_cpu",
+           "SHORT_SLICE_NS"]
 
 
 def yield_cpu() -> None:
@@ -30,14 +31,44 @@ def yield_cpu() -> None:
             pass
 
 
+def can_leave_idle() -> bool:
+    """Whether this process could come back from ``SCHED_IDLE`` to a normal share.
+
+    Linux lets an unprivileged task leave ``SCHED_IDLE`` only if ``RLIMIT_NICE`` would let
+    it lower its nice value to the current one (the default limit, 0, does not).
+    """
+    try:
+        import resource
+
+        soft, _ = resource.getrlimit(resource.RLIMIT_NICE)
+        nice = os.getpriority(os.PRIO_PROCESS, 0)
+    except (ImportError, AttributeError, OSError, ValueError):
+        return False
+    return os.geteuid() == 0 or soft == resource.RLIM_INFINITY or soft >= 20 - nice
+
+
+def yield_cpu_recoverably() -> str:
+    """:func:`yield_cpu` for a process that must be able to take a share again
+    (:func:`catch_up_cpu`); where it could not come back, nice 19 instead. Returns which."""
+    if can_leave_idle():
+        yield_cpu()
+        return "SCHED_IDLE"
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, 19)
+    except OSError:
+        pass
+    return "nice 19"
+
+
 def catch_up_cpu(behind: bool) -> None:
-    """A process that yields (:func:`yield_cpu`) but must not fall behind for good.
+    """A process that yields (:func:`yield_cpu_recoverably`) but must not fall behind.
 
     ``SCHED_IDLE`` gets only what every normal task leaves: on an overloaded machine
     that can be nothing for minutes, and a recorder's unread samples then pile up in
-    memory (and its journal stops committing). ``behind``: take a normal, lowest-priority
-    share (``SCHED_OTHER``, nice 19: still below every agent's say on a normal machine,
-    but never starved); otherwise yield again. No privilege is needed either way.
+    memory (and its journal stops committing). ``behind``: take a normal share
+    (``SCHED_OTHER``, nice 0 where allowed, else 19: the agents, on ``SCHED_IDLE``, then
+    wait for it); otherwise yield again. Without the privilege to leave ``SCHED_IDLE``
+    this changes nothing, and the process runs at nice 19 throughout.
     """
     try:  # every thread: Zenoh's, which fill the mailbox, as much as the main one
         tids = [int(t) for t in os.listdir("/proc/self/task")]
@@ -47,7 +78,10 @@ def catch_up_cpu(behind: bool) -> None:
         try:
             if behind:
                 os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
-                os.setpriority(os.PRIO_PROCESS, tid, 19)
+                try:
+                    os.setpriority(os.PRIO_PROCESS, tid, 0)
+                except OSError:
+                    os.setpriority(os.PRIO_PROCESS, tid, 19)
             else:
                 os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
         except (AttributeError, OSError):

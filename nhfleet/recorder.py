@@ -79,7 +79,7 @@ from net.config.runtime import (
 )
 from net.config.scenario import Scenario, parse_scenario
 from net.lifecycle import StopFlag, process_main
-from net.scheduling import catch_up_cpu, yield_cpu
+from net.scheduling import catch_up_cpu, yield_cpu_recoverably
 from net.session import Mailbox, open_session, put_options
 from net.wire import Init, Keys, Status, WireError, decode, parse, parse_robot_key, parse_state
 from nhfleet.runfiles import (
@@ -983,7 +983,9 @@ def run(args: argparse.Namespace) -> int:
     stop = StopFlag()
     scenario, rc = resolve_run(args)
     if rc.clock == "realtime":
-        yield_cpu()  # samples are filed by sequence number: the recorder is not time-critical
+        # samples are filed by sequence number: the recorder is not time-critical, but it
+        # must be able to catch up (catch_up_cpu in the loop)
+        yield_cpu_recoverably()
     with open_session(rc.connect, rc.zenoh_config) as session:
         return record(scenario, rc, args.out, session, stop,
                       resume=bool(getattr(args, "resume", False)))
