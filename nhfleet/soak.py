@@ -104,7 +104,7 @@ def _role(cmd: str) -> str:
 def process_table(start: dict[int, tuple[str, dict[str, float]]],
                   end: dict[int, tuple[str, dict[str, float]]], wall: float
                   ) -> list[dict[str, Any]]:
-    """Per process: role, CPU share over the soak, memory at the start and at the end."""
+    """Per process: role, CPU share over ``wall`` s, memory at the start and at the end."""
     rows = []
     for pid, (role, first) in sorted(start.items(), key=lambda kv: kv[1][0]):
         last = end.get(pid, (role, None))[1]
@@ -155,6 +155,10 @@ def run(args: argparse.Namespace) -> int:
     kills: list[dict[str, Any]] = []
     next_kill = t0 + WARMUP_S + args.kill_every
     end: dict[int, tuple[str, dict[str, float]]] = {}
+    # "end" is the end of the run, not of each process: a recorder writing trajectory.npz
+    # and the summary holds its arrays more than once for a moment (a 32-robot, 2-minute
+    # soak: 104-110 MB RSS all run long, 152 MB while writing), which is no growth
+    running_until = t0 + args.minutes * 60.0
     try:
         while proc.poll() is None:
             time.sleep(0.5)
@@ -167,7 +171,8 @@ def run(args: argparse.Namespace) -> int:
                 if warm and pid not in start and (s := _sample(pid)) is not None:
                     start[pid] = (_role(c), s)
             for pid in pids:
-                if pid in start and (s := _sample(pid)) is not None:
+                if pid in start and time.time() < running_until and \
+                        (s := _sample(pid)) is not None:
                     end[pid] = (start[pid][0], s)
             if args.kill_every > 0 and time.time() >= next_kill:
                 agents = [p for p, c in pids.items() if " --robot " in c or " agent " in c]
@@ -190,7 +195,8 @@ def run(args: argparse.Namespace) -> int:
         "malformed": {"emulator": net.get("malformed"), "recorder": rec.get("malformed")},
         "missing_samples": rec.get("missing_samples"),
         "late_periods": rec.get("late_periods"),
-        "processes": process_table(start, end, wall),
+        "processes": process_table(start, end, max(1.0, min(wall, args.minutes * 60.0)
+                                                         - WARMUP_S)),
     }
     (out / "soak.json").write_text(json.dumps(report, indent=2) + "\n")
     print(f"soak: {wall:.0f} s, {len(kills)} kills, {len(report['restarts'])} restarts, "
