@@ -466,10 +466,13 @@ def run(args: argparse.Namespace) -> int:
         say(f"nhfleet run: {scenario.name}, {scenario.n} robots, {rc.clock} clock, "
             f"{rc.hold} hold, period {rc.period_s} s, prefix {rc.prefix}, via {connect[0]}")
         secured = bool(rc.security_dir)  # each connects as its own identity
-        fleet.start("emulator", ["-m", FLEET["emulator"].module, *common,
-                                 *(["--identity", "emulator"] if secured else [])])
-        fleet.start("recorder", ["-m", FLEET["recorder"].module, *common, "--out", str(out),
-                                 *(["--identity", "recorder"] if secured else [])])
+        # the same command lines restart them (--restart), with --resume
+        emulator_argv = ["-m", FLEET["emulator"].module, *common,
+                         *(["--identity", "emulator"] if secured else [])]
+        recorder_argv = ["-m", FLEET["recorder"].module, *common, "--out", str(out),
+                         *(["--identity", "recorder"] if secured else [])]
+        fleet.start("emulator", emulator_argv)
+        fleet.start("recorder", recorder_argv)
         for i in range(1, scenario.n + 1):
             fleet.start(f"agent-{i}", ["-m", FLEET["agent"].module, *common, "--robot", str(i)])
         _start_bridges(fleet, scenario, common, out, rc.clock)
@@ -498,9 +501,7 @@ def run(args: argparse.Namespace) -> int:
                     # carries on from its journal; the samples put meanwhile are gaps
                     if not (args.restart and died not in (0, 3) and _restart_service(
                             fleet, "recorder", died, service_restarts, say,
-                            ["-m", FLEET["recorder"].module, *common, "--out", str(out),
-                             *(["--identity", "recorder"] if secured else []),
-                             "--resume"])):
+                            [*recorder_argv, "--resume"])):
                         break
                     continue
                 recorder.wait(0.1)
@@ -533,9 +534,7 @@ def run(args: argparse.Namespace) -> int:
                 if (args.restart and rc.clock == "realtime" and [n for n, _ in bad] == ["emulator"]
                         and _number(progress.report.get("samples"), 0.0) > 0
                         and _restart_service(fleet, "emulator", bad[0][1], service_restarts,
-                                             say, ["-m", FLEET["emulator"].module, *common,
-                                                   *(["--identity", "emulator"] if secured
-                                                     else []), "--resume"])):
+                                             say, [*emulator_argv, "--resume"])):
                     continue
                 if bad:
                     say(f"nhfleet run: {bad[0][0]} exited with code {bad[0][1]}; stopping "
