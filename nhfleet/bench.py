@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib.metadata
 import json
 import os
 import platform
@@ -165,11 +166,9 @@ def machine() -> dict[str, Any]:
                 break
     except OSError:
         pass
-    try:
-        import zenoh
-
-        zv = getattr(zenoh, "__version__", "")
-    except ImportError:
+    try:  # the module has no __version__; the distribution says which Zenoh ran
+        zv = importlib.metadata.version("eclipse-zenoh")
+    except importlib.metadata.PackageNotFoundError:
         zv = ""
     return {"cpus": os.cpu_count(), "cpu_model": model, "python": platform.python_version(),
             "platform": platform.platform(), "zenoh": zv,

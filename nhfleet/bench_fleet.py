@@ -36,7 +36,7 @@ __all__ = ["fleet_run", "zenoh_round_trip", "emulator_saturation", "messaging_fl
            "PAYLOAD_BYTES"]
 
 #: Size of a payload like a robot's ``state`` message, bytes.
-PAYLOAD_BYTES = 330
+PAYLOAD_BYTES = 330  # about a State sample on the wire (see _state_payload)
 _NHFLEET = [sys.executable, "-m", "nhfleet"]
 
 
@@ -200,12 +200,35 @@ def zenoh_round_trip(count: int = 2000) -> dict[str, Any]:
 
 # ---------------------------------------------------------------------- emulator saturation
 def _sink(port: int, key: str, seconds: float, out: str) -> None:
-    """Count the samples on ``key`` for ``seconds``; write ``[first, last, count]``."""
+    """Count the samples on ``key``; write ``[first, last, count]`` to ``out``.
+
+    Writes ``out + ".ready"`` once subscribed, so the parent starts the driver only then;
+    counts until the stream has been idle for a second after its first sample, or for at
+    most ``seconds`` (a loaded machine may start the emulator late: a fixed window cut the
+    stream off before its first delivery).
+    """
     stamps: list[float] = []
     with _client(port) as session, session.declare_subscriber(
             key, lambda s: stamps.append(time.time())):
-        time.sleep(seconds)
+        Path(out + ".ready").write_text("")
+        deadline = time.time() + seconds
+        while time.time() < deadline:
+            time.sleep(0.1)
+            if stamps and time.time() - stamps[-1] > 1.0:
+                break
     Path(out).write_text(json.dumps([stamps[0], stamps[-1], len(stamps)] if stamps else []))
+
+
+def _start_sink(port: int, key: str, seconds: float, out: Path) -> subprocess.Popen:
+    """Start a :func:`_sink` process and wait until it is subscribed."""
+    sink = subprocess.Popen([sys.executable, "-m", "nhfleet.bench_fleet", "sink",
+                             str(port), key, str(seconds), str(out)])
+    ready = Path(str(out) + ".ready")
+    deadline = time.time() + 30.0
+    while not ready.exists() and sink.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.3)  # the router propagates the subscription's interest
+    return sink
 
 
 def _rate(path: str) -> float | None:
@@ -229,32 +252,29 @@ def emulator_saturation(robots: int = 16, seconds: float = 4.0) -> dict[str, Any
     port = _free_port()
     router = _router(port)
     tmp = Path(tempfile.mkdtemp(prefix="nhbench-"))
-    out: dict[str, Any] = {"robots": robots, "payload_bytes": None}
+    out: dict[str, Any] = {"robots": robots,
+                           "payload_bytes": len(_state_payload(1, 0))}
     try:
         cfg = tmp / "sat.toml"
         cfg.write_text(generate(robots=robots, graph="ring-chords", degree=min(4, robots - 1),
                                 law=22, duration=1000.0, seed=1))
         # raw: driver -> router -> sink, same payload size
         prefix = f"nhbench/{uuid.uuid4().hex[:8]}"
-        sink = subprocess.Popen([sys.executable, "-m", "nhfleet.bench_fleet", "sink",
-                                 str(port), f"{prefix}/raw", str(seconds + 2.5),
-                                 str(tmp / "raw.json")])
-        time.sleep(1.5)
+        sink = _start_sink(port, f"{prefix}/raw", seconds + 30.0, tmp / "raw.json")
         subprocess.run([sys.executable, "-m", "nhfleet.bench_fleet", "drive-raw", str(port),
                         f"{prefix}/raw", str(seconds)], check=True)
-        sink.wait(timeout=30)
+        sink.wait(timeout=60)
         out["raw_msgs_per_s"] = _rate(str(tmp / "raw.json"))
         # the emulator: driver -> router -> emulator -> router -> sink
         prefix = f"nhbench/{uuid.uuid4().hex[:8]}"
         common = [str(cfg), "--connect", f"tcp/127.0.0.1:{port}", "--prefix", prefix]
         emu = subprocess.Popen([*_NHFLEET, "emulator", *common], stdout=subprocess.DEVNULL,
                                stderr=subprocess.DEVNULL)
-        sink = subprocess.Popen([sys.executable, "-m", "nhfleet.bench_fleet", "sink",
-                                 str(port), f"{prefix}/robot/*/inbox/*", str(seconds + 6.0),
-                                 str(tmp / "emu.json")])
+        sink = _start_sink(port, f"{prefix}/robot/*/inbox/*", seconds + 60.0,
+                           tmp / "emu.json")
         subprocess.run([sys.executable, "-m", "nhfleet.bench_fleet", "drive-fleet",
                         str(port), str(cfg), prefix, str(seconds)], check=True, timeout=60)
-        sink.wait(timeout=60)
+        sink.wait(timeout=90)
         emu.kill()
         out["emulator_deliveries_per_s"] = _rate(str(tmp / "emu.json"))
         raw, emu_rate = out["raw_msgs_per_s"], out["emulator_deliveries_per_s"]
