@@ -817,12 +817,6 @@ def run(args: argparse.Namespace) -> int:
     if rc.clock != "realtime":
         raise ConfigError("the bridge drives a vehicle on the wall clock: the fleet must run "
                           "with --clock realtime (or [runtime] clock = \"realtime\")")
-    if rc.security_dir is not None:
-        # `nhfleet secure init` writes no bridge identity yet: as robot-<i> the router's
-        # rules would deny its subscriptions and its bridge/* keys (docs/bridge.md)
-        raise ConfigError("the bridge does not run in a secured fleet yet: `nhfleet secure "
-                          "init` has no bridge identity and access rules (run it without "
-                          "--secure / [runtime] security_dir)")
     opts = options_of(args, scenario)
     with open_session(rc.connect, rc.zenoh_config) as session, \
             Link(opts.config.mavlink, opts.tlog, opts.signing_key) as link:

@@ -13,8 +13,9 @@ prefix) needs to run with Zenoh's own mechanisms, nothing home-made:
 * one Zenoh JSON5 configuration per identity (``<identity>/zenoh.json5``, what
   ``zenoh.Config.from_file`` reads), the router's included.
 
-Identities: ``robot-<i>`` (robot i's agent), ``emulator``, ``recorder``, ``launcher``
-(``nhfleet run``'s own session) and ``operator`` (a person's tool: watch, stop). Files that
+Identities: ``robot-<i>`` (robot i's agent), ``bridge-<i>`` (robot i's MAVLink bridge),
+``emulator``, ``recorder``, ``launcher`` (``nhfleet run``'s own session) and ``operator`` (a
+person's tool: watch, stop, the emergency stop). Files that
 hold a private key or a password are mode 0600. ``nhfleet run --secure DIR`` (or
 ``[runtime] security_dir = DIR``) then runs the fleet with them.
 
@@ -49,6 +50,7 @@ from net.config.runtime import (
     ROUTER_USERS,
     SECURITY_MANIFEST,
     SERVICE_IDENTITIES,
+    bridge_identity,
     load_runtime,
     robot_identity,
     secure_endpoint,
@@ -65,8 +67,10 @@ DEFAULT_HOSTS: tuple[str, ...] = ("localhost", "127.0.0.1")
 
 
 def identities(robots: int) -> list[str]:
-    """Every identity of a fleet of ``robots`` robots: the agents first, then the services."""
-    return [robot_identity(i) for i in range(1, robots + 1)] + list(SERVICE_IDENTITIES)
+    """Every identity of a fleet of ``robots`` robots: the agents, their bridges, then the
+    services."""
+    return ([robot_identity(i) for i in range(1, robots + 1)]
+            + [bridge_identity(i) for i in range(1, robots + 1)] + list(SERVICE_IDENTITIES))
 
 
 def access_control(prefix: str, robots: int) -> dict[str, Any]:
@@ -78,20 +82,27 @@ def access_control(prefix: str, robots: int) -> dict[str, Any]:
     expressions include it. What each identity may do, ``P`` the prefix:
 
     * ``robot-<i>``: put ``P/robot/<i>/state`` and ``/status``; subscribe to and receive
-      ``P/robot/<i>/inbox/*`` and ``/clock``; hold the liveliness token ``P/robot/<i>/alive``.
+      ``P/robot/<i>/inbox/*``, ``/clock`` and its vehicle's ``/bridge/pose`` (the agent's
+      ``--feedback``); hold the liveliness token ``P/robot/<i>/alive``.
+    * ``bridge-<i>``: put ``P/robot/<i>/bridge/status`` and ``/bridge/pose``; subscribe to
+      and receive ``P/robot/<i>/state``, ``/clock``, ``P/control/stop`` and
+      ``P/control/estop``; hold ``P/robot/<i>/bridge/alive``; ask the other bridges for a
+      latched emergency stop and answer them (query, queryable and reply on
+      ``P/control/estop`` only).
     * ``emulator``: put ``P/robot/*/inbox/*``, ``P/robot/*/clock`` and ``P/emulator/*``;
       subscribe to and receive ``P/robot/*/state`` and ``P/control/stop``; hold
       ``P/emulator/alive``; watch the tokens ``P/robot/*/alive`` and ``P/recorder/alive``.
     * ``recorder``: put ``P/recorder/*``; subscribe to and receive ``P/**``; hold
       ``P/recorder/alive``.
-    * ``launcher``, ``operator``: subscribe to and receive ``P/**``; put ``P/control/stop``;
-      query and watch the liveliness tokens of ``P/**`` (the launcher asks before a run
-      whether a fleet holds the prefix).
+    * ``launcher``, ``operator``: subscribe to and receive ``P/**``; put ``P/control/stop``
+      (the operator also ``P/control/estop``); query and watch the liveliness tokens of
+      ``P/**`` (the launcher asks before a run whether a fleet holds the prefix).
     * everyone: learn of the subscribers declared under ``P/**`` (egress
       ``declare_subscriber``): a publisher whose session hears of no subscriber sends
       nothing, so without it no put would leave its session. It carries no payload.
 
-    Nothing else, in particular nothing outside ``P``, and no query or queryable.
+    Nothing else, in particular nothing outside ``P``, and no query or queryable but the
+    bridges' on ``P/control/estop``.
 
     Parameters
     ----------
@@ -121,14 +132,28 @@ def access_control(prefix: str, robots: int) -> dict[str, Any]:
         policies.append({"id": f"{identity}-policy", "rules": [learn, *ids],
                          "subjects": [identity]})
 
+    estop = f"{p}/control/estop"
+    # a starting bridge asks the running ones whether the estop is latched: the query and
+    # its reply on their way in (from a session) and out (to one), shared by every bridge
+    latch = [rule(f"bridges-estop-latch-{flow}", ["query", "declare_queryable", "reply"],
+                  flow, [estop]) for flow in ("ingress", "egress")]
     for i in range(1, robots + 1):
         me, r = robot_identity(i), f"{p}/robot/{i}"
+        heard_by_agent = [f"{r}/inbox/*", f"{r}/clock", f"{r}/bridge/pose"]
         policy(me, [
             rule(f"{me}-put", ["put"], "ingress", [f"{r}/state", f"{r}/status"]),
-            rule(f"{me}-subscribe", ["declare_subscriber"], "ingress",
-                 [f"{r}/inbox/*", f"{r}/clock"]),
-            rule(f"{me}-receive", ["put"], "egress", [f"{r}/inbox/*", f"{r}/clock"]),
+            rule(f"{me}-subscribe", ["declare_subscriber"], "ingress", heard_by_agent),
+            rule(f"{me}-receive", ["put"], "egress", heard_by_agent),
             rule(f"{me}-alive", ["liveliness_token"], "ingress", [f"{r}/alive"]),
+        ])
+        me = bridge_identity(i)
+        heard_by_bridge = [f"{r}/state", f"{r}/clock", f"{p}/control/stop", estop]
+        policy(me, [
+            rule(f"{me}-put", ["put"], "ingress", [f"{r}/bridge/status", f"{r}/bridge/pose"]),
+            rule(f"{me}-subscribe", ["declare_subscriber"], "ingress", heard_by_bridge),
+            rule(f"{me}-receive", ["put"], "egress", heard_by_bridge),
+            rule(f"{me}-alive", ["liveliness_token"], "ingress", [f"{r}/bridge/alive"]),
+            *latch,
         ])
     heard = [f"{p}/robot/*/state", f"{p}/control/stop"]
     watched = [f"{p}/robot/*/alive", f"{p}/recorder/alive"]
@@ -151,7 +176,8 @@ def access_control(prefix: str, robots: int) -> dict[str, Any]:
         policy(who, [
             rule(f"{who}-subscribe", ["declare_subscriber"], "ingress", [f"{p}/**"]),
             rule(f"{who}-receive", ["put"], "egress", [f"{p}/**"]),
-            rule(f"{who}-stop", ["put"], "ingress", [f"{p}/control/stop"]),
+            rule(f"{who}-stop", ["put"], "ingress",
+                 [f"{p}/control/stop", *([estop] if who == "operator" else [])]),
             rule(f"{who}-watch", ["liveliness_query", "declare_liveliness_subscriber"],
                  "ingress", [f"{p}/**"]),
             rule(f"{who}-watch-receive", ["liveliness_token"], "egress", [f"{p}/**"]),
@@ -315,10 +341,14 @@ zenoh.json5; the router (router/zenoh.json5) checks the certificate, the usrpwd 
 Identities: {', '.join(manifest['identities'])}.
   robot-<i>  puts {p}/robot/<i>/state and /status only; receives only its own
              {p}/robot/<i>/inbox/* and /clock; holds the token {p}/robot/<i>/alive
+  bridge-<i> puts {p}/robot/<i>/bridge/status and /pose only; hears robot i's state
+             and clock, the stop and the emergency stop; asks and answers the other
+             bridges for a latched emergency stop; holds {p}/robot/<i>/bridge/alive
   emulator   puts the inboxes, the clocks and {p}/emulator/*; hears the states
   recorder   puts {p}/recorder/*; hears everything of the fleet
   launcher,  hear everything of the fleet, query its liveliness, put
-  operator   {p}/control/stop (operator: for your own tools, e.g. a stock client:
+  operator   {p}/control/stop (the operator also {p}/control/estop: `python -m
+             bridge.estop`; for your own tools, e.g. a stock client:
              zenoh.Config.from_file("{manifest['dir']}/operator/zenoh.json5"))
 
 Keep the directory private: */key.pem, */zenoh.json5 and router/users.txt (mode 0600)

@@ -20,6 +20,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import numpy as np
 import pytest
 import zenoh
@@ -127,8 +128,9 @@ def test_init_writes_certificates_credentials_rules_and_configs(
 
     d, prefix = secure
     manifest = json.loads((d / "fleet.json").read_text())
-    names = [f"robot-{i}" for i in range(1, ROBOTS + 1)] + ["emulator", "recorder",
-                                                             "launcher", "operator"]
+    names = ([f"robot-{i}" for i in range(1, ROBOTS + 1)]
+             + [f"bridge-{i}" for i in range(1, ROBOTS + 1)]
+             + ["emulator", "recorder", "launcher", "operator"])
     assert manifest["prefix"] == prefix and manifest["robots"] == ROBOTS
     assert manifest["identities"] == names
     assert (d / "README.txt").read_text().count("nhfleet run") >= 1
@@ -168,10 +170,11 @@ def test_init_writes_certificates_credentials_rules_and_configs(
     assert json.loads((other / "fleet.json").read_text())["prefix"] == prefix + "-b"
 
 
-def _resolve(argv: list[str]) -> Any:
+def _resolve(argv: list[str], command: str | None = None) -> Any:
     parser = argparse.ArgumentParser()
     add_run_arguments(parser)
     parser.add_argument("--robot", type=int, default=None)
+    parser.set_defaults(command=command)
     return resolve_run(parser.parse_args(argv))
 
 
@@ -185,6 +188,10 @@ def test_the_option_is_validated_and_picks_each_identity(secure: tuple[Path, str
     _, rc = _resolve([str(CASE), "--secure", str(d), "--prefix", prefix,
                       "--identity", "emulator"])
     assert rc.identity == "emulator"
+    _, rc = _resolve([str(CASE), "--secure", str(d), "--prefix", prefix, "--robot", "2"],
+                     command="bridge")  # robot 2's MAVLink bridge is not robot 2's agent
+    assert rc.identity == "bridge-2"
+    assert rc.zenoh_config == str(d.resolve() / "bridge-2" / "zenoh.json5")
     with pytest.raises(ConfigError, match=r"security_dir.*nhfleet secure init"):
         _resolve([str(CASE), "--secure", str(tmp_path / "nothing"), "--prefix", prefix])
     with pytest.raises(ConfigError, match=r"security_dir.*written for prefix"):
@@ -342,6 +349,129 @@ def test_operator_stops_and_launcher_sees_who_is_alive(secure: tuple[Path, str],
         assert seen == [], "a robot may not query the fleet's liveliness"
         for x in (sub, token, stolen):
             x.undeclare()
+
+
+def test_a_bridge_hears_only_its_robot_and_puts_only_its_own_keys(
+        secure: tuple[Path, str], router: int) -> None:
+    d, p = secure
+    with (zenoh.open(_identity(d, "recorder", router)) as recorder,
+          zenoh.open(_identity(d, "bridge-1", router)) as bridge1,
+          zenoh.open(_identity(d, "bridge-1", router)) as listener1,
+          zenoh.open(_identity(d, "bridge-2", router)) as bridge2,
+          zenoh.open(_identity(d, "robot-1", router)) as robot1,
+          zenoh.open(_identity(d, "robot-2", router)) as robot2,
+          zenoh.open(_identity(d, "operator", router)) as operator):
+        everything, heard1, pose_of_1 = _Seen(), _Seen(), _Seen()
+        subs = [recorder.declare_subscriber(f"{p}/**", everything),
+                robot1.declare_subscriber(f"{p}/robot/1/bridge/pose", pose_of_1)]
+        for key in (f"{p}/robot/1/state", f"{p}/robot/2/state", f"{p}/robot/1/inbox/*",
+                    f"{p}/control/estop", f"{p}/robot/*/bridge/*"):
+            # listener1: bridge 1's identity in a session of its own (a session hears
+            # its own puts locally, without the router)
+            subs.append(listener1.declare_subscriber(key, heard1))
+        token = bridge1.liveliness().declare_token(f"{p}/robot/1/bridge/alive")
+        stolen = bridge1.liveliness().declare_token(f"{p}/robot/2/bridge/alive")
+        # bridge 2 answers the latch query, as a running bridge holding the estop does
+        answered = threading.Event()
+
+        def answer(query: zenoh.Query) -> None:
+            answered.set()
+            query.reply(f"{p}/control/estop", b"engaged")
+
+        queryable = bridge2.declare_queryable(f"{p}/control/estop", answer)
+        time.sleep(SETTLE_S)
+        robot1.put(f"{p}/robot/1/state", b"s1")
+        robot2.put(f"{p}/robot/2/state", b"s2")  # robot 2's: not for bridge 1
+        forged = [f"{p}/robot/1/state", f"{p}/robot/1/inbox/2", f"{p}/robot/2/bridge/status",
+                  f"{p}/robot/1/clock", f"{p}/control/stop", f"{p}/control/estop"]
+        for key in forged:
+            bridge1.put(key, b"forged")
+        bridge1.put(f"{p}/robot/1/bridge/status", b"ok")
+        bridge1.put(f"{p}/robot/1/bridge/pose", b"pose")
+        operator.put(f"{p}/control/estop", b"estop")
+        assert heard1.wait_for(f"{p}/robot/1/state"), "the bridge did not hear its robot"
+        assert heard1.wait_for(f"{p}/control/estop"), "the bridge did not hear the estop"
+        assert pose_of_1.wait_for(f"{p}/robot/1/bridge/pose"), "the agent heard no pose"
+        replies = [r for r in bridge1.get(f"{p}/control/estop", timeout=2.0) if r.ok]
+        assert answered.is_set() and [r.ok.payload.to_bytes() for r in replies] == \
+            [b"engaged"]
+        # a robot may not ask for the latch, nor answer it
+        assert not [r for r in robot1.get(f"{p}/control/estop", timeout=1.0) if r.ok]
+        time.sleep(SETTLE_S)
+        with everything.lock:
+            heard = sorted(everything.keys)
+        assert heard == sorted([f"{p}/robot/1/state", f"{p}/robot/2/state",
+                                f"{p}/robot/1/bridge/status", f"{p}/robot/1/bridge/pose",
+                                f"{p}/control/estop"]), heard
+        with heard1.lock:
+            assert sorted(set(heard1.keys)) == [f"{p}/control/estop", f"{p}/robot/1/state"]
+        with everything.lock:  # the estop that arrived is the operator's, not the forged one
+            assert everything.keys.count(f"{p}/control/estop") == 1
+        alive = sorted(str(r.ok.key_expr) for r in
+                       operator.liveliness().get(f"{p}/**", timeout=2.0) if r.ok is not None)
+        assert alive == [f"{p}/robot/1/bridge/alive"]
+        for x in (*subs, token, stolen, queryable):
+            x.undeclare()
+
+
+def test_a_secured_bridge_drives_its_vehicle_and_obeys_the_operators_estop(
+        secure: tuple[Path, str], router: int, tmp_path: Path) -> None:
+    """``nhfleet bridge --secure``: connected as bridge-1 it streams robot 1's commands
+    (published by robot-1) to a vehicle, and ``python -m bridge.estop --secure`` (as
+    operator) stops it."""
+    from test_bridge import command_for, finish, wait_for
+    from vehicles import HOLD, ROVER, Vehicle
+
+    d, p = secure
+    q, nu = command_for(0.6, 0.2)
+    with (zenoh.open(_identity(d, "robot-1", router)) as robot1,
+          zenoh.open(_identity(d, "recorder", router)) as recorder,
+          Vehicle(free_port(), ROVER, ekf_delay_s=0.3) as vehicle):
+        statuses: list[dict[str, Any]] = []
+        sub = recorder.declare_subscriber(
+            f"{p}/robot/1/bridge/status",
+            lambda s: statuses.append(msgpack.unpackb(s.payload.to_bytes())))
+        stop = threading.Event()
+
+        def publish() -> None:
+            seq = 0
+            while not stop.is_set():
+                robot1.put(f"{p}/robot/1/state", State(
+                    robot=1, seq=seq, t=0.02 * seq, z=(0.0,) * 5, q=q, zdot=(0.0,) * 5,
+                    u=(0.0,) * 3, nu=nu, tw=time.time()).to_wire())
+                seq += 1
+                time.sleep(0.02)
+
+        agent = threading.Thread(target=publish, daemon=True)
+        common = [str(CASE), "--secure", str(d), "--prefix", p, "--connect",
+                  f"tcp/127.0.0.1:{router}", "--clock", "realtime"]
+        proc = subprocess.Popen([*NHFLEET, "bridge", *common, "--robot", "1", "--mavlink",
+                                 f"tcp:127.0.0.1:{vehicle.port}", "--arm", "--tlog",
+                                 str(tmp_path / "bridge-1.tlog")], cwd=REPO,
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        try:
+            agent.start()
+            wait_for(lambda: len([s for s in vehicle.accepted() if s.vx > 0]) >= 10, 30,
+                     "10 setpoints driving forward", proc)
+            assert statuses, "the recorder heard no bridge status"
+            put_at = time.time()
+            estop = subprocess.run([sys.executable, "-m", "bridge.estop", *common,
+                                    "--reason", "secured stop"], cwd=REPO,
+                                   capture_output=True, text=True, timeout=60)
+            assert estop.returncode == 0, estop.stderr
+            wait_for(lambda: statuses[-1]["safety"]["estop_engaged"] is True, 10,
+                     "the estop", proc)
+            engaged_at = time.time()
+            time.sleep(0.5)
+        finally:
+            stop.set()
+            agent.join(5)
+            out = finish(proc)
+            sub.undeclare()
+    assert "EMERGENCY STOP: secured stop" in out, out
+    # stopped: nothing but zero velocity once the bridge says it is engaged, and HOLD
+    assert not [s for s in vehicle.setpoints if s.tw > engaged_at and s.vx != 0.0]
+    assert vehicle.first_mode_after(HOLD, put_at) is not None, out
 
 
 # ------------------------------------------------------------------ a whole run

@@ -38,10 +38,10 @@ Security (off unless ``security_dir`` or ``--secure DIR`` is given): ``DIR`` is 
 ``nhfleet secure init`` wrote, a CA, certificates, usrpwd credentials and the router's
 access-control rules for one fleet (its prefix and robots). Every endpoint becomes ``tls/``
 and every process connects with its own identity's Zenoh configuration
-(``DIR/<identity>/zenoh.json5``: ``robot-<i>``, ``emulator``, ``recorder``, ``launcher``,
-``operator``); :func:`resolve_run` puts that file in ``zenoh_config`` and its name in
-``identity``. A relative ``security_dir`` is relative to the working directory, as
-``zenoh_config`` is.
+(``DIR/<identity>/zenoh.json5``: ``robot-<i>``, ``bridge-<i>``, ``emulator``,
+``recorder``, ``launcher``, ``operator``); :func:`resolve_run` puts that file in
+``zenoh_config`` and its name in ``identity``. A relative ``security_dir`` is relative to
+the working directory, as ``zenoh_config`` is.
 """
 
 from __future__ import annotations
@@ -84,6 +84,7 @@ __all__ = [
     "IDENTITY_KEY",
     "ROUTER_USERS",
     "robot_identity",
+    "bridge_identity",
     "secure_endpoint",
     "identity_config_path",
     "read_security_manifest",
@@ -119,12 +120,19 @@ _SECURE_FIX = "write one with `nhfleet secure init CONFIG --out DIR`"
 #: The identity of a fleet process, by ``nhfleet`` sub-command or by ``python -m`` module.
 _ROLE_OF_COMMAND = {"run": "launcher", "emulator": "emulator", "recorder": "recorder"}
 _ROLE_OF_MODULE = {"nhfleet.launcher": "launcher", "net.emulator": "emulator",
-                   "nhfleet.recorder": "recorder"}
+                   "nhfleet.recorder": "recorder", "bridge.estop": "operator"}
+#: The processes that act for one robot but are not its agent: ``bridge-<i>``.
+_BRIDGE_COMMAND, _BRIDGE_MODULE = "bridge", "bridge.process"
 
 
 def robot_identity(i: int) -> str:
     """The identity of robot ``i``'s agent in a secured fleet: ``robot-<i>``."""
     return f"robot-{int(i)}"
+
+
+def bridge_identity(i: int) -> str:
+    """The identity of robot ``i``'s MAVLink bridge in a secured fleet: ``bridge-<i>``."""
+    return f"bridge-{int(i)}"
 
 
 def secure_endpoint(endpoint: str) -> str:
@@ -182,21 +190,22 @@ def check_identity_files(security_dir: str | Path, identity: str,
 def process_identity(args: argparse.Namespace) -> str | None:
     """The identity a fleet process connects as when security is on.
 
-    ``--identity`` if given; else ``robot-<i>`` for an agent (``--robot i``); else the role
-    of the ``nhfleet`` sub-command or ``python -m`` module (``run``: ``launcher``,
-    ``emulator``, ``recorder``); else None (a command that opens no session).
+    ``--identity`` if given; else ``bridge-<i>`` for robot i's MAVLink bridge; else
+    ``robot-<i>`` for an agent (``--robot i``); else the role of the ``nhfleet``
+    sub-command or ``python -m`` module (``run``: ``launcher``, ``emulator``, ``recorder``,
+    ``bridge.estop``: ``operator``); else None (a command that opens no session).
     """
     explicit = getattr(args, "identity", None)
     if explicit:
         return str(explicit)
+    command = str(getattr(args, "command", "") or "")
+    spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+    module = str(getattr(spec, "name", "") or "")
     robot = getattr(args, "robot", None)
     if type(robot) is int:
-        return robot_identity(robot)
-    role = _ROLE_OF_COMMAND.get(str(getattr(args, "command", "") or ""))
-    if role:
-        return role
-    spec = getattr(sys.modules.get("__main__"), "__spec__", None)
-    return _ROLE_OF_MODULE.get(str(getattr(spec, "name", "") or ""))
+        bridge = command == _BRIDGE_COMMAND or (not command and module == _BRIDGE_MODULE)
+        return bridge_identity(robot) if bridge else robot_identity(robot)
+    return _ROLE_OF_COMMAND.get(command) or _ROLE_OF_MODULE.get(module)
 
 _PREFIX_RE = re.compile(r"^[A-Za-z0-9_.\-]+(/[A-Za-z0-9_.\-]+)*$")
 
