@@ -1,20 +1,27 @@
 """The fleet-wide emergency stop from a shell: ``python -m bridge.estop CONFIG [--clear]``.
 
 Puts one :class:`net.wire.Estop` on ``<prefix>/control/estop``: every bridge of the fleet
-sends a zero velocity and HOLD at once and stays stopped until ``--clear``.
+sends a zero velocity and HOLD at once and stays stopped until ``--clear``; then asks the
+fleet's latch holders (:mod:`net.estop`: the emulator, every bridge) and says how many hold
+it, exit 1 if none does (no fleet on that prefix: a bridge started later would not know).
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import time
 
 from net.config.runtime import add_run_arguments, resolve_run
+from net.estop import ask_estop
 from net.lifecycle import process_main
 from net.session import open_session, put_options
 from net.wire import Estop, Keys
 
-__all__ = ["add_arguments", "run", "main"]
+__all__ = ["add_arguments", "run", "main", "CONFIRM_S"]
+
+#: How long the tool waits for the fleet to hold (or release) what it put, s.
+CONFIRM_S = 3.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -25,12 +32,38 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Put the estop (or its clear) once."""
+    """Put the estop (or its clear) once, then ask the fleet who holds it.
+
+    Returns 0 once the latch is held (engage: by the emulator or a bridge; clear: by
+    nobody), 1 if not within :data:`CONFIRM_S` (engaged with no fleet running: a bridge
+    started later would not know of it).
+    """
     _, rc = resolve_run(args)
+    keys = Keys(rc.prefix)
+    engage = not args.clear
     with open_session(rc.connect, rc.zenoh_config) as session:
-        session.put(Keys(rc.prefix).control_estop,
-                    Estop(engaged=not args.clear, reason=args.reason).to_wire(), **put_options())
-    print(f"{'cleared' if args.clear else 'engaged'} the emergency stop of {rc.prefix}")
+        session.put(keys.control_estop, Estop(engaged=engage, reason=args.reason).to_wire(),
+                    **put_options())
+        deadline = time.monotonic() + CONFIRM_S
+        while True:  # the holders take it in their own time: ask until they say so
+            held = len(ask_estop(session, keys, timeout=0.5))
+            if (held > 0) == engage or time.monotonic() > deadline:
+                break
+            time.sleep(0.1)
+    if engage and held:
+        print(f"engaged the emergency stop of {rc.prefix}: latched by {held} fleet "
+              f"process{'es' if held > 1 else ''} (the emulator, the bridges)")
+        return 0
+    if engage:
+        print(f"put the emergency stop of {rc.prefix}, but no emulator or bridge holds it: "
+              f"no fleet runs on this prefix (check --prefix / --connect), and a bridge "
+              f"started later will not know of it", file=sys.stderr)
+        return 1
+    if held:
+        print(f"cleared the emergency stop of {rc.prefix}, but {held} process"
+              f"{'es' if held > 1 else ''} still hold it engaged", file=sys.stderr)
+        return 1
+    print(f"cleared the emergency stop of {rc.prefix}")
     return 0
 
 

@@ -75,6 +75,7 @@ from net.checks import MalformedLog
 from net.config.bridge import BridgeConfig, bridge_of
 from net.config.runtime import RuntimeConfig, add_run_arguments, resolve_run
 from net.config.scenario import Scenario
+from net.estop import ask_estop
 from net.lifecycle import StopFlag, process_main
 from net.session import Mailbox, open_session, put_options
 from net.wire import Estop, Go, Keys, Pose, State, Status, Stop, WireError, parse, parse_state
@@ -83,8 +84,6 @@ __all__ = ["BridgeOptions", "Bridge", "add_arguments", "run", "main", "options_o
 
 #: Wall seconds between two status reports.
 STATUS_INTERVAL_S = 1.0
-#: How long a starting bridge waits for the other bridges' latched emergency stop, s.
-ESTOP_QUERY_S = 1.0
 #: Rate of LOCAL_POSITION_NED and ATTITUDE asked for when the bridge needs them, Hz.
 TELEMETRY_HZ = 20.0
 #: A vehicle silent this long is a lost link, s (its own failsafes act: GUIDED stops 3 s
@@ -603,19 +602,18 @@ class Bridge:
 
     def _answer_estop(self, query: zenoh.Query) -> None:
         """Queryable: the emergency stop, if this bridge holds it engaged (else no reply)."""
-        if self.estop.engaged:
-            query.reply(self.keys.control_estop,
-                        Estop(engaged=True, reason=self.estop.reason).to_wire())
+        self.estop.answer(query, self.keys.control_estop)
 
     def _ask_estop(self) -> None:
-        """At start: take an emergency stop that the fleet's other bridges hold engaged."""
+        """At start: take an emergency stop that the fleet (its emulator, its other
+        bridges) holds engaged."""
         try:
-            for reply in self.session.get(self.keys.control_estop, timeout=ESTOP_QUERY_S):
-                if reply.ok is not None:
-                    self._handle(self.keys.control_estop, reply.ok.payload.to_bytes(),
-                                 time.time())
+            held = ask_estop(self.session, self.keys)
         except zenoh.ZError as exc:  # no answer is no estop; say why once
             self._say(f"could not ask for a latched emergency stop: {exc}")
+            return
+        for msg in held[:1]:
+            self._handle(self.keys.control_estop, msg.to_wire(), time.time())
 
     def _loop(self) -> int:
         now = time.time()

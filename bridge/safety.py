@@ -18,6 +18,8 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from net.estop import EstopLatch  # the latch every holder shares; re-exported here
+
 __all__ = ["Watchdog", "EstopLatch", "Geofence"]
 
 
@@ -48,30 +50,6 @@ class Watchdog:
     def fresh(self, now: float) -> bool:
         """True while the newest command is younger than ``stale_after_s``."""
         return self.age(now) <= self.stale_after_s
-
-
-class EstopLatch:
-    """The fleet-wide emergency stop: engaged by a message, released only by a clear."""
-
-    def __init__(self) -> None:
-        self.engaged = False
-        self.reason = ""
-        self.engagements = 0
-
-    def engage(self, reason: str) -> bool:
-        """Engage; True if it was not engaged already."""
-        first = not self.engaged
-        if first:
-            self.engagements += 1
-            self.reason = reason or "emergency stop"
-        self.engaged = True
-        return first
-
-    def clear(self) -> bool:
-        """Release; True if it was engaged."""
-        was = self.engaged
-        self.engaged, self.reason = False, ""
-        return was
 
 
 @dataclass(frozen=True)

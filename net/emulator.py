@@ -50,6 +50,7 @@ from net.checks import MalformedLog
 from net.config.faults import load_faults
 from net.config.runtime import RuntimeConfig, add_run_arguments, min_link_delay, resolve_run
 from net.config.scenario import Scenario
+from net.estop import EstopHolder, EstopLatch
 from net.lifecycle import StopFlag, process_main, wait_until
 from net.lockstep import GrantLedger, LinkModel, links_of
 from net.scheduling import claim_cpu
@@ -512,10 +513,18 @@ class Emulator:
             live.declare_subscriber(ks.all_robot_alive, self.mail.liveliness, history=True),
             live.declare_subscriber(ks.recorder_alive, self.mail.liveliness, history=True),
             live.declare_token(ks.emulator_alive),
+            # the fleet's emergency stop outlives its put here too: a bridge started later
+            # learns of it even when no other bridge ran to hold it
+            EstopHolder(self.session, ks, self._estop_changed),
         ):
             code = self._run()
             time.sleep(0.2)  # let the last puts leave before the session closes
         return code
+
+    @staticmethod
+    def _estop_changed(latch: EstopLatch) -> None:
+        said = f"engaged: {latch.reason}" if latch.engaged else "cleared"
+        print(f"emulator: emergency stop {said}", file=sys.stderr, flush=True)
 
     def _resume(self) -> None:
         """Carry on a realtime run whose emulator died: no start, no go; the fleet runs on.

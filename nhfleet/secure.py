@@ -90,8 +90,9 @@ def access_control(prefix: str, robots: int) -> dict[str, Any]:
       latched emergency stop and answer them (query, queryable and reply on
       ``P/control/estop`` only).
     * ``emulator``: put ``P/robot/*/inbox/*``, ``P/robot/*/clock`` and ``P/emulator/*``;
-      subscribe to and receive ``P/robot/*/state`` and ``P/control/stop``; hold
-      ``P/emulator/alive``; watch the tokens ``P/robot/*/alive`` and ``P/recorder/alive``.
+      subscribe to and receive ``P/robot/*/state``, ``P/control/stop`` and
+      ``P/control/estop``; hold ``P/emulator/alive``; watch the tokens ``P/robot/*/alive``
+      and ``P/recorder/alive``; ask and answer for the estop latch, as the bridges do.
     * ``recorder``: put ``P/recorder/*``; subscribe to and receive ``P/**``; hold
       ``P/recorder/alive``.
     * ``launcher``, ``operator``: subscribe to and receive ``P/**``; put ``P/control/stop``
@@ -102,7 +103,7 @@ def access_control(prefix: str, robots: int) -> dict[str, Any]:
       nothing, so without it no put would leave its session. It carries no payload.
 
     Nothing else, in particular nothing outside ``P``, and no query or queryable but the
-    bridges' on ``P/control/estop``.
+    bridges' and the emulator's on ``P/control/estop``.
 
     Parameters
     ----------
@@ -135,7 +136,7 @@ def access_control(prefix: str, robots: int) -> dict[str, Any]:
     estop = f"{p}/control/estop"
     # a starting bridge asks the running ones whether the estop is latched: the query and
     # its reply on their way in (from a session) and out (to one), shared by every bridge
-    latch = [rule(f"bridges-estop-latch-{flow}", ["query", "declare_queryable", "reply"],
+    latch = [rule(f"estop-latch-{flow}", ["query", "declare_queryable", "reply"],
                   flow, [estop]) for flow in ("ingress", "egress")]
     for i in range(1, robots + 1):
         me, r = robot_identity(i), f"{p}/robot/{i}"
@@ -155,9 +156,10 @@ def access_control(prefix: str, robots: int) -> dict[str, Any]:
             rule(f"{me}-alive", ["liveliness_token"], "ingress", [f"{r}/bridge/alive"]),
             *latch,
         ])
-    heard = [f"{p}/robot/*/state", f"{p}/control/stop"]
+    heard = [f"{p}/robot/*/state", f"{p}/control/stop", estop]
     watched = [f"{p}/robot/*/alive", f"{p}/recorder/alive"]
     policy("emulator", [
+        *latch,  # the emulator holds the estop latch for bridges started later
         rule("emulator-put", ["put"], "ingress",
              [f"{p}/robot/*/inbox/*", f"{p}/robot/*/clock", f"{p}/emulator/*"]),
         rule("emulator-subscribe", ["declare_subscriber"], "ingress", heard),
@@ -172,8 +174,12 @@ def access_control(prefix: str, robots: int) -> dict[str, Any]:
         rule("recorder-receive", ["put"], "egress", [f"{p}/**"]),
         rule("recorder-alive", ["liveliness_token"], "ingress", [f"{p}/recorder/alive"]),
     ])
+    # the operator's tool asks who holds what it put
+    ask = [rule("operator-estop-ask", ["query"], "ingress", [estop]),
+           rule("operator-estop-answer", ["reply"], "egress", [estop])]
     for who in ("launcher", "operator"):
         policy(who, [
+            *(ask if who == "operator" else []),
             rule(f"{who}-subscribe", ["declare_subscriber"], "ingress", [f"{p}/**"]),
             rule(f"{who}-receive", ["put"], "egress", [f"{p}/**"]),
             rule(f"{who}-stop", ["put"], "ingress",
@@ -344,7 +350,8 @@ Identities: {', '.join(manifest['identities'])}.
   bridge-<i> puts {p}/robot/<i>/bridge/status and /pose only; hears robot i's state
              and clock, the stop and the emergency stop; asks and answers the other
              bridges for a latched emergency stop; holds {p}/robot/<i>/bridge/alive
-  emulator   puts the inboxes, the clocks and {p}/emulator/*; hears the states
+  emulator   puts the inboxes, the clocks and {p}/emulator/*; hears the states and
+             the emergency stop, and holds its latch as the bridges do
   recorder   puts {p}/recorder/*; hears everything of the fleet
   launcher,  hear everything of the fleet, query its liveliness, put
   operator   {p}/control/stop (the operator also {p}/control/estop: `python -m

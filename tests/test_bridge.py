@@ -497,6 +497,56 @@ def test_a_bridge_started_after_the_estop_obeys_it(fleet, tmp_path) -> None:
     assert "EMERGENCY STOP: hands off" in out
 
 
+def _estop_tool(fleet: FakeFleet, *extra: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "bridge.estop", str(CONFIG), "--connect",
+                           f"tcp/127.0.0.1:{fleet.port}", "--prefix", fleet.prefix, *extra],
+                          cwd=REPO, capture_output=True, text=True, timeout=60)
+
+
+def test_the_emulator_holds_the_estop_for_bridges_not_yet_started(fleet, tmp_path) -> None:
+    """No bridge runs when the operator engages the estop: the fleet's emulator holds the
+    latch, a bridge started later obeys it, and the tool says who holds it."""
+    from net.estop import ask_estop
+
+    lone = _estop_tool(fleet, "--reason", "nobody home")
+    assert lone.returncode == 1 and "no emulator or bridge holds it" in lone.stderr
+    emulator = subprocess.Popen(
+        [sys.executable, "-m", "net.emulator", str(CONFIG), "--connect",
+         f"tcp/127.0.0.1:{fleet.port}", "--prefix", fleet.prefix, "--clock", "realtime"],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = None
+    try:  # the emulator waits for its robots, holding the latch meanwhile
+        engaged = None
+        deadline = time.time() + 30
+        while time.time() < deadline:
+            engaged = _estop_tool(fleet, "--reason", "hands off")
+            if engaged.returncode == 0:
+                break
+            time.sleep(0.5)  # the emulator is still starting
+        assert engaged is not None and engaged.returncode == 0, engaged.stderr
+        assert "latched by 1 fleet process" in engaged.stdout
+        held = ask_estop(fleet.session, fleet.keys)
+        assert [m.reason for m in held] == ["hands off"]
+        with Vehicle(_port(), ROVER, ekf_delay_s=0.3) as v:
+            fleet.command(*command_for(0.5, 0.2))
+            proc = start_bridge(fleet, v, tmp_path, "--arm")
+            wait_for(lambda: fleet.statuses and fleet.statuses[-1]["phase"] == "estop", 20,
+                     "the bridge to take the latched estop", proc)
+            time.sleep(2.0)  # ready after the EKF delay: without the latch it drives
+            assert not [s for s in v.setpoints if s.vx != 0.0]
+            cleared = _estop_tool(fleet, "--clear")
+            assert cleared.returncode == 0, cleared.stderr
+            assert ask_estop(fleet.session, fleet.keys) == []
+            wait_for(lambda: any(s.vx != 0.0 for s in v.setpoints), 20, "driving", proc)
+    finally:
+        out = finish(proc) if proc is not None else ""
+        emulator.terminate()
+        emu_out, _ = emulator.communicate(timeout=20)
+    assert "EMERGENCY STOP: hands off" in out
+    assert "emergency stop engaged: hands off" in emu_out and "emergency stop cleared" \
+        in emu_out, emu_out
+
+
 def test_the_robots_last_sample_ends_the_bridge_with_the_vehicle_in_hold(fleet, tmp_path
                                                                        ) -> None:
     with Vehicle(_port(), ROVER, ekf_delay_s=0.3) as v:

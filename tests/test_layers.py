@@ -27,7 +27,7 @@ LAYERS: dict[str, int] = {
     "net.config": 1,
     # 2: the wire contract, Zenoh session helpers, the pure lockstep core
     "net.wire": 2, "net.session": 2, "net.lifecycle": 2, "net.scheduling": 2,
-    "net.lockstep": 2,
+    "net.lockstep": 2, "net.estop": 2,
     # 3: the processes
     "agents.process": 3, "net.emulator": 3, "net.router": 3, "nhfleet.recorder": 3,
     "nhfleet.runfiles": 3, "bridge": 3,
