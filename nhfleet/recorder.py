@@ -407,6 +407,18 @@ class Recording:
             rec.agent_status[str(robot)] = json.loads(status)
         for (stats,) in db.execute("SELECT stats FROM netstats"):
             rec.netstats = json.loads(stats)
+        status = meta.get("bridge_status")
+        rec.bridges.status = dict(status) if isinstance(status, dict) else {}
+        rec.bridges.poses = {}
+        has_poses = db.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND "
+                               "name = 'bridge_poses'").fetchone()
+        if has_poses:  # a database of a recorder older than the table has none
+            got = db.execute("SELECT robot, pose FROM bridge_poses ORDER BY rowid").fetchall()
+            if got:
+                robots, blobs = zip(*got, strict=True)
+                rows = _vectors(blobs, 4, _POSE_DTYPE, "bridge pose").tolist()
+                for robot, row in zip(robots, rows, strict=True):
+                    rec.bridges.poses.setdefault(int(robot), []).append(tuple(row))
         rec.t0_wall = meta.get("t0_wall")
         rec.emulator_status = meta.get("emulator_status")
         rec.ended = meta.get("end")
@@ -623,6 +635,14 @@ CREATE TABLE netstats (id INTEGER PRIMARY KEY CHECK (id = 1), final INTEGER NOT 
                        stats TEXT NOT NULL);
 CREATE TABLE counters (name TEXT PRIMARY KEY, value INTEGER NOT NULL);
 """
+# the MAVLink bridges' measured poses (a table of its own since they stream at 20 Hz; their
+# last statuses go in meta): made in a database of an older recorder too, on --resume
+_DB_BRIDGE_TABLE = """
+CREATE TABLE IF NOT EXISTS bridge_poses (robot INTEGER NOT NULL, pose BLOB NOT NULL);
+"""
+#: A measured pose's row (t, x, y, theta) in ``bridge_poses``: float64 bytes, since SQLite's
+#: REAL would turn -0.0 into 0.0, and a recovery is bit for bit.
+_POSE_DTYPE = np.dtype("<f8")
 _INSERT_SAMPLE = "INSERT INTO samples VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)"
 _UPSERT_STATUS = ("INSERT INTO agent_status VALUES (?, ?, ?) "
                   "ON CONFLICT(robot) DO UPDATE SET status = excluded.status")
@@ -679,10 +699,15 @@ class Journal:
         self._check_at = self.CHECK_EVERY
         self._statuses: dict[str, Any] = {}  # robot -> the status map last written
         self._seen: dict[str, Any] = {}  # meta key -> the object last written
+        self._bridge_status: dict[str, Any] = {}  # robot -> the bridge status last written
+        self._poses_written: dict[int, int] = {}  # robot -> measured poses in the table
         self.commits = 0
         self.rows_written = 0
         self._last = time.monotonic()
+        self.db.executescript(_DB_BRIDGE_TABLE)
         if append:  # the rows, statuses and meta there are rec's already
+            self._bridge_status = dict(rec.bridges.status)
+            self._poses_written = {i: len(rows) for i, rows in rec.bridges.poses.items()}
             with self.db:
                 self.db.execute("BEGIN")
                 self.db.executemany(_SET_META, [("restarts", _dumps(rec.restarts)),
@@ -742,16 +767,41 @@ class Journal:
         counters = [("messages", rec.messages), ("duplicates", rec.duplicates),
                     ("out_of_range", rec.out_of_range), ("malformed", rec.malformed),
                     ("inits", rec.inits)]
+        bridge_steps, written = self._bridge_steps(meta)
         ok = self._transaction([
             (_INSERT_SAMPLE, rows), (_UPSERT_STATUS, changed),
             ("INSERT OR REPLACE INTO netstats VALUES (?, ?, ?)", stats), (_SET_META, meta),
-            ("INSERT OR REPLACE INTO counters VALUES (?, ?)", counters)])
+            ("INSERT OR REPLACE INTO counters VALUES (?, ?)", counters), *bridge_steps])
         if ok:
+            self._poses_written.update(written)
+            self._bridge_status = dict(rec.bridges.status)
             self.rows_written += len(rows)
             for robot, st in rec.agent_status.items():
                 self._statuses[robot] = st
             self._seen.update(t0_wall=rec.t0_wall, emulator_status=rec.emulator_status,
                               malformed_examples=rec.bad.examples[:], netstats=rec.netstats)
+
+    def _bridge_steps(self, meta: list[tuple[str, str]]
+                      ) -> tuple[list[tuple[str, list[tuple[Any, ...]]]], dict[int, int]]:
+        """What changed of the bridges since the last commit: their statuses (added to
+        ``meta``) and the statements that append their new measured poses; with the pose
+        counts those leave in the table."""
+        bridges = self.rec.bridges
+        if any(self._bridge_status.get(r) is not st for r, st in bridges.status.items()):
+            meta.append(("bridge_status", _dumps(bridges.status)))
+        steps: list[tuple[str, list[tuple[Any, ...]]]] = []
+        written: dict[int, int] = {}
+        for robot, poses in bridges.poses.items():
+            done = self._poses_written.get(robot, 0)
+            if len(poses) < done:  # thinned out (a long run): write the robot's rows again
+                steps.append(("DELETE FROM bridge_poses WHERE robot = ?", [(robot,)]))
+                done = 0
+            if len(poses) > done:
+                steps.append(("INSERT INTO bridge_poses VALUES (?, ?)",
+                              [(robot, np.asarray(row, _POSE_DTYPE).tobytes())
+                               for row in poses[done:]]))
+            written[robot] = len(poses)
+        return steps, written
 
     def _transaction(self, steps: list[tuple[str, list[tuple[Any, ...]]]]) -> bool:
         """Run ``executemany`` for every (statement, rows) in one transaction."""

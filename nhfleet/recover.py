@@ -12,7 +12,9 @@ code, so the files have the schema and the figures of a normal run:
   up to when; the samples never committed are gaps, listed per robot as usual;
 * ``recording.recovered`` is true (``recording.recovered_from`` names the database);
 * a recording whose recorder did finish (it wrote its files, then they were lost) keeps the
-  recorder's own verdict, with "recovered" added to its reason.
+  recorder's own verdict, with "recovered" added to its reason;
+* the MAVLink bridges' last statuses and measured paths are journaled too: the summary's
+  ``bridges`` section and the ``bridge_pose_<i>`` arrays come back with the rest.
 
 A missing or unreadable database is one line on stderr naming the file, exit code 2.
 """

@@ -42,7 +42,7 @@ from runtime_helpers import (
 
 from net.config.runtime import load_runtime, with_duration
 from net.config.scenario import load_scenario
-from net.wire import Keys, encode
+from net.wire import Keys, Pose, encode
 from nhfleet.recorder import DB_NAME, FLUSH_INTERVAL_S, Recording
 from nhfleet.runfiles import read_summary, read_trajectory, to_json
 
@@ -280,6 +280,36 @@ def test_a_crashed_journal_recovers_every_committed_sample(tmp_path):
     mem = to_json(rec.write(tmp_path / "mem", False, "x"))
     for key in FIGURES:
         assert s[key] == mem[key], key
+
+
+def test_the_bridges_statuses_and_measured_paths_are_recovered(tmp_path):
+    """A bridged run whose recorder died: ``nhfleet recover`` gives back the bridges'
+    section of summary.json and their ``bridge_pose_<i>`` arrays, as the recorder would."""
+    rec = _recording(tmp_path)
+    keys = Keys("nhtest/unit")
+    rec.t0_wall = 1000.0
+    status = {"v": 1, "kind": "status", "state": "running", "robot": 2, "t": 0.1,
+              "phase": "driving", "stream": {"sent": 7, "clamped_s": 0.05}}
+    rec.handle(keys, keys.bridge_status(2), msgpack.packb(status))
+    for k in range(5):  # two commits: poses appended across them
+        rec.handle(keys, keys.bridge_pose(2), Pose(
+            robot=2, tw=1000.0 + 0.04 * k, pose=(0.01 * k, -0.02 * k, 0.1 + 0.01 * k),
+            ned=(0.0, 0.0, 0.0)).to_wire())
+        if k == 2:
+            rec.journal.flush()
+    rec.journal.flush()  # the last commit; then the process "dies"
+    back = Recording.from_sqlite(tmp_path / DB_NAME)
+    assert back.bridges.status == rec.bridges.status
+    assert back.bridges.poses == rec.bridges.poses and len(back.bridges.poses[2]) == 5
+    assert _recover(tmp_path).returncode == 0
+    got, want = read_summary(tmp_path), to_json(rec.write(tmp_path / "mem", False, "x"))
+    assert got["bridges"] == want["bridges"] and got["bridges"]["2"]["phase"] == "driving"
+    a, b = read_trajectory(tmp_path), read_trajectory(tmp_path / "mem")
+    assert _same_bits(a["bridge_pose_2"], b["bridge_pose_2"])
+    # thinned out in a long run: the table is rewritten, not appended to
+    del rec.bridges.poses[2][::2]
+    rec.journal.flush()
+    assert Recording.from_sqlite(tmp_path / DB_NAME).bridges.poses == rec.bridges.poses
 
 
 def test_samples_after_the_last_commit_are_not_in_the_database(tmp_path):
