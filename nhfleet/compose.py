@@ -1,8 +1,10 @@
 """A Docker Compose file for a fleet: one container per process, Zenoh between them.
 
 ``nhfleet compose CONFIG --out FILE [--up]`` writes a Compose file (JSON, which Compose reads
-as YAML) with a ``router`` service, the ``emulator``, the ``recorder`` and one ``agent-i``
-service per robot, all from the image of ``docker/Dockerfile``. Every service runs the
+as YAML) with a ``router`` service, the ``emulator``, the ``recorder``, one ``agent-i``
+service per robot and one ``bridge-i`` per ``[[bridge]]`` table (beside its agent: the
+vehicle's link mapped into the container by :func:`bridge_link`), all from the image of
+``docker/Dockerfile``. Every service runs the
 ``nhfleet`` sub-command that ``nhfleet run`` starts as a local process, with the same
 arguments (:data:`nhfleet.commands.FLEET`), so a fleet splits across hosts by giving each
 host the services it runs (``--services``, ``--robots``) and the router's address
@@ -60,6 +62,7 @@ from pathlib import Path
 from typing import Any
 
 from agents.errors import ConfigError
+from net.config.bridge import load_bridges
 from net.config.runtime import (
     add_run_arguments,
     read_security_manifest,
@@ -71,6 +74,7 @@ from nhfleet.commands import FLEET, parse_robots
 
 __all__ = [
     "compose_file",
+    "bridge_link",
     "add_arguments",
     "run",
     "parse_robots",
@@ -96,6 +100,8 @@ ROUTER_PORT = 7447
 SECURE_IN_CONTAINER = "/fleet/secure"
 #: The router's host name inside the compose network.
 ROUTER_HOST = "router"
+#: The Docker host's name inside a bridge's container (``host-gateway``).
+DOCKER_HOST_NAME = "host.docker.internal"
 #: The image's non-root user (docker/Dockerfile).
 IMAGE_UID = 10001
 #: Docker's stop timeout for the recorder, s: above the recorder's own wait for the
@@ -160,11 +166,10 @@ def compose_file(
         is refused there and the emulator falls back to ``nice -5``.
     """
     scenario, rc = resolve_run(args)
-    if scenario.raw.get("bridge"):
-        raise ConfigError("[[bridge]] tables: nhfleet compose writes no MAVLink bridge "
-                          "services (a bridge needs its vehicle's link, a serial port or "
-                          "UDP, on its host); run the bridged robots with `nhfleet run "
-                          "CONFIG --robots LIST --connect ...` on the vehicles' host")
+    bridges = load_bridges(scenario)
+    if bridges and rc.clock != "realtime":
+        raise ConfigError("[[bridge]] tables drive vehicles on the wall clock: write the "
+                          "file with --clock realtime (or [runtime] clock = \"realtime\")")
     base = out.resolve().parent
 
     def host_path(path: str | Path) -> str:
@@ -270,12 +275,69 @@ def compose_file(
         for i in robots or range(1, scenario.n + 1):
             svc[f"agent-{i}"] = service([FLEET["agent"].name, *common, "--robot", str(i)],
                                         depends_on=deps)
+        for b in bridges:  # a vehicle's bridge goes with its agent
+            if robots is not None and b.robot not in robots:
+                continue
+            conn, link = bridge_link(b.mavlink)
+            volumes = [f"{host_path(run_dir)}:{RUN_IN_CONTAINER}"]
+            key: list[str] = []
+            if b.signing_key:
+                key_in = f"/fleet/bridge-{b.robot}.key"
+                volumes.append(f"{host_path(b.signing_key)}:{key_in}:ro")
+                key = ["--signing-key", key_in]
+            svc[f"bridge-{b.robot}"] = service(
+                [FLEET["bridge"].name, *common, "--robot", str(b.robot), "--mavlink", conn,
+                 *key, "--tlog", f"{RUN_IN_CONTAINER}/bridge-{b.robot}.tlog"],
+                volumes=tuple(volumes), depends_on=deps, **link)
     if build_section and svc:
         next(iter(svc.values()))["build"] = build_section
     doc["x-nhfleet"] = {"run_dir": str(run_dir.resolve()), "prefix": rc.prefix,
                         "clock": rc.clock, "time_scale": rc.time_scale,
                         "duration_s": scenario.duration}
     return doc
+
+
+def bridge_link(mavlink: str) -> tuple[str, dict[str, Any]]:
+    """A ``[[bridge]]`` table's pymavlink connection string as its container sees it, and
+    what the service needs to reach the vehicle.
+
+    * a serial device (``/dev/ttyUSB0[,BAUD]``): passed in (``devices``), with the group
+      that owns it on this host, so the container's non-root user may open it;
+    * ``udpin:`` / ``udp:`` / ``tcpin:`` (the vehicle or a GCS sends to the bridge): the
+      container listens on every interface and the port is published on the host, on the
+      address the table names (``127.0.0.1``: loopback only);
+    * ``tcp:`` / ``udpout:`` / ``udpbcast:`` to this host (``localhost``, ``127.*``): that
+      is the container itself inside it, so it goes to ``host.docker.internal`` (the host's
+      gateway address; the vehicle or SITL must listen where the containers reach it,
+      e.g. ``0.0.0.0``); to another host: unchanged.
+
+    Raises
+    ------
+    ConfigError
+        For a string of none of these forms, naming the field.
+    """
+    if mavlink.startswith("/dev/"):
+        device = mavlink.split(",", 1)[0]
+        link: dict[str, Any] = {"devices": [f"{device}:{device}"]}
+        try:
+            link["group_add"] = [str(os.stat(device).st_gid)]
+        except OSError:
+            link["group_add"] = ["dialout"]  # not on this host (yet): the usual owner
+        return mavlink, link
+    proto, _, rest = mavlink.partition(":")
+    host, _, port = rest.rpartition(":")
+    if not (proto and host and port.isdigit()):
+        raise ConfigError(f"[[bridge]] mavlink: {mavlink!r} is not a serial device or a "
+                          "pymavlink PROTO:HOST:PORT string (udpin:0.0.0.0:14550, "
+                          "tcp:192.168.1.10:5760, ...)")
+    if proto in ("udpin", "udp", "tcpin"):
+        transport = "tcp" if proto == "tcpin" else "udp"
+        bind = "" if host in ("0.0.0.0", "::") else f"{host}:"
+        return f"{proto}:0.0.0.0:{port}", {"ports": [f"{bind}{port}:{port}/{transport}"]}
+    if host == "localhost" or host.startswith("127."):
+        return (f"{proto}:{DOCKER_HOST_NAME}:{port}",
+                {"extra_hosts": [f"{DOCKER_HOST_NAME}:host-gateway"]})
+    return mavlink, {}
 
 
 def _prepare_run_dir(run_dir: Path, user: str | None) -> None:

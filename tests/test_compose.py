@@ -15,12 +15,14 @@ from pathlib import Path
 import pytest
 from runtime_helpers import CONFIGS, REPO, free_port, kill_all, unique_prefix
 
+from agents.errors import ConfigError
 from nhfleet.cli import build_parser, main
 from nhfleet.commands import FLEET
 from nhfleet.compose import (
     RUN_IN_CONTAINER,
     SCENARIO_IN_CONTAINER,
     ZENOH_CONFIG_IN_CONTAINER,
+    bridge_link,
     parse_robots,
 )
 
@@ -53,6 +55,61 @@ def test_one_service_per_process_and_each_command_parses(tmp_path: Path) -> None
     assert "ports" not in services["router"]  # the whole fleet in one file: nothing published
     assert services["emulator"]["cap_add"] == ["SYS_NICE"]
     assert "build" in next(iter(services.values()))
+
+
+@pytest.mark.parametrize(("table", "inside", "link"), [
+    ("tcp:127.0.0.1:5760", "tcp:host.docker.internal:5760",
+     {"extra_hosts": ["host.docker.internal:host-gateway"]}),
+    ("udpout:localhost:14550", "udpout:host.docker.internal:14550",
+     {"extra_hosts": ["host.docker.internal:host-gateway"]}),
+    ("tcp:192.168.1.10:5760", "tcp:192.168.1.10:5760", {}),
+    ("udpin:0.0.0.0:14550", "udpin:0.0.0.0:14550", {"ports": ["14550:14550/udp"]}),
+    ("udpin:127.0.0.1:14551", "udpin:0.0.0.0:14551",
+     {"ports": ["127.0.0.1:14551:14551/udp"]}),
+    ("tcpin:0.0.0.0:5770", "tcpin:0.0.0.0:5770", {"ports": ["5770:5770/tcp"]}),
+])
+def test_a_bridges_link_as_its_container_sees_it(table: str, inside: str, link: dict) -> None:
+    assert bridge_link(table) == (inside, link)
+
+
+def test_a_serial_bridge_gets_its_device_and_group() -> None:
+    inside, link = bridge_link("/dev/ttyNHTEST0,57600")  # not on this host
+    assert inside == "/dev/ttyNHTEST0,57600"
+    assert link == {"devices": ["/dev/ttyNHTEST0:/dev/ttyNHTEST0"], "group_add": ["dialout"]}
+    with pytest.raises(ConfigError, match=r"\[\[bridge\]\] mavlink.*PROTO:HOST:PORT"):
+        bridge_link("somewhere")
+
+
+def test_a_bridge_table_is_a_service_beside_its_agent(tmp_path: Path) -> None:
+    import tomli_w
+    from config_helpers import load_toml
+
+    data = load_toml("paper-case1-eq22")
+    data["runtime"] = {"clock": "realtime"}
+    key = tmp_path / "rover.key"
+    key.write_bytes(bytes(range(32)))
+    data["bridge"] = [{"robot": 2, "mavlink": "udpin:0.0.0.0:14550",
+                       "signing_key": str(key)}]
+    cfg = tmp_path / "bridged.toml"
+    cfg.write_text(tomli_w.dumps(data))
+    out = tmp_path / "c.json"
+    assert main(["compose", str(cfg), "--out", str(out)]) == 0
+    services = json.loads(out.read_text())["services"]
+    b = services["bridge-2"]
+    args = build_parser(b["command"]).parse_args(b["command"])
+    assert args.command == "bridge" and args.robot == 2
+    assert args.mavlink == "udpin:0.0.0.0:14550" and b["ports"] == ["14550:14550/udp"]
+    assert args.tlog == f"{RUN_IN_CONTAINER}/bridge-2.tlog"
+    assert args.signing_key == "/fleet/bridge-2.key"
+    assert any(v.endswith(":/fleet/bridge-2.key:ro") for v in b["volumes"])
+    assert any(v.endswith(f":{RUN_IN_CONTAINER}") for v in b["volumes"])
+    # a split file holds the bridges of its own agents only
+    part = tmp_path / "part.json"
+    assert main(["compose", str(cfg), "--out", str(part), "--services", "agents",
+                 "--robots", "1", "--connect", "tcp/core:7447"]) == 0
+    assert "bridge-2" not in json.loads(part.read_text())["services"]
+    # bridges drive on the wall clock: a lockstep file is refused, naming the fix
+    assert main(["compose", str(cfg), "--out", str(out), "--clock", "lockstep"]) == 2
 
 
 def test_split_across_hosts(tmp_path: Path) -> None:

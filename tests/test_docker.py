@@ -335,6 +335,44 @@ def test_up_reports_late_periods_as_the_launcher_does(engine: Engine, tmp_path: 
         assert expected.replace("nhfleet run:", "nhfleet compose:") in up.stderr, up.stderr
 
 
+def test_a_bridge_in_a_container_drives_a_vehicle_on_the_host(engine: Engine,
+                                                                 tmp_path: Path) -> None:
+    """A ``[[bridge]]`` table becomes a ``bridge-1`` service beside its agent: its
+    ``tcp:127.0.0.1:PORT`` goes to the host (``host.docker.internal``), where an emulated
+    Rover listens; the vehicle is driven, and the run's summary and .tlog hold the bridge."""
+    import tomli_w
+    from config_helpers import load_toml
+    from vehicles import GUIDED, ROVER, Vehicle
+
+    vport = free_port()
+    data = load_toml("paper-case1-eq22")
+    data["scenario"]["duration_s"] = 8.0
+    data["runtime"] = {"clock": "realtime"}
+    data["bridge"] = [{"robot": 1, "mavlink": f"tcp:127.0.0.1:{vport}", "arm": True,
+                       "max_speed_m_s": 1.0, "ready_timeout_s": 20.0}]
+    cfg = tmp_path / "bridged.toml"
+    cfg.write_text(tomli_w.dumps(data))
+    path, doc = _write(tmp_path, "bridged.json", cfg, engine.image)
+    bridge = doc["services"]["bridge-1"]
+    mav = bridge["command"][bridge["command"].index("--mavlink") + 1]
+    assert mav == f"tcp:host.docker.internal:{vport}", bridge["command"]
+    assert bridge["extra_hosts"] == ["host.docker.internal:host-gateway"]
+    with Vehicle(vport, ROVER, ekf_delay_s=0.5, host="0.0.0.0") as v:
+        try:
+            res = subprocess.run(_compose_cmd(path, "up", "--no-color"), capture_output=True,
+                                 text=True, timeout=300, stdin=subprocess.DEVNULL)
+        finally:
+            _down(path)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-2000:]
+    assert v.first_mode_after(GUIDED, 0) is not None, res.stdout[-3000:]
+    assert len([s for s in v.accepted() if s.vx != 0.0]) > 20, res.stdout[-3000:]
+    run_dir = Path(doc["x-nhfleet"]["run_dir"])
+    s = read_summary(run_dir)
+    assert s["recording"]["complete"], s["recording"]
+    assert s["bridges"]["1"]["stream"]["setpoints"] > 20, s["bridges"]["1"]
+    assert (run_dir / "bridge-1.tlog").stat().st_size > 1000
+
+
 def test_an_absent_image_is_never_pulled(engine: Engine, tmp_path: Path) -> None:
     path, doc = _write(tmp_path, "absent.json", CASE1, "nhfleet:absent-" + os.urandom(4).hex(),
                        "--no-build")

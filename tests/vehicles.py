@@ -122,7 +122,9 @@ class Vehicle(threading.Thread):
         Refuse this many arm requests even once ready (COMMAND_ACK 4 and a STATUSTEXT, as a
         real one does for a failing check).
     port : int
-        TCP port on 127.0.0.1 to serve (one client, as SITL's 5760).
+        TCP port to serve (one client, as SITL's 5760).
+    host : str
+        Address to serve it on (``0.0.0.0``: reachable from containers too).
     kind : {"rover", "px4"}
     ekf_delay_s : float
         Wall seconds from boot until the EKF is good and pre-arm passes.
@@ -142,11 +144,12 @@ class Vehicle(threading.Thread):
                  boot_s: float = 0.3, signing_key: bytes | None = None,
                  rogue_every_s: float | None = None, yaw0: float = 0.0, north0: float = 0.0,
                  east0: float = 0.0, speed_max: float = 2.0, dt: float = 0.02,
-                 offboard_loss_s: float = 1.0, refuse_arming: int = 0) -> None:
+                 offboard_loss_s: float = 1.0, refuse_arming: int = 0,
+                 host: str = "127.0.0.1") -> None:
         super().__init__(daemon=True, name=f"vehicle-{kind}-{port}")
         self.kind = kind
         self.port = port
-        self.conn = mavutil.mavlink_connection(f"tcpin:127.0.0.1:{port}", source_system=1,
+        self.conn = mavutil.mavlink_connection(f"tcpin:{host}:{port}", source_system=1,
                                                source_component=1)
         self.signing_key = signing_key
         if signing_key is not None:
