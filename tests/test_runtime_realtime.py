@@ -141,7 +141,9 @@ def test_realtime_delays_and_what_a_plain_client_sees(tmp_path):
     for m in states[:50]:
         assert {"robot", "seq", "t", "z", "q", "zdot"} <= set(m)
         assert len(m["z"]) == 5 and len(m["q"]) == 5
-    # end to end, as the client sees it: arrival - sender's publish time - tau
+    # end to end, as the client sees it: arrival - sender's publish time - tau. The client
+    # is this test process, at normal priority: its median is ~1 ms on a quiet machine and
+    # a few ms on a busy one, while a wrong delay is off by a period (20 ms) or more
     e2e = np.array([t - m["tw"] - 0.5 for msgs in inbox.values() for m, t in msgs
                     if not m["hist"]])
-    assert np.percentile(np.abs(e2e), 50) < 2e-3, np.percentile(e2e, [50, 99])
+    assert np.percentile(np.abs(e2e), 50) < 5e-3, np.percentile(e2e, [50, 99])
