@@ -10,6 +10,8 @@
   contract (reliable, blocking congestion control: the only losses are the emulator's).
 * :class:`Mailbox` is the hand-off from Zenoh callbacks: the callback only appends a
   :class:`Mail` to a queue, never blocks, and the process's own thread decodes and acts.
+* :func:`open_session` runs Zenoh's background work on one thread per process
+  (:data:`ONE_THREAD_RUNTIME`) unless ``ZENOH_RUNTIME`` says otherwise.
 
 Process life cycle (stop requests, dying with the launcher) is :mod:`net.lifecycle`; CPU
 scheduling of realtime processes is :mod:`net.scheduling`.
@@ -18,6 +20,7 @@ scheduling of realtime processes is :mod:`net.scheduling`.
 from __future__ import annotations
 
 import json
+import os
 import queue
 import threading
 import time
@@ -34,6 +37,7 @@ __all__ = [
     "LEASE_MS",
     "zenoh_config",
     "open_session",
+    "ONE_THREAD_RUNTIME",
     "relocate_security_files",
     "Mail",
     "Mailbox",
@@ -44,6 +48,18 @@ __all__ = [
 
 #: Link lease of every fleet session, ms: a hung process is noticed within about this long.
 LEASE_MS = 2000
+
+#: ``ZENOH_RUNTIME`` of a fleet client: Zenoh's receive, transmit, acceptor and network
+#: runtimes handed over to its application runtime, one worker thread in all. A client has
+#: one link (to its router), so the five threads Zenoh starts by default only hand each
+#: message from one to the next; on a 2-core machine carrying a hundred processes every
+#: such wake-up waits for a core. Measured side by side, alternating (``nhfleet run``,
+#: this 2-core VM): an agent's CPU per period 10-15 % lower (realtime, 16 robots on a ring
+#: with chords of degree 4: 1.07-1.17 -> 0.90-1.02 ms), lockstep Case 1 5.7-6.0 s instead
+#: of 7.2 s; the realtime publish lag moved less than it varies from run to run. The
+#: router, which has a link per process, keeps Zenoh's default.
+ONE_THREAD_RUNTIME = ("(rx: (handover: app), tx: (handover: app), acc: (handover: app), "
+                      "net: (handover: app))")
 
 
 def zenoh_config(
@@ -167,6 +183,9 @@ def open_session(connect: Sequence[str], config_file: str | None = None) -> zeno
     zenoh.ZError
         If the router refuses the session (no or wrong credentials or certificate).
     """
+    # read by Zenoh when it starts its runtimes, at the process's first session; a
+    # ZENOH_RUNTIME of the user's own is kept
+    os.environ.setdefault("ZENOH_RUNTIME", ONE_THREAD_RUNTIME)
     return zenoh.open(zenoh_config("client", connect, config_file=config_file))
 
 
