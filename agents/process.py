@@ -410,7 +410,10 @@ class Agent:
         """Take part in the run until the emulator's ``stop``; return the exit code."""
         ks = self.keys
         with (
-            self.session.declare_subscriber(ks.inbox_all(self.robot), self.mail),
+            # realtime: the deliveries wait for the period's drain (no thread woken per
+            # delivery); lockstep: called back, since a missing one may hold up the grant
+            self.mail.subscribe(self.session, ks.inbox_all(self.robot),
+                                pull=self.rc.clock == "realtime"),
             self.session.declare_subscriber(ks.clock(self.robot), self.mail),
             self.session.liveliness().declare_token(ks.alive(self.robot)),
             self._feedback_subscription(),

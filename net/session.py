@@ -19,6 +19,7 @@ scheduling of realtime processes is :mod:`net.scheduling`.
 
 from __future__ import annotations
 
+import collections
 import json
 import os
 import queue
@@ -41,6 +42,7 @@ __all__ = [
     "relocate_security_files",
     "Mail",
     "Mailbox",
+    "PULL_CAPACITY",
     "state_publisher_options",
     "put_options",
 ]
@@ -202,6 +204,11 @@ class Mail(NamedTuple):
     alive: int = 0
 
 
+#: Samples a pulled subscription (:meth:`Mailbox.subscribe`) holds before Zenoh's receive
+#: thread waits for its owner: far more than a second of any fleet's samples.
+PULL_CAPACITY = 1 << 20
+
+
 class Mailbox:
     """A never-blocking sink for Zenoh samples and liveliness events, drained by its owner.
 
@@ -209,6 +216,13 @@ class Mailbox:
     subscribers) only append a :class:`Mail` and return: blocking or Zenoh calls inside a
     callback back-pressure the session. The owning thread takes them with :meth:`get` and
     :meth:`drain`.
+
+    A subscription made with :meth:`subscribe` and ``pull=True`` has no callback at all:
+    Zenoh's receive thread puts its samples in a channel of its own, and :meth:`get` and
+    :meth:`drain` take them from there, before the called-back items. That saves the
+    Python thread Zenoh otherwise wakes (and hands the interpreter lock to) for every
+    sample; such samples never wake a waiting :meth:`get`, so it suits keys read on the
+    owner's own schedule (a realtime agent's inbox at each period, the recorder's states).
     """
 
     def __init__(self, wakes: Callable[[str], bool] | None = None) -> None:
@@ -218,6 +232,34 @@ class Mailbox:
         #: costs tens of microseconds of CPU here; a lockstep agent needs only its grant)
         self._wakes = wakes
         self._bell = threading.Event()
+        self._pulls: list[Any] = []  # pulled subscribers (zenoh.Subscriber[Handler])
+        self._pulled: collections.deque[Mail] = collections.deque()
+
+    def subscribe(self, session: zenoh.Session, key: str, *, pull: bool = False) -> Any:
+        """Declare a subscriber on ``key`` feeding this mailbox; undeclare it (or use it in
+        a ``with`` block) when done.
+
+        ``pull``: its samples wait in a Zenoh channel until the owner's next :meth:`get` or
+        :meth:`drain` (their :attr:`Mail.arrival` is then the time they were taken).
+        """
+        if not pull:
+            return session.declare_subscriber(key, self)
+        sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(PULL_CAPACITY))
+        self._pulls.append(sub)
+        return sub
+
+    def _collect(self) -> None:
+        """Move what the pulled subscriptions hold into the owner's queue."""
+        if not self._pulls:
+            return
+        now = time.time()
+        for sub in list(self._pulls):
+            try:
+                while (sample := sub.try_recv()) is not None:
+                    self._pulled.append(Mail(str(sample.key_expr), sample.payload.to_bytes(),
+                                             now))
+            except zenoh.ZError:  # undeclared: nothing more will come
+                self._pulls.remove(sub)
 
     def __call__(self, sample: zenoh.Sample) -> None:
         """Subscriber callback: copy the key and payload out and return at once."""
@@ -239,6 +281,9 @@ class Mailbox:
 
     def get(self, timeout: float | None = None) -> Mail | None:
         """Next item, or None after ``timeout`` s (``0``: do not wait)."""
+        self._collect()
+        if self._pulled:
+            return self._pulled.popleft()
         try:
             if self._wakes is not None:
                 return self._get_rung(timeout)
@@ -248,7 +293,8 @@ class Mailbox:
                 return self._items.get_nowait()
             return self._items.get(timeout=timeout)
         except queue.Empty:
-            return None
+            self._collect()  # what the pulled subscriptions took in meanwhile
+            return self._pulled.popleft() if self._pulled else None
 
     def _get_rung(self, timeout: float | None) -> Mail:
         """:meth:`get` when only some keys wake: an item at once, else wait for the bell."""
@@ -264,11 +310,16 @@ class Mailbox:
         return self._items.get_nowait()
 
     def backlog(self) -> int:
-        """Items waiting (approximate, as :meth:`queue.SimpleQueue.qsize`)."""
-        return self._items.qsize()
+        """Items waiting (approximate, as :meth:`queue.SimpleQueue.qsize`; pulled samples
+        as of the last :meth:`get` or :meth:`drain`)."""
+        return self._items.qsize() + len(self._pulled)
 
     def drain(self) -> Iterable[Mail]:
-        """Every queued item, without waiting."""
+        """Every queued item, without waiting: the pulled ones first."""
+        self._collect()
+        pulled = self._pulled
+        while pulled:
+            yield pulled.popleft()
         while True:
             try:
                 yield self._items.get_nowait()

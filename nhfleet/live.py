@@ -162,8 +162,19 @@ class FleetMonitor:
             view.saturated_count += int(view.saturated)
             view.stale = list(msg.get("stale") or [])
             view.heard_wall = wall
+            self._note_progress(wall)
             for fn in self.listeners:
                 fn(msg)
+
+    def _note_progress(self, wall: float) -> None:
+        """A progress point from the states heard (the slowest robot's time), at most
+        every 0.1 s: the recorder reports twice a second, too seldom for the real-time
+        factor of a run that lasts a second or two (a lockstep paper case)."""
+        if self._progress and wall - self._progress[-1][0] < 0.1:
+            return
+        ts = [v.t for v in self.robots.values()]
+        if all(math.isfinite(t) for t in ts):
+            self._progress.append((wall, min(ts)))
 
     # --- derived figures ---------------------------------------------------------------
 

@@ -945,7 +945,9 @@ def record(scenario: Scenario, rc: RuntimeConfig, out_dir: str | Path, session: 
     with contextlib.ExitStack() as declared:
         declared.callback(journal.close)  # whatever happens, commit what was filed
         for k in watched:
-            declared.enter_context(session.declare_subscriber(k, mail))
+            # the states (N per period) are taken at each look at the mailbox, without a
+            # thread woken for each; the control and status keys wake it
+            declared.enter_context(mail.subscribe(session, k, pull=k == keys.all_states))
         declared.enter_context(session.liveliness().declare_token(keys.recorder_alive))
         complete, reason = _record_until_done(rec, keys, mail, session, rc, stop)
         journal.flush()  # a crash while writing the files leaves the whole run here

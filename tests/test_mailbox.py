@@ -50,3 +50,44 @@ def test_a_liveliness_event_always_wakes() -> None:
     t0 = time.perf_counter()
     assert box.get(timeout=2.0).alive == -1
     assert time.perf_counter() - t0 < 1.5
+
+
+def test_pulled_samples_wait_for_the_owner_and_none_is_lost() -> None:
+    """``subscribe(..., pull=True)``: no callback, the samples wait in Zenoh's channel; they
+    never wake a waiting get, come first in drain, count in the backlog, and all arrive."""
+    import zenoh
+    from runtime_helpers import free_port
+
+    from net.session import zenoh_config
+
+    port = free_port()
+    with zenoh.open(zenoh_config("router", listen=[f"tcp/127.0.0.1:{port}"])) as router, \
+            zenoh.open(zenoh_config("client", [f"tcp/127.0.0.1:{port}"])) as client:
+        box = Mailbox()
+        with box.subscribe(client, "t/pulled/*", pull=True), \
+                box.subscribe(client, "t/woken"):
+            time.sleep(0.3)  # the declarations reach the router
+            for k in range(500):
+                router.put(f"t/pulled/{k % 4}", str(k).encode())
+            time.sleep(0.3)
+            t0 = time.perf_counter()
+            first = box.get(timeout=2.0)  # pulled samples are there: returned at once
+            assert first is not None and first.key == "t/pulled/0"
+            assert time.perf_counter() - t0 < 0.2
+            assert box.backlog() == 499
+            # a pulled sample arriving while the owner waits does not end the wait
+            threading.Timer(0.05, router.put, args=("t/pulled/9", b"late")).start()
+            rest = [m.payload for m in box.drain()]
+            assert rest == [str(k).encode() for k in range(1, 500)]
+            t0 = time.perf_counter()
+            assert box.get(timeout=0.5) is not None  # found when the wait times out
+            assert time.perf_counter() - t0 >= 0.45
+            # a called-back key still wakes it at once
+            threading.Timer(0.05, router.put, args=("t/woken", b"now")).start()
+            t0 = time.perf_counter()
+            got = box.get(timeout=2.0)
+            assert got is not None and got.key == "t/woken"
+            assert time.perf_counter() - t0 < 1.0
+        router.put("t/pulled/1", b"after")  # undeclared: nothing, and no error
+        time.sleep(0.1)
+        assert list(box.drain()) == []
