@@ -186,38 +186,60 @@ def _fleet_config(tmp: Path, robots: int, duration: float, **kw: Any) -> Path:
     return path
 
 
+#: A realtime run whose samples are more than a period late this often is overloaded: the
+#: sweep goes no further (a larger fleet on the same cores only falls further behind).
+OVERLOADED_LATE_FRACTION = 0.1
+
+
 def realtime_section(sizes: Sequence[int], duration: float, tmp: Path,
                      say: Any = print) -> list[dict[str, Any]]:
-    """Realtime runs of ``sizes`` robots; stops the sweep after the first that fails."""
+    """Realtime runs of ``sizes`` robots, until one is overloaded.
+
+    Each row says whether it meets the capacity goal (``passed``: lag p99, nothing
+    missing or lost, delivery error p99) and, apart, the per-robot goal
+    (``per_robot_passed``: CPU per robot-period, agent PSS); the sweep goes on past a
+    failed goal while the fleet keeps up with the wall clock (at most
+    :data:`OVERLOADED_LATE_FRACTION` of its samples a period late), so the table shows
+    how the figures grow with N up to where the machine runs out.
+    """
     from nhfleet.bench_fleet import fleet_run
 
     rows = []
     say(f"realtime: ring with chords, degree 4, law 22, {1 / PERIOD_S:.0f} Hz, foh, "
-        f"{duration:g} s; goals: lag p99 <= {GOAL_LAG_P99_MS:g} ms, CPU <= {GOAL_CPU_MS} ms "
-        f"per robot-period, PSS <= {GOAL_PSS_MB:g} MB, delivery p99 <= "
-        f"{GOAL_DELIVERY_P99_MS:g} ms")
-    say(f"{'N':>5s} {'lag p99 ms':>10s} {'missing':>8s} {'lost':>5s} {'CPU ms':>7s} "
-        f"{'PSS MB':>7s} {'deliv p99 ms':>12s} {'start s':>7s} {'passed':>6s}")
+        f"{duration:g} s; capacity goal: lag p99 <= {GOAL_LAG_P99_MS:g} ms, nothing missing "
+        f"or lost, delivery p99 <= {GOAL_DELIVERY_P99_MS:g} ms; per robot: CPU <= "
+        f"{GOAL_CPU_MS} ms per robot-period, PSS <= {GOAL_PSS_MB:g} MB")
+    say(f"{'N':>5s} {'lag p99 ms':>10s} {'late':>6s} {'missing':>8s} {'lost':>5s} "
+        f"{'CPU ms':>7s} {'PSS MB':>7s} {'deliv p99 ms':>12s} {'start s':>7s} "
+        f"{'passed':>6s} {'per robot':>9s}")
     for n in sizes:
         cfg = _fleet_config(tmp, n, duration)
         r = fleet_run(cfg, tmp / f"rt-{n}", "--clock", "realtime",
                       timeout=120 + 3 * duration + n)
         passed = (r.get("returncode") == 0 and r.get("missing") == 0 and r.get("lost") == 0
                   and _le(r.get("publish_lag_p99_ms"), GOAL_LAG_P99_MS)
-                  and _le(r.get("cpu_ms_per_robot_period"), GOAL_CPU_MS)
-                  and _le(r.get("agent_pss_mb"), GOAL_PSS_MB)
                   and _le(r.get("delivery_error_p99_ms"), GOAL_DELIVERY_P99_MS))
+        per_robot = (_le(r.get("cpu_ms_per_robot_period"), GOAL_CPU_MS)
+                     and _le(r.get("agent_pss_mb"), GOAL_PSS_MB))
         row = {"n": n, "duration_s": duration, **{k: r.get(k) for k in (
             "publish_lag_p99_ms", "max_publish_lag_ms", "late_periods", "missing", "lost",
             "cpu_ms_per_robot_period", "agent_pss_mb", "agent_rss_mb",
-            "delivery_error_p99_ms", "startup_s", "command_wall_s")}, "passed": bool(passed)}
+            "delivery_error_p99_ms", "startup_s", "command_wall_s")}, "passed": bool(passed),
+            "per_robot_passed": bool(per_robot)}
         rows.append(row)
-        say(f"{n:5d} {_f(row['publish_lag_p99_ms'], 10, 2)} {_f(row['missing'], 8, 0)} "
-            f"{_f(row['lost'], 5, 0)} {_f(row['cpu_ms_per_robot_period'], 7, 3)} "
-            f"{_f(row['agent_pss_mb'], 7, 1)} {_f(row['delivery_error_p99_ms'], 12, 2)} "
-            f"{_f(row['startup_s'], 7, 1)} {row['passed']!s:>6s}")
-        if not passed:
+        say(f"{n:5d} {_f(row['publish_lag_p99_ms'], 10, 2)} {_f(row['late_periods'], 6, 0)} "
+            f"{_f(row['missing'], 8, 0)} {_f(row['lost'], 5, 0)} "
+            f"{_f(row['cpu_ms_per_robot_period'], 7, 3)} {_f(row['agent_pss_mb'], 7, 1)} "
+            f"{_f(row['delivery_error_p99_ms'], 12, 2)} {_f(row['startup_s'], 7, 1)} "
+            f"{row['passed']!s:>6s} {row['per_robot_passed']!s:>9s}")
+        samples = n * (round(duration / PERIOD_S) + 1)
+        late = row["late_periods"]
+        if r.get("returncode") != 0 or not isinstance(late, int) or \
+                late > OVERLOADED_LATE_FRACTION * samples:
             break
+    passing = [row["n"] for row in rows if row["passed"]]
+    say(f"  largest N meeting the capacity goal: {max(passing) if passing else 'none'}; "
+        f"the sweep ends at the first fleet more than {OVERLOADED_LATE_FRACTION:.0%} late")
     return rows
 
 
