@@ -132,11 +132,10 @@ def summary_figures(summary: dict[str, Any], launched: float | None = None) -> d
 
 # ------------------------------------------------------------------- raw Zenoh, as a floor
 def _client(port: int):  # type: ignore[no-untyped-def]
-    import zenoh
+    """A client session as every fleet process opens one (its Zenoh runtime included)."""
+    from net.session import open_session
 
-    from net.session import zenoh_config
-
-    return zenoh.open(zenoh_config("client", [f"tcp/127.0.0.1:{port}"]))
+    return open_session([f"tcp/127.0.0.1:{port}"])
 
 
 def _router(port: int) -> subprocess.Popen[bytes]:
@@ -373,7 +372,8 @@ def _bare(port: int, prefix: str, period: float, seconds: float, out: str) -> No
         put = None
         if port:
             session = stack.enter_context(_client(port))
-            stack.enter_context(session.declare_subscriber(f"{prefix}/in/*", mail))
+            # as a realtime agent takes its deliveries: pulled at each period
+            stack.enter_context(mail.subscribe(session, f"{prefix}/in/*", pull=True))
             put = session.declare_publisher(f"{prefix}/out", **state_publisher_options()).put
         time.sleep(1.0)  # settle: declarations, the feeder's first period
         cpu0, t0, k, got = time.process_time(), time.time(), 0, 0
