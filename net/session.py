@@ -185,10 +185,17 @@ def open_session(connect: Sequence[str], config_file: str | None = None) -> zeno
     zenoh.ZError
         If the router refuses the session (no or wrong credentials or certificate).
     """
-    # read by Zenoh when it starts its runtimes, at the process's first session; a
-    # ZENOH_RUNTIME of the user's own is kept
-    os.environ.setdefault("ZENOH_RUNTIME", ONE_THREAD_RUNTIME)
-    return zenoh.open(zenoh_config("client", connect, config_file=config_file))
+    # read by Zenoh when it starts its runtimes, at the process's first session, and kept
+    # for the process's life; a ZENOH_RUNTIME of the user's own wins. Set only for the
+    # call: the processes this one starts (a router above all) keep Zenoh's default
+    own = "ZENOH_RUNTIME" not in os.environ
+    if own:
+        os.environ["ZENOH_RUNTIME"] = ONE_THREAD_RUNTIME
+    try:
+        return zenoh.open(zenoh_config("client", connect, config_file=config_file))
+    finally:
+        if own:
+            os.environ.pop("ZENOH_RUNTIME", None)
 
 
 class Mail(NamedTuple):
