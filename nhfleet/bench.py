@@ -8,8 +8,10 @@ Sections (each with its goal or baseline beside it; ``--json FILE`` writes them 
 ``realtime``
     N robot processes (ring with chords, degree 4, law 22, 50 Hz, foh, no configured loss)
     on the realtime clock: publish lag p99 (goal <= 10 % of the period), missing samples and
-    lost messages (goal 0), CPU per robot-period (goal <= 0.2 ms), agent PSS (goal
-    <= 40 MB), emulator delivery error p99 (goal <= 1 ms), start-up time.
+    lost messages (goal 0), emulator delivery error p99 (goal <= 1 ms): the capacity goal,
+    ``passed``; CPU per robot-period (goal <= 0.2 ms) and agent PSS (goal <= 40 MB): the
+    per-robot goal, ``per_robot_passed``; start-up time. The sweep goes on while the fleet
+    keeps up with the wall clock and names the largest N meeting the capacity goal.
 ``lockstep``
     The paper's Case 1 (no delay) and Case 2 (tau = 0.5 s, lookahead), and an N-robot fleet,
     on the lockstep clock: simulated seconds per wall second from ``go`` to the last
