@@ -72,7 +72,9 @@ def ask_estop(session: zenoh.Session, keys: Keys, timeout: float = ESTOP_QUERY_S
         If the query cannot be sent.
     """
     found: list[Estop] = []
-    for reply in session.get(keys.control_estop, timeout=timeout):
+    # every holder answers on the same key: Zenoh's default consolidation would keep one
+    for reply in session.get(keys.control_estop, timeout=timeout,
+                             consolidation=zenoh.ConsolidationMode.NONE):
         if reply.ok is None:
             continue
         msg = parse(reply.ok.payload.to_bytes(), ("estop",))
@@ -103,6 +105,8 @@ class EstopHolder:
         self.latch = EstopLatch()
         #: payloads on the key that were not an ``estop``
         self.malformed = 0
+        #: ``estop`` messages heard: an answer to the query on entry is older than any
+        self._heard_count = 0
         self._lock = threading.Lock()
         self._declared: list[zenoh.Subscriber | zenoh.Queryable] = []
 
@@ -112,6 +116,7 @@ class EstopHolder:
             if not isinstance(msg, Estop):
                 self.malformed += 1
                 return
+            self._heard_count += 1
             changed = self.latch.apply(msg)
         if changed and self.on_change is not None:
             self.on_change(self.latch)
@@ -124,15 +129,19 @@ class EstopHolder:
         key = self.keys.control_estop
         self._declared = [self.session.declare_subscriber(key, self._heard),
                           self.session.declare_queryable(key, self._answer)]
+        with self._lock:
+            before = self._heard_count
         try:
             held = ask_estop(self.session, self.keys)
         except zenoh.ZError:  # nobody to ask is no latch
             held = []
-        for msg in held[:1]:
-            with self._lock:
-                changed = self.latch.apply(msg)
-            if changed and self.on_change is not None:
-                self.on_change(self.latch)
+        changed = False
+        with self._lock:
+            # an estop or a clear heard while the query ran is newer than its answers
+            if held and self._heard_count == before:
+                changed = self.latch.apply(held[0])
+        if changed and self.on_change is not None:
+            self.on_change(self.latch)
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,

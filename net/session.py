@@ -240,7 +240,8 @@ class Mailbox:
         self._wakes = wakes
         self._bell = threading.Event()
         self._pulls: list[Any] = []  # pulled subscribers (zenoh.Subscriber[Handler])
-        self._pulled: collections.deque[Mail] = collections.deque()
+        #: items taken from the pulled channels (and called-back ones behind them), in order
+        self._ready: collections.deque[Mail] = collections.deque()
 
     def subscribe(self, session: zenoh.Session, key: str, *, pull: bool = False) -> Any:
         """Declare a subscriber on ``key`` feeding this mailbox; undeclare it (or use it in
@@ -263,8 +264,8 @@ class Mailbox:
         for sub in list(self._pulls):
             try:
                 while (sample := sub.try_recv()) is not None:
-                    self._pulled.append(Mail(str(sample.key_expr), sample.payload.to_bytes(),
-                                             now))
+                    self._ready.append(Mail(str(sample.key_expr), sample.payload.to_bytes(),
+                                            now))
             except zenoh.ZError:  # undeclared: nothing more will come
                 self._pulls.remove(sub)
 
@@ -289,19 +290,29 @@ class Mailbox:
     def get(self, timeout: float | None = None) -> Mail | None:
         """Next item, or None after ``timeout`` s (``0``: do not wait)."""
         self._collect()
-        if self._pulled:
-            return self._pulled.popleft()
+        if self._ready:
+            return self._ready.popleft()
         try:
             if self._wakes is not None:
-                return self._get_rung(timeout)
-            if timeout is None:
-                return self._items.get()
-            if timeout <= 0:
-                return self._items.get_nowait()
-            return self._items.get(timeout=timeout)
+                item = self._get_rung(timeout)
+            elif timeout is None:
+                item = self._items.get()
+            elif timeout <= 0:
+                item = self._items.get_nowait()
+            else:
+                item = self._items.get(timeout=timeout)
         except queue.Empty:
             self._collect()  # what the pulled subscriptions took in meanwhile
-            return self._pulled.popleft() if self._pulled else None
+            return self._ready.popleft() if self._ready else None
+        if not self._pulls:
+            return item
+        # samples pulled in while it waited may be older than the item that woke it: they
+        # go first (a delivery before the neighbour's "lost" that followed it)
+        self._collect()
+        if not self._ready:
+            return item
+        self._ready.append(item)
+        return self._ready.popleft()
 
     def _get_rung(self, timeout: float | None) -> Mail:
         """:meth:`get` when only some keys wake: an item at once, else wait for the bell."""
@@ -319,14 +330,27 @@ class Mailbox:
     def backlog(self) -> int:
         """Items waiting (approximate, as :meth:`queue.SimpleQueue.qsize`; pulled samples
         as of the last :meth:`get` or :meth:`drain`)."""
-        return self._items.qsize() + len(self._pulled)
+        return self._items.qsize() + len(self._ready)
 
     def drain(self) -> Iterable[Mail]:
-        """Every queued item, without waiting: the pulled ones first."""
-        self._collect()
-        pulled = self._pulled
-        while pulled:
-            yield pulled.popleft()
+        """Every queued item, without waiting.
+
+        With pulled subscriptions: the called-back items queued now are set aside, then the
+        pulled samples (all that came before those items, and maybe a few after) go first,
+        then the items set aside, then whatever is called back meanwhile.
+        """
+        if self._pulls:
+            called = []
+            while True:
+                try:
+                    called.append(self._items.get_nowait())
+                except queue.Empty:
+                    break
+            self._collect()
+            self._ready.extend(called)
+        ready = self._ready
+        while ready:
+            yield ready.popleft()
         while True:
             try:
                 yield self._items.get_nowait()

@@ -102,6 +102,8 @@ SECURE_IN_CONTAINER = "/fleet/secure"
 ROUTER_HOST = "router"
 #: The Docker host's name inside a bridge's container (``host-gateway``).
 DOCKER_HOST_NAME = "host.docker.internal"
+#: pymavlink links a bridge's container can carry (besides a serial device).
+_CONTAINER_PROTOCOLS = ("tcp", "tcpin", "udp", "udpin", "udpout")
 #: The image's non-root user (docker/Dockerfile).
 IMAGE_UID = 10001
 #: Docker's stop timeout for the recorder, s: above the recorder's own wait for the
@@ -326,13 +328,20 @@ def bridge_link(mavlink: str) -> tuple[str, dict[str, Any]]:
         return mavlink, link
     proto, _, rest = mavlink.partition(":")
     host, _, port = rest.rpartition(":")
-    if not (proto and host and port.isdigit()):
+    if not (proto and host and port.isdigit()) or ":" in host:
         raise ConfigError(f"[[bridge]] mavlink: {mavlink!r} is not a serial device or a "
-                          "pymavlink PROTO:HOST:PORT string (udpin:0.0.0.0:14550, "
-                          "tcp:192.168.1.10:5760, ...)")
+                          "pymavlink PROTO:HOST:PORT string with an IPv4 address or a host "
+                          "name (udpin:0.0.0.0:14550, tcp:192.168.1.10:5760, ...)")
+    if proto == "udpbcast" or proto not in _CONTAINER_PROTOCOLS:
+        raise ConfigError(
+            f"[[bridge]] mavlink: {mavlink!r}: {proto}: is not a link a container on the "
+            f"fleet's network can carry (it takes {', '.join(_CONTAINER_PROTOCOLS)}: or a "
+            "serial device; a broadcast never leaves that network): run this robot and its "
+            "bridge on the vehicle's host, `nhfleet run CONFIG --robots I --connect ...`")
     if proto in ("udpin", "udp", "tcpin"):
         transport = "tcp" if proto == "tcpin" else "udp"
-        bind = "" if host in ("0.0.0.0", "::") else f"{host}:"
+        addr = "127.0.0.1" if host == "localhost" else host
+        bind = "" if addr == "0.0.0.0" else f"{addr}:"
         return f"{proto}:0.0.0.0:{port}", {"ports": [f"{bind}{port}:{port}/{transport}"]}
     if host == "localhost" or host.startswith("127."):
         return (f"{proto}:{DOCKER_HOST_NAME}:{port}",

@@ -98,6 +98,8 @@ class FleetMonitor:
         self.listeners: list[Callable[[dict[str, Any]], None]] = []
         self.netstats_listeners: list[Callable[[dict[str, Any]], None]] = []
         self._progress: deque[tuple[float, float]] = deque(maxlen=64)  # (wall, sim t)
+        #: the same from the states heard (the slowest robot's time), every 0.1 s at most
+        self._state_progress: deque[tuple[float, float]] = deque(maxlen=64)
 
     def subscribe(self, session: Any) -> list[Any]:
         """Declare the subscriptions on ``session``; return them (to undeclare)."""
@@ -170,11 +172,12 @@ class FleetMonitor:
         """A progress point from the states heard (the slowest robot's time), at most
         every 0.1 s: the recorder reports twice a second, too seldom for the real-time
         factor of a run that lasts a second or two (a lockstep paper case)."""
-        if self._progress and wall - self._progress[-1][0] < 0.1:
+        pts = self._state_progress
+        if pts and wall - pts[-1][0] < 0.1:
             return
         ts = [v.t for v in self.robots.values()]
         if all(math.isfinite(t) for t in ts):
-            self._progress.append((wall, min(ts)))
+            pts.append((wall, min(ts)))
 
     # --- derived figures ---------------------------------------------------------------
 
@@ -187,8 +190,16 @@ class FleetMonitor:
         return max(ts) if ts else 0.0
 
     def real_time_factor(self, window_s: float = 3.0) -> float:
-        """Simulated seconds per wall second over the last ``window_s`` wall seconds."""
-        pts = list(self._progress)
+        """Simulated seconds per wall second over the last ``window_s`` wall seconds.
+
+        From the states heard while every robot's latest is within a second of the others'
+        (finer than the recorder's two reports a second), else from the recorder's reports
+        (a robot gone or restarting freezes the slowest robot's time).
+        """
+        walls = [v.heard_wall for v in self.robots.values()]
+        fresh = all(math.isfinite(w) for w in walls) and max(walls) - min(walls) <= 1.0
+        pts = list(self._state_progress if fresh and len(self._state_progress) >= 2
+                   else self._progress)
         if len(pts) < 2:
             return math.nan
         last = pts[-1]

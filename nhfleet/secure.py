@@ -86,9 +86,9 @@ def access_control(prefix: str, robots: int) -> dict[str, Any]:
       ``--feedback``); hold the liveliness token ``P/robot/<i>/alive``.
     * ``bridge-<i>``: put ``P/robot/<i>/bridge/status`` and ``/bridge/pose``; subscribe to
       and receive ``P/robot/<i>/state``, ``/clock``, ``P/control/stop`` and
-      ``P/control/estop``; hold ``P/robot/<i>/bridge/alive``; ask the other bridges for a
-      latched emergency stop and answer them (query, queryable and reply on
-      ``P/control/estop`` only).
+      ``P/control/estop``; hold ``P/robot/<i>/bridge/alive``; ask the fleet (the emulator,
+      the other bridges) for a latched emergency stop and answer it (query, queryable and
+      reply on ``P/control/estop`` only).
     * ``emulator``: put ``P/robot/*/inbox/*``, ``P/robot/*/clock`` and ``P/emulator/*``;
       subscribe to and receive ``P/robot/*/state``, ``P/control/stop`` and
       ``P/control/estop``; hold ``P/emulator/alive``; watch the tokens ``P/robot/*/alive``
@@ -96,14 +96,15 @@ def access_control(prefix: str, robots: int) -> dict[str, Any]:
     * ``recorder``: put ``P/recorder/*``; subscribe to and receive ``P/**``; hold
       ``P/recorder/alive``.
     * ``launcher``, ``operator``: subscribe to and receive ``P/**``; put ``P/control/stop``
-      (the operator also ``P/control/estop``); query and watch the liveliness tokens of
-      ``P/**`` (the launcher asks before a run whether a fleet holds the prefix).
+      (the operator also ``P/control/estop``, and may query it: who holds the latch); query
+      and watch the liveliness tokens of ``P/**`` (the launcher asks before a run whether a
+      fleet holds the prefix).
     * everyone: learn of the subscribers declared under ``P/**`` (egress
       ``declare_subscriber``): a publisher whose session hears of no subscriber sends
       nothing, so without it no put would leave its session. It carries no payload.
 
     Nothing else, in particular nothing outside ``P``, and no query or queryable but the
-    bridges' and the emulator's on ``P/control/estop``.
+    bridges', the emulator's and the operator's (a query only) on ``P/control/estop``.
 
     Parameters
     ----------
@@ -346,16 +347,18 @@ zenoh.json5; the router (router/zenoh.json5) checks the certificate, the usrpwd 
 
 Identities: {', '.join(manifest['identities'])}.
   robot-<i>  puts {p}/robot/<i>/state and /status only; receives only its own
-             {p}/robot/<i>/inbox/* and /clock; holds the token {p}/robot/<i>/alive
+             {p}/robot/<i>/inbox/*, /clock and /bridge/pose; holds the token
+             {p}/robot/<i>/alive
   bridge-<i> puts {p}/robot/<i>/bridge/status and /pose only; hears robot i's state
-             and clock, the stop and the emergency stop; asks and answers the other
-             bridges for a latched emergency stop; holds {p}/robot/<i>/bridge/alive
+             and clock, the stop and the emergency stop; asks the fleet (emulator,
+             bridges) for a latched emergency stop and answers it; holds
+             {p}/robot/<i>/bridge/alive
   emulator   puts the inboxes, the clocks and {p}/emulator/*; hears the states and
              the emergency stop, and holds its latch as the bridges do
   recorder   puts {p}/recorder/*; hears everything of the fleet
   launcher,  hear everything of the fleet, query its liveliness, put
-  operator   {p}/control/stop (the operator also {p}/control/estop: `python -m
-             bridge.estop`; for your own tools, e.g. a stock client:
+  operator   {p}/control/stop (the operator also puts and queries {p}/control/estop:
+             `python -m bridge.estop`; for your own tools, e.g. a stock client:
              zenoh.Config.from_file("{manifest['dir']}/operator/zenoh.json5"))
 
 Keep the directory private: */key.pem, */zenoh.json5 and router/users.txt (mode 0600)

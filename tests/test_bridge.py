@@ -532,6 +532,9 @@ def test_the_emulator_holds_the_estop_for_bridges_not_yet_started(fleet, tmp_pat
             proc = start_bridge(fleet, v, tmp_path, "--arm")
             wait_for(lambda: fleet.statuses and fleet.statuses[-1]["phase"] == "estop", 20,
                      "the bridge to take the latched estop", proc)
+            again = _estop_tool(fleet, "--reason", "hands off")  # every holder answers
+            assert again.returncode == 0 and "latched by 2 fleet processes" in again.stdout, \
+                again.stdout + again.stderr
             time.sleep(2.0)  # ready after the EKF delay: without the latch it drives
             assert not [s for s in v.setpoints if s.vx != 0.0]
             cleared = _estop_tool(fleet, "--clear")

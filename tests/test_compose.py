@@ -67,6 +67,8 @@ def test_one_service_per_process_and_each_command_parses(tmp_path: Path) -> None
     ("udpin:127.0.0.1:14551", "udpin:0.0.0.0:14551",
      {"ports": ["127.0.0.1:14551:14551/udp"]}),
     ("tcpin:0.0.0.0:5770", "tcpin:0.0.0.0:5770", {"ports": ["5770:5770/tcp"]}),
+    ("udpin:localhost:14552", "udpin:0.0.0.0:14552",
+     {"ports": ["127.0.0.1:14552:14552/udp"]}),
 ])
 def test_a_bridges_link_as_its_container_sees_it(table: str, inside: str, link: dict) -> None:
     assert bridge_link(table) == (inside, link)
@@ -76,8 +78,12 @@ def test_a_serial_bridge_gets_its_device_and_group() -> None:
     inside, link = bridge_link("/dev/ttyNHTEST0,57600")  # not on this host
     assert inside == "/dev/ttyNHTEST0,57600"
     assert link == {"devices": ["/dev/ttyNHTEST0:/dev/ttyNHTEST0"], "group_add": ["dialout"]}
-    with pytest.raises(ConfigError, match=r"\[\[bridge\]\] mavlink.*PROTO:HOST:PORT"):
-        bridge_link("somewhere")
+    for bad in ("somewhere", "udpin:::14550"):
+        with pytest.raises(ConfigError, match=r"\[\[bridge\]\] mavlink.*PROTO:HOST:PORT"):
+            bridge_link(bad)
+    for bad in ("udpbcast:192.168.1.255:14550", "wsserver:0.0.0.0:5760"):
+        with pytest.raises(ConfigError, match=r"cannot|not a link.*--robots"):
+            bridge_link(bad)
 
 
 def test_a_bridge_table_is_a_service_beside_its_agent(tmp_path: Path) -> None:

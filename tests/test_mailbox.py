@@ -88,6 +88,17 @@ def test_pulled_samples_wait_for_the_owner_and_none_is_lost() -> None:
             got = box.get(timeout=2.0)
             assert got is not None and got.key == "t/woken"
             assert time.perf_counter() - t0 < 1.0
+            # samples pulled before a called-back item come before it, in get and in drain
+            for k in range(3):
+                router.put(f"t/pulled/{k}", b"before")
+            router.put("t/woken", b"after")
+            time.sleep(0.3)
+            order = [m.payload for m in box.drain()]
+            assert order == [b"before"] * 3 + [b"after"], order
+            threading.Timer(0.05, lambda: [router.put("t/pulled/0", b"first"),
+                                           router.put("t/woken", b"second")]).start()
+            got = [box.get(timeout=2.0), box.get(timeout=0.5)]
+            assert [m.payload for m in got if m is not None] == [b"first", b"second"], got
         router.put("t/pulled/1", b"after")  # undeclared: nothing, and no error
         time.sleep(0.1)
         assert list(box.drain()) == []
