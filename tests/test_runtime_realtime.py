@@ -56,8 +56,9 @@ def test_realtime_case1_ends_where_lockstep_ends(tmp_path):
     # one period of extra staleness on tau = 0 links, extrapolated: well below the zoh
     # error (4.9e-2) and far below the distance still to go (spread ~0.3 at 8 s)
     assert final < 5e-3 and worst < 2e-2, (final, worst)
-    assert final > 0  # it really ran on another clock
-    # realtime samples were published on the wall clock
+    # a fleet on time, every neighbour's sample in within its period's window, computes
+    # exactly what lockstep computes (final = 0 is then right); that it ran on the other
+    # clock shows in its summary and its pace: samples published on the wall clock
     tw = a["publish_wall_s"]
     pace = (tw[-1] - tw[0]).mean() / (a["t"][-1] - a["t"][0])
     assert 0.9 < pace < 1.2, pace
