@@ -217,11 +217,7 @@ class Bridge:
             if isinstance(msg, WireError):
                 self.malformed(f"{key}: {msg}")
             elif isinstance(msg, Estop):
-                if msg.engaged:
-                    if self.estop.engage(str(msg.reason or "emergency stop")):
-                        self._say(f"EMERGENCY STOP: {self.estop.reason}")
-                elif self.estop.clear():
-                    self._say("emergency stop cleared")
+                self._take_estop(msg)
         elif key in (ks.control_stop, ks.clock(self.robot)):
             msg = parse(payload, None)
             if isinstance(msg, WireError):
@@ -613,7 +609,13 @@ class Bridge:
             self._say(f"could not ask for a latched emergency stop: {exc}")
             return
         for msg in held[:1]:
-            self._handle(self.keys.control_estop, msg.to_wire(), time.time())
+            self._take_estop(msg)
+
+    def _take_estop(self, msg: Estop) -> None:
+        """Engage or clear the latch as ``msg`` says; say so when it changes."""
+        if self.estop.apply(msg):
+            self._say(f"EMERGENCY STOP: {self.estop.reason}" if self.estop.engaged
+                      else "emergency stop cleared")
 
     def _loop(self) -> int:
         now = time.time()

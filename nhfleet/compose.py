@@ -308,10 +308,12 @@ def bridge_link(mavlink: str) -> tuple[str, dict[str, Any]]:
     * ``udpin:`` / ``udp:`` / ``tcpin:`` (the vehicle or a GCS sends to the bridge): the
       container listens on every interface and the port is published on the host, on the
       address the table names (``127.0.0.1``: loopback only);
-    * ``tcp:`` / ``udpout:`` / ``udpbcast:`` to this host (``localhost``, ``127.*``): that
-      is the container itself inside it, so it goes to ``host.docker.internal`` (the host's
-      gateway address; the vehicle or SITL must listen where the containers reach it,
-      e.g. ``0.0.0.0``); to another host: unchanged.
+    * ``tcp:`` / ``udpout:`` to this host (``localhost``, ``127.*``): that is the container
+      itself inside it, so it goes to ``host.docker.internal`` (the host's gateway address;
+      the vehicle or SITL must listen where the containers reach it, e.g. ``0.0.0.0``); to
+      another host: unchanged;
+    * anything else (``udpbcast:``: a broadcast never leaves the compose network) is
+      refused.
 
     Raises
     ------
