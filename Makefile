@@ -8,7 +8,7 @@ DEMO_OUT ?= runs/demo
 # e.g. DEMO_RUN_FLAGS="--listen tcp/127.0.0.1:7450" if port 7447 is taken
 DEMO_RUN_FLAGS ?=
 
-.PHONY: demo test lint clean
+.PHONY: demo test check lint clean
 
 $(STAMP): pyproject.toml agents/_cstep.c
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -26,6 +26,11 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# The fast inner loop: ruff and every test that starts no fleet, no container, no browser.
+check: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q -m "not fleet and not docker and not browser and not sitl"
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

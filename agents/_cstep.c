@@ -1,19 +1,19 @@
 /*
- * agents/_cstep.c -- one robot's control period, compiled (CPython extension agents._cstep).
+ * agents/_cstep.c -- one robot's control period, compiled (CPython extension nhfleet.agents._cstep).
  *
  * What one call of step() does, for one robot i and one period [t0, t1] (Python reference
- * implementation: agents.sampled.SampledAgent.step on the scipy path):
+ * implementation: nhfleet.agents.sampled.SampledAgent.step on the scipy path):
  *
  *   - the neighbour sum S_i(t) = sum_j a_ij z_j(t - tau_ij) as the hold reconstructs it from
- *     a snapshot of the newest delivered samples (agents.sampled.held_value): "foh"
+ *     a snapshot of the newest delivered samples (nhfleet.agents.sampled.held_value): "foh"
  *     S(t) = sum_j w_j (z_j + zdot_j min(t - td_j, horizon)); "zoh" S = sum_j w_j z_j and the
  *     whole input u held at its value at t0;
- *   - the distributed law (17)/(22)/(27)/(31) (agents.law.control_input) on the robot's own
+ *   - the distributed law (17)/(22)/(27)/(31) (nhfleet.agents.law.control_input) on the robot's own
  *     chained-form state z = Phi(q, t) of Eq. (3), or the barred Eq. (34) with a formation
- *     offset (agents.chained.q_to_z);
+ *     offset (nhfleet.agents.chained.q_to_z);
  *   - u -> nu, the inverse of the feedback of Eq. (3) with the ERRATA-corrected u3
- *     (agents.chained.u_to_nu), and the plant (2) (agents.plant.plant_rhs);
- *   - the two charts of agents.plant_integrator: the beta chart (x, y, theta, b1, b2) and,
+ *     (nhfleet.agents.chained.u_to_nu), and the plant (2) (nhfleet.agents.plant.plant_rhs);
+ *   - the two charts of nhfleet.agents.plant_integrator: the beta chart (x, y, theta, b1, b2) and,
  *     inside the thin neighbourhood where both |sin(b2 - b1)| and |sin b1 sin b2| are below
  *     delta, the steering chart (x, y, theta, A, B), A = sin b1 sin b2 / sin(b2 - b1),
  *     B = sin(b1 + b2) / sin(b2 - b1), in which the blow-up point of the closed loop is
@@ -199,7 +199,7 @@ static int finite_n(const double *v, int n)
 /* Python's builtin max(a, b): a unless b > a. */
 static inline double pymax(double a, double b) { return b > a ? b : a; }
 
-/* S_i(t) from the snapshot (agents.sampled.held_value). */
+/* S_i(t) from the snapshot (nhfleet.agents.sampled.held_value). */
 static void neighbour_sum(const Ctx *c, double t, int extrapolate, double S[NX])
 {
     for (int i = 0; i < NX; ++i)
@@ -219,7 +219,7 @@ static void neighbour_sum(const Ctx *c, double t, int extrapolate, double S[NX])
     }
 }
 
-/* The law (17)/(22)/(27)/(31), agents.law.control_input, with the cancelling terms of
+/* The law (17)/(22)/(27)/(31), nhfleet.agents.law.control_input, with the cancelling terms of
  * Remark 5. */
 static void law(const Ctx *c, double t, const double z[NX], const double S[NX], double u[3])
 {
@@ -279,7 +279,7 @@ static void trig(const double *q, Trig *g)
     g->sp = sin(q[3] + q[4]);
 }
 
-/* Eq. (3)/(34), agents.chained.q_to_z (inf/nan on sin(b2 - b1) = 0). */
+/* Eq. (3)/(34), nhfleet.agents.chained.q_to_z (inf/nan on sin(b2 - b1) = 0). */
 static void q_to_z(const Ctx *c, double t, const double *q, const Trig *g, double z[NX])
 {
     double w = c->rho * sin(t);
@@ -290,7 +290,7 @@ static void q_to_z(const Ctx *c, double t, const double *q, const Trig *g, doubl
 }
 
 /* nu = F(q)^{-1} u: the inverse of Eq. (3)'s feedback with the corrected u3
- * (agents.chained.u_to_nu; Cramer's rule on the 2x2 block, det -4 l_r^2 s1 s2 / s21^3). */
+ * (nhfleet.agents.chained.u_to_nu; Cramer's rule on the 2x2 block, det -4 l_r^2 s1 s2 / s21^3). */
 static void u_to_nu(const Ctx *c, const double *q, const Trig *g, const double z[NX],
                     const double u[3], double nu[3])
 {
@@ -304,7 +304,7 @@ static void u_to_nu(const Ctx *c, const double *q, const Trig *g, const double z
     nu[2] = scale * (2.0 * (s2 * s2) * r3 - sin(2.0 * q[4]) * r2);
 }
 
-/* The plant (2), agents.plant.plant_rhs. */
+/* The plant (2), nhfleet.agents.plant.plant_rhs. */
 static void plant(const Ctx *c, const double *q, const Trig *g, const double nu[3],
                   double *dq)
 {
@@ -316,7 +316,7 @@ static void plant(const Ctx *c, const double *q, const Trig *g, const double nu[
     dq[4] = nu[2];
 }
 
-/* The plant in the steering chart (agents.plant_integrator module docstring):
+/* The plant in the steering chart (nhfleet.agents.plant_integrator module docstring):
  * theta' = u1, x' = -l_r u1 (B sin theta + 2 A cos theta), y' = l_r u1 (B cos theta -
  * 2 A sin theta), A' = (-u2 - u1 z2 + l_r u1 B) / (2 l_r), B' = (-u3 - u1 z3 - 2 l_r u1 A) / l_r. */
 static void plant_ab(const Ctx *c, const double *x, const double z[NX], const double u[3],
@@ -371,7 +371,7 @@ static int rhs(Ctx *c, double t, const double *x, int chart, double *dx)
 }
 
 /* ------------------------------------------------------------------------------------------
- * Charts (agents.plant_integrator: chart_to_q, _ab_of_beta, _switch, the events).
+ * Charts (nhfleet.agents.plant_integrator: chart_to_q, _ab_of_beta, _switch, the events).
  */
 static void chart_q(const double *x, int chart, const double k[2], double q[NX])
 {
@@ -661,7 +661,7 @@ static double initial_step(Ctx *c, double t0, const double *y0, int chart, const
 }
 
 /* ------------------------------------------------------------------------------------------
- * Integration over [t0, t1] in charts with events (agents.plant_integrator.integrate_plant
+ * Integration over [t0, t1] in charts with events (nhfleet.agents.plant_integrator.integrate_plant
  * for one robot); the state (x, chart, k) is updated in place.
  */
 static int integrate(Ctx *c, double t0, double t1, double *x, int *chart, double k[2],
@@ -980,7 +980,7 @@ static int call_parse(PyObject *args, Call *a, Py_ssize_t nout)
 
 PyDoc_STRVAR(step_doc,
 "step(params, x, chart, k, t0, t1, neighbours, out) -> bool\n\n"
-"One robot's control period with the saturated fallback; see agents.cstep.CompiledStep.");
+"One robot's control period with the saturated fallback; see nhfleet.agents.cstep.CompiledStep.");
 
 static PyObject *py_step(PyObject *self, PyObject *args)
 {
@@ -1192,9 +1192,9 @@ static PyMethodDef methods[] = {
 };
 
 static struct PyModuleDef module = {
-    PyModuleDef_HEAD_INIT, "agents._cstep",
+    PyModuleDef_HEAD_INIT, "nhfleet.agents._cstep",
     "One robot's control period (law, transform, plant, DOP853 with chart events), "
-    "compiled; the Python interface is agents.cstep.",
+    "compiled; the Python interface is nhfleet.agents.cstep.",
     -1, methods, NULL, NULL, NULL, NULL,
 };
 

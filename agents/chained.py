@@ -21,9 +21,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from nhfleet.agents.errors import SingularStateError
 from numpy.typing import ArrayLike, NDArray
-
-from agents.errors import SingularStateError
 
 __all__ = [
     "Transform",

@@ -1,15 +1,15 @@
-"""The compiled per-period step (``agents._cstep``, written in C) and how an agent picks it.
+"""The compiled per-period step (``nhfleet.agents._cstep``, written in C) and how an agent picks it.
 
 One call of :meth:`CompiledStep.run` does for one robot and one control period
-``[t0, t1]`` what :meth:`agents.sampled.SampledAgent.step` does on the scipy path: the
+``[t0, t1]`` what :meth:`nhfleet.agents.sampled.SampledAgent.step` does on the scipy path: the
 neighbour sum of the hold (``"foh"``: each delivered sample extrapolated with its published
 derivative, ``z_j + zdot_j min(t - td_j, horizon)``; ``"zoh"``: ``z_j`` held and the whole
 input held at its value at ``t0``), the distributed law (17)/(22)/(27)/(31) on the robot's
 chained-form state of Eq. (3) (or the barred Eq. (34) with a formation offset), the inverse
 feedback ``u -> nu`` of Eq. (3) with the ERRATA-corrected ``u3``, the plant (2) in the two
-charts of :mod:`agents.plant_integrator` (the ``beta`` chart and the steering chart
+charts of :mod:`nhfleet.agents.plant_integrator` (the ``beta`` chart and the steering chart
 ``(A, B)`` near the blow-up point, with the same entry, hysteresis and genuine-singular-set
-rules), and the saturated fallback of :meth:`~agents.sampled.SampledAgent._saturated_step`.
+rules), and the saturated fallback of :meth:`~nhfleet.agents.sampled.SampledAgent._saturated_step`.
 
 The integrator is Dormand & Prince's 8(5,3) pair (DOP853), the method of the scipy path
 and of the reference solver, with the same error norm, step-size control and ``rtol`` /
@@ -26,7 +26,7 @@ is as accurate as the steps themselves; and with one step per period there are f
 error-control decisions near the singular sets.
 
 Selection: :func:`select_step` reads ``NHFLEET_STEP`` (``c``, ``python`` or unset/``auto``:
-the compiled step where ``agents._cstep`` imports, else the scipy path). This module
+the compiled step where ``nhfleet.agents._cstep`` imports, else the scipy path). This module
 imports neither scipy nor the scipy path.
 """
 
@@ -40,18 +40,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
-
-from agents.chained import SingularStateError, Transform
-from agents.plant_integrator import (
+from nhfleet.agents.chained import SingularStateError, Transform
+from nhfleet.agents.plant_integrator import (
     DEFAULT_DELTA,
     DEFAULT_MAX_NFEV,
     IntegrationBudgetError,
     PlantState,
 )
+from numpy.typing import ArrayLike, NDArray
 
 try:
-    from agents import _cstep
+    from nhfleet.agents import _cstep
 except ImportError as exc:  # not built: the scipy path is used
     _cstep = None
     _IMPORT_ERROR: str = str(exc)
@@ -97,7 +96,7 @@ HOLD_CODES = {"zoh": 0, "foh": 1, "given": 2}
 ST_OK, ST_STEP_TOO_SMALL, ST_SINGULAR, ST_BUDGET, ST_NONFINITE = range(5)
 
 if _cstep is not None and (_cstep.P_COUNT, _cstep.O_COUNT) != (P_COUNT, O_COUNT):
-    _IMPORT_ERROR = (f"agents._cstep is stale (layout {_cstep.P_COUNT}/{_cstep.O_COUNT}, "
+    _IMPORT_ERROR = (f"nhfleet.agents._cstep is stale (layout {_cstep.P_COUNT}/{_cstep.O_COUNT}, "
                      f"expected {P_COUNT}/{O_COUNT}): rebuild it")
     _cstep = None
 
@@ -107,7 +106,7 @@ class CStepUnavailableError(ImportError):
 
 
 def available() -> bool:
-    """True if the compiled step ``agents._cstep`` imports (and matches this wrapper)."""
+    """True if the compiled step ``nhfleet.agents._cstep`` imports (and matches this wrapper)."""
     return _cstep is not None
 
 
@@ -123,7 +122,7 @@ def select_step(requested: str | None = None) -> str:
     Raises
     ------
     CStepUnavailableError
-        ``"c"`` is asked for and ``agents._cstep`` is not built.
+        ``"c"`` is asked for and ``nhfleet.agents._cstep`` is not built.
     ValueError
         An unknown value.
     """
@@ -137,7 +136,7 @@ def select_step(requested: str | None = None) -> str:
         if not available():
             src = Path(__file__).with_name("_cstep.c")
             raise CStepUnavailableError(
-                f"{source}=c asks for the compiled step, but agents._cstep is not built "
+                f"{source}=c asks for the compiled step, but nhfleet.agents._cstep is not built "
                 f"({_IMPORT_ERROR}). Build it from {src} with `pip install -e .` in the "
                 "project directory (`make test` does it), which needs a C compiler and the "
                 f"Python headers; or set {ENV}=python to use the scipy path")
@@ -182,8 +181,8 @@ def make_params(
     hold : {"zoh", "foh", "given"}
         ``"given"``: the input ``u_given`` held over the period (tests, open loop).
     horizon, rtol, atol, delta, max_nfev, nu_limit, max_step
-        As in :class:`agents.sampled.SampledAgent` and
-        :func:`agents.plant_integrator.integrate_plant` (``max_nfev=None``: unbounded).
+        As in :class:`nhfleet.agents.sampled.SampledAgent` and
+        :func:`nhfleet.agents.plant_integrator.integrate_plant` (``max_nfev=None``: unbounded).
     """
     if hold not in HOLD_CODES:
         raise ValueError(f"hold must be one of {tuple(HOLD_CODES)}, got {hold!r}")
@@ -287,7 +286,7 @@ class CompiledStep:
     Raises
     ------
     CStepUnavailableError
-        If ``agents._cstep`` is not built.
+        If ``nhfleet.agents._cstep`` is not built.
     """
 
     def __init__(self, robot: int, tf: Transform, *, degree: float,
@@ -362,7 +361,7 @@ def integrate_period(
 ) -> tuple[PlantState, int, tuple[float, float], int]:
     """Integrate one robot's plant (2) over ``[t0, t1]`` in C, without the fallback.
 
-    The compiled counterpart of :func:`agents.plant_integrator.integrate_plant` for one
+    The compiled counterpart of :func:`nhfleet.agents.plant_integrator.integrate_plant` for one
     robot whose input is the law (``hold="foh"``/``"zoh"`` with ``neighbours``) or a
     constant ``u`` (``hold="given"``).
 

@@ -29,7 +29,7 @@ neighbour sum ``S_i = sum_j a_ij z_j(t - tau_ij)``, so the same function serves 
 centralized solver (``S = A @ Z`` without delay) and a networked agent (``S`` from received
 messages).
 
-:class:`Law` holds a small dense graph (``N <= net.graph.NUMPY_LIMIT``) dense and works
+:class:`Law` holds a small dense graph (``N <= nhfleet.net.graph.NUMPY_LIMIT``) dense and works
 on it with numpy alone: every fleet process loads a scenario, and none of them needs
 ``scipy``. A sparse graph, or a larger one, is kept sparse (``scipy.sparse`` CSR of
 ``a_ij`` and of ``tau_ij`` on the same pattern, imported on first use): its checks,
@@ -47,11 +47,9 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
-
-from agents.chained import Transform, omega, omega_dot
-from agents.errors import AssumptionError
-from net.graph import (
+from nhfleet.agents.chained import Transform, omega, omega_dot
+from nhfleet.agents.errors import AssumptionError
+from nhfleet.net.graph import (
     NUMPY_LIMIT,
     as_csr,
     has_spanning_tree,
@@ -64,6 +62,7 @@ from net.graph import (
     out_degrees,
     validate_adjacency,
 )
+from numpy.typing import ArrayLike, NDArray
 
 if TYPE_CHECKING:
     import scipy.sparse as sp
@@ -312,7 +311,7 @@ def _link_delays(tau: Any, n: int, links: _Links) -> Array:
 class Law:
     """One distributed law: graph, delays, pinning gains and formation offsets.
 
-    A dense graph of ``N <= net.graph.NUMPY_LIMIT`` robots (every paper case, every
+    A dense graph of ``N <= nhfleet.net.graph.NUMPY_LIMIT`` robots (every paper case, every
     hand-written scenario) is held dense and everything here is computed with numpy alone,
     so a fleet process that loads a scenario imports no scipy. A sparse graph, or a larger
     one, is held as a sparse matrix (``scipy.sparse`` CSR of ``a_ij``, and the delays
@@ -493,7 +492,7 @@ class Law:
         return EQUATIONS[self.equation].theorem
 
     def _graph(self) -> Any:
-        """The graph the checks of :mod:`net.graph` run on: the dense matrix of a small
+        """The graph the checks of :mod:`nhfleet.net.graph` run on: the dense matrix of a small
         graph (numpy alone), the CSR matrix otherwise."""
         if self._small:  # type: ignore[attr-defined]
             return self._cache["adjacency"]  # type: ignore[attr-defined]
@@ -510,14 +509,14 @@ class Law:
         return out_degrees(A.multiply(self.tau_sparse))
 
     def _balanced(self) -> bool:
-        """:func:`net.graph.is_balanced` of this graph (its default tolerance)."""
+        """:func:`nhfleet.net.graph.is_balanced` of this graph (its default tolerance)."""
         return bool(np.allclose(self._out_degrees(), self.degree, rtol=0, atol=1e-12))
 
     # ------------------------------------------------------------------ the theorems
     def check(self) -> list[Violation]:
         """Every way this configuration breaks its theorem's assumptions (empty if none).
 
-        Linear in the number of links on a sparse graph (:mod:`net.graph`); numpy alone on
+        Linear in the number of links on a sparse graph (:mod:`nhfleet.net.graph`); numpy alone on
         a small dense one.
         """
         spec = EQUATIONS[self.equation]
@@ -620,7 +619,7 @@ class Law:
         return weight @ Z0 / weight.sum()
 
     def laplacian(self) -> Array:
-        """The Laplacian ``L = D - A`` of this law's graph (dense; ``net.graph.laplacian``
+        """The Laplacian ``L = D - A`` of this law's graph (dense; ``nhfleet.net.graph.laplacian``
         of :attr:`adjacency_sparse` gives the sparse one)."""
         return laplacian(self.adjacency)
 

@@ -28,7 +28,7 @@ the thin neighbourhood where both ``|sin(b2 - b1)|`` and ``|sin b1 sin b2|`` are
 
 A state with ``|sin(b2 - b1)|`` small but ``A`` large is the genuine singular set of
 Remark 1 (``z4`` or ``z5`` unbounded); no chart helps there and the integration stops
-with :class:`~agents.chained.SingularStateError`.
+with :class:`~nhfleet.agents.chained.SingularStateError`.
 """
 
 from __future__ import annotations
@@ -37,10 +37,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+from nhfleet.agents.chained import SingularStateError, Transform, omega, q_to_z, u_to_nu
+from nhfleet.agents.plant import plant_rhs
 from numpy.typing import NDArray
-
-from agents.chained import SingularStateError, Transform, omega, q_to_z, u_to_nu
-from agents.plant import plant_rhs
 
 __all__ = [
     "PlantState",
@@ -67,7 +66,7 @@ _A_MAX = 1e6
 class IntegrationBudgetError(SingularStateError):
     """The integration spent its evaluation budget (``max_nfev``) before reaching ``t1``.
 
-    A subclass of :class:`~agents.chained.SingularStateError`: a step size that collapses
+    A subclass of :class:`~nhfleet.agents.chained.SingularStateError`: a step size that collapses
     is what the neighbourhood of the singular set does to an adaptive integrator, and the
     caller handles both alike (saturated fallback, flagged).
     """

@@ -1,11 +1,11 @@
-"""One robot agent as its own OS process: ``python -m agents.process CONFIG --robot I``.
+"""One robot agent as its own OS process: ``python -m nhfleet.agents.process CONFIG --robot I``.
 
 The agent simulates robot ``I``'s plant (2) and runs its distributed law
-(:class:`agents.sampled.SampledAgent`). It hears its neighbours only through the network
+(:class:`nhfleet.agents.sampled.SampledAgent`). It hears its neighbours only through the network
 emulator (``<prefix>/robot/<I>/inbox/*``) and takes its clock from
 ``<prefix>/robot/<I>/clock``; it publishes its state on ``<prefix>/robot/<I>/state`` once per
 control period (reliable, blocking congestion control) and its status on
-``<prefix>/robot/<I>/status``. See :mod:`net.wire` and ``docs/wire.md``.
+``<prefix>/robot/<I>/status``. See :mod:`nhfleet.net.wire` and ``docs/wire.md``.
 
 Life cycle: subscribe, declare the liveliness token ``<prefix>/robot/<I>/alive``, wait for
 ``start``, publish the ``init`` sample (the constant history of the delayed law), wait for
@@ -37,18 +37,17 @@ from typing import Any
 
 import numpy as np
 import zenoh
-
-from agents.errors import ConfigError, StopRequested
-from agents.sampled import Sample, SampledAgent
-from net.checks import MalformedLog, is_int
-from net.config.bridge import bridge_of
-from net.config.runtime import RuntimeConfig, add_run_arguments, resolve_run
-from net.config.scenario import Scenario
-from net.lifecycle import StopFlag, process_main, wait_until
-from net.lockstep import TIME_EPS, Gate
-from net.scheduling import yield_cpu
-from net.session import Mail, Mailbox, open_session, put_options, state_publisher_options
-from net.wire import (
+from nhfleet.agents.errors import ConfigError, StopRequested
+from nhfleet.agents.sampled import Sample, SampledAgent
+from nhfleet.net.checks import MalformedLog, is_int
+from nhfleet.net.config.bridge import bridge_of
+from nhfleet.net.config.runtime import RuntimeConfig, add_run_arguments, resolve_run
+from nhfleet.net.config.scenario import Scenario
+from nhfleet.net.lifecycle import StopFlag, process_main, wait_until
+from nhfleet.net.lockstep import TIME_EPS, Gate
+from nhfleet.net.scheduling import yield_cpu
+from nhfleet.net.session import Mail, Mailbox, open_session, put_options, state_publisher_options
+from nhfleet.net.wire import (
     Delivery,
     Go,
     Grant,
@@ -585,7 +584,7 @@ def _memory_mb() -> tuple[float, float]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``nhfleet agent`` / ``python -m agents.process``."""
+    """Options of ``nhfleet agent`` / ``python -m nhfleet.agents.process``."""
     add_run_arguments(parser)
     parser.add_argument("--robot", type=int, required=True, help="robot number, 1..N")
     parser.add_argument("--resume", action="store_true",
@@ -619,8 +618,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``python -m agents.process``."""
-    return process_main("python -m agents.process", "One robot agent of a networked fleet.",
+    """Entry point of ``python -m nhfleet.agents.process``."""
+    return process_main("python -m nhfleet.agents.process", "One robot agent of a networked fleet.",
                         add_arguments, run, argv, title="agent")
 
 

@@ -2,7 +2,7 @@
 
 The laws (17)/(22)/(27)/(31) are continuous-time; a networked robot sees its neighbours
 only through messages. This module is what one robot does between two messages, free of
-any networking (the agent process, :mod:`agents.process`, feeds it what the network
+any networking (the agent process, :mod:`nhfleet.agents.process`, feeds it what the network
 delivered), so the same code runs in the networked fleet and in unit tests.
 
 Control period ``h``: robot ``i`` holds a plant state at ``t_k = k h`` and integrates its
@@ -33,10 +33,10 @@ The constant history of the paper (``z_j(s) = z_j(0)`` for ``s <= 0``) is an ``i
 sample: delivered at once, its derivative taken as zero.
 
 Two implementations of the period, the same mathematics: the compiled step
-(:mod:`agents.cstep`, C: law, transform, plant, DOP853 with the chart events and the
+(:mod:`nhfleet.agents.cstep`, C: law, transform, plant, DOP853 with the chart events and the
 saturated fallback in one call, about 0.02 ms per period) and the scipy path
-(:func:`agents.plant_integrator.integrate_plant` with Python right-hand sides, a few ms).
-An agent uses the compiled step where ``agents._cstep`` is built, else the scipy path;
+(:func:`nhfleet.agents.plant_integrator.integrate_plant` with Python right-hand sides, a few ms).
+An agent uses the compiled step where ``nhfleet.agents._cstep`` is built, else the scipy path;
 ``NHFLEET_STEP=c|python`` (or ``SampledAgent(..., step=...)``) forces one. scipy is
 imported only on the scipy path.
 
@@ -58,24 +58,23 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
-
-from agents import cstep
-from agents.chained import (
+from nhfleet.agents import cstep
+from nhfleet.agents.chained import (
     SingularStateError,
     Transform,
     chained_rhs,
     singular_margins,
     u_to_nu,
 )
-from agents.law import control_input
-from agents.plant import plant_rhs
-from agents.plant_integrator import (
+from nhfleet.agents.law import control_input
+from nhfleet.agents.plant import plant_rhs
+from nhfleet.agents.plant_integrator import (
     DEFAULT_MAX_NFEV,
     IntegrationBudgetError,
     PlantState,
     integrate_plant,
 )
+from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
     "HOLDS",
@@ -213,13 +212,13 @@ class SampledAgent:
     max_nfev : int or None
         Evaluation budget of one period's integration, and of its saturated fallback.
     step : {"c", "python", "auto"}, optional
-        The implementation of a period: compiled (:mod:`agents.cstep`) or the scipy path;
+        The implementation of a period: compiled (:mod:`nhfleet.agents.cstep`) or the scipy path;
         default (``None``): the environment variable ``NHFLEET_STEP``, else compiled where
         built. The chosen one is :attr:`implementation`.
 
     Raises
     ------
-    agents.cstep.CStepUnavailableError
+    nhfleet.agents.cstep.CStepUnavailableError
         The compiled step is asked for and not built.
     """
 
@@ -452,7 +451,7 @@ class SampledAgent:
 
     def _step_compiled(self, t0: float, t1: float,
                        snapshot: list[tuple[float, Sample]]) -> bool:
-        """The period in C (:mod:`agents.cstep`): the same rules as :meth:`_step_python`."""
+        """The period in C (:mod:`nhfleet.agents.cstep`): the same rules as :meth:`_step_python`."""
         assert self._compiled is not None
         out = self._compiled.run(self.state, t0, t1,
                                  [(w, s.z, s.zdot, s.td) for w, s in snapshot])
@@ -485,7 +484,7 @@ class SampledAgent:
 
     def _step_python(self, t0: float, t1: float,
                      snapshot: list[tuple[float, Sample]]) -> bool:
-        """The period on the scipy path (:func:`agents.plant_integrator.integrate_plant`)."""
+        """The period on the scipy path (:func:`.plant_integrator.integrate_plant`)."""
         horizon = self.horizon
         if self.hold == "zoh":
             z0 = self.z()

@@ -1,8 +1,8 @@
-"""The fleet-wide emergency stop from a shell: ``python -m bridge.estop CONFIG [--clear]``.
+"""The fleet-wide emergency stop from a shell: ``python -m nhfleet.bridge.estop CONFIG [--clear]``.
 
-Puts one :class:`net.wire.Estop` on ``<prefix>/control/estop``: every bridge of the fleet
+Puts one :class:`nhfleet.net.wire.Estop` on ``<prefix>/control/estop``: every bridge of the fleet
 sends a zero velocity and HOLD at once and stays stopped until ``--clear``; then asks the
-fleet's latch holders (:mod:`net.estop`: the emulator, every bridge) and says how many hold
+fleet's latch holders (:mod:`nhfleet.net.estop`: the emulator, every bridge) and says how many hold
 it, exit 1 if none does (no fleet on that prefix: a bridge started later would not know).
 """
 
@@ -12,11 +12,11 @@ import argparse
 import sys
 import time
 
-from net.config.runtime import add_run_arguments, resolve_run
-from net.estop import ask_estop
-from net.lifecycle import process_main
-from net.session import open_session, put_options
-from net.wire import Estop, Keys
+from nhfleet.net.config.runtime import add_run_arguments, resolve_run
+from nhfleet.net.estop import ask_estop
+from nhfleet.net.lifecycle import process_main
+from nhfleet.net.session import open_session, put_options
+from nhfleet.net.wire import Estop, Keys
 
 __all__ = ["add_arguments", "run", "main", "CONFIRM_S"]
 
@@ -25,7 +25,7 @@ CONFIRM_S = 3.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``python -m bridge.estop``."""
+    """Options of ``python -m nhfleet.bridge.estop``."""
     add_run_arguments(parser)
     parser.add_argument("--clear", action="store_true", help="release the emergency stop")
     parser.add_argument("--reason", default="operator", help="why (shown by every bridge)")
@@ -68,8 +68,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``python -m bridge.estop``."""
-    return process_main("python -m bridge.estop", "Engage or clear the fleet's emergency stop.",
+    """Entry point of ``python -m nhfleet.bridge.estop``."""
+    return process_main("python -m nhfleet.bridge.estop",
+                        "Engage or clear the fleet's emergency stop.",
                         add_arguments, run, argv)
 
 

@@ -12,7 +12,7 @@ down, yaw clockwise from north; its body frame is FRD (forward, right, down). So
 The command of robot ``i`` is its velocity under the plant (2) with the wheel inputs ``nu``
 of its newest state, expressed in its own body frame (axis ``theta``): with
 ``s_k = sin(beta_k)``, ``forward = -2 l_r nu1 s1 s2``, ``left = l_r nu1 sin(beta1 + beta2)``,
-``theta_dot = nu1 sin(beta2 - beta1)`` (computed here from :func:`agents.plant.plant_rhs`
+``theta_dot = nu1 sin(beta2 - beta1)`` (computed here from :func:`nhfleet.agents.plant.plant_rhs`
 itself, so the bridge drives the model the agents integrate). It is then scaled (vehicle
 metres per simulated metre, and the realtime clock's simulated seconds per wall second)
 and clamped.
@@ -29,9 +29,8 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from nhfleet.agents.plant import plant_rhs
 from numpy.typing import ArrayLike
-
-from agents.plant import plant_rhs
 
 __all__ = [
     "BodyVelocity",

@@ -26,9 +26,8 @@ from typing import IO, Any
 
 os.environ.setdefault("MAVLINK20", "1")  # signing needs MAVLink 2; before the import
 
+from nhfleet.agents.errors import ConfigError
 from pymavlink import mavutil
-
-from agents.errors import ConfigError
 
 mavutil.set_dialect("ardupilotmega")  # reloads the v2.0 dialect if v1 was loaded first
 mavlink: Any = mavutil.mavlink

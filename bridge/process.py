@@ -15,10 +15,11 @@ It joins a running realtime fleet, listens to robot ``I``'s states
    ``MAV_CMD_DO_SET_MODE``; PX4: stream setpoints for 1.5 s first, then OFFBOARD), and arm
    only with ``--arm`` (a refusal is logged with the vehicle's STATUSTEXT, and retried);
 4. stream at ``--rate`` Hz (default 10) the body velocity of the plant (2) under the newest
-   state's ``nu``, scaled and clamped (:mod:`bridge.frames`), as
-   ``SET_POSITION_TARGET_LOCAL_NED`` in the profile's frame and mask (:mod:`bridge.profiles`).
+   state's ``nu``, scaled and clamped (:mod:`nhfleet.bridge.frames`), as
+   ``SET_POSITION_TARGET_LOCAL_NED`` in the profile's frame and mask
+   (:mod:`nhfleet.bridge.profiles`).
 
-Safety (:mod:`bridge.safety`), whatever the vehicle does:
+Safety (:mod:`nhfleet.bridge.safety`), whatever the vehicle does:
 
 * **watchdog**: once no new state has come for ``stale_after_s`` (0.2 s), a zero velocity at
   once, then HOLD; a stale setpoint is never re-sent. Fresh states again: it re-engages;
@@ -34,7 +35,7 @@ Status (``<prefix>/robot/<I>/bridge/status``, 1 Hz): the phase, what it waits fo
 vehicle's mode and arming, clamping figures (time clamped, lateral velocity not followed,
 commanded-vs-sent difference), the safety counters and the signing rejections. With
 The measured pose goes to ``<prefix>/robot/<I>/bridge/pose`` in the simulation's frame
-(:class:`bridge.frames.PoseAnchor`) once driving begins, for the summary's measured-versus-
+(:class:`nhfleet.bridge.frames.PoseAnchor`) once driving begins, for the summary's measured-versus-
 simulated path; with ``--feedback`` it is marked for the agent, which (with its own
 ``--feedback``, or ``feedback = true`` in the ``[[bridge]]`` table) uses it in place of its
 simulated ``(x, y, theta)``.
@@ -51,9 +52,8 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
-
-from agents.errors import ConfigError
-from bridge.frames import (
+from nhfleet.agents.errors import ConfigError
+from nhfleet.bridge.frames import (
     BodyVelocity,
     ClampStats,
     PoseAnchor,
@@ -63,22 +63,33 @@ from bridge.frames import (
     frd_to_ned,
     scaled,
 )
-from bridge.mav import Link, mavlink, read_signing_key
-from bridge.profiles import (
+from nhfleet.bridge.mav import Link, mavlink, read_signing_key
+from nhfleet.bridge.profiles import (
     EKF_CONST_POS_MODE,
     EKF_POS_HORIZ_ABS,
     PROFILES,
     Profile,
 )
-from bridge.safety import EstopLatch, Geofence, Watchdog
-from net.checks import MalformedLog
-from net.config.bridge import BridgeConfig, bridge_of
-from net.config.runtime import RuntimeConfig, add_run_arguments, resolve_run
-from net.config.scenario import Scenario
-from net.estop import ask_estop
-from net.lifecycle import StopFlag, process_main
-from net.session import Mailbox, open_session, put_options
-from net.wire import Estop, Go, Keys, Pose, State, Status, Stop, WireError, parse, parse_state
+from nhfleet.bridge.safety import EstopLatch, Geofence, Watchdog
+from nhfleet.net.checks import MalformedLog
+from nhfleet.net.config.bridge import BridgeConfig, bridge_of
+from nhfleet.net.config.runtime import RuntimeConfig, add_run_arguments, resolve_run
+from nhfleet.net.config.scenario import Scenario
+from nhfleet.net.estop import ask_estop
+from nhfleet.net.lifecycle import StopFlag, process_main
+from nhfleet.net.session import Mailbox, open_session, put_options
+from nhfleet.net.wire import (
+    Estop,
+    Go,
+    Keys,
+    Pose,
+    State,
+    Status,
+    Stop,
+    WireError,
+    parse,
+    parse_state,
+)
 
 __all__ = ["BridgeOptions", "Bridge", "add_arguments", "run", "main", "options_of"]
 
@@ -681,7 +692,7 @@ class Bridge:
 
 # -------------------------------------------------------------------- command line
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``nhfleet bridge`` / ``python -m bridge.process``."""
+    """Options of ``nhfleet bridge`` / ``python -m nhfleet.bridge.process``."""
     add_run_arguments(parser)
     parser.add_argument("--robot", type=int, required=True, help="robot number, 1..N")
     parser.add_argument("--mavlink", default=None, metavar="CONN",
@@ -824,8 +835,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``python -m bridge.process``."""
-    return process_main("python -m bridge.process", "The MAVLink bridge of one robot.",
+    """Entry point of ``python -m nhfleet.bridge.process``."""
+    return process_main("python -m nhfleet.bridge.process", "The MAVLink bridge of one robot.",
                         add_arguments, run, argv, title="bridge")
 
 

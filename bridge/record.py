@@ -14,9 +14,8 @@ import math
 from typing import Any
 
 import numpy as np
-
-from net.checks import MalformedLog
-from net.wire import Pose, WireError, decode
+from nhfleet.net.checks import MalformedLog
+from nhfleet.net.wire import Pose, WireError, decode
 
 __all__ = ["BridgeRecord"]
 

@@ -2,7 +2,7 @@
 
 * :class:`Watchdog`: the robot's commands are stale once no new state has come for
   ``stale_after_s`` wall seconds (agent dead, network down, fleet stopped); the bridge then
-  sends a zero velocity and HOLD at once (``bridge.process``), and never re-sends the last
+  sends a zero velocity and HOLD at once (``nhfleet.bridge.process``), and never re-sends the last
   setpoint (MAVSDK's re-sending forever defeats the vehicle's own failsafe).
 * :class:`EstopLatch`: ``<prefix>/control/estop`` engaged stops every bridge; it stays
   engaged until an explicit clear, whatever else arrives.
@@ -18,7 +18,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from net.estop import EstopLatch  # the latch every holder shares; re-exported here
+from nhfleet.net.estop import EstopLatch  # the latch every holder shares; re-exported here
 
 __all__ = ["Watchdog", "EstopLatch", "Geofence"]
 

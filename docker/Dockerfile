@@ -44,7 +44,7 @@ RUN if [ -n "$PINS" ]; then printf '%s\n' "$PINS"; else grep -v '^#' docker/cons
 # there but not pinned yet is installed too (-c: pinned where a pin exists)
 COPY . .
 RUN pip install --quiet -c /tmp/requirements.txt . \
-    && cd / && python -c "import agents._cstep" \
+    && cd / && python -c "import nhfleet.agents._cstep" \
     && pip check
 
 # --- runtime: the base, the venv, a non-root user ---

@@ -1,1 +1,1 @@
-"""Communication graph theory (``net.graph``) and the network emulator process."""
+"""Communication graph theory (``nhfleet.net.graph``) and the network emulator process."""

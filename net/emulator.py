@@ -44,18 +44,17 @@ from typing import Any
 
 import numpy as np
 import zenoh
-
-from agents.errors import StopRequested
-from net.checks import MalformedLog
-from net.config.faults import load_faults
-from net.config.runtime import RuntimeConfig, add_run_arguments, min_link_delay, resolve_run
-from net.config.scenario import Scenario
-from net.estop import EstopHolder, EstopLatch
-from net.lifecycle import StopFlag, process_main, wait_until
-from net.lockstep import GrantLedger, LinkModel, links_of
-from net.scheduling import claim_cpu
-from net.session import Mail, Mailbox, open_session, put_options, state_publisher_options
-from net.wire import (
+from nhfleet.agents.errors import StopRequested
+from nhfleet.net.checks import MalformedLog
+from nhfleet.net.config.faults import load_faults
+from nhfleet.net.config.runtime import RuntimeConfig, add_run_arguments, min_link_delay, resolve_run
+from nhfleet.net.config.scenario import Scenario
+from nhfleet.net.estop import EstopHolder, EstopLatch
+from nhfleet.net.lifecycle import StopFlag, process_main, wait_until
+from nhfleet.net.lockstep import GrantLedger, LinkModel, links_of
+from nhfleet.net.scheduling import claim_cpu
+from nhfleet.net.session import Mail, Mailbox, open_session, put_options, state_publisher_options
+from nhfleet.net.wire import (
     Delivery,
     DeliveryPacker,
     Go,
@@ -612,7 +611,7 @@ class Emulator:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``nhfleet emulator`` / ``python -m net.emulator``."""
+    """Options of ``nhfleet emulator`` / ``python -m nhfleet.net.emulator``."""
     add_run_arguments(parser)
     parser.add_argument("--resume", action="store_true",
                         help="a restarted emulator: carry on a running realtime fleet "
@@ -629,8 +628,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``python -m net.emulator``."""
-    return process_main("python -m net.emulator", "The network emulator and lockstep clock.",
+    """Entry point of ``python -m nhfleet.net.emulator``."""
+    return process_main("python -m nhfleet.net.emulator",
+                        "The network emulator and lockstep clock.",
                         add_arguments, run, argv, title="emulator")
 
 

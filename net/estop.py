@@ -1,11 +1,11 @@
 """The fleet-wide emergency stop latch, and the fleet processes that hold it on Zenoh.
 
-An ``estop`` on ``<prefix>/control/estop`` (:class:`net.wire.Estop`) is one put; the latch
+An ``estop`` on ``<prefix>/control/estop`` (:class:`nhfleet.net.wire.Estop`) is one put; the latch
 must outlive it, so that a MAVLink bridge started (or restarted) after the put still keeps
 its vehicle still. Every process that holds the latch, each bridge and the emulator (always
 there while a fleet runs, with or without bridges), answers a query on that key with the
 engaged ``estop`` while it holds one, and asks the others when it starts. The operator's
-tool (``python -m bridge.estop``) asks too, and says whether anybody holds what it put.
+tool (``python -m nhfleet.bridge.estop``) asks too, and says whether anybody holds what it put.
 
 :class:`EstopLatch` is the state (no I/O); :class:`EstopHolder` keeps one on a session;
 :func:`ask_estop` is the query.
@@ -18,8 +18,7 @@ import types
 from collections.abc import Callable
 
 import zenoh
-
-from net.wire import Estop, Keys, parse
+from nhfleet.net.wire import Estop, Keys, parse
 
 __all__ = ["EstopLatch", "EstopHolder", "ask_estop", "ESTOP_QUERY_S"]
 

@@ -63,7 +63,7 @@ DENSE_LIMIT = 500
 
 #: Largest N for which a *dense* adjacency is handled by numpy alone, without importing
 #: ``scipy``: the checks of this module (vectorised breadth-first searches) and
-#: :class:`agents.law.Law`, which keeps such a graph dense. At N = 500 a dense N x N float
+#: :class:`nhfleet.agents.law.Law`, which keeps such a graph dense. At N = 500 a dense N x N float
 #: matrix is 2 MB, far below the ~30 MB that ``scipy.sparse`` and ``csgraph`` add to each
 #: process, and every check takes milliseconds; above it the ``O(N^2)`` scans would start to
 #: cost more than the sparse ``O(N + links)`` algorithms. It does not exceed

@@ -26,7 +26,7 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from agents.errors import ConfigError, StopRequested
+from nhfleet.agents.errors import ConfigError, StopRequested
 
 __all__ = [
     "PARENT_ENV",
@@ -257,7 +257,7 @@ def process_main(
     ``"recorder"``: :func:`fleet_title` of it) or a function of the parsed arguments. A
     title that cannot be made is no reason to fail.
 
-    A :class:`~agents.errors.ConfigError` is printed as one line naming the field (exit
+    A :class:`~nhfleet.agents.errors.ConfigError` is printed as one line naming the field (exit
     code 2), never as a traceback.
     """
     die_with_parent()

@@ -28,10 +28,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from nhfleet.net.config.runtime import NetworkConfig, RuntimeConfig, link_arrays
+from nhfleet.net.config.scenario import Scenario
 from numpy.typing import NDArray
-
-from net.config.runtime import NetworkConfig, RuntimeConfig, link_arrays
-from net.config.scenario import Scenario
 
 __all__ = ["TIME_EPS", "LinkModel", "GrantLedger", "Gate", "Fate", "LockstepRun",
            "links_of", "simulate_lockstep"]
@@ -208,7 +207,7 @@ def simulate_lockstep(scenario: Scenario, rc: RuntimeConfig, *, step: str | None
                       ) -> LockstepRun:
     """Run the fleet in one process under the lockstep rules of the networked run.
 
-    Every robot is a :class:`~agents.sampled.SampledAgent`; every message goes through the
+    Every robot is a :class:`~nhfleet.agents.sampled.SampledAgent`; every message goes through the
     same :class:`LinkModel` (loss, bursts, outages, jitter) in the same order as in the
     emulator, and a robot uses a delivery from ``td = t + delay`` on. The result equals a
     networked ``nhfleet run --clock lockstep`` bit for bit (the floats cross the wire
@@ -222,9 +221,9 @@ def simulate_lockstep(scenario: Scenario, rc: RuntimeConfig, *, step: str | None
         The agents' period implementation (default: as an agent process chooses).
     on_period : callable, optional
         ``on_period(k, agents)`` after every period ``k`` (the agents are
-        :class:`~agents.sampled.SampledAgent`), e.g. to record their counters.
+        :class:`~nhfleet.agents.sampled.SampledAgent`), e.g. to record their counters.
     """
-    from agents.sampled import Sample, SampledAgent
+    from nhfleet.agents.sampled import Sample, SampledAgent
 
     law, n, h = scenario.law, scenario.n, rc.period_s
     K = rc.steps(scenario.duration)

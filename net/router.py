@@ -1,4 +1,4 @@
-"""The embedded Zenoh router: ``python -m net.router [--listen ENDPOINT] [--connect ENDPOINT]``.
+"""The embedded Zenoh router: ``python -m nhfleet.net.router [--listen EP] [--connect EP]``.
 
 A zenoh-python session opened in ``mode: "router"`` routes between the fleet's clients
 (agents, emulator, recorder, launcher, outside tools). It listens on
@@ -22,9 +22,8 @@ import sys
 import threading
 
 import zenoh
-
-from net.config.fields import config_error
-from net.config.runtime import (
+from nhfleet.net.config.fields import config_error
+from nhfleet.net.config.runtime import (
     DEFAULT_ROUTER_ENDPOINT,
     IDENTITY_CONFIG,
     ROUTER_IDENTITY,
@@ -34,15 +33,15 @@ from net.config.runtime import (
     read_security_manifest,
     secure_endpoint,
 )
-from net.lifecycle import StopFlag, process_main
-from net.session import zenoh_config
+from nhfleet.net.lifecycle import StopFlag, process_main
+from nhfleet.net.session import zenoh_config
 
 __all__ = ["add_arguments", "run", "main", "listen_endpoints", "router_config_file",
            "FleetWatch"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``nhfleet router`` / ``python -m net.router``."""
+    """Options of ``nhfleet router`` / ``python -m nhfleet.net.router``."""
     parser.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                         help="endpoint to listen on (repeatable; default "
                         f"{DEFAULT_ROUTER_ENDPOINT})")
@@ -166,8 +165,8 @@ def _watch_session(args: argparse.Namespace, listen: list[str]) -> zenoh.Session
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``python -m net.router``."""
-    return process_main("python -m net.router", "The fleet's Zenoh router.",
+    """Entry point of ``python -m nhfleet.net.router``."""
+    return process_main("python -m nhfleet.net.router", "The fleet's Zenoh router.",
                         add_arguments, run, argv,
                         title=lambda a: " ".join(["nhfleet router", *listen_endpoints(a)]))
 

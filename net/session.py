@@ -3,7 +3,8 @@
 * :func:`zenoh_config` builds a session configuration with explicit endpoints; multicast
   scouting is off whenever an endpoint is given (a fleet never discovers strangers). With
   security on (``[runtime] security_dir``, ``--secure``) the file it starts from is the
-  process's identity's ``DIR/<identity>/zenoh.json5`` (:func:`net.config.runtime.resolve_run`
+  process's identity's ``DIR/<identity>/zenoh.json5``
+  (:func:`nhfleet.net.config.runtime.resolve_run`
   puts it in ``RuntimeConfig.zenoh_config``): mutual TLS and usrpwd credentials, with the
   certificate paths re-pointed at wherever the directory is now.
 * :func:`state_publisher_options`, :func:`put_options`: the quality of service of the
@@ -13,8 +14,8 @@
 * :func:`open_session` runs Zenoh's background work on one thread per process
   (:data:`ONE_THREAD_RUNTIME`) unless ``ZENOH_RUNTIME`` says otherwise.
 
-Process life cycle (stop requests, dying with the launcher) is :mod:`net.lifecycle`; CPU
-scheduling of realtime processes is :mod:`net.scheduling`.
+Process life cycle (stop requests, dying with the launcher) is :mod:`nhfleet.net.lifecycle`; CPU
+scheduling of realtime processes is :mod:`nhfleet.net.scheduling`.
 """
 
 from __future__ import annotations
@@ -30,8 +31,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import zenoh
-
-from net.config.runtime import DEFAULT_ROUTER_ENDPOINT
+from nhfleet.net.config.runtime import DEFAULT_ROUTER_ENDPOINT
 
 __all__ = [
     "DEFAULT_ROUTER_ENDPOINT",
@@ -178,7 +178,7 @@ def open_session(connect: Sequence[str], config_file: str | None = None) -> zeno
     config_file : str, optional
         A Zenoh JSON5 file; with security on, the process's identity's
         ``DIR/<identity>/zenoh.json5`` (``RuntimeConfig.zenoh_config`` after
-        :func:`net.config.runtime.resolve_run`).
+        :func:`nhfleet.net.config.runtime.resolve_run`).
 
     Raises
     ------

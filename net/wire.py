@@ -38,10 +38,9 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar, TypeVar
 
 import msgpack
-
-from agents.errors import WireError
-from net.checks import is_int, is_real
-from net.config.runtime import DEFAULT_PREFIX_ROOT, validate_prefix
+from nhfleet.agents.errors import WireError
+from nhfleet.net.checks import is_int, is_real
+from nhfleet.net.config.runtime import DEFAULT_PREFIX_ROOT, validate_prefix
 
 __all__ = [
     "WIRE_VERSION",
@@ -520,7 +519,7 @@ def encode(kind: str, **fields: Any) -> bytes:
 
 
 def _real(value: Any) -> bool:
-    """:func:`net.checks.is_real`, with a fast path for the floats that make up a state."""
+    """:func:`nhfleet.net.checks.is_real`, with a fast path for the floats that make up a state."""
     if type(value) is float:
         return value - value == 0.0  # false for nan and +-inf
     return is_real(value)

@@ -52,9 +52,9 @@ from typing import Any
 
 import numpy as np
 
-from net.config.runtime import load_runtime
-from net.config.scenario import load_scenario
-from net.lockstep import simulate_lockstep
+from nhfleet.net.config.runtime import load_runtime
+from nhfleet.net.config.scenario import load_scenario
+from nhfleet.net.lockstep import simulate_lockstep
 from nhfleet.reference import solve_reference
 
 __all__ = ["run_bench", "run_all", "step_cost", "add_arguments", "run", "SECTIONS"]
@@ -115,7 +115,7 @@ def step_cost(config: str | Path, *, hold: str = "foh", duration: float = 2.0,
     """CPU time per robot-period of each step implementation on a scenario, in-process.
 
     The fleet runs under the lockstep rules without a network
-    (:func:`net.lockstep.simulate_lockstep`); only :meth:`SampledAgent.step` is
+    (:func:`nhfleet.net.lockstep.simulate_lockstep`); only :meth:`SampledAgent.step` is
     timed, with :func:`time.process_time`.
 
     Parameters
@@ -135,7 +135,7 @@ def step_cost(config: str | Path, *, hold: str = "foh", duration: float = 2.0,
         ``nfev_per_period``, ``periods``; and ``max_abs_dz`` between the first two
         trajectories.
     """
-    from agents.cstep import _IMPORT_ERROR, available
+    from nhfleet.agents.cstep import _IMPORT_ERROR, available
 
     sc = load_scenario(Path(config))
     sc = dataclasses.replace(sc, duration=duration)
@@ -146,7 +146,7 @@ def step_cost(config: str | Path, *, hold: str = "foh", duration: float = 2.0,
         if name == "c" and not available():
             result[name] = {"available": False, "why": _IMPORT_ERROR}
             continue
-        # the lockstep rules of the networked fleet, in one process (net.lockstep)
+        # the lockstep rules of the networked fleet, in one process (nhfleet.net.lockstep)
         run = simulate_lockstep(sc, rc, step=name)
         ms = 1e3 * np.asarray(run.step_cpu_s)
         result[name] = {"available": True, "median_ms": float(np.median(ms)),

@@ -133,13 +133,13 @@ def summary_figures(summary: dict[str, Any], launched: float | None = None) -> d
 # ------------------------------------------------------------------- raw Zenoh, as a floor
 def _client(port: int):  # type: ignore[no-untyped-def]
     """A client session as every fleet process opens one (its Zenoh runtime included)."""
-    from net.session import open_session
+    from nhfleet.net.session import open_session
 
     return open_session([f"tcp/127.0.0.1:{port}"])
 
 
 def _router(port: int) -> subprocess.Popen[bytes]:
-    proc = subprocess.Popen([sys.executable, "-m", "net.router", "--listen",
+    proc = subprocess.Popen([sys.executable, "-m", "nhfleet.net.router", "--listen",
                              f"tcp/127.0.0.1:{port}"], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     _wait_port(port)
@@ -148,7 +148,7 @@ def _router(port: int) -> subprocess.Popen[bytes]:
 
 def _pong(port: int, prefix: str, seconds: float) -> None:
     """Echo every ``<prefix>/ping`` payload on ``<prefix>/pong`` (a helper process)."""
-    from net.session import state_publisher_options
+    from nhfleet.net.session import state_publisher_options
 
     with _client(port) as session:
         pub = session.declare_publisher(f"{prefix}/pong", **state_publisher_options())
@@ -162,7 +162,7 @@ def zenoh_round_trip(count: int = 2000) -> dict[str, Any]:
 
     Returns ``rtt_p50_ms``, ``rtt_p99_ms`` and ``count``.
     """
-    from net.session import state_publisher_options
+    from nhfleet.net.session import state_publisher_options
 
     port, prefix = _free_port(), f"nhbench/{uuid.uuid4().hex[:8]}"
     router = _router(port)
@@ -284,7 +284,7 @@ def emulator_saturation(robots: int = 16, seconds: float = 4.0) -> dict[str, Any
 
 
 def _drive_raw(port: int, key: str, seconds: float) -> None:
-    from net.session import state_publisher_options
+    from nhfleet.net.session import state_publisher_options
 
     payload = _state_payload(1, 0)
     with _client(port) as session:
@@ -296,7 +296,7 @@ def _drive_raw(port: int, key: str, seconds: float) -> None:
 
 
 def _state_payload(robot: int, seq: int) -> bytes:
-    from net.wire import State
+    from nhfleet.net.wire import State
 
     v5 = (0.125, -0.25, 0.5, 0.75, -1.0)
     return State(robot=robot, seq=seq, t=seq * 0.02, z=v5, q=v5, zdot=v5, u=v5[:3],
@@ -306,9 +306,9 @@ def _state_payload(robot: int, seq: int) -> bytes:
 
 def _drive_fleet(port: int, config: str, prefix: str, seconds: float) -> None:
     """Stand in for every agent and the recorder of ``config`` and flood the emulator."""
-    from net.config.scenario import load_scenario
-    from net.session import Mailbox, state_publisher_options
-    from net.wire import Init, Keys
+    from nhfleet.net.config.scenario import load_scenario
+    from nhfleet.net.session import Mailbox, state_publisher_options
+    from nhfleet.net.wire import Init, Keys
 
     n = load_scenario(config).n
     keys = Keys(prefix)
@@ -344,7 +344,7 @@ def _drive_fleet(port: int, config: str, prefix: str, seconds: float) -> None:
 # ---------------------------------------------------------------------- messaging floor
 def _feed(port: int, prefix: str, fan_in: int, period: float, seconds: float) -> None:
     """Put ``fan_in`` state-sized payloads on ``<prefix>/in/<j>`` every ``period`` s."""
-    from net.session import state_publisher_options
+    from nhfleet.net.session import state_publisher_options
 
     with _client(port) as session:
         pubs = [session.declare_publisher(f"{prefix}/in/{j}", **state_publisher_options())
@@ -365,7 +365,7 @@ def _bare(port: int, prefix: str, period: float, seconds: float, out: str) -> No
 
     import msgpack
 
-    from net.session import Mailbox, state_publisher_options
+    from nhfleet.net.session import Mailbox, state_publisher_options
 
     mail = Mailbox()
     with contextlib.ExitStack() as stack:

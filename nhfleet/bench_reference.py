@@ -25,8 +25,8 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from net.config.scenario import parse_scenario
 from nhfleet.generate import generate_data
+from nhfleet.net.config.scenario import parse_scenario
 from nhfleet.reference import solve_reference
 
 __all__ = ["bench_reference", "CASES", "LIMIT_S", "DEGREE", "DURATION_S", "OUTPUT_DT_S"]

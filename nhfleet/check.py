@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
-from net.config.runtime import load_runtime
-from net.config.scenario import load_scenario
+from nhfleet.net.config.runtime import load_runtime
+from nhfleet.net.config.scenario import load_scenario
 
 __all__ = ["add_arguments", "run"]
 

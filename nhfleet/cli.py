@@ -10,7 +10,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from agents.errors import ConfigError, SingularStateError
+from nhfleet.agents.errors import ConfigError, SingularStateError
 from nhfleet.commands import COMMANDS
 
 __all__ = ["main", "build_parser"]

@@ -51,13 +51,13 @@ class Command:
 
 #: The fleet's processes, in the order the launcher starts them (agents: one per robot).
 FLEET: dict[str, Command] = {c.role: c for c in (  # type: ignore[misc]
-    Command("router", "net.router", "the fleet's Zenoh router", role="router"),
-    Command("emulator", "net.emulator", "the network emulator and lockstep clock",
+    Command("router", "nhfleet.net.router", "the fleet's Zenoh router", role="router"),
+    Command("emulator", "nhfleet.net.emulator", "the network emulator and lockstep clock",
             role="emulator"),
     Command("recorder", "nhfleet.recorder", "record a networked run into a run directory",
             role="recorder"),
-    Command("agent", "agents.process", "one robot agent", role="agent"),
-    Command("bridge", "bridge.process",
+    Command("agent", "nhfleet.agents.process", "one robot agent", role="agent"),
+    Command("bridge", "nhfleet.bridge.process",
             "the MAVLink bridge of one robot to its ArduPilot Rover or PX4 vehicle",
             role="bridge"),
 )}

@@ -61,16 +61,17 @@ import time
 from pathlib import Path
 from typing import Any
 
-from agents.errors import ConfigError
-from net.config.bridge import load_bridges
-from net.config.runtime import (
+from nhfleet.agents.errors import ConfigError
+from nhfleet.commands import FLEET, parse_robots
+from nhfleet.net.config.bridge import load_bridges
+from nhfleet.net.config.runtime import (
     add_run_arguments,
     read_security_manifest,
     resolve_run,
     run_arguments_of,
     secure_endpoint,
 )
-from nhfleet.commands import FLEET, parse_robots
+from nhfleet.net.config.scenario import resolve_scenario_path
 
 __all__ = [
     "compose_file",
@@ -139,7 +140,7 @@ def compose_file(
     Parameters
     ----------
     args : argparse.Namespace
-        The shared run options (:func:`net.config.runtime.add_run_arguments`).
+        The shared run options (:func:`nhfleet.net.config.runtime.add_run_arguments`).
     image : str
         The image every service runs.
     services : set of str
@@ -189,7 +190,7 @@ def compose_file(
     shared = argparse.Namespace(**vars(args))
     shared.connect = connect
     shared.prefix = rc.prefix
-    mounts = [f"{host_path(args.config)}:{SCENARIO_IN_CONTAINER}:ro"]
+    mounts = [f"{host_path(str(resolve_scenario_path(args.config)))}:{SCENARIO_IN_CONTAINER}:ro"]
     secure: list[str] = []
     router_conf: list[str] = []
     if rc.security_dir:

@@ -48,7 +48,7 @@ What is generated, and why it meets each theorem's assumption:
 
 Everything is reproducible from ``--seed`` (graph and initial state; it is also the
 scenario's ``[scenario] seed``). :func:`generate_data` gives the scenario as the mapping
-:func:`net.config.scenario.parse_scenario` reads (in memory, no file); :func:`generate`
+:func:`nhfleet.net.config.scenario.parse_scenario` reads (in memory, no file); :func:`generate`
 the same as commented TOML text; both check that the result loads and meets its theorem.
 A combination that cannot be made to meet it raises :class:`GenerateError`, and the command
 exits with status 2 and the reason.
@@ -66,9 +66,9 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from agents.chained import Transform, singular_margins, z_to_q
-from agents.errors import ConfigError
-from agents.law import EQUATIONS
+from nhfleet.agents.chained import Transform, singular_margins, z_to_q
+from nhfleet.agents.errors import ConfigError
+from nhfleet.agents.law import EQUATIONS
 
 __all__ = ["GRAPHS", "FORMATIONS", "LAWS", "DENSE_MAX", "COMPLETE_MAX", "MIN_MARGIN",
            "MAX_SAMPLES", "PIN_EVERY", "PIN_GAIN", "GenerateError", "output_step",
@@ -392,7 +392,7 @@ def generate_data(
     name: str | None = None,
     check: bool = True,
 ) -> dict[str, Any]:
-    """The scenario as the mapping :func:`net.config.scenario.parse_scenario` reads.
+    """The scenario as the mapping :func:`nhfleet.net.config.scenario.parse_scenario` reads.
 
     Parameters
     ----------
@@ -433,7 +433,7 @@ def generate_data(
 
 def _check(data: dict[str, Any]) -> None:
     """Parse ``data`` as a scenario; it must load and meet its theorem."""
-    from net.config.scenario import parse_scenario
+    from nhfleet.net.config.scenario import parse_scenario
 
     try:
         sc = parse_scenario(data, source="<generated>")

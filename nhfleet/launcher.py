@@ -29,20 +29,20 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-from agents.errors import ConfigError
-from net.checks import is_real, real_or
-from net.config.runtime import (
+from nhfleet.agents.errors import ConfigError
+from nhfleet.commands import FLEET, parse_robots
+from nhfleet.net.checks import is_real, real_or
+from nhfleet.net.config.runtime import (
     DEFAULT_ROUTER_ENDPOINT,
     add_run_arguments,
     resolve_run,
     run_arguments_of,
 )
-from net.config.scenario import warn_unproven
-from net.lifecycle import PARENT_ENV, process_main, set_process_title
-from net.scheduling import yield_cpu
-from net.session import Mailbox, zenoh_config
-from net.wire import Keys, WireError, decode
-from nhfleet.commands import FLEET, parse_robots
+from nhfleet.net.config.scenario import warn_unproven
+from nhfleet.net.lifecycle import PARENT_ENV, process_main, set_process_title
+from nhfleet.net.scheduling import yield_cpu
+from nhfleet.net.session import Mailbox, zenoh_config
+from nhfleet.net.wire import Keys, WireError, decode
 from nhfleet.runfiles import RECORDING_DB, read_summary
 
 __all__ = ["Child", "Fleet", "add_arguments", "run", "main", "client_endpoint",
@@ -211,10 +211,10 @@ def _restart_service(fleet: Fleet, name: str, code: int, restarts: dict[str, int
 
 def _start_bridges(fleet: Fleet, scenario: Any, common: list[str], out: Path,
                    clock: str, robots: list[int] | None = None) -> None:
-    """One MAVLink bridge process per ``[[bridge]]`` table (``bridge.process``), each with
+    """One MAVLink bridge process per ``[[bridge]]`` table (``nhfleet.bridge.process``), each with
     its .tlog in the run directory; only those of ``robots`` if given (a split fleet's part
     runs the bridges of its own agents)."""
-    from net.config.bridge import load_bridges
+    from nhfleet.net.config.bridge import load_bridges
 
     bridges = load_bridges(scenario)
     if bridges and clock != "realtime":

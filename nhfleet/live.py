@@ -27,9 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from agents.law import consensus_components
-from net.session import Mailbox
-from net.wire import Keys, WireError, decode, parse_robot_key
+from nhfleet.agents.law import consensus_components
+from nhfleet.net.session import Mailbox
+from nhfleet.net.wire import Keys, WireError, decode, parse_robot_key
 
 __all__ = ["RobotView", "FleetMonitor", "LiveView", "Display", "open_display",
            "consensus_errors", "MAX_STATE_ROBOTS"]

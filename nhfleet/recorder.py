@@ -68,20 +68,29 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from bridge.record import BridgeRecord
-from net.checks import MalformedLog, is_real
-from net.config.runtime import (
+from nhfleet.bridge.record import BridgeRecord
+from nhfleet.net.checks import MalformedLog, is_real
+from nhfleet.net.config.runtime import (
     RuntimeConfig,
     add_run_arguments,
     load_runtime,
     resolve_run,
     with_duration,
 )
-from net.config.scenario import Scenario, parse_scenario
-from net.lifecycle import StopFlag, process_main
-from net.scheduling import catch_up_cpu, yield_cpu_recoverably
-from net.session import Mailbox, open_session, put_options
-from net.wire import Init, Keys, Status, WireError, decode, parse, parse_robot_key, parse_state
+from nhfleet.net.config.scenario import Scenario, parse_scenario
+from nhfleet.net.lifecycle import StopFlag, process_main
+from nhfleet.net.scheduling import catch_up_cpu, yield_cpu_recoverably
+from nhfleet.net.session import Mailbox, open_session, put_options
+from nhfleet.net.wire import (
+    Init,
+    Keys,
+    Status,
+    WireError,
+    decode,
+    parse,
+    parse_robot_key,
+    parse_state,
+)
 from nhfleet.runfiles import (
     RECORDING_DB,
     SCHEMA_VERSION,

@@ -3,7 +3,7 @@
 * ``model="z"`` integrates the transformed closed loop (4) under the law (17), (22), (27)
   or (31) (the consensus systems (18), (23), (28)), as the paper did.
 * ``model="plant"`` integrates every robot's plant (2), its input ``nu`` obtained from the
-  law through the inverse feedback of (3) (:mod:`agents.plant_integrator`): the paper's
+  law through the inverse feedback of (3) (:mod:`nhfleet.agents.plant_integrator`): the paper's
   claims tested on the robots themselves.
 
 Without delay the loop is an ODE, solved by an adaptive Dormand-Prince 8(5,3) method.
@@ -15,7 +15,7 @@ segment the delayed arguments fall in already-solved segments, whose 7th-order d
 output serves as the history.
 
 What scales (``model="z"``). The neighbour sums ``S_i = sum_j a_ij z_j(t - tau_ij)`` are
-sparse products over the law's CSR graph (:attr:`agents.law.Law.adjacency_sparse`), the
+sparse products over the law's CSR graph (:attr:`nhfleet.agents.law.Law.adjacency_sparse`), the
 links grouped by distinct delay value: per right-hand side, one history evaluation per
 distinct delay, vectorised over the senders of that delay (all robots for a common delay,
 each receiver group's neighbours for per-receiver delays), so a common delay costs one
@@ -29,7 +29,7 @@ formed with dense matrices instead, the arithmetic of earlier versions (``coupli
 chooses), and BLAS is held at one thread during a solve (:func:`_one_blas_thread`).
 
 ``model="plant"`` shares the sums but not the rest:
-:func:`~agents.plant_integrator.integrate_plant` watches one chart event per robot, the
+:func:`~nhfleet.agents.plant_integrator.integrate_plant` watches one chart event per robot, the
 whole history is kept and the output is built sample by sample, so its cost grows faster
 than N: it is meant for small fleets (tens of robots).
 """
@@ -51,10 +51,10 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 from scipy.integrate import DOP853
 
-from agents.chained import chained_rhs, u_to_nu, z_to_q
-from agents.law import Law
-from agents.plant_integrator import DEFAULT_DELTA, ChartSegment, PlantState, integrate_plant
-from net.config.scenario import Scenario, load_scenario, warn_unproven
+from nhfleet.agents.chained import chained_rhs, u_to_nu, z_to_q
+from nhfleet.agents.law import Law
+from nhfleet.agents.plant_integrator import DEFAULT_DELTA, ChartSegment, PlantState, integrate_plant
+from nhfleet.net.config.scenario import Scenario, load_scenario, warn_unproven
 
 __all__ = ["Model", "CouplingMode", "ReferenceResult", "solve_reference", "breakpoints",
            "BREAKPOINT_ORDER", "MAX_BREAKPOINT_SUMS", "DENSE_COUPLING_MAX", "run_reference",
@@ -482,7 +482,7 @@ def solve_reference(
         Tolerances of the adaptive solver.
     chart_delta : float
         Margin below which a plant leaves the ``beta`` chart near the blow-up point
-        (:mod:`agents.plant_integrator`); 0 keeps every robot in the ``beta`` chart.
+        (:mod:`nhfleet.agents.plant_integrator`); 0 keeps every robot in the ``beta`` chart.
     coupling : {"auto", "sparse", "dense"}
         How the neighbour sums are formed: sparse products over the links, or one dense
         ``N x N`` matrix per delay value (the arithmetic of earlier versions, bit for bit).

@@ -42,9 +42,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.chained import singular_margins
-from agents.law import consensus_components
-from net.config.scenario import Scenario
+from nhfleet.agents.chained import singular_margins
+from nhfleet.agents.law import consensus_components
+from nhfleet.net.config.scenario import Scenario
 
 __all__ = ["SCHEMA_VERSION", "RECORDING_DB", "summarize", "last_complete_row", "write_run",
            "write_summary", "to_json", "read_trajectory", "read_summary", "RunData", "load_run"]

@@ -1,6 +1,9 @@
-"""Former home of the runtime configuration (old imports work): :mod:`net.config.runtime`."""
+"""Former home of the runtime configuration (old imports work).
 
-from net.config.runtime import (
+See :mod:`nhfleet.net.config.runtime`.
+"""
+
+from nhfleet.net.config.runtime import (
     NetworkConfig,
     RuntimeConfig,
     load_runtime,

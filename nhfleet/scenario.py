@@ -1,6 +1,9 @@
-"""Former home of the scenario loader (old imports keep working): :mod:`net.config.scenario`."""
+"""Former home of the scenario loader (old imports keep working).
 
-from net.config.scenario import (
+See :mod:`nhfleet.net.config.scenario`.
+"""
+
+from nhfleet.net.config.scenario import (
     KNOWN_TABLES,
     ConfigError,
     Scenario,

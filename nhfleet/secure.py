@@ -40,7 +40,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from net.config.runtime import (
+from nhfleet.net.config.runtime import (
     CA_CERTIFICATE,
     DEFAULT_ROUTER_ENDPOINT,
     IDENTITY_CERTIFICATE,
@@ -56,7 +56,7 @@ from net.config.runtime import (
     secure_endpoint,
     validate_prefix,
 )
-from net.config.scenario import load_scenario
+from nhfleet.net.config.scenario import load_scenario
 
 __all__ = ["identities", "access_control", "init_security", "add_arguments", "run"]
 
@@ -358,7 +358,7 @@ Identities: {', '.join(manifest['identities'])}.
   recorder   puts {p}/recorder/*; hears everything of the fleet
   launcher,  hear everything of the fleet, query its liveliness, put
   operator   {p}/control/stop (the operator also puts and queries {p}/control/estop:
-             `python -m bridge.estop`; for your own tools, e.g. a stock client:
+             `python -m nhfleet.bridge.estop`; for your own tools, e.g. a stock client:
              zenoh.Config.from_file("{manifest['dir']}/operator/zenoh.json5"))
 
 Keep the directory private: */key.pem, */zenoh.json5 and router/users.txt (mode 0600)

@@ -36,8 +36,8 @@ WARMUP_S = 10.0
 def soak_config(data: dict[str, Any], minutes: float, loss: float, jitter_s: float,
                 flaps: int, seed: int) -> dict[str, Any]:
     """The scenario with the soak's duration, realtime clock, loss, jitter and link flaps."""
-    from net.config.runtime import link_arrays
-    from net.config.scenario import parse_scenario
+    from nhfleet.net.config.runtime import link_arrays
+    from nhfleet.net.config.scenario import parse_scenario
 
     out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in data.items()}
     duration = round(minutes * 60.0 / 0.02) * 0.02
@@ -134,10 +134,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the soak; return 0 if the fleet ran to the end with every restart taken."""
-    from net.config.scenario import load_scenario
+    from nhfleet.net.config.scenario import load_scenario, resolve_scenario_path
 
     base = load_scenario(args.config)
-    data = tomllib.loads(Path(args.config).read_text())
+    data = tomllib.loads(resolve_scenario_path(args.config).read_text())
     out = Path(args.out or f"runs/soak-{base.name}")
     out.mkdir(parents=True, exist_ok=True)
     cfg = out / "soak.toml"

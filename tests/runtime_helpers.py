@@ -132,7 +132,7 @@ def lockstep_in_process(name: str, hold: str, duration: float, h: float = 0.02,
                         *, require_regular: bool = False, step: str | None = None,
                         offsets: bool = False, on_period: Any = None) -> np.ndarray:
     """z (K+1, N, 5) of ``configs/<name>.toml`` under the lockstep rules, without a network
-    (:func:`net.lockstep.simulate_lockstep`, the same core the networked fleet uses).
+    (:func:`nhfleet.net.lockstep.simulate_lockstep`, the same core the networked fleet uses).
 
     ``require_regular`` fails if any period needed the saturated fallback. ``step`` selects
     the period's implementation (``"c"``, ``"python"``; default: as an agent process would
@@ -142,9 +142,9 @@ def lockstep_in_process(name: str, hold: str, duration: float, h: float = 0.02,
     """
     import dataclasses
 
-    from net.config.runtime import load_runtime
-    from net.config.scenario import load_scenario
-    from net.lockstep import simulate_lockstep
+    from nhfleet.net.config.runtime import load_runtime
+    from nhfleet.net.config.scenario import load_scenario
+    from nhfleet.net.lockstep import simulate_lockstep
 
     sc = load_scenario(CONFIGS / f"{name}.toml")
     if not offsets and sc.offsets is not None:

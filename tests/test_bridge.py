@@ -1,6 +1,6 @@
 """The MAVLink bridge process against the emulated vehicles of tests/vehicles.py.
 
-Each test runs one real bridge process (``python -m bridge.process``), a Zenoh router (this
+Each test runs one real bridge process (``python -m nhfleet.bridge.process``), a Zenoh router (this
 process's session in router mode) on which the test publishes robot 1's states as its agent
 would, and one emulated vehicle in a thread; it asserts on what the vehicle received and
 did: mask, frame, rate, signs, clamping, scaling, the watchdog stop, the latched emergency
@@ -23,11 +23,10 @@ import msgpack
 import pytest
 import vehicles
 import zenoh
+from nhfleet.net.session import zenoh_config
+from nhfleet.net.wire import Estop, Keys, State
 from runtime_helpers import REPO, free_port, unique_prefix
 from vehicles import GUIDED, HOLD, PX4, PX4_HOLD, PX4_OFFBOARD, ROVER, Vehicle
-
-from net.session import zenoh_config
-from net.wire import Estop, Keys, State
 
 CONFIG = REPO / "configs" / "paper-case1-eq22.toml"
 L_R = 0.5  # [robot] l_r_m of that scenario
@@ -36,7 +35,8 @@ MAV = vehicles.mavlink
 
 def closed_form(q: tuple[float, ...], nu: tuple[float, ...]) -> tuple[float, float, float]:
     """forward, left, theta_dot of Eq. (2) in the body frame, derived by hand (independent of
-    bridge.frames): forward = -2 l nu1 s1 s2, left = l nu1 sin(b1 + b2), nu1 sin(b2 - b1)."""
+    nhfleet.bridge.frames): forward = -2 l nu1 s1 s2, left = l nu1 sin(b1 + b2),
+    nu1 sin(b2 - b1)."""
     b1, b2, nu1 = q[3], q[4], nu[0]
     return (-2 * L_R * nu1 * math.sin(b1) * math.sin(b2), L_R * nu1 * math.sin(b1 + b2),
             nu1 * math.sin(b2 - b1))
@@ -102,7 +102,7 @@ class FakeFleet:
 
 def start_bridge(fleet: FakeFleet, vehicle: Vehicle, tmp: Path, *extra: str
                  ) -> subprocess.Popen[str]:
-    cmd = [sys.executable, "-m", "bridge.process", str(CONFIG), "--robot", "1",
+    cmd = [sys.executable, "-m", "nhfleet.bridge.process", str(CONFIG), "--robot", "1",
            "--mavlink", f"tcp:127.0.0.1:{vehicle.port}", "--connect",
            f"tcp/127.0.0.1:{fleet.port}", "--prefix", fleet.prefix, "--clock", "realtime",
            "--tlog", str(tmp / "bridge-1.tlog"), *extra]
@@ -456,7 +456,7 @@ def test_estop_before_driving_keeps_the_vehicle_still(fleet, tmp_path) -> None:
             wait_for(lambda: fleet.statuses and fleet.statuses[-1]["phase"] == "waiting-fleet",
                      20, "ready", proc)
             # the operator's command line (a process of its own, as in the field)
-            subprocess.run([sys.executable, "-m", "bridge.estop", str(CONFIG), "--connect",
+            subprocess.run([sys.executable, "-m", "nhfleet.bridge.estop", str(CONFIG), "--connect",
                             f"tcp/127.0.0.1:{fleet.port}", "--prefix", fleet.prefix,
                             "--reason", "hands off"], cwd=REPO, check=True, timeout=30)
             fleet.command(*command_for(0.5, 0.2))
@@ -498,7 +498,7 @@ def test_a_bridge_started_after_the_estop_obeys_it(fleet, tmp_path) -> None:
 
 
 def _estop_tool(fleet: FakeFleet, *extra: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "bridge.estop", str(CONFIG), "--connect",
+    return subprocess.run([sys.executable, "-m", "nhfleet.bridge.estop", str(CONFIG), "--connect",
                            f"tcp/127.0.0.1:{fleet.port}", "--prefix", fleet.prefix, *extra],
                           cwd=REPO, capture_output=True, text=True, timeout=60)
 
@@ -506,12 +506,12 @@ def _estop_tool(fleet: FakeFleet, *extra: str) -> subprocess.CompletedProcess[st
 def test_the_emulator_holds_the_estop_for_bridges_not_yet_started(fleet, tmp_path) -> None:
     """No bridge runs when the operator engages the estop: the fleet's emulator holds the
     latch, a bridge started later obeys it, and the tool says who holds it."""
-    from net.estop import ask_estop
+    from nhfleet.net.estop import ask_estop
 
     lone = _estop_tool(fleet, "--reason", "nobody home")
     assert lone.returncode == 1 and "no emulator or bridge holds it" in lone.stderr
     emulator = subprocess.Popen(
-        [sys.executable, "-m", "net.emulator", str(CONFIG), "--connect",
+        [sys.executable, "-m", "nhfleet.net.emulator", str(CONFIG), "--connect",
          f"tcp/127.0.0.1:{fleet.port}", "--prefix", fleet.prefix, "--clock", "realtime"],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     proc = None
@@ -572,7 +572,7 @@ def test_the_robots_last_sample_ends_the_bridge_with_the_vehicle_in_hold(fleet, 
 
 
 def test_a_fleet_at_another_time_scale_is_refused(fleet, tmp_path) -> None:
-    from net.wire import Go
+    from nhfleet.net.wire import Go
 
     with Vehicle(_port(), ROVER, ekf_delay_s=0.3) as v:
         fleet.command(*command_for(0.5, 0.2))

@@ -10,9 +10,8 @@ import pytest
 from config_helpers import load_toml
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from agents.errors import ConfigError
-from bridge.frames import (
+from nhfleet.agents.errors import ConfigError
+from nhfleet.bridge.frames import (
     BodyVelocity,
     ClampStats,
     PoseAnchor,
@@ -25,10 +24,10 @@ from bridge.frames import (
     wrap_pi,
     yaw_ned_of_theta,
 )
-from bridge.profiles import ARDUPILOT_ROVER, PX4, profile
-from bridge.safety import EstopLatch, Geofence, Watchdog
-from net.config.bridge import parse_bridges
-from net.config.scenario import parse_scenario
+from nhfleet.bridge.profiles import ARDUPILOT_ROVER, PX4, profile
+from nhfleet.bridge.safety import EstopLatch, Geofence, Watchdog
+from nhfleet.net.config.bridge import parse_bridges
+from nhfleet.net.config.scenario import parse_scenario
 
 angles = st.floats(-6.0, 6.0)
 

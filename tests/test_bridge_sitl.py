@@ -53,10 +53,9 @@ def _inner(binary: str) -> dict:
     sys.path.insert(0, str(REPO / "tests"))
     os.environ["MAVLINK20"] = "1"
     import zenoh
+    from nhfleet.net.session import zenoh_config
+    from nhfleet.net.wire import Keys, State
     from pymavlink import mavutil
-
-    from net.session import zenoh_config
-    from net.wire import Keys, State
 
     subprocess.run(["ip", "link", "set", "lo", "up"], check=False)
     work = Path(tempfile.mkdtemp(prefix="sitl-"))
@@ -89,7 +88,7 @@ def _inner(binary: str) -> dict:
 
     threading.Thread(target=states, daemon=True).start()
     time.sleep(2.0)  # SITL listening on 5760
-    bridge = subprocess.Popen([sys.executable, "-m", "bridge.process",
+    bridge = subprocess.Popen([sys.executable, "-m", "nhfleet.bridge.process",
                                str(REPO / "configs" / "paper-case1-eq22.toml"), "--robot", "1",
                                "--mavlink", "tcp:127.0.0.1:5760", "--connect",
                                f"tcp/127.0.0.1:{zport}", "--prefix", prefix, "--clock",

@@ -27,8 +27,7 @@ from independent import (
     u3_printed_eq3,
     u3_printed_eq34,
 )
-
-from agents.chained import (
+from nhfleet.agents.chained import (
     SingularStateError,
     Transform,
     chained_rhs,
@@ -42,7 +41,7 @@ from agents.chained import (
     u_to_nu,
     z_to_q,
 )
-from agents.plant import plant_rhs
+from nhfleet.agents.plant import plant_rhs
 
 N_RANDOM = 400
 

@@ -13,9 +13,9 @@ import sys
 from pathlib import Path
 
 import pytest
+from nhfleet.agents.errors import ConfigError
 from runtime_helpers import CONFIGS, REPO, free_port, kill_all, unique_prefix
 
-from agents.errors import ConfigError
 from nhfleet.cli import build_parser, main
 from nhfleet.commands import FLEET
 from nhfleet.compose import (

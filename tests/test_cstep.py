@@ -1,4 +1,4 @@
-"""The compiled per-period step (agents/_cstep.c through agents.cstep) against the scipy path.
+"""The compiled per-period step (agents/_cstep.c, nhfleet.agents.cstep) against the scipy path.
 
 (a) the same lockstep fleet trajectory, compiled vs scipy path, on every paper case, both
     holds, over the first seconds (Case 1 crosses the blow-up point near t = 0.86 s), and
@@ -19,10 +19,8 @@ import sys
 
 import numpy as np
 import pytest
-from runtime_helpers import REPO, lockstep_in_process
-
-from agents import cstep
-from agents.chained import (
+from nhfleet.agents import cstep
+from nhfleet.agents.chained import (
     SingularStateError,
     Transform,
     chained_rhs,
@@ -30,20 +28,21 @@ from agents.chained import (
     singular_margins,
     u_to_nu,
 )
-from agents.law import control_input
-from agents.plant import plant_rhs
-from agents.plant_integrator import (
+from nhfleet.agents.law import control_input
+from nhfleet.agents.plant import plant_rhs
+from nhfleet.agents.plant_integrator import (
     IntegrationBudgetError,
     PlantState,
     _rhs,
     chart_to_z,
     integrate_plant,
 )
-from agents.sampled import Sample, SampledAgent, held_value
+from nhfleet.agents.sampled import Sample, SampledAgent, held_value
+from runtime_helpers import REPO, lockstep_in_process
 
 #: Every test but the fallback's needs the compiled step built (``pip install -e .``).
 needs_c = pytest.mark.skipif(not cstep.available(),
-                             reason="agents._cstep is not built (pip install -e .)")
+                             reason="nhfleet.agents._cstep is not built (pip install -e .)")
 
 TF = Transform(l_r=0.5, rho=1.0, gamma1=1.0, gamma2=1.0)
 PAPER_CASES = ["paper-case1-eq17", "paper-case1-eq22", "paper-case2-eq31-tau0.5",
@@ -333,7 +332,7 @@ def test_the_step_is_chosen_by_argument_and_environment(monkeypatch):
 
 def test_an_unbuilt_compiled_step_falls_back_or_says_how_to_build_it(monkeypatch):
     monkeypatch.setattr(cstep, "_cstep", None)
-    monkeypatch.setattr(cstep, "_IMPORT_ERROR", "No module named 'agents._cstep'")
+    monkeypatch.setattr(cstep, "_IMPORT_ERROR", "No module named 'nhfleet.agents._cstep'")
     monkeypatch.delenv(cstep.ENV, raising=False)
     assert not cstep.available() and cstep.select_step() == "python"
     q0 = np.array([0.0, 0.0, 0.3, 0.6, 2.2])
@@ -353,8 +352,8 @@ def test_the_compiled_path_does_not_import_scipy():
     # on the scipy path; whatever else imports scipy (graph algorithms) is not the step's
     code = (
         "import sys, numpy as np\n"
-        "from agents.chained import Transform\n"
-        "from agents.sampled import Sample, SampledAgent\n"
+        "from nhfleet.agents.chained import Transform\n"
+        "from nhfleet.agents.sampled import Sample, SampledAgent\n"
         "a = SampledAgent(1, np.array([0.0, 1.0]), 0.5, 0.5, 0.5, Transform(),\n"
         "                 np.array([0.0, 0.0, 0.3, 0.6, 2.2]))\n"
         "a.deliver(2, Sample(0.0, 0.0, (1.0,) * 5, (0.0,) * 5, -1))\n"

@@ -147,7 +147,7 @@ def test_image_runs_nhfleet_as_a_non_root_user(engine: Engine) -> None:
     # the host's CA certificates served the build stage only
     res = run("--entrypoint", "sh", engine.image, "-c",
               "ls /usr/local/share/ca-certificates/; ls /src 2>&1; python3 -c "
-              "'import agents._cstep, numpy, zenoh; print(numpy.__version__)'")
+              "'import nhfleet.agents._cstep, numpy, zenoh; print(numpy.__version__)'")
     assert "build-extra.crt" not in res.stdout and "No such file" in res.stdout, res.stdout
     import numpy
     assert res.stdout.strip().splitlines()[-1] == numpy.__version__  # pinned like the host

@@ -17,6 +17,8 @@ import time
 import numpy as np
 import pytest
 import zenoh
+from nhfleet.net.config.faults import load_faults
+from nhfleet.net.config.scenario import load_scenario
 from runtime_helpers import (
     REPO,
     fleet_command,
@@ -28,9 +30,6 @@ from runtime_helpers import (
     wait_for_port,
     write_config,
 )
-
-from net.config.faults import load_faults
-from net.config.scenario import load_scenario
 
 
 def _agent_pid(prefix: str, robot: int) -> int:
@@ -96,7 +95,7 @@ def _run_and_hit(tmp_path, policy: str, clock: str, duration: float, sig: int,
 
 
 def test_faults_table_is_validated(tmp_path) -> None:
-    from agents.errors import ConfigError
+    from nhfleet.agents.errors import ConfigError
 
     cfg = write_config(tmp_path, "paper-case1-eq22", faults={"on_robot_lost": "panic"})
     with pytest.raises(ConfigError, match=r"\[faults\] on_robot_lost"):

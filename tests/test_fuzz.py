@@ -17,11 +17,10 @@ import msgpack
 from config_helpers import load_toml, with_changes
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-from agents.errors import ConfigError, WireError
-from net.config.runtime import load_runtime
-from net.config.scenario import KNOWN_TABLES, parse_scenario
-from net.wire import MESSAGES, Message, decode, parse, parse_state
+from nhfleet.agents.errors import ConfigError, WireError
+from nhfleet.net.config.runtime import load_runtime
+from nhfleet.net.config.scenario import KNOWN_TABLES, parse_scenario
+from nhfleet.net.wire import MESSAGES, Message, decode, parse, parse_state
 
 FAST = settings(max_examples=300, deadline=None,
                 suppress_health_check=[HealthCheck.too_slow])
@@ -117,6 +116,8 @@ def test_ten_thousand_junk_messages_during_a_run_are_all_counted(tmp_path) -> No
 
     import numpy as np
     import zenoh
+    from nhfleet.net.config.scenario import load_scenario
+    from nhfleet.net.lockstep import simulate_lockstep
     from runtime_helpers import (
         REPO,
         fleet_command,
@@ -127,9 +128,6 @@ def test_ten_thousand_junk_messages_during_a_run_are_all_counted(tmp_path) -> No
         wait_for_port,
         write_config,
     )
-
-    from net.config.scenario import load_scenario
-    from net.lockstep import simulate_lockstep
 
     cfg = write_config(tmp_path, "paper-case1-eq22", scenario={"duration_s": 20.0})
     port, prefix = free_port(), unique_prefix("junk10k")

@@ -15,11 +15,11 @@ from typing import Any
 
 import numpy as np
 import pytest
+from nhfleet.agents.chained import singular_margins
+from nhfleet.agents.law import EQUATIONS, Law
+from nhfleet.net.config.scenario import load_scenario, parse_scenario
+from nhfleet.net.graph import is_balanced, is_bidirectional, is_strongly_connected
 
-from agents.chained import singular_margins
-from agents.law import EQUATIONS, Law
-from net.config.scenario import load_scenario, parse_scenario
-from net.graph import is_balanced, is_bidirectional, is_strongly_connected
 from nhfleet.cli import main
 from nhfleet.generate import (
     COMPLETE_MAX,
@@ -45,7 +45,7 @@ def _delay(law: int) -> float | None:
 @pytest.mark.parametrize("law, kind", POSSIBLE, ids=[f"{law}-{k}" for law, k in POSSIBLE])
 def test_generated_scenario_meets_its_theorem(law: int, kind: str, n: int) -> None:
     """Loads with parse_scenario, no assumption violation, the graph has the property of
-    its assumption (checked here again with net.graph), gains and delays as the law has
+    its assumption (checked here again with nhfleet.net.graph), gains and delays as the law has
     them, a dense matrix up to DENSE_MAX robots and an edge list above."""
     data = generate_data(n, kind, law=law, delay=_delay(law), seed=7)
     sc = parse_scenario(data, source=f"{kind}-{law}")

@@ -11,13 +11,10 @@ import pytest
 from config_helpers import load_toml
 from config_helpers import with_changes as _with
 from independent import A1, A2, PAPER_Z0, Params, eq4_rhs, law_u
-from scipy.integrate import simpson
-from scipy.linalg import expm
-
-from agents.chained import Transform, chained_rhs
-from agents.law import EQUATIONS, AssumptionError, Law, control_input
-from net.config.scenario import ConfigError, parse_scenario
-from net.graph import (
+from nhfleet.agents.chained import Transform, chained_rhs
+from nhfleet.agents.law import EQUATIONS, AssumptionError, Law, control_input
+from nhfleet.net.config.scenario import ConfigError, parse_scenario
+from nhfleet.net.graph import (
     edges,
     has_spanning_tree,
     is_balanced,
@@ -29,6 +26,9 @@ from net.graph import (
     spanning_tree_roots,
     validate_adjacency,
 )
+from scipy.integrate import simpson
+from scipy.linalg import expm
+
 from nhfleet.reference import solve_reference
 
 TF = Transform(l_r=0.5, rho=1.0, gamma1=1.0, gamma2=1.0)

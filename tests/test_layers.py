@@ -57,6 +57,23 @@ def _layer(module: str) -> int:
     return LAYERS[best]
 
 
+def _short(name: str) -> str:
+    """The folder-relative name of a module: ``nhfleet.agents.law`` -> ``agents.law``.
+
+    The wheel installs agents/, net/ and bridge/ as ``nhfleet.agents`` etc. (one import
+    namespace); the layer table names them by their folders, as the README does.
+    """
+    for pkg in ("agents", "net", "bridge"):
+        if name == f"nhfleet.{pkg}" or name.startswith(f"nhfleet.{pkg}."):
+            return name[len("nhfleet."):]
+    return name
+
+
+def _imported_name(module: str) -> str:
+    """The importable name of a module of the table: ``agents.law`` -> ``nhfleet.agents.law``."""
+    return module if module.startswith("nhfleet") else f"nhfleet.{module}"
+
+
 def _imports(path: Path, known: set[str]) -> set[str]:
     """Project modules imported by the file (resolved to the longest known module)."""
     tree = ast.parse(path.read_text(), str(path))
@@ -68,7 +85,7 @@ def _imports(path: Path, known: set[str]) -> set[str]:
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
         for name in names:
-            parts = name.split(".")
+            parts = _short(name).split(".")
             while parts and ".".join(parts) not in known:
                 parts.pop()
             if parts:
@@ -134,8 +151,8 @@ def test_no_import_cycle() -> None:
 ])
 def test_importing_a_layer_pulls_in_only_what_it_needs(module: str, banned: tuple[str, ...]
                                                        ) -> None:
-    code = (f"import sys, {module}; bad = [m for m in {banned!r} if m in sys.modules]; "
-            "print(','.join(bad))")
+    code = (f"import sys, {_imported_name(module)}; "
+            f"bad = [m for m in {banned!r} if m in sys.modules]; print(','.join(bad))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd=REPO, check=True).stdout.strip()
     assert out == "", f"importing {module} imports {out}"

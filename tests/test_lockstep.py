@@ -1,4 +1,4 @@
-"""The pure lockstep core (net.lockstep): link model, grant ledger, gate and simulator.
+"""The pure lockstep core (nhfleet.net.lockstep): link model, grant ledger, gate and simulator.
 
 The networked fleet uses exactly these objects (the emulator the link model and the
 ledger, each agent its gate), so a lockstep run is reproducible; here each is checked on its
@@ -11,11 +11,10 @@ import math
 
 import numpy as np
 import pytest
+from nhfleet.net.config.runtime import GilbertElliott, NetworkConfig, Outage, load_runtime
+from nhfleet.net.config.scenario import load_scenario
+from nhfleet.net.lockstep import Gate, GrantLedger, LinkModel, links_of, simulate_lockstep
 from runtime_helpers import CONFIGS, run_fleet, write_config
-
-from net.config.runtime import GilbertElliott, NetworkConfig, Outage, load_runtime
-from net.config.scenario import load_scenario
-from net.lockstep import Gate, GrantLedger, LinkModel, links_of, simulate_lockstep
 
 
 def _fates(link: LinkModel, n: int, h: float = 0.02) -> list[tuple[str | None, float]]:

@@ -1,11 +1,11 @@
-"""``net.session.Mailbox``: what wakes its owner, and that nothing queued is ever lost."""
+"""``nhfleet.net.session.Mailbox``: what wakes its owner, and that nothing queued is ever lost."""
 
 from __future__ import annotations
 
 import threading
 import time
 
-from net.session import Mail, Mailbox
+from nhfleet.net.session import Mail, Mailbox
 
 
 def _mail(key: str) -> Mail:
@@ -56,9 +56,8 @@ def test_pulled_samples_wait_for_the_owner_and_none_is_lost() -> None:
     """``subscribe(..., pull=True)``: no callback, the samples wait in Zenoh's channel; they
     never wake a waiting get, come first in drain, count in the backlog, and all arrive."""
     import zenoh
+    from nhfleet.net.session import zenoh_config
     from runtime_helpers import free_port
-
-    from net.session import zenoh_config
 
     port = free_port()
     with zenoh.open(zenoh_config("router", listen=[f"tcp/127.0.0.1:{port}"])) as router, \

@@ -213,9 +213,9 @@ def test_parts_on_loopback_match_the_whole_run(tmp_path: Path) -> None:
     """The split flags without namespaces (no root needed): four parts of one fleet, each a
     `nhfleet run`, on loopback; lockstep bit-identical to the whole fleet in one run; bad
     --only/--robots refused with the fix."""
+    from nhfleet.agents.errors import ConfigError
     from runtime_helpers import NHFLEET, free_port, run_fleet
 
-    from agents.errors import ConfigError
     from nhfleet.launcher import parse_only
 
     assert parse_only(None, "1-2") == {"agents"}

@@ -10,10 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from nhfleet.agents.chained import Transform, chained_rhs, omega, q_to_z, singular_margins, z_to_q
+from nhfleet.agents.plant_integrator import ChartSegment, PlantState, integrate_plant
 from scipy.integrate import solve_ivp
-
-from agents.chained import Transform, chained_rhs, omega, q_to_z, singular_margins, z_to_q
-from agents.plant_integrator import ChartSegment, PlantState, integrate_plant
 
 TF = Transform(l_r=0.5, rho=1.0, gamma1=1.0, gamma2=1.0)
 

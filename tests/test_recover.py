@@ -25,6 +25,9 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from nhfleet.net.config.runtime import load_runtime, with_duration
+from nhfleet.net.config.scenario import load_scenario
+from nhfleet.net.wire import Keys, Pose, encode
 from runtime_helpers import (
     CONFIGS,
     NHFLEET,
@@ -40,9 +43,6 @@ from runtime_helpers import (
     write_config,
 )
 
-from net.config.runtime import load_runtime, with_duration
-from net.config.scenario import load_scenario
-from net.wire import Keys, Pose, encode
 from nhfleet.recorder import DB_NAME, FLUSH_INTERVAL_S, Recording
 from nhfleet.runfiles import read_summary, read_trajectory, to_json
 

@@ -34,8 +34,8 @@ from independent import (
     solve_dde_rk4,
     solve_nodelay,
 )
+from nhfleet.net.config.scenario import load_scenario
 
-from net.config.scenario import load_scenario
 from nhfleet.cli import main
 from nhfleet.reference import ReferenceResult, solve_reference
 

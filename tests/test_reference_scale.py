@@ -15,10 +15,9 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 from independent import A1, A2, PAPER_Z0
-
-from agents.law import Law
-from net.config.scenario import parse_scenario
-from net.graph import (
+from nhfleet.agents.law import Law
+from nhfleet.net.config.scenario import parse_scenario
+from nhfleet.net.graph import (
     edges,
     has_spanning_tree,
     in_degrees,
@@ -32,6 +31,7 @@ from net.graph import (
     spanning_tree_roots,
     validate_adjacency,
 )
+
 from nhfleet.bench_reference import bench_reference
 from nhfleet.generate import generate_data
 from nhfleet.reference import MAX_BREAKPOINT_SUMS, breakpoints, solve_reference

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from nhfleet.agents.chained import singular_margins
 
-from agents.chained import singular_margins
 from nhfleet.runfiles import RunData, load_run
 
 __all__: list[str] = []

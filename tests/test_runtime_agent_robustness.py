@@ -30,6 +30,9 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from nhfleet.agents.chained import SingularStateError, Transform
+from nhfleet.agents.plant_integrator import IntegrationBudgetError, PlantState, integrate_plant
+from nhfleet.agents.sampled import NeighbourLink, Sample, SampledAgent
 from runtime_helpers import (
     CONFIGS,
     NHFLEET,
@@ -45,9 +48,6 @@ from runtime_helpers import (
     write_config,
 )
 
-from agents.chained import SingularStateError, Transform
-from agents.plant_integrator import IntegrationBudgetError, PlantState, integrate_plant
-from agents.sampled import NeighbourLink, Sample, SampledAgent
 from nhfleet.runfiles import read_summary, read_trajectory
 
 Q0 = np.array([0.0, 0.0, 0.3, 0.6, 2.2])
@@ -125,7 +125,7 @@ def _spawn_under_parent(child_code: str) -> tuple[subprocess.Popen[str], int]:
 
 def test_a_busy_fleet_process_dies_with_its_launcher():
     child = textwrap.dedent("""
-        from net.lifecycle import die_with_parent
+        from nhfleet.net.lifecycle import die_with_parent
         assert die_with_parent()
         print("ready", flush=True)
         while True:  # stuck in a computation: polls nothing
@@ -147,7 +147,7 @@ def test_a_busy_fleet_process_dies_with_its_launcher():
 
 def test_sigterm_ends_a_process_busy_computing():
     child = textwrap.dedent("""
-        from net.lifecycle import StopFlag
+        from nhfleet.net.lifecycle import StopFlag
         stop = StopFlag(exit_grace_s=0.5)
         print("ready", flush=True)
         while True:  # the main loop never looks at the flag

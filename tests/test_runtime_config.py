@@ -1,19 +1,18 @@
-"""Validation of the [runtime] and [network] tables (net.config.runtime)."""
+"""Validation of the [runtime] and [network] tables (nhfleet.net.config.runtime)."""
 
 from __future__ import annotations
 
 import math
 
 import pytest
-from runtime_helpers import write_config
-
-from net.config.runtime import (
+from nhfleet.net.config.runtime import (
     RuntimeConfig,
     load_runtime,
     min_link_delay,
     with_duration,
 )
-from net.config.scenario import ConfigError, load_scenario
+from nhfleet.net.config.scenario import ConfigError, load_scenario
+from runtime_helpers import write_config
 
 
 def _load(tmp_path, base="paper-case1-eq22", **tables):

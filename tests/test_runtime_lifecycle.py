@@ -137,7 +137,8 @@ def test_report_works_on_a_networked_run(tmp_path):
 
 
 def test_the_processes_run_on_their_own():
-    for module in ("net.router", "net.emulator", "agents.process", "nhfleet.recorder"):
+    for module in ("nhfleet.net.router", "nhfleet.net.emulator", "nhfleet.agents.process",
+                   "nhfleet.recorder"):
         proc = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True,
                               text=True, timeout=60, cwd=REPO)
         assert proc.returncode == 0 and "usage" in proc.stdout, proc.stderr
@@ -191,14 +192,14 @@ def test_processes_import_only_what_they_need():
         assert proc.returncode == 0, proc.stderr
         return proc.stdout.strip()
 
-    assert imported("agents.process") == "False False"  # the compiled step needs no scipy
-    assert imported("net.emulator, nhfleet.recorder, nhfleet.launcher, net.router") == (
-        "False False")
+    assert imported("nhfleet.agents.process") == "False False"  # the compiled step needs no scipy
+    assert imported("nhfleet.net.emulator, nhfleet.recorder, nhfleet.launcher, "
+                    "nhfleet.net.router") == "False False"
 
 
 def test_the_hold_names_agree():
-    from agents.sampled import HOLDS as CORE_HOLDS
-    from net.config.runtime import HOLDS
+    from nhfleet.agents.sampled import HOLDS as CORE_HOLDS
+    from nhfleet.net.config.runtime import HOLDS
 
     assert HOLDS == CORE_HOLDS
 

@@ -16,9 +16,9 @@ import functools
 
 import numpy as np
 import pytest
+from nhfleet.net.config.scenario import load_scenario
 from runtime_helpers import CONFIGS, run_fleet, write_config
 
-from net.config.scenario import load_scenario
 from nhfleet.reference import solve_reference
 from nhfleet.runfiles import read_summary, read_trajectory
 

@@ -18,6 +18,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from nhfleet.net.config.scenario import load_scenario
 from runtime_helpers import (
     CONFIGS,
     REPO,
@@ -30,7 +31,6 @@ from runtime_helpers import (
     wait_for_port,
 )
 
-from net.config.scenario import load_scenario
 from nhfleet.runfiles import read_summary, read_trajectory
 
 # Wall-clock tests on a shared 2-core machine: a burst of load from elsewhere can make one
@@ -116,7 +116,7 @@ def test_realtime_delays_and_what_a_plain_client_sees(tmp_path):
     assert d["count"] == net["totals"]["delivered"] > 2000
     # the emulator's delivered delays, at tau = 0.5 s: the median within 1 ms, the p99 within
     # 5 ms (a wrong delay is off by a period or more). The accuracy itself (0.1-0.3 ms p99
-    # when the emulator may take the CPU first, net.scheduling.claim_cpu) is a benchmark's
+    # when the emulator may take the CPU first, nhfleet.net.scheduling.claim_cpu) is a benchmark's
     # figure (nhfleet bench): a timed bound of 1 ms fails whenever the machine is busy
     assert d["p50"] < 1e-3 and d["abs_p99"] < 5e-3, d
 

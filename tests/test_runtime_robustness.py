@@ -19,6 +19,9 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
+from nhfleet.net.config.runtime import load_runtime, with_duration
+from nhfleet.net.config.scenario import load_scenario
+from nhfleet.net.wire import Keys, encode
 from runtime_helpers import (
     CONFIGS,
     REPO,
@@ -32,9 +35,6 @@ from runtime_helpers import (
     wait_for_port,
 )
 
-from net.config.runtime import load_runtime, with_duration
-from net.config.scenario import load_scenario
-from net.wire import Keys, encode
 from nhfleet.launcher import _final_lines, _late_warning, _Progress
 from nhfleet.recorder import Recording
 from nhfleet.runfiles import read_summary, read_trajectory, to_json, write_run

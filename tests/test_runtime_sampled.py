@@ -1,4 +1,4 @@
-"""One robot's sampled-data controller (agents.sampled), without the network.
+"""One robot's sampled-data controller (nhfleet.agents.sampled), without the network.
 
 The agent process feeds :class:`SampledAgent` what the emulator delivered; here the
 deliveries are made in-process with the same rule (``td = t + tau_ij``), which checks the
@@ -11,11 +11,11 @@ import functools
 
 import numpy as np
 import pytest
+from nhfleet.agents.chained import Transform
+from nhfleet.agents.sampled import NeighbourLink, Sample, SampledAgent
+from nhfleet.net.config.scenario import load_scenario
 from runtime_helpers import CONFIGS, lockstep_in_process
 
-from agents.chained import Transform
-from agents.sampled import NeighbourLink, Sample, SampledAgent
-from net.config.scenario import load_scenario
 from nhfleet.reference import solve_reference
 
 

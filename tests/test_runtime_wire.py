@@ -1,4 +1,4 @@
-"""The wire format and key space (net.wire): the public contract of docs/wire.md."""
+"""The wire format and key space (nhfleet.net.wire): the public contract of docs/wire.md."""
 
 from __future__ import annotations
 
@@ -7,8 +7,7 @@ import random
 import msgpack
 import numpy as np
 import pytest
-
-from net.wire import WIRE_VERSION, Keys, WireError, decode, encode, parse_robot_key
+from nhfleet.net.wire import WIRE_VERSION, Keys, WireError, decode, encode, parse_robot_key
 
 
 def _state(**over):
@@ -174,7 +173,8 @@ def test_canonical_robot_numbers_parse():
 
 # A structured fuzz test (hypothesis is not installed): random nested msgpack maps built
 # from valid messages of every kind with fields dropped, retyped and made non-finite. The
-# oracle below is written independently of net.wire: whatever decode accepts must satisfy it.
+# oracle below is written independently of nhfleet.net.wire: whatever decode accepts must
+# satisfy it.
 
 _SCHEMA = {
     "init": {"robot": "i", "seq": "i", "t": "f", "z": 5, "q": 5},

@@ -13,9 +13,8 @@ import pytest
 from config_helpers import CONFIGS, load_toml
 from config_helpers import with_changes as _with
 from independent import A1, A2, PAPER_Z0, Params, eq3_z
-
-from agents.chained import Transform, z_to_q
-from net.config.scenario import KNOWN_TABLES, ConfigError, load_scenario, parse_scenario
+from nhfleet.agents.chained import Transform, z_to_q
+from nhfleet.net.config.scenario import KNOWN_TABLES, ConfigError, load_scenario, parse_scenario
 
 ALL_CONFIGS = sorted(CONFIGS.glob("*.toml"))
 PAPER = {  # name: (equation, adjacency, pinning gain, common delay)

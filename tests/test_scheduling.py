@@ -1,4 +1,4 @@
-"""``net.scheduling``: a yielding recorder can take a share again when it falls behind."""
+"""``nhfleet.net.scheduling``: a yielding recorder can take a share again when it falls behind."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from runtime_helpers import REPO
 
 _PROBE = """
 import os, threading, time
-from net.scheduling import can_leave_idle, catch_up_cpu, yield_cpu_recoverably
+from nhfleet.net.scheduling import can_leave_idle, catch_up_cpu, yield_cpu_recoverably
 how = yield_cpu_recoverably()
 threading.Thread(target=time.sleep, args=(1.0,), daemon=True).start()  # a second thread
 time.sleep(0.05)

@@ -24,6 +24,10 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from nhfleet.agents.errors import ConfigError
+from nhfleet.net.config.runtime import add_run_arguments, resolve_run
+from nhfleet.net.session import zenoh_config
+from nhfleet.net.wire import Delivery, Grant, State, Stop
 from runtime_helpers import (
     CONFIGS,
     NHFLEET,
@@ -36,11 +40,6 @@ from runtime_helpers import (
     wait_for_port,
     write_config,
 )
-
-from agents.errors import ConfigError
-from net.config.runtime import add_run_arguments, resolve_run
-from net.session import zenoh_config
-from net.wire import Delivery, Grant, State, Stop
 
 CASE = CONFIGS / "paper-case1-eq22.toml"
 ROBOTS = 4
@@ -67,7 +66,7 @@ def secure(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
 def router(secure: tuple[Path, str]) -> Iterator[int]:
     """A secured router on a free port (``--listen tcp/...`` is turned into ``tls/``)."""
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "net.router", "--secure", str(secure[0]),
+    proc = subprocess.Popen([sys.executable, "-m", "nhfleet.net.router", "--secure", str(secure[0]),
                              "--listen", f"tcp/127.0.0.1:{port}"], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
@@ -417,7 +416,7 @@ def test_a_bridge_hears_only_its_robot_and_puts_only_its_own_keys(
 def test_a_secured_bridge_drives_its_vehicle_and_obeys_the_operators_estop(
         secure: tuple[Path, str], router: int, tmp_path: Path) -> None:
     """``nhfleet bridge --secure``: connected as bridge-1 it streams robot 1's commands
-    (published by robot-1) to a vehicle, and ``python -m bridge.estop --secure`` (as
+    (published by robot-1) to a vehicle, and ``python -m nhfleet.bridge.estop --secure`` (as
     operator) stops it."""
     from test_bridge import command_for, finish, wait_for
     from vehicles import HOLD, ROVER, Vehicle
@@ -455,7 +454,7 @@ def test_a_secured_bridge_drives_its_vehicle_and_obeys_the_operators_estop(
                      "10 setpoints driving forward", proc)
             assert statuses, "the recorder heard no bridge status"
             put_at = time.time()
-            estop = subprocess.run([sys.executable, "-m", "bridge.estop", *common,
+            estop = subprocess.run([sys.executable, "-m", "nhfleet.bridge.estop", *common,
                                     "--reason", "secured stop"], cwd=REPO,
                                    capture_output=True, text=True, timeout=60)
             assert estop.returncode == 0, estop.stderr

@@ -6,10 +6,10 @@ import json
 import subprocess
 
 from config_helpers import load_toml
+from nhfleet.net.config.runtime import load_runtime
+from nhfleet.net.config.scenario import parse_scenario
 from runtime_helpers import NHFLEET, REPO
 
-from net.config.runtime import load_runtime
-from net.config.scenario import parse_scenario
 from nhfleet.soak import soak_config
 
 

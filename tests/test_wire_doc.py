@@ -6,15 +6,22 @@ import re
 from pathlib import Path
 
 import pytest
-
-from net.wire import MESSAGES, WIRE_VERSION, Delivery, Message, State, parse, schema_markdown
+from nhfleet.net.wire import (
+    MESSAGES,
+    WIRE_VERSION,
+    Delivery,
+    Message,
+    State,
+    parse,
+    schema_markdown,
+)
 
 DOC = (Path(__file__).resolve().parents[1] / "docs" / "wire.md").read_text()
 
 
 def test_field_tables_are_generated_from_the_dataclasses() -> None:
     section = DOC.split("<!-- schema:begin -->\n", 1)[1].split("<!-- schema:end -->", 1)[0]
-    assert section == schema_markdown(), "regenerate with: python -m net.wire"
+    assert section == schema_markdown(), "regenerate with: python -m nhfleet.net.wire"
 
 
 def _prose_table(kind: str) -> set[str]:
@@ -72,7 +79,7 @@ def test_unknown_fields_pass_through() -> None:
 
 
 def test_the_packer_gives_the_bytes_of_the_typed_delivery() -> None:
-    from net.wire import DeliveryPacker
+    from nhfleet.net.wire import DeliveryPacker
 
     z, zd, q = (0.5, -1.0, 2.0, 0.25, 3.0), (1e-3,) * 5, (1.0, 2.0, 0.5, 0.1, -0.2)
     packer = DeliveryPacker(3, 17, 0.34, z, zd, q, 1.7e9)

@@ -6,9 +6,9 @@ every process shares; ``fields`` is the one field reader both use. Importing it 
 numpy and the math, never Zenoh.
 """
 
-from agents.errors import ConfigError
-from net.config.runtime import NetworkConfig, RuntimeConfig, load_runtime, resolve_run
-from net.config.scenario import Scenario, load_scenario, parse_scenario
+from nhfleet.agents.errors import ConfigError
+from nhfleet.net.config.runtime import NetworkConfig, RuntimeConfig, load_runtime, resolve_run
+from nhfleet.net.config.scenario import Scenario, load_scenario, parse_scenario
 
 __all__ = ["ConfigError", "Scenario", "load_scenario", "parse_scenario", "NetworkConfig",
            "RuntimeConfig", "load_runtime", "resolve_run"]

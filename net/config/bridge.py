@@ -1,6 +1,6 @@
 """The ``[[bridge]]`` tables of a scenario: robots driven on a real vehicle over MAVLink.
 
-Each table makes ``nhfleet run`` start one bridge process (``bridge.process``) for its
+Each table makes ``nhfleet run`` start one bridge process (``nhfleet.bridge.process``) for its
 robot; ``nhfleet bridge CONFIG --robot I`` reads the same table, its flags overriding it::
 
     [[bridge]]
@@ -28,13 +28,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-
-from net.config.fields import Table, config_error
+from nhfleet.net.config.fields import Table, config_error
 
 __all__ = ["BRIDGE_KEYS", "BRIDGE_PROFILES", "BridgeConfig", "parse_bridges", "load_bridges",
            "bridge_of"]
 
-#: The profiles a bridge knows (``bridge.profiles``; repeated here: config imports no bridge).
+#: The profiles a bridge knows (``nhfleet.bridge.profiles``; repeated here: config imports no
+#: bridge).
 BRIDGE_PROFILES: tuple[str, ...] = ("ardupilot-rover", "px4")
 #: The fields of a ``[[bridge]]`` table.
 BRIDGE_KEYS: set[str] = {
@@ -149,7 +149,7 @@ def parse_bridges(value: Any, source: str, n: int) -> tuple[BridgeConfig, ...]:
 
 
 def load_bridges(scenario: Any) -> tuple[BridgeConfig, ...]:
-    """The bridges of a loaded :class:`net.config.scenario.Scenario` (from its ``raw``)."""
+    """The bridges of a loaded :class:`nhfleet.net.config.scenario.Scenario` (from its ``raw``)."""
     return parse_bridges(scenario.raw.get("bridge"), scenario.source or scenario.name,
                          scenario.n)
 

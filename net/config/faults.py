@@ -23,8 +23,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from net.config.fields import Table
-from net.config.scenario import Scenario
+from nhfleet.net.config.fields import Table
+from nhfleet.net.config.scenario import Scenario
 
 __all__ = ["POLICIES", "FAULT_KEYS", "FaultsConfig", "load_faults"]
 

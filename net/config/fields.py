@@ -10,10 +10,9 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from nhfleet.agents.errors import ConfigError
+from nhfleet.net.checks import is_real
 from numpy.typing import NDArray
-
-from agents.errors import ConfigError
-from net.checks import is_real
 
 __all__ = ["Table", "config_error"]
 

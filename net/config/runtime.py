@@ -56,10 +56,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from agents.errors import ConfigError
-from net.config.fields import Table, config_error
-from net.config.scenario import KNOWN_TABLES, Scenario, load_scenario
+from nhfleet.agents.errors import ConfigError
+from nhfleet.net.config.fields import Table, config_error
+from nhfleet.net.config.scenario import (
+    KNOWN_TABLES,
+    Scenario,
+    load_scenario,
+    resolve_scenario_path,
+)
 
 __all__ = [
     "DEFAULT_ROUTER_ENDPOINT",
@@ -119,10 +123,10 @@ ROUTER_USERS = "users.txt"
 _SECURE_FIX = "write one with `nhfleet secure init CONFIG --out DIR`"
 #: The identity of a fleet process, by ``nhfleet`` sub-command or by ``python -m`` module.
 _ROLE_OF_COMMAND = {"run": "launcher", "emulator": "emulator", "recorder": "recorder"}
-_ROLE_OF_MODULE = {"nhfleet.launcher": "launcher", "net.emulator": "emulator",
-                   "nhfleet.recorder": "recorder", "bridge.estop": "operator"}
+_ROLE_OF_MODULE = {"nhfleet.launcher": "launcher", "nhfleet.net.emulator": "emulator",
+                   "nhfleet.recorder": "recorder", "nhfleet.bridge.estop": "operator"}
 #: The processes that act for one robot but are not its agent: ``bridge-<i>``.
-_BRIDGE_COMMAND, _BRIDGE_MODULE = "bridge", "bridge.process"
+_BRIDGE_COMMAND, _BRIDGE_MODULE = "bridge", "nhfleet.bridge.process"
 
 
 def robot_identity(i: int) -> str:
@@ -193,7 +197,7 @@ def process_identity(args: argparse.Namespace) -> str | None:
     ``--identity`` if given; else ``bridge-<i>`` for robot i's MAVLink bridge; else
     ``robot-<i>`` for an agent (``--robot i``); else the role of the ``nhfleet``
     sub-command or ``python -m`` module (``run``: ``launcher``, ``emulator``, ``recorder``,
-    ``bridge.estop``: ``operator``); else None (a command that opens no session).
+    ``nhfleet.bridge.estop``: ``operator``); else None (a command that opens no session).
     """
     explicit = getattr(args, "identity", None)
     if explicit:
@@ -222,7 +226,7 @@ def validate_prefix(prefix: str) -> str:
 
 #: The two clocks of a networked run.
 CLOCKS: tuple[str, str] = ("lockstep", "realtime")
-#: How an agent holds neighbour values between samples (:mod:`agents.sampled`).
+#: How an agent holds neighbour values between samples (:mod:`nhfleet.agents.sampled`).
 HOLDS: tuple[str, str] = ("zoh", "foh")
 
 # The field names live with the scenario loader, which refuses a typo on load.
@@ -570,7 +574,7 @@ def resolve_run(args: argparse.Namespace) -> tuple[Scenario, RuntimeConfig]:
 
 def run_arguments_of(args: argparse.Namespace) -> list[str]:
     """The command-line form of the shared options, to hand to child processes."""
-    out = [str(Path(args.config).resolve())]
+    out = [str(resolve_scenario_path(args.config).resolve())]
     for flag, value in (("--clock", args.clock), ("--time-scale", args.time_scale),
                         ("--hold", args.hold), ("--period", args.period),
                         ("--duration", args.duration), ("--prefix", args.prefix),

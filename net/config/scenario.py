@@ -18,12 +18,12 @@ Layout (see ``configs/`` for complete examples)::
     [formation]  offsets_m  (N x 2)
 
 Large fleets. With ``[graph] robots = N`` and ``edges`` for more than
-:data:`net.graph.NUMPY_LIMIT` robots the graph is built directly as a sparse matrix
-(:class:`agents.law.Law` keeps it sparse; ``scipy.sparse`` is imported for it) and nothing
+:data:`nhfleet.net.graph.NUMPY_LIMIT` robots the graph is built directly as a sparse matrix
+(:class:`nhfleet.agents.law.Law` keeps it sparse; ``scipy.sparse`` is imported for it) and nothing
 of size ``N x N`` is formed on load: the assumption checks are linear in the links,
 ``[delay] tau_s`` (common) and ``tau_i_s`` (per receiver) are applied to the links alone;
 for at most that many robots the edges fill a dense matrix (at most 2 MB), which
-:class:`agents.law.Law` handles with numpy alone, as a dense ``adjacency_per_s`` (loading a
+:class:`nhfleet.agents.law.Law` handles with numpy alone, as a dense ``adjacency_per_s`` (loading a
 small scenario imports no scipy, whichever way its graph is given). In both cases the resolved
 configuration (:attr:`Scenario.raw`, written to ``summary.json``) records the delays as
 given (``tau_s``, or ``tau_i_s`` as N values) instead of an ``N x N`` ``tau_ij_s``; a
@@ -49,23 +49,23 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from nhfleet.agents.chained import Transform, q_to_z, require_regular, z_to_q
+from nhfleet.agents.errors import AssumptionError, ConfigError, SingularStateError
+from nhfleet.agents.law import EQUATIONS, PARAMETERS, Law
+from nhfleet.net.config.bridge import BRIDGE_KEYS, parse_bridges
+from nhfleet.net.config.fields import Table, config_error
+from nhfleet.net.graph import NUMPY_LIMIT
 from numpy.typing import NDArray
 
-from agents.chained import Transform, q_to_z, require_regular, z_to_q
-from agents.errors import AssumptionError, ConfigError, SingularStateError
-from agents.law import EQUATIONS, PARAMETERS, Law
-from net.config.bridge import BRIDGE_KEYS, parse_bridges
-from net.config.fields import Table, config_error
-from net.graph import NUMPY_LIMIT
-
-__all__ = ["ConfigError", "Scenario", "load_scenario", "parse_scenario", "warn_unproven",
+__all__ = ["ConfigError", "Scenario", "load_scenario", "parse_scenario", "resolve_scenario_path",
+           "warn_unproven",
            "KNOWN_TABLES", "LAW_FIELDS"]
 
 Array = NDArray[np.float64]
 
 
 #: Tables a scenario may hold, each with the keys it accepts. ``[runtime]`` and
-#: ``[network]`` are read and validated by the networked run (``net.config.runtime``);
+#: ``[network]`` are read and validated by the networked run (``nhfleet.net.config.runtime``);
 #: their field names are here so that every loader refuses a typo.
 KNOWN_TABLES: dict[str, set[str]] = {
     "scenario": {"name", "description", "duration_s", "output_dt_s", "seed"},
@@ -81,7 +81,7 @@ KNOWN_TABLES: dict[str, set[str]] = {
                 "zenoh_config", "security_dir", "rtol", "atol", "start_timeout_s"},
     "network": {"loss_probability", "jitter_s", "stats_interval_s", "gilbert_elliott",
                 "outages"},
-    # [[bridge]]: an array of tables, validated by net.config.bridge on load
+    # [[bridge]]: an array of tables, validated by nhfleet.net.config.bridge on load
     "bridge": BRIDGE_KEYS,
 }
 
@@ -179,7 +179,7 @@ def _adjacency(graph: Table) -> tuple[Any, Array | None]:
 
     Returns the adjacency and the edge list itself (``None`` for a dense matrix). The
     adjacency is a dense array for ``adjacency_per_s``, and for ``edges`` of at most
-    :data:`net.graph.NUMPY_LIMIT` robots (numpy alone); for more robots a sparse CSR matrix
+    :data:`nhfleet.net.graph.NUMPY_LIMIT` robots (numpy alone); for more robots a sparse CSR matrix
     built straight from the edge list, never dense (``scipy.sparse`` imported here).
     """
     given = [k for k in ("adjacency_per_s", "edges") if k in graph]
@@ -396,9 +396,32 @@ def _named(message: str) -> str:
     return message
 
 
-def load_scenario(path: str | Path, *, allow_unproven: bool = False) -> Scenario:
-    """Read and validate a scenario TOML file (see :func:`parse_scenario`)."""
+def resolve_scenario_path(path: str | Path) -> Path:
+    """The scenario file ``path`` names: on disk if it exists, else a shipped scenario.
+
+    A path that names no file is looked up by its file name among the scenarios shipped
+    as package data (``nhfleet.configs``), so ``configs/paper-case1-eq22.toml`` (or just
+    ``paper-case1-eq22.toml``) works from an installed wheel in any folder. Anything else is
+    returned unchanged, for the caller's own "no such file" message.
+    """
     path = Path(path)
+    if path.exists() or path.suffix != ".toml":
+        return path
+    from importlib import resources
+
+    try:
+        shipped = resources.files("nhfleet.configs") / path.name
+    except ModuleNotFoundError:  # pragma: no cover - a source tree without the package
+        return path
+    return Path(str(shipped)) if shipped.is_file() else path
+
+
+def load_scenario(path: str | Path, *, allow_unproven: bool = False) -> Scenario:
+    """Read and validate a scenario TOML file (see :func:`parse_scenario`).
+
+    ``path`` is resolved by :func:`resolve_scenario_path` (a shipped scenario by name).
+    """
+    path = resolve_scenario_path(path)
     try:
         data = tomllib.loads(path.read_text())
     except FileNotFoundError:

@@ -29,7 +29,7 @@ class LiveFoxglove:
     ----------
     monitor : nhfleet.live.FleetMonitor
         Where the states and statistics come from (its listeners are set here).
-    scenario : net.config.scenario.Scenario
+    scenario : nhfleet.net.config.scenario.Scenario
         The fleet (robots, ``l_r``, graph, formation, outages).
     port : int
         TCP port (0: any free one; :attr:`port` tells which).

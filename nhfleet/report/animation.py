@@ -3,7 +3,7 @@
 Drawn like :mod:`nhfleet.report.figures` (the other module of the project that imports
 matplotlib): on the Agg canvas, never through ``pyplot``, with the same robot colours.
 
-Geometry of a type (1,2) robot (Eq. 2, checked against :func:`agents.plant.plant_rhs`:
+Geometry of a type (1,2) robot (Eq. 2, checked against :func:`nhfleet.agents.plant.plant_rhs`:
 both wheel contact points roll without slipping): the steering wheels sit at
 ``P +- l_r e1``, ``e1 = (cos theta, sin theta)``, and wheel ``k`` rolls along the direction
 ``theta + beta_k + pi/2``. The body is drawn as a rectangle joining the two wheels, the

@@ -137,8 +137,8 @@ def _network_section(run: RunData) -> str:
 def _checks_section(run: RunData) -> str:
     """The law's theorem and its assumptions on this scenario: as recorded when the run was
     loaded, and checked again here on the recorded scenario; the predicted consensus."""
-    from agents.errors import ConfigError
-    from net.config.scenario import parse_scenario
+    from nhfleet.agents.errors import ConfigError
+    from nhfleet.net.config.scenario import parse_scenario
 
     head = "<h2>Assumption checks</h2>"
     config = run.get("config")

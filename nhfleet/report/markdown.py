@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from net.checks import is_real
+from nhfleet.net.checks import is_real
 from nhfleet.report.styles import FIGURES
 from nhfleet.runfiles import RunData
 

@@ -66,10 +66,10 @@ PAPER_CASES = (
 
 
 def default_configs_dir() -> Path:
-    """The ``configs`` directory shipped with the repository, else ``./configs``."""
-    # this file is <repo>/nhfleet/report/paper.py
-    shipped = Path(__file__).resolve().parents[2] / "configs"
-    return shipped if shipped.is_dir() else Path("configs")
+    """The paper's scenarios shipped with the package (``nhfleet.configs``, package data)."""
+    from importlib import resources
+
+    return Path(str(resources.files("nhfleet.configs")))
 
 
 def write_paper(
