@@ -1,0 +1,402 @@
+"""The collector: a run's samples filed by robot and sequence number (:class:`Recording`).
+
+No sample is lost silently: each sample is filed by its sequence number; a missing one is
+left as NaN, marked in the extra array ``received`` (T, N) and listed, per robot, as the
+ranges of missing sequence numbers in ``summary.json`` (``recording.gaps``). In realtime it
+also measures how far each publication lagged behind the wall-clock schedule
+``t0_wall + t / time_scale`` (:func:`publish_lag`, :meth:`Recording.timing`).
+
+A message it cannot make sense of, whatever it holds, is counted as malformed and dropped
+(:meth:`Recording.handle` never raises on a bad payload). Its journal and the recovery from
+it are :mod:`nhfleet.recorder.journal`'s (the :class:`~nhfleet.recorder.journal.Journaled`
+methods); the process around it is :mod:`nhfleet.recorder.process`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from nhfleet.bridge.record import BridgeRecord
+from nhfleet.net.checks import MalformedLog, is_real
+from nhfleet.net.config.runtime import RuntimeConfig
+from nhfleet.net.config.scenario import Scenario
+from nhfleet.net.wire import (
+    Init,
+    Keys,
+    WireError,
+    decode,
+    parse,
+    parse_robot_key,
+    parse_state,
+)
+from nhfleet.recorder.journal import Journal, Journaled
+from nhfleet.runfiles import SCHEMA_VERSION, last_complete_row, write_run, write_summary
+
+__all__ = ["Recording", "count_of", "publish_lag", "gap_ranges"]
+
+
+def count_of(value: Any) -> int:
+    """``value`` as a count if it is a finite non-negative number, else 0 (treated as missing).
+
+    Status and statistics maps come from other processes: a list, a string or a NaN where
+    a count belongs must not stop the recorder.
+    """
+    return max(int(value), 0) if is_real(value) else 0
+
+
+def publish_lag(tw: np.ndarray, t: np.ndarray, t0_wall: float, time_scale: float
+                ) -> np.ndarray:
+    """Wall seconds each publication came after its realtime schedule ``t0_wall + t / S``.
+
+    Parameters
+    ----------
+    tw : ndarray, shape (T, N)
+        Wall time of each robot's put (NaN where no sample arrived).
+    t : ndarray, shape (T,)
+        Simulated time of each row, s.
+    t0_wall, time_scale : float
+        The ``go`` message's wall-clock origin and time scale.
+
+    Returns
+    -------
+    ndarray, shape (T, N)
+        ``tw - (t0_wall + t / time_scale)``; NaN where ``tw`` is.
+    """
+    return tw - (t0_wall + t[:, None] / time_scale)
+
+
+def gap_ranges(received: np.ndarray) -> list[list[int]]:
+    """Ranges ``[first, last]`` of missing sequence numbers in a boolean mask."""
+    out: list[list[int]] = []
+    missing = np.flatnonzero(~received)
+    if missing.size == 0:
+        return out
+    start = prev = int(missing[0])
+    for m in missing[1:]:
+        m = int(m)
+        if m != prev + 1:
+            out.append([start, prev])
+            start = m
+        prev = m
+    out.append([start, prev])
+    return out
+
+
+class Recording(Journaled):
+    """Samples of a run filed by robot and sequence number.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The run's resolved scenario.
+    rc : RuntimeConfig
+        Its runtime configuration (period, clock, prefix).
+
+    Attributes
+    ----------
+    journal : Journal or None
+        Where each filed sample is also appended (:meth:`open_journal`); None: memory only.
+    recovered_from : Path or None
+        The database this recording was rebuilt from (:meth:`from_sqlite`).
+    ended : dict or None
+        For a recovered recording, what the recorder concluded when it wrote its files
+        (``complete``, ``reason``); None if it never did (it crashed).
+    flushed_wall : float or None
+        For a recovered recording, the wall time (Unix s) of the recorder's last commit.
+    journal_error : str or None
+        Why the journal stopped, if writing it failed (the recording goes on in memory).
+    """
+
+    def __init__(self, scenario: Scenario, rc: RuntimeConfig) -> None:
+        self.sc, self.rc = scenario, rc
+        self.n = scenario.n
+        self.K = rc.steps(scenario.duration)
+        T, n = self.K + 1, self.n
+        self.z = np.full((T, n, 5), np.nan)
+        self.q = np.full((T, n, 5), np.nan)
+        self.u = np.full((T, n, 3), np.nan)
+        self.nu = np.full((T, n, 3), np.nan)
+        self.tw = np.full((T, n), np.nan)
+        self.received = np.zeros((T, n), dtype=bool)
+        self.saturated = np.zeros((T, n), dtype=bool)
+        self.duplicates = 0
+        self.out_of_range = 0
+        self.bad = MalformedLog()
+        self.netstats: dict[str, Any] | None = None
+        self.agent_status: dict[str, Any] = {}
+        self.emulator_status: dict[str, Any] | None = None
+        self.inits = 0
+        self.messages = 0
+        self.t0_wall: float | None = None
+        self.journal: Journal | None = None
+        self.recovered_from: Path | None = None
+        self.ended: dict[str, Any] | None = None
+        self.flushed_wall: float | None = None
+        self.journal_error: str | None = None
+        #: the MAVLink bridges' statuses and measured poses ([[bridge]] tables)
+        self.bridges = BridgeRecord(rc.prefix)
+        #: restarts of the recorder process, each resumed from the journal
+        self.restarts: list[dict[str, Any]] = []
+
+    @property
+    def malformed(self) -> int:
+        """Messages dropped as malformed."""
+        return self.bad.count
+
+    @property
+    def malformed_examples(self) -> list[str]:
+        """The first few of them, described."""
+        return self.bad.examples
+
+    def handle_safely(self, keys: Keys, key: str, payload: bytes) -> None:
+        """:meth:`handle`, with any failure counted as a malformed message instead of raised.
+
+        :meth:`handle` is meant not to raise; this is the backstop that keeps the recording
+        alive (and written) if some payload still finds a way.
+        """
+        try:
+            self.handle(keys, key, payload)
+        except Exception as exc:  # one bad message must not lose the whole run
+            self.bad(f"{key}: could not be filed: {type(exc).__name__}: {exc!s:.80}")
+
+    def handle(self, keys: Keys, key: str, payload: bytes) -> None:
+        """File one message (never raises on a bad payload)."""
+        if self.bridges.wants(key):
+            self.bridges.handle(key, payload, self.t0_wall, self.rc.time_scale)
+            return
+        if key == keys.emulator_stats:
+            msg = decode(payload, ("netstats",))
+            if isinstance(msg, WireError):
+                self.bad(f"{key}: {msg}")
+            elif msg["final"] or self.netstats is None or not self.netstats.get("final"):
+                self.netstats = msg
+            return
+        if key == keys.emulator_status:
+            msg = decode(payload, ("status",))
+            if not isinstance(msg, WireError):
+                self.emulator_status = msg
+            return
+        parsed = parse_robot_key(self.rc.prefix, key)
+        if parsed is None or parsed[2] is not None:
+            return
+        robot, what, _ = parsed
+        if what == "clock":
+            # only the emulator's go matters here: it fixes the realtime schedule
+            clock = parse(payload, ("start", "go", "grant", "stop"))
+            if isinstance(clock, WireError):
+                self.bad(f"{key}: {clock}")
+            elif clock.KIND == "go" and self.t0_wall is None:
+                self.t0_wall = float(clock.t0_wall)  # type: ignore[attr-defined]
+            return
+        if what == "status":
+            msg = decode(payload, ("status",))
+            if isinstance(msg, WireError):
+                self.bad(f"{key}: {msg}")
+            else:
+                self.agent_status[str(robot)] = msg
+            return
+        if what != "state":
+            return
+        sample = parse_state(payload, robot, self.n)
+        if isinstance(sample, WireError):
+            self.bad(f"{key}: {sample}")
+            return
+        if isinstance(sample, Init):
+            self.inits += 1
+            return
+        k, i = int(sample.seq), robot - 1
+        if not 0 <= k <= self.K:
+            self.out_of_range += 1
+            return
+        if self.received[k, i]:
+            self.duplicates += 1
+            return
+        self.messages += 1
+        self.received[k, i] = True
+        self.z[k, i] = sample.z
+        self.q[k, i] = sample.q
+        self.u[k, i] = sample.u
+        self.nu[k, i] = sample.nu
+        # parse_state checked that tw is a finite number and saturated a bool when present
+        tw = float(sample.tw) if sample.tw is not None else None
+        self.tw[k, i] = np.nan if tw is None else tw
+        saturated = sample.saturated is True
+        self.saturated[k, i] = saturated
+        if self.journal is not None:
+            # the bytes of the filed rows: a recovered run is this one, bit for bit
+            self.journal.add((robot, k, float(sample.t), self.z[k, i].tobytes(),
+                              self.q[k, i].tobytes(), self.u[k, i].tobytes(),
+                              self.nu[k, i].tobytes(), tw, int(saturated)))
+
+    def agents_done(self) -> bool:
+        """Every robot has sent a final status (done, stopped or error)."""
+        return all(self.agent_status.get(str(i), {}).get("state") in ("done", "stopped", "error")
+                   for i in range(1, self.n + 1))
+
+    def lost_robots(self) -> list[dict[str, Any]]:
+        """The emulator's record of the robots it declared lost (its final statistics)."""
+        lost = (self.netstats or {}).get("lost_robots")
+        if not isinstance(lost, list):
+            return []
+        return [r for r in lost if isinstance(r, dict) and isinstance(r.get("robot"), int)
+                and 1 <= r["robot"] <= self.n]
+
+    def survivors_in(self, lost: list[dict[str, Any]]) -> bool:
+        """Every robot not in ``lost`` has sent its last sample."""
+        gone = {r["robot"] - 1 for r in lost}
+        keep = [i for i in range(self.n) if i not in gone]
+        return bool(self.received[self.K, keep].all())
+
+    @property
+    def last_in(self) -> bool:
+        """Every robot's last sample has arrived."""
+        return bool(self.received[self.K].all())
+
+    def progress(self) -> float:
+        """Simulated time up to which every robot has reported, s."""
+        done = self.received.all(axis=1)
+        k = int(np.argmin(done)) if not done.all() else self.K + 1
+        return (k - 1) * self.rc.period_s
+
+    def gaps_so_far(self) -> int:
+        """Samples missing below each robot's newest received one (gaps, not lag)."""
+        missing = 0
+        for i in range(self.n):
+            got = np.flatnonzero(self.received[:, i])
+            if got.size:
+                missing += int(got[-1] + 1 - got.size)
+        return missing
+
+    def progress_report(self) -> dict[str, Any]:
+        """What the recorder's ``status`` messages say: time, spread, counts."""
+        t = self.progress()
+        k = round(t / self.rc.period_s)
+        spread = float(np.max(np.ptp(self.z[k], axis=0))) if k >= 0 else float("nan")
+        tot = (self.netstats or {}).get("totals")
+        if not isinstance(tot, dict):
+            tot = {}
+        return {"state": "recording", "t": t, "duration": self.sc.duration,
+                "spread": spread if np.isfinite(spread) else -1.0,
+                "samples": self.messages, "delivered": count_of(tot.get("delivered")),
+                "dropped": count_of(tot.get("dropped")),
+                "missing": self.gaps_so_far(),
+                "malformed": self.malformed}
+
+    @property
+    def missing(self) -> int:
+        """Samples of any robot not (yet) received, gaps and tail alike."""
+        return int((~self.received).sum())
+
+    def timing(self) -> dict[str, Any]:
+        """Lag of the publications behind the realtime schedule (None in lockstep).
+
+        ``max_publish_lag_s``: the largest ``tw - (t0_wall + t / time_scale)`` over every
+        received sample; ``late_periods``: samples published more than one period (in
+        wall seconds, ``period / time_scale``) after their schedule, the agent's own
+        overrun criterion.
+        """
+        seen = np.isfinite(self.tw)
+        none = {"max_publish_lag_s": None, "late_periods": None, "publish_lag_p50_s": None,
+                "publish_lag_p99_s": None,
+                # wall time of the last put: with t0_wall, how fast a lockstep run went
+                "last_put_wall": float(self.tw[seen].max()) if seen.any() else None}
+        if self.rc.clock != "realtime" or self.t0_wall is None:
+            return none
+        t = np.arange(self.K + 1) * self.rc.period_s
+        lag = publish_lag(self.tw, t, self.t0_wall, self.rc.time_scale)
+        known = np.isfinite(lag)
+        if not known.any():
+            return {**none, "late_periods": 0}
+        period_wall = self.rc.period_s / self.rc.time_scale
+        return {**none, "max_publish_lag_s": float(lag[known].max()),
+                "late_periods": int((lag[known] > period_wall).sum()),
+                "publish_lag_p50_s": float(np.percentile(lag[known], 50)),
+                "publish_lag_p99_s": float(np.percentile(lag[known], 99))}
+
+    def write(self, out_dir: str | Path, complete: bool, reason: str) -> dict[str, Any]:
+        """Write the run directory; return its summary.
+
+        ``complete`` is what the caller saw (the last samples and the statistics in); it is
+        reported as false, with the count in ``reason``, if any sample is missing.
+        """
+        h, K = self.rc.period_s, self.K
+        m = round(self.sc.output_dt / h)
+        if m < 1 or abs(m * h - self.sc.output_dt) > 1e-9 or K % m:
+            m = 1
+        rows = np.arange(0, K + 1, m)
+        t = rows * h
+        gaps = {str(i + 1): gap_ranges(self.received[:, i]) for i in range(self.n)}
+        missing = self.missing
+        if missing:
+            # the last row alone says nothing of the samples lost on the way
+            complete = False
+            reason = f"{reason}; {missing} of {(K + 1) * self.n} samples missing"
+        try:
+            t_complete: float | None = float(t[last_complete_row(self.z[rows], self.q[rows])])
+        except ValueError:
+            t_complete = None
+        recording = {
+            "complete": complete,
+            "reason": reason,
+            "period_s": h,
+            "recorded_every_periods": m,
+            "samples_expected": int((K + 1) * self.n),
+            "samples_received": int(self.received.sum()),
+            "missing_samples": missing,
+            "t_last_complete_s": t_complete,
+            "t_scheduled_end_s": float(t[-1]),
+            "gaps": {k: v for k, v in gaps.items() if v},
+            "duplicates": self.duplicates,
+            "out_of_range": self.out_of_range,
+            "malformed": self.malformed,
+            "malformed_examples": self.malformed_examples,
+            "init_samples": self.inits,
+            "saturated_samples": int(self.saturated.sum()),
+            "t0_wall": self.t0_wall,
+            **self.timing(),
+        }
+        if self.journal_error is not None:
+            recording["journal_error"] = self.journal_error
+        if self.restarts:
+            recording["restarts"] = self.restarts
+        if self.recovered_from is not None:
+            recording["recovered"] = True
+            recording["recovered_from"] = str(self.recovered_from)
+        extra = {
+            "producer": {"kind": "network", "model": "plant", "clock": self.rc.clock,
+                         "hold": self.rc.hold, "period_s": h, "time_scale": self.rc.time_scale,
+                         "prefix": self.rc.prefix},
+            # The recorder knows where it connected, not where a router listens.
+            "runtime": {k: v for k, v in self.rc.to_json().items() if k != "listen"},
+            "recording": recording,
+            "network": self.netstats,
+            "agents": self.agent_status,
+            "emulator_status": self.emulator_status,
+        }
+        bridges = self.bridges.summary(t, self.q[rows])
+        if bridges is not None:
+            extra["bridges"] = bridges
+        arrays = {"received": self.received[rows], "saturated": self.saturated[rows],
+                  "publish_wall_s": self.tw[rows], **self.bridges.arrays()}
+        try:
+            return write_run(out_dir, self.sc, t, self.z[rows], self.q[rows], self.nu[rows],
+                             self.u[rows], extra_summary=extra, extra_arrays=arrays)
+        except ValueError as exc:
+            # e.g. no sample at all: the figures of merit are undefined, the data is not
+            return self._write_raw(Path(out_dir), t, rows, extra, arrays, str(exc))
+
+    def _write_raw(self, out: Path, t: np.ndarray, rows: np.ndarray, extra: dict[str, Any],
+                   arrays: dict[str, np.ndarray], error: str) -> dict[str, Any]:
+        """Same files without the figures of merit, when they cannot be computed."""
+        out.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(out / "trajectory.npz", t=t, z=self.z[rows], q=self.q[rows],
+                            nu=self.nu[rows], u=self.u[rows],
+                            robots=np.arange(1, self.n + 1), **arrays)
+        summary = {"schema_version": SCHEMA_VERSION, "scenario": self.sc.name,
+                   "source": self.sc.source, "config": self.sc.raw,
+                   "summary_error": f"figures of merit not computed: {error}", **extra}
+        write_summary(out, summary)
+        return summary

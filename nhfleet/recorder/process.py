@@ -1,0 +1,179 @@
+"""The recorder process: ``python -m nhfleet.recorder CONFIG --out DIR [--resume]``.
+
+It subscribes to every robot's state, the robots' and the emulator's status and the
+emulator's statistics, files them into a :class:`~nhfleet.recorder.collector.Recording`
+(journaled to ``DIR/recording.sqlite`` as it goes) until the run is over
+(:func:`record`), and writes ``DIR/trajectory.npz`` and ``DIR/summary.json``: when every
+robot's last sample and the emulator's final statistics are in, or on SIGINT/SIGTERM, a
+``stop`` message or the launcher's exit. ``recording.complete`` is true only if every
+sample of every robot is in (the last one and no gap before it). It reports its progress on
+``<prefix>/recorder/status`` every :data:`PROGRESS_INTERVAL_S`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import itertools
+import sqlite3
+import sys
+import time
+from pathlib import Path
+
+import zenoh
+
+from nhfleet.net.config.runtime import RuntimeConfig, add_run_arguments, resolve_run
+from nhfleet.net.config.scenario import Scenario
+from nhfleet.net.lifecycle import StopFlag, process_main
+from nhfleet.net.scheduling import catch_up_cpu, yield_cpu_recoverably
+from nhfleet.net.session import Mailbox, open_session, put_options
+from nhfleet.net.wire import Keys, Status
+from nhfleet.recorder.collector import Recording
+from nhfleet.recorder.journal import DB_NAME
+
+__all__ = ["record", "add_arguments", "run", "main", "PROGRESS_INTERVAL_S", "STATS_TIMEOUT_S"]
+
+#: Wall seconds between the recorder's progress reports on ``<prefix>/recorder/status``.
+PROGRESS_INTERVAL_S = 0.5
+#: How long the recorder waits for the emulator's final statistics after the last sample.
+STATS_TIMEOUT_S = 10.0
+
+
+def record(scenario: Scenario, rc: RuntimeConfig, out_dir: str | Path, session: zenoh.Session,
+           stop: StopFlag, resume: bool = False) -> int:
+    """Record one run into ``out_dir``.
+
+    The samples go to ``out_dir/recording.sqlite`` as they come (:class:`Journal`), and
+    ``trajectory.npz`` and ``summary.json`` are written at the end. Returns 0 if the
+    recording is complete, 3 if not, 1 if the run directory cannot be written.
+
+    ``resume``: a restarted recorder of a run in progress; it carries on from what the
+    journal there holds (:meth:`Recording.resume_from`), or starts afresh if there is none.
+    """
+    keys = Keys(rc.prefix)
+    rec = Recording(scenario, rc)
+    out = Path(out_dir)
+    db_path = out / DB_NAME
+    append = resume and db_path.is_file()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        if append:
+            rec.resume_from(db_path)
+            print(f"recorder: restarted; resumed from {db_path} "
+                  f"({int(rec.received.sum())} samples recovered)", file=sys.stderr, flush=True)
+        journal = rec.open_journal(db_path, append=append)
+    except ValueError as exc:
+        print(f"recorder: cannot resume: {exc}", file=sys.stderr, flush=True)
+        return 1
+    except (OSError, sqlite3.Error) as exc:
+        print(f"recorder: cannot write {db_path}: {exc}", file=sys.stderr, flush=True)
+        return 1
+    mail = Mailbox()
+    watched = (keys.all_states, keys.all_status, keys.emulator_stats, keys.emulator_status,
+               keys.control_stop, keys.clock(1),  # every go carries the same t0_wall
+               keys.all_bridges)
+    with contextlib.ExitStack() as declared:
+        declared.callback(journal.close)  # whatever happens, commit what was filed
+        for k in watched:
+            # the states (N per period) are taken at each look at the mailbox, without a
+            # thread woken for each; the control and status keys wake it
+            declared.enter_context(mail.subscribe(session, k, pull=k == keys.all_states))
+        declared.enter_context(session.liveliness().declare_token(keys.recorder_alive))
+        complete, reason = _record_until_done(rec, keys, mail, session, rc, stop)
+        journal.flush()  # a crash while writing the files leaves the whole run here
+        summary = rec.write(out_dir, complete, reason)
+        journal.finish(complete, reason)
+    print(f"recorder: wrote {out_dir} ({summary['recording']['samples_received']} of "
+          f"{summary['recording']['samples_expected']} samples, {reason})", flush=True)
+    return 0 if complete else 3
+
+
+def _record_until_done(rec: Recording, keys: Keys, mail: Mailbox, session: zenoh.Session,
+                       rc: RuntimeConfig, stop: StopFlag) -> tuple[bool, str]:
+    """File messages until the run is over; return (complete, why it ended)."""
+    idle_limit = rc.start_timeout_s + 5.0
+    last_msg = time.time()
+    last_in_at: float | None = None
+    next_progress = time.time()
+
+    def file(key: str, payload: bytes) -> None:
+        if key == keys.control_stop:
+            stop.set("stop message")
+        else:
+            rec.handle_safely(keys, key, payload)
+
+    # realtime, the recorder yields the CPU; with more than a second of the fleet's
+    # samples unread it takes a share again, so that an overloaded machine cannot starve
+    # it (memory piling up, the journal not committing) until the run ends
+    high = max(200, int(rec.n * rc.time_scale / rc.period_s))
+    behind = False
+    while True:
+        item = mail.get(timeout=0.1)
+        now = time.time()
+        if rc.clock == "realtime" and (mail.backlog() > high) != behind:
+            if not behind or mail.backlog() < high // 10:
+                behind = not behind
+                catch_up_cpu(behind)
+        if item is not None:
+            last_msg = now
+            file(item.key, item.payload)
+            # at most ``high`` at once: the journal, the status and the backlog check
+            # below must come round even while samples stream in as fast as they are filed
+            for more in itertools.islice(mail.drain(), high):
+                file(more.key, more.payload)
+        if rec.journal is not None:
+            rec.journal.tick()
+        if now >= next_progress:
+            report = rec.progress_report()
+            status = Status(state=report.pop("state"), t=report.pop("t"), extra=report)
+            session.put(keys.recorder_status, status.to_wire(), **put_options())
+            next_progress = now + PROGRESS_INTERVAL_S
+        if rec.last_in and last_in_at is None:
+            last_in_at = now
+        final_stats = rec.netstats is not None and rec.netstats.get("final")
+        if rec.last_in and final_stats and (rec.agents_done() or now - last_in_at > 2.0):
+            return True, "every robot's last sample and the final network statistics"
+        if last_in_at is not None and now - last_in_at > STATS_TIMEOUT_S:
+            return True, ("every robot's last sample; no final network statistics from the "
+                          "emulator")
+        lost = rec.lost_robots()
+        if final_stats and lost and rec.survivors_in(lost):
+            names = ", ".join(f"robot {r['robot']} after t = {r.get('t_last_sample_s')} s"
+                              for r in lost)
+            return False, (f"every other robot's last sample and the final network "
+                           f"statistics; lost: {names}")
+        if final_stats and not rec.last_in and now - last_msg > 2.0:
+            return False, "the emulator ended the run before the last samples"
+        if stop.is_set():
+            for more in mail.drain():
+                rec.handle_safely(keys, more.key, more.payload)
+            return rec.last_in, f"stopped: {stop.reason}"
+        if now - last_msg > idle_limit:
+            return False, f"no message for {idle_limit:.0f} s"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``nhfleet recorder`` / ``python -m nhfleet.recorder``."""
+    add_run_arguments(parser)
+    parser.add_argument("--out", required=True, help="run directory to write")
+    parser.add_argument("--resume", action="store_true",
+                        help="a restarted recorder: carry on from DIR/recording.sqlite")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Record one run (see :func:`record`)."""
+    stop = StopFlag()
+    scenario, rc = resolve_run(args)
+    if rc.clock == "realtime":
+        # samples are filed by sequence number: the recorder is not time-critical, but it
+        # must be able to catch up (catch_up_cpu in the loop)
+        yield_cpu_recoverably()
+    with open_session(rc.connect, rc.zenoh_config) as session:
+        return record(scenario, rc, args.out, session, stop,
+                      resume=bool(getattr(args, "resume", False)))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``python -m nhfleet.recorder``."""
+    return process_main("python -m nhfleet.recorder", "Record a networked run.",
+                        add_arguments, run, argv, title="recorder")
