@@ -62,6 +62,7 @@ from nhfleet.net.graph import (
     out_degrees,
     validate_adjacency,
 )
+from nhfleet.net.links import Links, link_delays
 from numpy.typing import ArrayLike, NDArray
 
 if TYPE_CHECKING:
@@ -198,116 +199,6 @@ def _as_vector(value: ArrayLike | None, n: int, name: str) -> Array:
     return arr
 
 
-def _link_rows(A: sp.csr_matrix) -> NDArray[np.intp]:
-    """The receiver ``i`` of every stored link of a CSR matrix, aligned with ``A.data``."""
-    return np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
-
-
-@dataclass(frozen=True, eq=False)
-class _Links:
-    """The links ``a_ij != 0`` of a graph in CSR order (row by row, senders ascending), as
-    plain numpy arrays: what :class:`Law` computes with, on a dense graph without scipy.
-
-    Attributes
-    ----------
-    rows, cols : ndarray of int, shape (links,)
-        Receiver ``i`` and sender ``j`` of every link.
-    data : ndarray, shape (links,)
-        ``a_ij``.
-    indptr : ndarray of int, shape (N + 1,)
-        Row ``i``'s links are ``indptr[i]:indptr[i + 1]`` (as a CSR matrix's).
-    """
-
-    rows: NDArray[np.intp]
-    cols: NDArray[np.intp]
-    data: Array
-    indptr: NDArray[np.intp]
-
-    @classmethod
-    def of_dense(cls, A: Array) -> _Links:
-        """The links of a dense ``A`` (``np.nonzero`` is row-major: the CSR order)."""
-        rows, cols = np.nonzero(A)
-        indptr = np.zeros(A.shape[0] + 1, dtype=np.intp)
-        np.cumsum(np.bincount(rows, minlength=A.shape[0]), out=indptr[1:])
-        return cls(rows, cols, A[rows, cols], indptr)
-
-    @classmethod
-    def of_csr(cls, A: sp.csr_matrix) -> _Links:
-        """The stored entries of a canonical CSR matrix (views of its arrays)."""
-        return cls(_link_rows(A), A.indices, A.data, A.indptr)
-
-    def row_sums(self, n: int) -> Array:
-        """``sum_j a_ij`` per row, added as ``scipy.sparse`` adds a CSR matrix's rows
-        (``np.add.reduceat`` over each non-empty row's links): the same bits."""
-        out = np.zeros(n)
-        nonempty = np.flatnonzero(np.diff(self.indptr))
-        if nonempty.size:
-            out[nonempty] = np.add.reduceat(self.data, self.indptr[nonempty])
-        return out
-
-    def column_sums(self, values: Array, n: int) -> Array:
-        """``sum_i v_ij`` per column of the values ``v`` on the links, added row by row as
-        ``1^T M`` of a CSR matrix adds them: the same bits."""
-        return np.bincount(self.cols, weights=values, minlength=n).astype(float)
-
-    def product(self, Z: Array) -> Array:
-        """``A @ Z`` for ``Z`` of shape (N, ...): each row's products added in CSR order
-        from zero, as the CSR matrix product adds them: the same bits."""
-        n = self.indptr.size - 1
-        if Z.ndim == 0 or Z.shape[0] != n:
-            raise ValueError(f"dimension mismatch: the graph has {n} robots, "
-                             f"got an operand of shape {Z.shape}")
-        S = np.zeros(Z.shape)
-        counts = np.diff(self.indptr)
-        column = (-1,) + (1,) * (Z.ndim - 1)
-        for r in range(int(counts.max(initial=0))):
-            rows = np.flatnonzero(counts > r)
-            k = self.indptr[rows] + r
-            S[rows] += self.data[k].reshape(column) * Z[self.cols[k]]
-        return S
-
-
-def _link_delays(tau: Any, n: int, links: _Links) -> Array:
-    """The delay of every link (aligned with ``links.data``) from any accepted ``tau``."""
-    rows, cols = links.rows, links.cols
-    bad = ValueError(f"{PARAMETERS['tau']} must be {n} x {n}, finite and >= 0 s")
-    if tau is None:
-        return np.zeros(cols.size)
-    if is_sparse(tau):
-        from scipy.sparse import csr_matrix  # a sparse tau: scipy is loaded already
-
-        if tau.shape != (n, n):
-            raise bad
-        T = csr_matrix(tau, dtype=float, copy=True)
-        T.sum_duplicates()
-        if not np.all(np.isfinite(T.data)) or np.any(T.data < 0):
-            raise bad
-        T.sort_indices()
-        # look every link up among the stored entries of tau (missing: 0)
-        t_rows = _link_rows(T)
-        keys = t_rows.astype(np.int64) * n + T.indices
-        want = rows.astype(np.int64) * n + cols
-        out = np.zeros(cols.size)
-        if keys.size:
-            pos = np.minimum(np.searchsorted(keys, want), keys.size - 1)
-            hit = keys[pos] == want
-            out[hit] = T.data[pos[hit]]
-        return out
-    arr = np.asarray(tau, dtype=float)
-    if arr.ndim == 0:
-        if not (np.isfinite(arr) and arr >= 0):
-            raise ValueError(f"{PARAMETERS['tau']} must be finite and >= 0 s, got {float(arr)}")
-        return np.full(cols.size, float(arr))
-    if arr.ndim == 1:
-        if arr.shape != (n,) or not np.all(np.isfinite(arr)) or np.any(arr < 0):
-            raise ValueError(f"{PARAMETERS['tau']} per receiver must have {n} entries, "
-                             "finite and >= 0 s")
-        return arr[rows].copy()
-    if arr.shape != (n, n) or not np.all(np.isfinite(arr)) or np.any(arr < 0):
-        raise bad
-    return arr[rows, cols].copy()
-
-
 class Law:
     """One distributed law: graph, delays, pinning gains and formation offsets.
 
@@ -382,18 +273,18 @@ class Law:
         cache: dict[str, Any]
         if is_sparse(checked):
             cache = {"adjacency_sparse": checked}
-            links = _Links.of_csr(checked)
+            links = Links.of_csr(checked)
         elif n > NUMPY_LIMIT:
             A = as_csr(checked)
             cache = {"adjacency": checked, "adjacency_sparse": A}
-            links = _Links.of_csr(A)
+            links = Links.of_csr(A)
         else:
             cache = {"adjacency": checked}
-            links = _Links.of_dense(checked)
+            links = Links.of_dense(checked)
         put("_n", n)
         put("_small", "adjacency_sparse" not in cache)
         put("_links", links)
-        put("_tau_data", _link_delays(tau, n, links))
+        put("_tau_data", link_delays(tau, n, links, PARAMETERS["tau"]))
         put("_cache", cache)
         for name, value in (("p", p), ("q", q), ("k", k)):
             vec = _as_vector(value, n, PARAMETERS[name])
@@ -454,7 +345,7 @@ class Law:
         """Dense per-link delays ``tau_ij`` (N, N) in s, zero off the links; cached."""
         cache = self._cache  # type: ignore[attr-defined]
         if "tau" not in cache:
-            links: _Links = self._links  # type: ignore[attr-defined]
+            links: Links = self._links  # type: ignore[attr-defined]
             T = np.zeros((self.n, self.n))
             T[links.rows, links.cols] = self._tau_data  # type: ignore[attr-defined]
             cache["tau"] = T
@@ -500,7 +391,7 @@ class Law:
 
     def _out_degrees(self, values: Array | None = None) -> Array:
         """Column sums ``sum_i a_ij`` or, with ``values`` on the links, ``sum_i v_ij``."""
-        links: _Links = self._links  # type: ignore[attr-defined]
+        links: Links = self._links  # type: ignore[attr-defined]
         if self._small:  # type: ignore[attr-defined]
             return links.column_sums(links.data if values is None else values, self.n)
         A = self.adjacency_sparse
@@ -614,7 +505,7 @@ class Law:
             return left_eigenvector(A) @ Z0
         if not (self._balanced() and is_strongly_connected(A)):
             return None
-        links: _Links = self._links  # type: ignore[attr-defined]
+        links: Links = self._links  # type: ignore[attr-defined]
         weight = 1.0 + self._out_degrees(links.data * self._tau_data)  # type: ignore[attr-defined]
         return weight @ Z0 / weight.sum()
 

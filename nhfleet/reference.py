@@ -26,7 +26,8 @@ segment, so time and memory are linear in robots and links (plus the output arra
 each per evaluation; past :data:`MAX_BREAKPOINT_SUMS` delay sums the breakpoint order is
 lowered (see :func:`breakpoints`). Up to :data:`DENSE_COUPLING_MAX` robots the sums are
 formed with dense matrices instead, the arithmetic of earlier versions (``coupling=``
-chooses), and BLAS is held at one thread during a solve (:func:`_one_blas_thread`).
+chooses), and BLAS is held at one thread during a solve
+(:func:`nhfleet.blas.one_blas_thread`). The solved past is :mod:`nhfleet.dde_history`'s.
 
 ``model="plant"`` shares the sums but not the rest:
 :func:`~nhfleet.agents.plant_integrator.integrate_plant` watches one chart event per robot, the
@@ -38,10 +39,8 @@ from __future__ import annotations
 
 import argparse
 import bisect
-import contextlib
-import ctypes
 import itertools
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -54,6 +53,8 @@ from scipy.integrate import DOP853
 from nhfleet.agents.chained import chained_rhs, u_to_nu, z_to_q
 from nhfleet.agents.law import Law
 from nhfleet.agents.plant_integrator import DEFAULT_DELTA, ChartSegment, PlantState, integrate_plant
+from nhfleet.blas import one_blas_thread
+from nhfleet.dde_history import History, StepHistory, step_of
 from nhfleet.net.config.scenario import Scenario, load_scenario, warn_unproven
 
 __all__ = ["Model", "CouplingMode", "ReferenceResult", "solve_reference", "breakpoints",
@@ -234,163 +235,6 @@ def _product(M: Any, Z: Array) -> Array:
     return out.reshape(M.shape[0], T, 5).transpose(1, 0, 2)
 
 
-# ---------------------------------------------------------------------------- histories
-class _History:
-    """Chained-form fleet state ``Z(s)`` from solved segments; ``Z(0)`` for ``s <= 0``
-    (any callables: the plant model's chart segments)."""
-
-    def __init__(self, z0: Array) -> None:
-        self.z0 = z0
-        self.starts: list[float] = []
-        self.evals: list[Callable[[float], Array]] = []
-
-    def add(self, t0: float, z_at: Callable[[float], Array]) -> None:
-        self.starts.append(t0)
-        self.evals.append(z_at)
-
-    def __call__(self, s: float) -> Array:
-        if s <= 0.0 or not self.evals:
-            return self.z0
-        k = max(0, bisect.bisect_right(self.starts, s) - 1)
-        return self.evals[k](s)
-
-
-@dataclass(frozen=True)
-class _Step:
-    """One DOP853 step's 7th-order dense output (``scipy``'s ``Dop853DenseOutput``)."""
-
-    t_old: float
-    h: float
-    F: Array
-    y_old: Array
-
-    def at(self, s: Any, flat: Index | None) -> Array:
-        """The interpolant at ``s`` (float, or (T,) array), restricted to ``flat``: the same
-        arithmetic as ``Dop853DenseOutput._call_impl``, on the wanted components only."""
-        F = self.F if flat is None else self.F[:, flat]
-        y0 = self.y_old if flat is None else self.y_old[flat]
-        x = (np.asarray(s) - self.t_old) / self.h
-        if x.ndim == 0:
-            y = np.zeros_like(y0)
-        else:
-            x = x[:, None]
-            y = np.zeros((x.shape[0], y0.size))
-        for i, f in enumerate(F[::-1]):
-            y += f
-            if i % 2 == 0:
-                y *= x
-            else:
-                y *= 1 - x
-        y += y0
-        return y
-
-
-class _StepHistory:
-    """``Z(s)`` from the dense output of the solved DOP853 steps, ``Z(0)`` for ``s <= 0``,
-    looked up as ``scipy``'s ``OdeSolution`` of each segment would (a time on a step
-    boundary belongs to the earlier step, a segment start to the new segment); segments
-    older than the DDE's memory are dropped (:meth:`forget_before`)."""
-
-    def __init__(self, z0: Array) -> None:
-        self.z0 = z0.reshape(-1)
-        self.starts: list[float] = []
-        self.ends: list[float] = []
-        self.ts: list[Array] = []
-        self.steps: list[list[_Step]] = []
-
-    def add(self, ts: Sequence[float], steps: list[_Step]) -> None:
-        """A solved segment: its step times ``ts`` (len(steps) + 1) and dense outputs."""
-        self.starts.append(float(ts[0]))
-        self.ends.append(float(ts[-1]))
-        self.ts.append(np.asarray(ts, dtype=float))
-        self.steps.append(steps)
-
-    def forget_before(self, t: float) -> None:
-        """Drop the segments that end before ``t`` (always keep the last one)."""
-        while len(self.ends) > 1 and self.ends[0] < t:
-            for seq in (self.starts, self.ends, self.ts, self.steps):
-                seq.pop(0)
-
-    def _step(self, s: float) -> _Step:
-        k = bisect.bisect_right(self.starts, s) - 1
-        if k < 0:
-            raise RuntimeError(f"reference solver: history at s = {s} s was dropped")
-        ts = self.ts[k]
-        j = int(np.searchsorted(ts, s, side="left")) - 1
-        return self.steps[k][min(max(j, 0), len(self.steps[k]) - 1)]
-
-    def at(self, s: Any, flat: Index | None = None) -> Array:
-        """The flat state (its ``flat`` components) at ``s``: a float gives (m,), an
-        array of times (T,) gives (T, m), evaluated one step at a time."""
-        if np.ndim(s) == 0:
-            if s <= 0.0 or not self.steps:
-                return self.z0 if flat is None else self.z0[flat]
-            return self._step(float(s)).at(s, flat)
-        s = np.asarray(s, dtype=float)
-        m = self.z0.size if flat is None else flat.size
-        out = np.empty((s.size, m))
-        pending: dict[int, tuple[_Step, list[int]]] = {}
-        for idx, si in enumerate(s):
-            if si <= 0.0 or not self.steps:
-                out[idx] = self.z0 if flat is None else self.z0[flat]
-                continue
-            step = self._step(float(si))
-            pending.setdefault(id(step), (step, []))[1].append(idx)
-        for step, where in pending.values():
-            out[where] = step.at(s[where], flat)
-        return out
-
-
-def _step_of(solver: DOP853) -> _Step:
-    dense = solver.dense_output()
-    return _Step(float(dense.t_old), float(dense.h), dense.F, dense.y_old)
-
-
-# ---------------------------------------------------------------------------- BLAS threads
-#: (get, set) thread-count functions of the OpenBLAS builds numpy and scipy ship, and of a
-#: plain OpenBLAS.
-_OPENBLAS_API = (
-    ("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
-    ("scipy_openblas_get_num_threads", "scipy_openblas_set_num_threads"),
-    ("openblas_get_num_threads64_", "openblas_set_num_threads64_"),
-    ("openblas_get_num_threads", "openblas_set_num_threads"),
-)
-
-
-@contextlib.contextmanager
-def _one_blas_thread() -> Iterator[None]:
-    """Hold every loaded OpenBLAS at one thread, restoring the count on exit.
-
-    The solver's only BLAS calls are DOP853's stage combinations, ``(16 x 5N)``
-    matrix-vector products far too small to gain from threads: on the 2-core machine the
-    threads cost more than they save (10,000 robots, law (31): 31 s with two BLAS threads,
-    11 s with one). Nothing happens where no OpenBLAS is found (``/proc/self/maps``).
-    """
-    restore: list[tuple[Any, int]] = []
-    try:
-        with open("/proc/self/maps") as maps:
-            paths = {parts[5].strip() for parts in (line.split(maxsplit=5) for line in maps)
-                     if len(parts) == 6 and "openblas" in parts[5].lower()}
-    except OSError:
-        paths = set()
-    for path in sorted(paths):
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for get, put in _OPENBLAS_API:
-            if hasattr(lib, get) and hasattr(lib, put):
-                before = int(getattr(lib, get)())
-                getattr(lib, put)(1)
-                restore.append((getattr(lib, put), before))
-                break
-    try:
-        yield
-    finally:
-        for put, before in restore:
-            put(before)
-
-
 # ---------------------------------------------------------------------------- the solver
 def _solve_z(scenario: Scenario, coupling: _Coupling, grid: Array, cuts: list[float],
              rtol: float, atol: float) -> tuple[Array, Array, int]:
@@ -398,7 +242,7 @@ def _solve_z(scenario: Scenario, coupling: _Coupling, grid: Array, cuts: list[fl
     returns ``z`` (T, N, 5) and ``u`` (T, N, 3) on the grid and the evaluations used."""
     law, tf, n = scenario.law, scenario.transform, scenario.n
     delayed = coupling.delays.size > 0
-    history = _StepHistory(scenario.z0)
+    history = StepHistory(scenario.z0)
 
     def past(s: Any, g: _Group) -> Array:
         vals = history.at(s, g.flat)
@@ -433,14 +277,14 @@ def _solve_z(scenario: Scenario, coupling: _Coupling, grid: Array, cuts: list[fl
             if solver.status == "failed":
                 raise RuntimeError(f"reference solver failed on [{a:.3f}, {b:.3f}] s: {message}")
             if delayed:
-                steps.append(_step_of(solver))
+                steps.append(step_of(solver))
                 ts.append(float(solver.t))
             else:
                 # an ODE: the grid points of this step, (t_old, t], straight from its output
                 hi = int(np.searchsorted(grid, solver.t, side="right"))
                 if hi > done:
                     idx = np.arange(done, hi)
-                    vals = _step_of(solver).at(grid[idx], None)
+                    vals = step_of(solver).at(grid[idx], None)
                     fill(idx, vals.reshape(-1, n, 5))
                     done = hi
             if solver.status == "finished":
@@ -503,7 +347,7 @@ def solve_reference(
     sums = _Coupling(scenario.law, dense=dense)
     grid = scenario.time_grid()
     cuts = breakpoints(sums.delays, float(grid[-1]))
-    with _one_blas_thread():
+    with one_blas_thread():
         if model == "z":
             z, u, nfev = _solve_z(scenario, sums, grid, cuts, rtol, atol)
             q = z_to_q(z, grid[:, None], tf, offsets)
@@ -518,7 +362,7 @@ def _solve_plant(scenario: Scenario, coupling: _Coupling, grid: Array, cuts: lis
                  chart_delta: float) -> tuple[Array, Array, Array, int]:
     """Every robot's plant (2) through the inverse feedback of (3), segment by segment."""
     law, tf, offsets = scenario.law, scenario.transform, scenario.offsets
-    history = _History(scenario.z0)
+    history = History(scenario.z0)
 
     def past(s: float, g: _Group) -> Array:
         Z = history(s)
