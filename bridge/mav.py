@@ -16,6 +16,7 @@ the vehicle last said.
 
 from __future__ import annotations
 
+import math
 import os
 import struct
 import time
@@ -112,6 +113,8 @@ class VehicleView:
     attitude_tw: float | None = None
     acks: dict[int, tuple[int, float]] = field(default_factory=dict)
     texts: deque[tuple[float, str]] = field(default_factory=lambda: deque(maxlen=20))
+    #: STATUSTEXTs received in all (a burst comes within one poll: count, never compare times)
+    text_count: int = 0
     messages: int = 0
 
     def update(self, msg: Any, now: float) -> None:
@@ -145,6 +148,13 @@ class VehicleView:
             text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode(
                 errors="replace")
             self.texts.append((now, text.rstrip("\x00")))
+            self.text_count += 1
+
+    def speed(self) -> float | None:
+        """The planar speed of the newest LOCAL_POSITION_NED, m/s (None: none yet)."""
+        if self.position is None:
+            return None
+        return float(math.hypot(self.position[2], self.position[3]))
 
     def heartbeat_age(self, now: float) -> float:
         """Seconds since the vehicle's last HEARTBEAT (inf: none yet)."""

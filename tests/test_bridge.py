@@ -14,124 +14,31 @@ import math
 import statistics
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
-from typing import Any
 
-import msgpack
 import pytest
 import vehicles
-import zenoh
-from nhfleet.net.session import zenoh_config
-from nhfleet.net.wire import Estop, Keys, State
-from runtime_helpers import REPO, free_port, unique_prefix
+from bridge_helpers import (
+    CONFIG,
+    MAV,
+    FakeFleet,
+    closed_form,
+    command_for,
+    finish,
+    speed_at,
+    start_bridge,
+    wait_for,
+)
+from nhfleet.net.wire import Estop, State
+from runtime_helpers import REPO, free_port
 from vehicles import GUIDED, HOLD, PX4, PX4_HOLD, PX4_OFFBOARD, ROVER, Vehicle
 
-CONFIG = REPO / "configs" / "paper-case1-eq22.toml"
-L_R = 0.5  # [robot] l_r_m of that scenario
-MAV = vehicles.mavlink
+pytestmark = pytest.mark.fleet  # every test runs a bridge process
 
 
-def closed_form(q: tuple[float, ...], nu: tuple[float, ...]) -> tuple[float, float, float]:
-    """forward, left, theta_dot of Eq. (2) in the body frame, derived by hand (independent of
-    nhfleet.bridge.frames): forward = -2 l nu1 s1 s2, left = l nu1 sin(b1 + b2),
-    nu1 sin(b2 - b1)."""
-    b1, b2, nu1 = q[3], q[4], nu[0]
-    return (-2 * L_R * nu1 * math.sin(b1) * math.sin(b2), L_R * nu1 * math.sin(b1 + b2),
-            nu1 * math.sin(b2 - b1))
-
-
-def command_for(forward: float, yaw_rate: float, theta: float = 0.3
-                ) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """A state (q, nu) whose body velocity is ``forward`` m/s and ``yaw_rate`` rad/s with no
-    lateral part: beta1 = pi/2 - a, beta2 = pi/2 + a (left = l nu1 sin(pi) = 0)."""
-    # forward = -2 l nu1 cos^2 a and yaw = nu1 sin(2a), so yaw / forward = -tan(a) / l
-    assert yaw_rate != 0.0 and forward != 0.0
-    a = math.atan(-yaw_rate * L_R / forward)
-    nu1 = yaw_rate / math.sin(2 * a)
-    return (0.0, 0.0, theta, math.pi / 2 - a, math.pi / 2 + a), (nu1, 0.0, 0.0)
-
-
-class FakeFleet:
-    """A Zenoh router in this process and robot 1's states, published as its agent would."""
-
-    def __init__(self, tag: str) -> None:
-        self.port, self.prefix = free_port(), unique_prefix(tag)
-        self.keys = Keys(self.prefix)
-        self.session = zenoh.open(zenoh_config("router",
-                                               listen=[f"tcp/127.0.0.1:{self.port}"]))
-        self.q: tuple[float, ...] = (0.0, 0.0, 0.0, 1.0, 2.0)
-        self.nu: tuple[float, ...] = (0.0, 0.0, 0.0)
-        self.seq = 0
-        self.publishing = threading.Event()
-        self.last_put = 0.0
-        self.statuses: list[dict[str, Any]] = []
-        self._stop = threading.Event()
-        self._sub = self.session.declare_subscriber(self.keys.bridge_status(1), self._status)
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _status(self, sample: zenoh.Sample) -> None:
-        self.statuses.append(msgpack.unpackb(sample.payload.to_bytes()))
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            if self.publishing.is_set():
-                s = State(robot=1, seq=self.seq, t=self.seq * 0.02, z=(0.0,) * 5, q=self.q,
-                          zdot=(0.0,) * 5, u=(0.0,) * 3, nu=self.nu, tw=time.time())
-                self.session.put(self.keys.state(1), s.to_wire())
-                self.last_put = time.time()
-                self.seq += 1
-            time.sleep(0.02)
-
-    def command(self, q: tuple[float, ...], nu: tuple[float, ...]) -> None:
-        self.q, self.nu = q, nu
-        self.publishing.set()
-
-    def estop(self, engaged: bool) -> None:
-        self.session.put(self.keys.control_estop, Estop(engaged=engaged, reason="test")
-                         .to_wire())
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(2)
-        self._sub.undeclare()
-        self.session.close()
-
-
-def start_bridge(fleet: FakeFleet, vehicle: Vehicle, tmp: Path, *extra: str
-                 ) -> subprocess.Popen[str]:
-    cmd = [sys.executable, "-m", "nhfleet.bridge.process", str(CONFIG), "--robot", "1",
-           "--mavlink", f"tcp:127.0.0.1:{vehicle.port}", "--connect",
-           f"tcp/127.0.0.1:{fleet.port}", "--prefix", fleet.prefix, "--clock", "realtime",
-           "--tlog", str(tmp / "bridge-1.tlog"), *extra]
-    return subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
-
-
-def finish(proc: subprocess.Popen[str], timeout: float = 10.0) -> str:
-    if proc.poll() is None:
-        proc.terminate()
-    try:
-        out, _ = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, _ = proc.communicate()
-    return out
-
-
-def wait_for(cond, timeout: float, what: str, proc: subprocess.Popen[str] | None = None
-             ) -> None:
-    deadline = time.time() + timeout
-    while not cond():
-        if proc is not None and proc.poll() is not None:
-            raise AssertionError(f"bridge exited ({proc.returncode}) waiting for {what}:\n"
-                                 f"{finish(proc)}")
-        if time.time() > deadline:
-            out = finish(proc) if proc is not None else ""
-            raise AssertionError(f"timed out waiting for {what}\n{out}")
-        time.sleep(0.02)
+def _port() -> int:
+    return free_port()
 
 
 @pytest.fixture
@@ -139,10 +46,6 @@ def fleet(request):
     f = FakeFleet(request.node.name[:20])
     yield f
     f.close()
-
-
-def _port() -> int:
-    return free_port()
 
 
 # ------------------------------------------------------------------ ArduPilot Rover
@@ -161,7 +64,7 @@ def test_rover_waits_for_ekf_then_guided_mask_frame_signs_rate_and_watchdog(flee
             fleet.publishing.clear()
             time.sleep(0.05)
             last_state = fleet.last_put
-            wait_for(lambda: v.first_mode_after(HOLD, last_state) is not None, 3, "HOLD", proc)
+            wait_for(lambda: v.first_mode_after(HOLD, last_state) is not None, 6, "HOLD", proc)
             time.sleep(0.5)
         finally:
             out = finish(proc)
@@ -189,14 +92,17 @@ def test_rover_waits_for_ekf_then_guided_mask_frame_signs_rate_and_watchdog(flee
     moving = [p for p in v.track if p.tw < last_state and p.armed and p.mode == GUIDED]
     assert max(p.speed for p in moving) > 0.7
     assert moving[-1].yaw_rate == pytest.approx(-0.95 * 0.3, abs=0.02)
-    # watchdog: a zero velocity, then HOLD, within 0.5 s of the last state; nothing else
+    # watchdog: zero velocity within 0.5 s of the last state, streamed until the vehicle
+    # stands still, then HOLD; never a stale command
     stale_at = last_state + 0.2
     hold_at = v.first_mode_after(HOLD, last_state)
-    assert hold_at is not None and hold_at - last_state < 0.5, hold_at - last_state
+    zero = [s for s in v.setpoints if s.tw > last_state and s.vx == 0.0]
+    assert zero and zero[0].tw - last_state < 0.5, zero[:1]
     after = [s for s in v.setpoints if s.tw > stale_at + 0.02]
     assert all(s.vx == 0.0 and s.yaw_rate == 0.0 for s in after), after[:3]
-    zero = [s for s in v.setpoints if s.tw > last_state and s.vx == 0.0]
-    assert zero and zero[0].tw <= hold_at + 0.05
+    assert hold_at is not None and speed_at(v, hold_at) < 0.06, speed_at(v, hold_at)
+    braking = [s for s in zero if s.tw < hold_at]
+    assert len(braking) >= 8, len(braking)  # at the stream rate while it brakes
     # the .tlog holds both directions and mavlogdump reads it
     tlog = tmp_path / "bridge-1.tlog"
     dump = subprocess.run([sys.executable, str(Path(sys.executable).parent / "mavlogdump.py"),
@@ -263,7 +169,7 @@ def test_estop_is_latched_until_cleared(fleet, tmp_path) -> None:
             wait_for(lambda: len(v.accepted()) >= 10, 20, "driving", proc)
             t_stop = time.time()
             fleet.estop(True)
-            wait_for(lambda: v.first_mode_after(HOLD, t_stop) is not None, 2, "HOLD", proc)
+            wait_for(lambda: v.first_mode_after(HOLD, t_stop) is not None, 5, "HOLD", proc)
             hold_at = v.first_mode_after(HOLD, t_stop)
             time.sleep(1.0)  # states keep coming: the latch holds
             t_clear = time.time()
@@ -273,10 +179,11 @@ def test_estop_is_latched_until_cleared(fleet, tmp_path) -> None:
                      "driving again after the clear", proc)
         finally:
             out = finish(proc)
-    assert hold_at - t_stop < 0.5, out
+    assert speed_at(v, hold_at) < 0.06, out  # HOLD only once it stood still
     during = [s for s in v.setpoints if t_stop + 0.05 < s.tw < t_clear]
     assert all(s.vx == 0.0 and s.yaw_rate == 0.0 for s in during)
-    assert len(during) <= 25  # zero setpoints at the stream rate (10 Hz), then none
+    # zero setpoints at the stream rate (10 Hz) while latched, HOLD or not
+    assert len([s for s in during if s.tw > hold_at + 0.1]) >= 7, len(during)
     assert all(p.mode == HOLD for p in v.track if hold_at + 0.05 < p.tw < t_clear)
 
 
@@ -352,14 +259,16 @@ def test_px4_streams_before_offboard_local_ned_lateral_honoured(fleet, tmp_path)
             time.sleep(2.0)
             fleet.publishing.clear()
             t_last = fleet.last_put
-            wait_for(lambda: v.mode == PX4_HOLD, 3, "HOLD", proc)
+            wait_for(lambda: v.mode == PX4_HOLD, 6, "HOLD", proc)
         finally:
             out = finish(proc)
     first = v.setpoints[0].tw
     offboard = [c for c in v.commands if c.command == MAV.MAV_CMD_DO_SET_MODE
                 and c.params[1] == 6.0]
     assert offboard and offboard[0].tw - first > 1.0, out  # streamed for > 1 s first
-    assert v.first_mode_after(PX4_HOLD, t_last) - t_last < 0.5
+    hold_at = v.first_mode_after(PX4_HOLD, t_last)
+    zeros = [s for s in v.setpoints if s.tw > t_last and s.vx == 0.0 and s.vy == 0.0]
+    assert zeros and zeros[0].tw - t_last < 0.5 and speed_at(v, hold_at) < 0.06
     sent = [s for s in v.setpoints if s.tw < t_last and (s.vx or s.vy)]
     gaps = [b.tw - a.tw for a, b in itertools.pairwise(sent)]
     assert max(gaps) < 0.5 and statistics.median(gaps) == pytest.approx(0.2, abs=0.03)
@@ -567,8 +476,11 @@ def test_the_robots_last_sample_ends_the_bridge_with_the_vehicle_in_hold(fleet, 
         finally:
             out = finish(proc)
     assert code == 0, out
-    assert v.first_mode_after(HOLD, t_last) - t_last < 0.5
-    assert fleet.statuses[-1]["state"] == "done"
+    hold_at = v.first_mode_after(HOLD, t_last)
+    assert hold_at is not None and speed_at(v, hold_at) < 0.06, out
+    final = fleet.statuses[-1]
+    assert final["state"] == "done" and final["stop"]["cause"] == "end", final
+    assert final["stop"]["phase"] == "held" and final["safety"]["hold_confirmed"] is True
 
 
 def test_a_fleet_at_another_time_scale_is_refused(fleet, tmp_path) -> None:
@@ -586,7 +498,9 @@ def test_a_fleet_at_another_time_scale_is_refused(fleet, tmp_path) -> None:
         finally:
             out = finish(proc)
     assert code == 1 and "time_scale 3" in out, out
-    assert v.first_mode_after(HOLD, t_go) - t_go < 0.5
+    zeros = [s for s in v.setpoints if s.tw > t_go and s.vx == 0.0]
+    assert zeros and zeros[0].tw - t_go < 0.5
+    assert v.first_mode_after(HOLD, t_go) is not None
 
 
 def test_a_lost_link_leaves_the_vehicle_to_its_own_3s_stop_then_reengages(fleet, tmp_path

@@ -91,3 +91,45 @@ def test_the_rover_emulator_behaves_as_the_sitl_did() -> None:
     assert 2.8 < said - last < 3.3
     assert next(p for p in v.track if p.tw >= last + 4.5).speed < 0.05
     assert math.isfinite(at(5.0).north)
+
+
+@pytest.mark.parametrize("how", ["hold", "zeros"])
+def test_hold_coasts_and_zero_setpoints_in_guided_brake(how: str) -> None:
+    """SITL from 1.00 m/s: zero setpoint + HOLD at once -> < 0.1 m/s after 4.25 s (< 0.05
+    after 5.44 s); zero setpoints streamed in GUIDED at 10 Hz -> < 0.1 after 1.43 s (< 0.05
+    after 1.77 s). And a HEARTBEAT at once on the mode change."""
+    with Vehicle(free_port(), ROVER, ekf_delay_s=0.3) as v:
+        conn = _gcs(v.port)
+        while not v.ready or v.mode != MANUAL:
+            time.sleep(0.05)
+        assert _command(conn, MAV.MAV_CMD_DO_SET_MODE, 1, GUIDED) == 0
+        assert _command(conn, MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
+        t0 = time.time()
+        while time.time() - t0 < 6.0:  # 1 m/s, settled
+            _setpoint(conn, yaw_rate=0.0)
+            conn.recv_match(blocking=False)
+            time.sleep(0.1)
+        t_stop = time.time()
+        _setpoint(conn, vx=0.0, yaw_rate=0.0)
+        if how == "hold":
+            conn.mav.command_long_send(1, 0, MAV.MAV_CMD_DO_SET_MODE, 0, 1, vehicles.HOLD,
+                                       0, 0, 0, 0, 0)
+        while time.time() - t_stop < 6.0:
+            if how == "zeros":
+                _setpoint(conn, vx=0.0, yaw_rate=0.0)
+            conn.recv_match(blocking=False)
+            time.sleep(0.1)
+        conn.close()
+    v1 = next(p.speed for p in v.track if p.tw >= t_stop)
+    assert v1 == pytest.approx(1.0, abs=0.05)
+
+    def below(x: float) -> float:
+        return next(p.tw for p in v.track if p.tw >= t_stop and p.speed < x) - t_stop
+
+    if how == "hold":
+        assert 3.8 < below(0.1) < 4.6 and 5.0 < below(0.05) < 5.9, (below(0.1), below(0.05))
+        hold_at = v.first_mode_after(vehicles.HOLD, t_stop)
+        hb = next(t for t, mode, _armed in v.heartbeats_sent if t >= hold_at)
+        assert hb - hold_at < 0.05  # at once, not at the next 1 Hz beat
+    else:
+        assert 1.25 < below(0.1) < 1.6 and 1.6 < below(0.05) < 1.95, (below(0.1), below(0.05))

@@ -190,7 +190,8 @@ def test_a_plain_bridge_table_and_a_robot_twice_are_refused() -> None:
     data["bridge"] = {"robot": 1, "mavlink": "tcp:127.0.0.1:5760"}
     with pytest.raises(ConfigError, match=r"write \[\[bridge\]\]"):
         parse_scenario(data, "b.toml")
-    data["bridge"] = [{"robot": 1, "mavlink": "a:1"}, {"robot": 1, "mavlink": "b:2"}]
+    data["bridge"] = [{"robot": 1, "mavlink": "tcp:127.0.0.1:5760"},
+                      {"robot": 1, "mavlink": "tcp:127.0.0.1:5770"}]
     with pytest.raises(ConfigError, match="two \\[\\[bridge\\]\\] tables"):
         parse_scenario(data, "b.toml")
 

@@ -20,8 +20,19 @@ a real ArduRover SITL, and the emulator does:
   frames 1, 7, 8, 9 only; speed ``|(vx, vy)|`` (sign of vx in a body frame, capped at
   ``speed_max``) and the yaw rate (to ~95 %); never sideways;
 * speed response of the measured shape (0.64 m/s after 1 s, 1.28 at 2 s, 1.00 from ~4 s
-  for a 1 m/s step): a second-order lag with a dead time; from a zero setpoint it coasts
-  to below 0.05 m/s in about 2 s, without reversing;
+  for a 1 m/s step): a second-order lag with a dead time;
+* **zero setpoints in GUIDED brake** (the speed controller): from 1 m/s below 0.1 m/s after
+  1.43 s and below 0.05 m/s after 1.77 s (SITL; here 0.2 s dead time, then a 0.52 s
+  exponential: 1.40 s and 1.76 s), never into reverse;
+* **HOLD coasts** (throttle zero, steering centred), as do MANUAL without a pilot and a
+  disarmed vehicle: from 1 m/s below 0.1 m/s after 4.25 s, below 0.05 m/s after 5.44 s
+  (SITL; here a 1.8 s exponential: 4.14 s and 5.39 s);
+* **yaw rate**: about 95 % of a 0.3 rad/s command and 50 % of a 1 rad/s one (SITL
+  following robot 1): the achieved rate saturates at :data:`YAW_RATE_MAX` rad/s; car-like,
+  it also needs speed: at most ``KAPPA_MAX x speed`` (a smallest turn radius of 1 m);
+* **STATUSTEXT in bursts**: "EKF3 IMU0 is using GPS", "EKF3 IMU1 is using GPS" and "AHRS:
+  EKF3 active" within one poll, and two PreArm lines for a refused arm;
+* **a HEARTBEAT at once on a mode change** (HOLD confirmed 0.01-0.02 s after it is asked);
 * no setpoint for 3 s: STATUSTEXT "target not received last 3secs, stopping" and it stops,
   still armed and in GUIDED;
 * MAVLink 2 signing (``signing_key``): outgoing signed, incoming unsigned or wrongly signed
@@ -61,6 +72,13 @@ PX4_OFFBOARD = 6 << 16
 PX4_HOLD = (4 << 16) | (3 << 24)
 PX4_MANUAL = 1 << 16
 ACC_IGNORE = 0x1C0
+#: The achieved yaw rate saturates here, rad/s (SITL: ~50 % of 1 rad/s, 95 % of 0.3).
+YAW_RATE_MAX = 0.5
+#: Car-like: the largest curvature, 1/m (the yaw rate needs speed).
+KAPPA_MAX = 1.0
+#: Time constants of a stop, s: GUIDED's speed controller braking to a zero target (after
+#: the 0.2 s dead time), its own 3 s timeout stop, and coasting (HOLD, MANUAL, disarmed).
+TAU_BRAKE_S, TAU_TIMEOUT_S, TAU_COAST_S = 0.52, 0.45, 1.8
 
 
 @dataclass(frozen=True)
@@ -178,6 +196,8 @@ class Vehicle(threading.Thread):
         self.heartbeats_sent: list[tuple[float, int, bool]] = []
         self.intervals: dict[int, float] = {32: 0.25, 30: 0.25}  # msg id -> s
         self.modes: list[tuple[float, int]] = []
+        self._heartbeat_now = False
+        self._last_physics: float | None = None
         self.rejected = 0  # incoming messages refused for their signature
         self.bad_data = 0
         self.rogue_sent = 0
@@ -245,9 +265,14 @@ class Vehicle(threading.Thread):
                     said_origin = True
                     self._text("EKF3 IMU0 origin set", 6)
                 if self.ready and not said_gps:
-                    said_gps = True
+                    said_gps = True  # a burst: three lines within one poll, as on SITL
                     self._text("EKF3 IMU0 is using GPS", 6)
+                    self._text("EKF3 IMU1 is using GPS", 6)
                     self._text("AHRS: EKF3 active", 6)
+                if self._heartbeat_now:  # ArduPilot sends one at once on a mode change
+                    self._heartbeat_now = False
+                    nxt["hb"] = now + 1.0
+                    self._heartbeat()
                 if now >= next_step:
                     self._physics(now)
                     next_step += self.dt
@@ -363,6 +388,7 @@ class Vehicle(threading.Thread):
         if mode != self.mode:
             self.mode = mode
             self.modes.append((now, mode))
+            self._heartbeat_now = True
             if self.kind == PX4 and mode != PX4_OFFBOARD:
                 self.target = _Target()
 
@@ -382,6 +408,7 @@ class Vehicle(threading.Thread):
                 else:
                     result = mavlink.MAV_RESULT_FAILED
                     self._text("PreArm: AHRS: not using configured AHRS type", 3)
+                    self._text("PreArm: EKF3 waiting for GPS config data", 3)
             else:
                 self.armed, result = False, mavlink.MAV_RESULT_ACCEPTED
         elif c == mavlink.MAV_CMD_DO_SET_MODE:
@@ -473,7 +500,10 @@ class Vehicle(threading.Thread):
         return self.speed * math.cos(self.yaw), self.speed * math.sin(self.yaw)
 
     def _physics(self, now: float) -> None:
-        dt = self.dt
+        # the wall time since the last step (a loaded machine steps late, never slower)
+        dt = self.dt if self._last_physics is None else min(0.1, max(1e-4, now -
+                                                                     self._last_physics))
+        self._last_physics = now
         if self.kind == ROVER:
             self._rover(now, dt)
         else:
@@ -489,30 +519,48 @@ class Vehicle(threading.Thread):
     def _rover(self, now: float, dt: float) -> None:
         tgt = self.target
         driving = self.armed and self.mode == GUIDED
-        if driving and now - tgt.tw > 3.0:
-            if not self.timed_out_said and tgt.tw > 0:
-                self.timed_out_said = True
-                self._text("target not received last 3secs, stopping", 6)
-            driving = False
-        want_v = tgt.vx if driving else 0.0
-        want_r = 0.95 * tgt.yaw_rate if driving else 0.0
+        timed_out = driving and now - tgt.tw > 3.0
+        if timed_out and not self.timed_out_said and tgt.tw > 0:
+            self.timed_out_said = True
+            self._text("target not received last 3secs, stopping", 6)
+        if not driving:
+            # HOLD (throttle zero, steering centred), MANUAL without a pilot, disarmed:
+            # nothing brakes, the vehicle coasts
+            self.speed *= math.exp(-dt / TAU_COAST_S)
+            self.accel = 0.0
+            self.yaw_rate += (0.0 - self.yaw_rate) * dt / 0.25
+            self._delay.append((now, 0.0))  # the controller's dead time holds a zero
+            self._trim_delay(now)
+            return
+        if timed_out:  # Rover's own stop: the speed controller brakes to zero at once
+            self.speed *= math.exp(-dt / TAU_TIMEOUT_S)
+            self.accel = 0.0
+            self.yaw_rate += (0.0 - self.yaw_rate) * dt / 0.25
+            self._delay.append((now, 0.0))
+            self._trim_delay(now)
+            return
         # the measured step response: dead time, then an underdamped second-order lag
-        self._delay.append((now, want_v))
-        while len(self._delay) > 1 and self._delay[1][0] <= now - 0.2:
-            self._delay.popleft()
-        # the dead time is the speed controller's; a stop (timeout, HOLD) brakes at once
-        v_cmd = self._delay[0][1] if driving else 0.0
+        self._delay.append((now, tgt.vx))
+        self._trim_delay(now)
+        v_cmd = self._delay[0][1]
         if abs(v_cmd) < 1e-6:
-            # braking from a zero target, never into reverse: from 1 m/s below 0.05 m/s
-            # 1.55 s after the stop (SITL: at +4.5 s of the last setpoint, the stop at 2.9 s;
-            # "about 2 s" after a zero setpoint)
-            self.speed *= math.exp(-dt / 0.45)
+            # a zero target: the speed controller brakes, never into reverse
+            self.speed *= math.exp(-dt / TAU_BRAKE_S)
             self.accel = 0.0
         else:
             zeta, wn = 0.375, 1.88
             self.accel += (wn * wn * (v_cmd - self.speed) - 2 * zeta * wn * self.accel) * dt
             self.speed += self.accel * dt
-        self.yaw_rate += (want_r - self.yaw_rate) * dt / 0.25
+        # the yaw rate: ~95 % of the command, saturating (50 % of 1 rad/s), car-like
+        want = 0.95 * tgt.yaw_rate
+        cap = min(YAW_RATE_MAX, KAPPA_MAX * abs(self.speed))
+        want = max(-cap, min(cap, want))
+        self.yaw_rate += (want - self.yaw_rate) * dt / 0.25
+
+    def _trim_delay(self, now: float) -> None:
+        """Keep the target of 0.2 s ago at the head (the speed controller's dead time)."""
+        while len(self._delay) > 1 and self._delay[1][0] <= now - 0.2:
+            self._delay.popleft()
 
     def _px4(self, now: float, dt: float) -> None:
         tgt = self.target

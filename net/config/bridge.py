@@ -10,7 +10,8 @@ robot; ``nhfleet bridge CONFIG --robot I`` reads the same table, its flags overr
     rate_hz = 10.0                     # setpoint stream rate (PX4: > 2 Hz)
     arm = false                        # arm the vehicle from the bridge (never by default)
     signing_key = ""                   # MAVLink 2 signing key file (32 bytes, or 64 hex)
-    feedback = false                   # measured pose back into the agent
+    command = "velocity"               # or "track" (default: the profile's, see below)
+    feedback = false                   # true, "pose" or "position": measured pose -> agent
     scale_m_per_m = 1.0                # vehicle metres per simulated metre
     max_speed_m_s = 1.0                # clamp of |velocity| sent
     max_yaw_rate_rad_s = 1.0           # clamp of |yaw rate| sent
@@ -20,6 +21,14 @@ robot; ``nhfleet bridge CONFIG --robot I`` reads the same table, its flags overr
     geofence_polygon_m = [[0, 0], [0, 10], [10, 10]]   # or a polygon (north, east)
     geofence_margin_m = 0.5
     geofence_lookahead_s = 2.0
+
+``command``: ``velocity`` sends the robot's body velocity (holonomic bases follow all of
+it); ``track`` makes the vehicle follow the robot's position by forward speed and yaw rate
+(car-like and skid-steer vehicles, which cannot move sideways). ``feedback``: ``pose`` hands
+the agent the measured ``(x, y, theta)``, ``position`` the measured ``(x, y)`` only (the
+agent keeps its modelled ``theta, beta``), ``true`` the profile's kind. Defaults per profile
+(:data:`PROFILE_DEFAULTS`): ardupilot-rover ``track`` + ``position``, px4 ``velocity`` +
+``pose``.
 """
 
 from __future__ import annotations
@@ -30,15 +39,30 @@ from typing import Any
 import numpy as np
 from nhfleet.net.config.fields import Table, config_error
 
-__all__ = ["BRIDGE_KEYS", "BRIDGE_PROFILES", "BridgeConfig", "parse_bridges", "load_bridges",
-           "bridge_of"]
+__all__ = ["BRIDGE_KEYS", "BRIDGE_PROFILES", "COMMAND_MODES", "FEEDBACK_KINDS",
+           "PROFILE_DEFAULTS", "BridgeConfig", "parse_bridges", "load_bridges", "bridge_of",
+           "link_error"]
 
 #: The profiles a bridge knows (``nhfleet.bridge.profiles``; repeated here: config imports no
 #: bridge).
 BRIDGE_PROFILES: tuple[str, ...] = ("ardupilot-rover", "px4")
+#: What a bridge sends: the robot's body velocity, or a law that tracks its position.
+COMMAND_MODES: tuple[str, ...] = ("velocity", "track")
+#: What the agent takes of the measured pose.
+FEEDBACK_KINDS: tuple[str, ...] = ("pose", "position")
+#: Per profile, the command mode and the feedback kind ``feedback = true`` means. A Rover
+#: (car-like or skid-steer) cannot move sideways: the robot's velocity leaves it drifting off
+#: the robot's path, and the full pose fed back carries that drift into the law; tracking the
+#: robot's position keeps its path on the robot's, and feeding back only the position keeps
+#: the modelled heading and steering the law needs. A holonomic PX4 base follows the whole
+#: velocity, so the velocity and the whole pose close the loop.
+PROFILE_DEFAULTS: dict[str, tuple[str, str]] = {
+    "ardupilot-rover": ("track", "position"), "px4": ("velocity", "pose")}
+#: pymavlink link kinds with a HOST:PORT.
+NET_LINKS: tuple[str, ...] = ("tcp", "tcpin", "udp", "udpin", "udpout", "udpbcast")
 #: The fields of a ``[[bridge]]`` table.
 BRIDGE_KEYS: set[str] = {
-    "robot", "mavlink", "profile", "rate_hz", "arm", "signing_key", "feedback",
+    "robot", "mavlink", "profile", "rate_hz", "arm", "signing_key", "feedback", "command",
     "scale_m_per_m", "max_speed_m_s", "max_yaw_rate_rad_s", "stale_after_s",
     "ready_timeout_s", "geofence_circle_m", "geofence_polygon_m", "geofence_margin_m",
     "geofence_lookahead_s",
@@ -55,7 +79,10 @@ class BridgeConfig:
     rate_hz: float = 10.0
     arm: bool = False
     signing_key: str = ""
-    feedback: bool = False
+    #: "" (off), "default" (the profile's kind), "pose" or "position"
+    feedback: str = ""
+    #: "" (the profile's), "velocity" or "track"
+    command: str = ""
     scale_m_per_m: float = 1.0
     max_speed_m_s: float = 1.0
     max_yaw_rate_rad_s: float = 1.0
@@ -66,9 +93,22 @@ class BridgeConfig:
     geofence_margin_m: float = 0.0
     geofence_lookahead_s: float = 2.0
 
+    @property
+    def command_mode(self) -> str:
+        """``velocity`` or ``track``: as given, else the profile's."""
+        return self.command or PROFILE_DEFAULTS[self.profile][0]
+
+    @property
+    def feedback_kind(self) -> str:
+        """``""`` (no feedback), ``pose`` or ``position`` (``default``: the profile's)."""
+        if self.feedback == "default":
+            return PROFILE_DEFAULTS[self.profile][1]
+        return self.feedback
+
     def to_json(self) -> dict[str, Any]:
         """The resolved table, as ``summary.json`` records it."""
         out = dict(self.__dict__)
+        out["command"], out["feedback"] = self.command_mode, self.feedback_kind or False
         for k in ("geofence_circle_m", "geofence_polygon_m"):
             if out[k] is not None:
                 out[k] = np.asarray(out[k], dtype=float).tolist()
@@ -79,9 +119,9 @@ def _one(t: Table, n: int) -> BridgeConfig:
     t.refuse_unknown(BRIDGE_KEYS)
     robot = t.integer("robot", lo=1, hi=n)
     mavlink = t.string("mavlink")
-    if not mavlink.strip():
-        raise t.error("mavlink", "must be a pymavlink connection string such as "
-                      "'tcp:127.0.0.1:5760', 'udpin:0.0.0.0:14550' or '/dev/ttyUSB0,57600'")
+    bad = link_error(mavlink)
+    if bad is not None:
+        raise t.error("mavlink", bad)
     prof = t.string("profile", "ardupilot-rover", choices=BRIDGE_PROFILES)
     rate = t.number("rate_hz", 10.0, positive=True)
     if prof == "px4" and rate <= 2.0:
@@ -108,7 +148,7 @@ def _one(t: Table, n: int) -> BridgeConfig:
     return BridgeConfig(
         robot=robot, mavlink=mavlink, profile=prof, rate_hz=rate,
         arm=t.boolean("arm", False), signing_key=t.string("signing_key", ""),
-        feedback=t.boolean("feedback", False),
+        feedback=_feedback(t), command=t.string("command", "", choices=COMMAND_MODES),
         scale_m_per_m=t.number("scale_m_per_m", 1.0, positive=True),
         max_speed_m_s=t.number("max_speed_m_s", 1.0, positive=True),
         max_yaw_rate_rad_s=t.number("max_yaw_rate_rad_s", 1.0, positive=True),
@@ -118,6 +158,46 @@ def _one(t: Table, n: int) -> BridgeConfig:
         geofence_margin_m=t.number("geofence_margin_m", 0.0, nonneg=True),
         geofence_lookahead_s=t.number("geofence_lookahead_s", 2.0, nonneg=True),
     )
+
+
+def _feedback(t: Table) -> str:
+    """``feedback``: false / true (the profile's kind) / "pose" / "position"."""
+    value = t.data.get("feedback", False)
+    if isinstance(value, bool):
+        return "default" if value else ""
+    if value in FEEDBACK_KINDS:
+        return str(value)
+    raise t.error("feedback", f"must be false, true, \"pose\" (measured x, y, theta) or "
+                  f"\"position\" (measured x, y; modelled theta), got {value!r}")
+
+
+def link_error(link: str) -> str | None:
+    """Why ``link`` is not a pymavlink connection string the bridge can open (None: fine).
+
+    ``tcp:HOST:PORT``, ``tcpin:``, ``udp:``/``udpin:``, ``udpout:``, ``udpbcast:`` with a port
+    1..65535, or a serial device (``/dev/...``, ``COMn``) with an optional ``,BAUD``.
+    Anything else pymavlink would take for a log file to replay.
+    """
+    fix = ("must be a pymavlink connection string: tcp:HOST:PORT (SITL: tcp:127.0.0.1:5760), "
+           "udpin:HOST:PORT, udpout:HOST:PORT, or a serial device with an optional baud rate "
+           "(/dev/ttyUSB0,57600)")
+    text = link.strip()
+    if not text:
+        return fix
+    kind, sep, rest = text.partition(":")
+    if sep and kind.lower() in NET_LINKS:
+        host, sep2, port = rest.rpartition(":")
+        if not sep2 or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+            return f"{link!r}: {kind}: needs HOST:PORT with a port 1..65535; {fix}"
+        return None
+    device, _, baud = text.partition(",")
+    serial = device.startswith("/dev/") or (device.upper().startswith("COM")
+                                            and device[3:].isdigit())
+    if not serial:
+        return f"{link!r}: {fix}"
+    if baud and not (baud.isdigit() and int(baud) > 0):
+        return f"{link!r}: the baud rate after the comma must be a positive integer; {fix}"
+    return None
 
 
 def parse_bridges(value: Any, source: str, n: int) -> tuple[BridgeConfig, ...]:

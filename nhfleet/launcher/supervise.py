@@ -145,7 +145,9 @@ class Fleet:
 
     def stop_all(self, recorder_grace: float = 10.0) -> None:
         """Agents, then the emulator (final statistics), the recorder (flush), the router."""
-        self.stop_group(self.group("bridge-"), 5.0)  # first: each puts its vehicle in HOLD
+        # first: each brakes its vehicle to a standstill, then HOLD (nhfleet.bridge.process
+        # FINISH_BOUND_S, 4.5 s at most)
+        self.stop_group(self.group("bridge-"), 8.0)
         self.stop_group(self.group("agent-"), 5.0)
         self.stop_group(self.group("emulator"), 5.0)
         rec = self.group("recorder")
