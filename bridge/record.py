@@ -17,7 +17,20 @@ import numpy as np
 from nhfleet.net.checks import MalformedLog
 from nhfleet.net.wire import Pose, WireError, decode
 
-__all__ = ["BridgeRecord"]
+__all__ = ["BridgeRecord", "bridged_robots", "FINAL_STATES"]
+
+#: The states of a bridge's last status once it has ended.
+FINAL_STATES = ("done", "error")
+
+
+def bridged_robots(scenario: Any) -> tuple[int, ...]:
+    """The robots a ``[[bridge]]`` table drives (none if the tables do not load)."""
+    from nhfleet.net.config.bridge import load_bridges
+
+    try:
+        return tuple(sorted(b.robot for b in load_bridges(scenario)))
+    except Exception:  # a scenario the recorder runs was checked on load already
+        return ()
 
 #: Measured poses kept per robot (20 Hz for an hour); older ones are thinned out.
 MAX_POSES = 72_000
@@ -26,8 +39,10 @@ MAX_POSES = 72_000
 class BridgeRecord:
     """The bridges' messages of one run, as the recorder receives them."""
 
-    def __init__(self, prefix: str) -> None:
+    def __init__(self, prefix: str, expected: tuple[int, ...] = ()) -> None:
         self.head = f"{prefix}/robot/"
+        #: the robots the scenario's [[bridge]] tables drive
+        self.expected = tuple(expected)
         self.status: dict[str, dict[str, Any]] = {}
         self.poses: dict[int, list[tuple[float, float, float, float]]] = {}
         self.malformed = MalformedLog()
@@ -62,6 +77,11 @@ class BridgeRecord:
                 del rows[::2]
             rows.append(((float(pose.tw) - t0_wall) * time_scale, *map(float, pose.pose)))
 
+    def done(self) -> bool:
+        """Every expected bridge has sent its final status (its last stop in it)."""
+        return all(self.status.get(str(i), {}).get("state") in FINAL_STATES
+                   for i in self.expected)
+
     def arrays(self) -> dict[str, np.ndarray]:
         """``bridge_pose_<i>``: the measured path of robot ``i``, rows ``t, x, y, theta``."""
         return {f"bridge_pose_{i}": np.asarray(rows, dtype=float).reshape(-1, 4)
@@ -77,15 +97,27 @@ class BridgeRecord:
         q : ndarray, shape (T, N, 5)
             The recorded plant states (NaN where a sample is missing).
         """
-        robots = sorted({int(r) for r in self.status} | set(self.poses))
+        robots = sorted({int(r) for r in self.status} | set(self.poses) | set(self.expected))
         if not robots:
             return None
         out: dict[str, Any] = {}
         for i in robots:
             st = self.status.get(str(i), {})
             entry: dict[str, Any] = {"state": st.get("state"), "detail": st.get("detail")}
-            for k in ("phase", "profile", "stream", "safety", "signing", "arming", "vehicle",
-                      "feedback", "tlog", "errors"):
+            # a bridge that never reported, or whose last word was not its end, failed:
+            # its vehicle was not driven, or not stopped by it (its own failsafes acted)
+            entry["final"] = st.get("state") in FINAL_STATES
+            entry["failed"] = st.get("state") != "done"
+            if not st:
+                entry["state"] = "failed"
+                entry["detail"] = (f"no status from robot {i}'s bridge: it never ran or died "
+                                   f"at start (see logs/bridge-{i}.log)")
+            elif not entry["final"]:
+                entry["detail"] = (f"the bridge's last status was {st.get('state')!r}, never "
+                                   f"its end: it died or hung (see logs/bridge-{i}.log); "
+                                   f"last: {st.get('detail')}")
+            for k in ("phase", "profile", "command", "stream", "safety", "stop", "stops",
+                      "signing", "arming", "vehicle", "feedback", "fleet", "tlog", "errors"):
                 if k in st:
                     entry[k] = st[k]
             entry["measured_vs_simulated"] = _compare(self.poses.get(i, []), t, q[:, i - 1])

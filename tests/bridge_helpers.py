@@ -61,6 +61,8 @@ class FakeFleet:
         self.seq = 0
         #: the fleet's realtime clock: simulated t of a state is its wall time since this
         self.t0_wall = time.time()
+        #: publish states this many seconds behind the clock (a stalled agent catching up)
+        self.lag = 0.0
         self.publishing = threading.Event()
         self.last_put = 0.0
         self.statuses: list[dict[str, Any]] = []
@@ -76,8 +78,8 @@ class FakeFleet:
         while not self._stop.is_set():
             if self.publishing.is_set():
                 tw = time.time()
-                s = State(robot=1, seq=self.seq, t=tw - self.t0_wall, z=(0.0,) * 5, q=self.q,
-                          zdot=(0.0,) * 5, u=(0.0,) * 3, nu=self.nu, tw=tw)
+                s = State(robot=1, seq=self.seq, t=tw - self.t0_wall - self.lag, z=(0.0,) * 5,
+                          q=self.q, zdot=(0.0,) * 5, u=(0.0,) * 3, nu=self.nu, tw=tw)
                 self.session.put(self.keys.state(1), s.to_wire())
                 self.last_put = time.time()
                 self.seq += 1
@@ -98,12 +100,13 @@ class FakeFleet:
         self.session.close()
 
 
-def start_bridge(fleet: FakeFleet, vehicle: Vehicle, tmp: Path, *extra: str
-                 ) -> subprocess.Popen[str]:
+def start_bridge(fleet: FakeFleet, vehicle: Vehicle, tmp: Path | None, *extra: str,
+                 clock: bool = True) -> subprocess.Popen[str]:
     cmd = [sys.executable, "-m", "nhfleet.bridge.process", str(CONFIG), "--robot", "1",
            "--mavlink", f"tcp:127.0.0.1:{vehicle.port}", "--connect",
-           f"tcp/127.0.0.1:{fleet.port}", "--prefix", fleet.prefix, "--clock", "realtime",
-           "--tlog", str(tmp / "bridge-1.tlog"), *extra]
+           f"tcp/127.0.0.1:{fleet.port}", "--prefix", fleet.prefix,
+           *(["--clock", "realtime"] if clock else []),
+           *(["--tlog", str(tmp / "bridge-1.tlog")] if tmp is not None else []), *extra]
     return subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
 

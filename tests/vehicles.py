@@ -402,7 +402,8 @@ class Vehicle(threading.Thread):
                 if self.ready and self.refuse_arming > 0:
                     self.refuse_arming -= 1
                     result = mavlink.MAV_RESULT_FAILED
-                    self._text("PreArm: Accels/Gyros inconsistent", 3)
+                    self._text("PreArm: Accels/Gyros inconsistent", 3)  # a burst of two
+                    self._text("PreArm: Compass not healthy", 3)
                 elif self.ready:
                     self.armed, result = True, mavlink.MAV_RESULT_ACCEPTED
                 else:

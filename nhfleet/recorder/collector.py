@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from nhfleet.bridge.record import BridgeRecord
+from nhfleet.bridge.record import BridgeRecord, bridged_robots
 from nhfleet.net.checks import MalformedLog, is_real
 from nhfleet.net.config.runtime import RuntimeConfig
 from nhfleet.net.config.scenario import Scenario
@@ -137,7 +137,7 @@ class Recording(Journaled):
         self.flushed_wall: float | None = None
         self.journal_error: str | None = None
         #: the MAVLink bridges' statuses and measured poses ([[bridge]] tables)
-        self.bridges = BridgeRecord(rc.prefix)
+        self.bridges = BridgeRecord(rc.prefix, expected=bridged_robots(scenario))
         #: restarts of the recorder process, each resumed from the journal
         self.restarts: list[dict[str, Any]] = []
 

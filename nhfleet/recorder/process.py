@@ -37,6 +37,9 @@ __all__ = ["record", "add_arguments", "run", "main", "PROGRESS_INTERVAL_S", "STA
 PROGRESS_INTERVAL_S = 0.5
 #: How long the recorder waits for the emulator's final statistics after the last sample.
 STATS_TIMEOUT_S = 10.0
+#: How long the recorder waits after the last sample for the bridges' final statuses, s
+#: (a bridge brakes its vehicle, then HOLD: 4.5 s at most, nhfleet.bridge.process).
+BRIDGE_FINAL_WAIT_S = 6.0
 
 
 def record(scenario: Scenario, rc: RuntimeConfig, out_dir: str | Path, session: zenoh.Session,
@@ -131,7 +134,11 @@ def _record_until_done(rec: Recording, keys: Keys, mail: Mailbox, session: zenoh
         if rec.last_in and last_in_at is None:
             last_in_at = now
         final_stats = rec.netstats is not None and rec.netstats.get("final")
-        if rec.last_in and final_stats and (rec.agents_done() or now - last_in_at > 2.0):
+        # a bridge's final status (its vehicle braked and in HOLD) comes a few seconds after
+        # the robot's last sample: wait for it, boundedly (a dead bridge never sends one)
+        wait = BRIDGE_FINAL_WAIT_S if rec.bridges.expected else 2.0
+        if rec.last_in and final_stats and ((rec.agents_done() and rec.bridges.done())
+                                            or now - last_in_at > wait):
             return True, "every robot's last sample and the final network statistics"
         if last_in_at is not None and now - last_in_at > STATS_TIMEOUT_S:
             return True, ("every robot's last sample; no final network statistics from the "
