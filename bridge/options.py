@@ -19,7 +19,7 @@ from nhfleet.agents.errors import ConfigError
 from nhfleet.bridge.mav import read_signing_key
 from nhfleet.bridge.profiles import PROFILES, Profile
 from nhfleet.bridge.safety import Geofence
-from nhfleet.net.config.bridge import COMMAND_MODES, BridgeConfig, bridge_of
+from nhfleet.net.config.bridge import COMMAND_MODES, FEEDBACK_KINDS, BridgeConfig, bridge_of
 from nhfleet.net.config.runtime import RuntimeConfig, add_run_arguments, resolve_run
 from nhfleet.net.config.scenario import Scenario
 
@@ -57,7 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="MAVLink 2 signing key (32 bytes or 64 hex digits): outgoing "
                         "signed, incoming unsigned or wrongly signed rejected")
     parser.add_argument("--feedback", nargs="?", const=True, default=None,
-                        choices=("pose", "position"),
+                        choices=FEEDBACK_KINDS,
                         help="mark the measured pose for the agent, which uses it with its own "
                         "--feedback (both read feedback of the [[bridge]] table): pose (x, y, "
                         "theta), position (x, y; the agent keeps its modelled theta), none "

@@ -47,9 +47,9 @@ __all__ = ["BRIDGE_KEYS", "BRIDGE_PROFILES", "COMMAND_MODES", "FEEDBACK_KINDS",
 #: bridge).
 BRIDGE_PROFILES: tuple[str, ...] = ("ardupilot-rover", "px4")
 #: What a bridge sends: the robot's body velocity, or a law that tracks its position.
-COMMAND_MODES: tuple[str, ...] = ("velocity", "track")
+COMMAND_MODES: tuple[str, ...] = ("velocity",)
 #: What the agent takes of the measured pose.
-FEEDBACK_KINDS: tuple[str, ...] = ("pose", "position")
+FEEDBACK_KINDS: tuple[str, ...] = ("pose",)
 #: Per profile, the command mode and the feedback kind ``feedback = true`` means. A Rover
 #: (car-like or skid-steer) cannot move sideways: the robot's velocity leaves it drifting off
 #: the robot's path, and the full pose fed back carries that drift into the law; tracking the
@@ -57,7 +57,7 @@ FEEDBACK_KINDS: tuple[str, ...] = ("pose", "position")
 #: the modelled heading and steering the law needs. A holonomic PX4 base follows the whole
 #: velocity, so the velocity and the whole pose close the loop.
 PROFILE_DEFAULTS: dict[str, tuple[str, str]] = {
-    "ardupilot-rover": ("track", "position"), "px4": ("velocity", "pose")}
+    "ardupilot-rover": ("velocity", "pose"), "px4": ("velocity", "pose")}
 #: pymavlink link kinds with a HOST:PORT.
 NET_LINKS: tuple[str, ...] = ("tcp", "tcpin", "udp", "udpin", "udpout", "udpbcast")
 #: The fields of a ``[[bridge]]`` table.
