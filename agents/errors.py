@@ -11,6 +11,7 @@ __all__ = [
     "SingularStateError",
     "AssumptionError",
     "ConfigError",
+    "RunFileError",
     "WireError",
     "StopRequested",
 ]
@@ -30,6 +31,10 @@ class AssumptionError(NhfleetError, ValueError):
 
 class ConfigError(NhfleetError, ValueError):
     """A scenario or runtime setting is malformed; the message names the field and the fix."""
+
+
+class RunFileError(NhfleetError, ValueError):
+    """A run directory's file is missing, truncated, or not one nhfleet wrote."""
 
 
 class WireError(NhfleetError, ValueError):

@@ -40,6 +40,7 @@ import zenoh
 from nhfleet.agents.errors import ConfigError, StopRequested
 from nhfleet.agents.sampled import Sample, SampledAgent
 from nhfleet.net.checks import MalformedLog, is_int
+from nhfleet.net.config import flags
 from nhfleet.net.config.bridge import bridge_of
 from nhfleet.net.config.runtime import RuntimeConfig, add_run_arguments, resolve_run
 from nhfleet.net.config.scenario import Scenario
@@ -586,7 +587,8 @@ def _memory_mb() -> tuple[float, float]:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``nhfleet agent`` / ``python -m nhfleet.agents.process``."""
     add_run_arguments(parser)
-    parser.add_argument("--robot", type=int, required=True, help="robot number, 1..N")
+    parser.add_argument("--robot", type=flags.integer(1), required=True,
+                        help="robot number, 1..N")
     parser.add_argument("--resume", action="store_true",
                         help="a restarted robot (realtime): continue from the last state the "
                         "emulator has of it")

@@ -19,6 +19,7 @@ from nhfleet.agents.errors import ConfigError
 from nhfleet.bridge.mav import read_signing_key
 from nhfleet.bridge.profiles import PROFILES, Profile
 from nhfleet.bridge.safety import Geofence
+from nhfleet.net.config import flags
 from nhfleet.net.config.bridge import COMMAND_MODES, FEEDBACK_KINDS, BridgeConfig, bridge_of
 from nhfleet.net.config.runtime import RuntimeConfig, add_run_arguments, resolve_run
 from nhfleet.net.config.scenario import Scenario
@@ -41,14 +42,15 @@ class BridgeOptions:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``nhfleet bridge`` / ``python -m nhfleet.bridge.process``."""
     add_run_arguments(parser)
-    parser.add_argument("--robot", type=int, required=True, help="robot number, 1..N")
+    parser.add_argument("--robot", type=flags.integer(1), required=True,
+                        help="robot number, 1..N")
     parser.add_argument("--mavlink", default=None, metavar="CONN",
                         help="pymavlink connection string: tcp:HOST:PORT, udpin:HOST:PORT, "
                         "udpout:HOST:PORT, /dev/ttyUSB0,57600 (default: [[bridge]] mavlink)")
     parser.add_argument("--profile", choices=sorted(PROFILES), default=None,
                         help="autopilot conventions (default: [[bridge]] profile, else "
                         "ardupilot-rover)")
-    parser.add_argument("--rate", type=float, default=None, metavar="HZ",
+    parser.add_argument("--rate", type=flags.positive, default=None, metavar="HZ",
                         help="setpoint stream rate (default 10)")
     parser.add_argument("--arm", action="store_true",
                         help="arm the vehicle (a normal request: its checks apply); without "
@@ -62,23 +64,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "--feedback (both read feedback of the [[bridge]] table): pose (x, y, "
                         "theta), position (x, y; the agent keeps its modelled theta), none "
                         "given: the profile's (ardupilot-rover: position, px4: pose)")
-    parser.add_argument("--scale", type=float, default=None, metavar="M_PER_M",
+    parser.add_argument("--scale", type=flags.positive, default=None, metavar="M_PER_M",
                         help="vehicle metres per simulated metre (default 1)")
-    parser.add_argument("--max-speed", type=float, default=None, metavar="M_S",
+    parser.add_argument("--max-speed", type=flags.positive, default=None, metavar="M_S",
                         help="largest speed sent, m/s (default 1)")
-    parser.add_argument("--max-yaw-rate", type=float, default=None, metavar="RAD_S",
+    parser.add_argument("--max-yaw-rate", type=flags.positive, default=None, metavar="RAD_S",
                         help="largest yaw rate sent, rad/s (default 1)")
-    parser.add_argument("--stale-after", type=float, default=None, metavar="SECONDS",
+    parser.add_argument("--stale-after", type=flags.positive, default=None, metavar="SECONDS",
                         help="commands older than this stop the vehicle (default 0.2, <= 0.5)")
-    parser.add_argument("--ready-timeout", type=float, default=None, metavar="SECONDS",
+    parser.add_argument("--ready-timeout", type=flags.positive, default=None, metavar="SECONDS",
                         help="how long to wait for the vehicle to be ready (default 120)")
-    parser.add_argument("--geofence-circle", type=float, nargs=3, default=None,
+    parser.add_argument("--geofence-circle", type=flags.real(), nargs=3, default=None,
                         metavar=("NORTH", "EAST", "RADIUS"),
                         help="stop before leaving this circle (vehicle local NED, m)")
     parser.add_argument("--geofence-polygon", default=None, metavar="'N,E N,E N,E ...'",
                         help="stop before leaving this polygon: its vertices in vehicle local "
                         "NED, m, in one argument, e.g. '-5,-5 -5,30 30,30 30,-5'")
-    parser.add_argument("--geofence-margin", type=float, default=None, metavar="M",
+    parser.add_argument("--geofence-margin", type=flags.nonneg, default=None, metavar="M",
                         help="keep this far inside the geofence (default 0)")
     parser.add_argument("--command", choices=COMMAND_MODES, default=None,
                         help="velocity: the robot's body velocity (holonomic bases); track: "

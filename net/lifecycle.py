@@ -27,6 +27,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from nhfleet.agents.errors import ConfigError, StopRequested
+from nhfleet.net.config.flags import OneLineParser
 
 __all__ = [
     "PARENT_ENV",
@@ -261,7 +262,7 @@ def process_main(
     code 2), never as a traceback.
     """
     die_with_parent()
-    parser = argparse.ArgumentParser(prog=prog, description=description)
+    parser = OneLineParser(prog=prog, description=description)
     add_arguments(parser)
     args = parser.parse_args(argv)
     if title is not None:

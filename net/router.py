@@ -22,6 +22,7 @@ import sys
 import threading
 
 import zenoh
+from nhfleet.net.config import flags
 from nhfleet.net.config.fields import config_error
 from nhfleet.net.config.runtime import (
     DEFAULT_ROUTER_ENDPOINT,
@@ -43,10 +44,10 @@ __all__ = ["add_arguments", "run", "main", "listen_endpoints", "router_config_fi
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``nhfleet router`` / ``python -m nhfleet.net.router``."""
     parser.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
-                        help="endpoint to listen on (repeatable; default "
+                        type=flags.endpoint, help="endpoint to listen on (repeatable; default "
                         f"{DEFAULT_ROUTER_ENDPOINT})")
     parser.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
-                        help="other router or peer to connect to (repeatable)")
+                        type=flags.endpoint, help="other router or peer to connect to (repeatable)")
     parser.add_argument("--zenoh-config", default=None, metavar="FILE",
                         help="Zenoh JSON5 configuration to start from")
     parser.add_argument("--secure", default=None, metavar="DIR",

@@ -24,6 +24,7 @@ import collections
 import json
 import os
 import queue
+import re
 import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -31,12 +32,14 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import zenoh
+from nhfleet.agents.errors import ConfigError
 from nhfleet.net.config.runtime import DEFAULT_ROUTER_ENDPOINT
 
 __all__ = [
     "DEFAULT_ROUTER_ENDPOINT",
     "LEASE_MS",
     "zenoh_config",
+    "check_config_file",
     "open_session",
     "ONE_THREAD_RUNTIME",
     "relocate_security_files",
@@ -62,6 +65,30 @@ LEASE_MS = 2000
 #: router, which has a link per process, keeps Zenoh's default.
 ONE_THREAD_RUNTIME = ("(rx: (handover: app), tx: (handover: app), acc: (handover: app), "
                       "net: (handover: app))")
+
+
+def _zenoh_reason(exc: Exception) -> str:
+    """Zenoh's message on one line, without the Rust source location it ends with."""
+    text = " ".join(str(exc).split())
+    return re.sub(r" at /\S+\.rs:\d+\.?$", "", text)
+
+
+def check_config_file(path: str, source: str = "command line") -> zenoh.Config:
+    """The Zenoh configuration in ``path``, as Zenoh parses it.
+
+    Raises
+    ------
+    ConfigError
+        If the file is missing, unreadable or not a configuration Zenoh accepts; one line
+        naming ``[runtime] zenoh_config`` and Zenoh's reason (never "is the port in use?"
+        later, when a router started from it dies).
+    """
+    try:
+        return zenoh.Config.from_file(path)
+    except Exception as exc:  # zenoh.ZError, for every kind of bad file
+        raise ConfigError(f"{source}: [runtime] zenoh_config (or --zenoh-config): {path}: "
+                          f"Zenoh cannot use it: {_zenoh_reason(exc)}; fix the file or leave "
+                          "it out for the defaults") from None
 
 
 def zenoh_config(
@@ -96,7 +123,7 @@ def zenoh_config(
     """
     if mode not in ("client", "peer", "router"):
         raise ValueError(f"zenoh mode must be client, peer or router, got {mode!r}")
-    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    conf = check_config_file(config_file) if config_file else zenoh.Config()
     if config_file:
         relocate_security_files(conf, config_file)
     conf.insert_json5("mode", json.dumps(mode))

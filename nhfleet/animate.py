@@ -11,6 +11,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from nhfleet.net.config import flags
+
 __all__ = ["DEFAULT_NAME", "add_arguments", "run"]
 
 #: File name of the animation in the run directory when ``--out`` is not given.
@@ -20,14 +22,16 @@ DEFAULT_NAME = "animation.gif"
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``nhfleet animate``."""
     p.add_argument("run_dir", help="directory with trajectory.npz and summary.json")
-    p.add_argument("--out", default=None, metavar="FILE",
+    p.add_argument("--out", default=None, metavar="FILE", type=flags.out_file(".gif", ".mp4"),
                    help=f"a .gif (Pillow) or .mp4 (ffmpeg) file (default: DIR/{DEFAULT_NAME})")
-    p.add_argument("--fps", type=float, default=10.0, help="frames per second (default 10)")
-    p.add_argument("--speed", type=float, default=None, metavar="S",
+    p.add_argument("--fps", type=flags.real(0.1, 120.0), default=10.0,
+                   help="frames per second (default 10)")
+    p.add_argument("--speed", type=flags.positive, default=None, metavar="S",
                    help="simulated seconds per video second (default: the run in about 12 s)")
-    p.add_argument("--trail", type=float, default=None, metavar="SECONDS",
+    p.add_argument("--trail", type=flags.positive, default=None, metavar="SECONDS",
                    help="length of the trails in simulated seconds (default: the whole past)")
-    p.add_argument("--dpi", type=float, default=80.0, help="resolution (default 80: 480 px)")
+    p.add_argument("--dpi", type=flags.real(10.0, 1200.0), default=80.0,
+                   help="resolution (default 80: 480 px)")
 
 
 def default_speed(duration_s: float) -> float:

@@ -52,6 +52,7 @@ from typing import Any
 
 import numpy as np
 
+from nhfleet.net.config import flags
 from nhfleet.net.config.runtime import load_runtime
 from nhfleet.net.config.scenario import load_scenario
 from nhfleet.net.lockstep import simulate_lockstep
@@ -384,13 +385,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("configs", nargs="*", default=None,
                    help="only the plant section, on these scenario files")
     p.add_argument("--quick", action="store_true", help="a reduced run of every section")
-    p.add_argument("--json", default=None, metavar="FILE", help="write every figure as JSON")
+    p.add_argument("--json", default=None, metavar="FILE", type=flags.out_file(),
+                   help="write every figure as JSON")
     p.add_argument("--sections", default=",".join(SECTIONS),
                    help=f"comma-separated subset of {','.join(SECTIONS)}")
-    p.add_argument("--sizes", default=None, help="realtime sweep, e.g. 4,16,100")
-    p.add_argument("--duration", type=float, default=None,
+    p.add_argument("--sizes", default=None, type=flags.int_list(2),
+                   help="realtime sweep, e.g. 4,16,100")
+    p.add_argument("--duration", type=flags.positive, default=None,
                    help="simulated seconds of each realtime run (default 60, quick 5)")
-    p.add_argument("--lockstep-n", type=int, default=None,
+    p.add_argument("--lockstep-n", type=flags.integer(2), default=None,
                    help="robots of the large lockstep fleet (default 100, quick 16)")
 
 
@@ -403,8 +406,7 @@ def run(args: argparse.Namespace) -> int:
     if args.configs:
         run_bench(args.configs)
         return 0
-    sizes = [int(x) for x in args.sizes.split(",")] if args.sizes else None
-    doc = run_all(args.quick, sections, sizes, args.duration, args.lockstep_n)
+    doc = run_all(args.quick, sections, args.sizes, args.duration, args.lockstep_n)
     if args.json:
         Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")
         print(f"wrote {args.json}")

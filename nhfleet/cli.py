@@ -2,18 +2,24 @@
 
 Only the chosen command's module is imported (figures pull in matplotlib, the runtime pulls
 in Zenoh), so ``nhfleet --help`` and every other command stay fast.
+
+Whatever goes wrong is one line on stderr, never a traceback: a bad flag (exit 2, from
+:class:`~nhfleet.net.config.flags.OneLineParser`), a bad configuration or run file (2), a
+path that cannot be read or written (2; a full disk 1), a session Zenoh refuses (1), a
+Ctrl-C at any moment, while the command's modules are still being imported too (130).
 """
 
 from __future__ import annotations
 
-import argparse
+import errno
 import sys
 from collections.abc import Sequence
 
-from nhfleet.agents.errors import ConfigError, SingularStateError
+from nhfleet.agents.errors import NhfleetError, SingularStateError
 from nhfleet.commands import COMMANDS
+from nhfleet.net.config.flags import OneLineParser
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "os_error_line"]
 
 
 def _chosen_command(argv: Sequence[str] | None) -> str | None:
@@ -21,9 +27,9 @@ def _chosen_command(argv: Sequence[str] | None) -> str | None:
     return next((a for a in args if not a.startswith("-")), None)
 
 
-def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+def build_parser(argv: Sequence[str] | None = None) -> OneLineParser:
     """The argument parser of ``nhfleet`` (``argv`` selects which sub-command to build)."""
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="nhfleet",
         description="Distributed cooperative control of type (1,2) nonholonomic robots.",
     )
@@ -38,23 +44,50 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def os_error_line(exc: OSError) -> str:
+    """An OSError as one line naming the path: ``<path>: <reason>``."""
+    reason = exc.strerror or str(exc)
+    names = [str(n) for n in (exc.filename, exc.filename2) if n is not None]
+    return f"{' -> '.join(names)}: {reason}" if names else reason
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``nhfleet`` console script."""
-    args = build_parser(argv).parse_args(argv)
+    prog = "nhfleet"
     try:
+        try:
+            args = build_parser(argv).parse_args(argv)
+        except SystemExit as exc:  # --help, or a bad flag (said in one line): its status
+            return exc.code if isinstance(exc.code, int) else 2
+        prog = f"nhfleet {args.command}"
         return int(args.func(args) or 0)
-    except ConfigError as exc:
-        print(f"nhfleet: config error: {exc}", file=sys.stderr)
-        return 2
+    except KeyboardInterrupt:  # also while numpy, Zenoh or matplotlib are being imported
+        return 130
     except SingularStateError as exc:
-        print(f"nhfleet: singular state: {exc}", file=sys.stderr)
+        print(f"{prog}: singular state: {exc}", file=sys.stderr)
         return 3
+    except NhfleetError as exc:  # ConfigError, RunFileError: the message names the fix
+        kind = "config error" if type(exc).__name__ == "ConfigError" else "error"
+        print(f"{prog}: {kind}: {exc}", file=sys.stderr)
+        return 2
     except FileNotFoundError as exc:
         what = f"{exc.filename}: no such file" if exc.filename else str(exc)
-        print(f"nhfleet: {what}", file=sys.stderr)
+        print(f"{prog}: {what}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        return 130
+    except OSError as exc:  # a directory for a file, no permission, a full disk
+        print(f"{prog}: {os_error_line(exc)}", file=sys.stderr)
+        return 1 if exc.errno in _DISK_ERRNOS else 2
+    except Exception as exc:
+        # a session Zenoh refuses (no router, wrong credentials) is one line naming it
+        if type(exc).__name__ != "ZError":
+            raise
+        print(f"{prog}: Zenoh refused the session: {' '.join(str(exc).split())} (is the "
+              "router running? check --connect and --secure)", file=sys.stderr)
+        return 1
+
+
+#: Errors of the disk itself rather than of the path given (exit status 1, not 2).
+_DISK_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EIO)
 
 
 if __name__ == "__main__":

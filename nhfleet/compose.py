@@ -63,6 +63,7 @@ from typing import Any
 
 from nhfleet.agents.errors import ConfigError
 from nhfleet.commands import FLEET, parse_robots
+from nhfleet.net.config import flags
 from nhfleet.net.config.bridge import load_bridges
 from nhfleet.net.config.runtime import (
     add_run_arguments,
@@ -363,7 +364,8 @@ def _prepare_run_dir(run_dir: Path, user: str | None) -> None:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``nhfleet compose``."""
     add_run_arguments(parser)
-    parser.add_argument("--out", required=True, metavar="FILE", help="Compose file to write")
+    parser.add_argument("--out", required=True, metavar="FILE", type=flags.out_file(),
+                        help="Compose file to write")
     parser.add_argument("--image", default="nhfleet:latest",
                         help="image built from docker/Dockerfile (default nhfleet:latest)")
     parser.add_argument("--services", default="router,emulator,recorder,agents",
@@ -371,7 +373,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(split a fleet across hosts)")
     parser.add_argument("--robots", default=None,
                         help="the agents this file runs, e.g. 1-50 (default: all)")
-    parser.add_argument("--run-dir", default=None, metavar="DIR",
+    parser.add_argument("--run-dir", default=None, metavar="DIR", type=flags.out_dir,
                         help="where the recorder writes the run (default "
                         "runs/<scenario>-<clock>-<stamp> beside the file)")
     parser.add_argument("--project", default=None,
@@ -382,7 +384,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "else none)")
     parser.add_argument("--no-sched-fifo", action="store_true",
                         help="realtime: run the emulator as non-root too, without SCHED_FIFO")
-    parser.add_argument("--cpu-rt-runtime", type=int, default=None, metavar="US",
+    parser.add_argument("--cpu-rt-runtime", type=flags.integer(1, 1_000_000), default=None,
+                        metavar="US",
                         help="realtime: the emulator's real-time budget per second (µs), "
                         "for SCHED_FIFO on cgroup-v1 hosts; dockerd needs --cpu-rt-runtime")
     parser.add_argument("--no-build", action="store_true",

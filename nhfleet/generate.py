@@ -69,6 +69,10 @@ from numpy.typing import NDArray
 from nhfleet.agents.chained import Transform, singular_margins, z_to_q
 from nhfleet.agents.errors import ConfigError
 from nhfleet.agents.law import EQUATIONS
+from nhfleet.net.config import flags
+from nhfleet.net.config.preflight import check_run
+from nhfleet.net.config.runtime import RuntimeConfig, load_runtime
+from nhfleet.net.config.sizes import nearest_whole, whole_periods
 
 __all__ = ["GRAPHS", "FORMATIONS", "LAWS", "DENSE_MAX", "COMPLETE_MAX", "MIN_MARGIN",
            "MAX_SAMPLES", "PIN_EVERY", "PIN_GAIN", "GenerateError", "output_step",
@@ -325,6 +329,11 @@ def _build(
         raise GenerateError(f"--graph must be one of {', '.join(GRAPHS)}, got {graph!r}")
     if not (math.isfinite(duration) and duration > 0):
         raise GenerateError(f"--duration must be a positive number of seconds, got {duration}")
+    period = RuntimeConfig().period_s  # what `nhfleet run` will divide the duration by
+    if whole_periods(duration, period) is None:
+        raise GenerateError(f"--duration {duration:g} s is not a whole number of control "
+                            f"periods of {period:g} s (the default [runtime] period_s): use "
+                            f"{nearest_whole(duration, period)}")
     if isinstance(seed, bool) or int(seed) != seed or seed < 0:
         raise GenerateError(f"--seed must be an integer >= 0, got {seed!r}")
     spec = EQUATIONS[law]
@@ -439,6 +448,10 @@ def _check(data: dict[str, Any]) -> None:
         sc = parse_scenario(data, source="<generated>")
     except ConfigError as exc:  # pragma: no cover - a generator bug, not a user error
         raise GenerateError(f"the generated scenario does not load: {exc}") from None
+    try:  # what `nhfleet check` and `nhfleet run` read besides: sizes, whole periods
+        check_run(sc, load_runtime(sc, check_files=False))
+    except ConfigError as exc:
+        raise GenerateError(str(exc).replace("<generated>: ", "")) from None
     problems = sc.violations()
     if problems:  # pragma: no cover
         raise GenerateError("the generated scenario breaks its theorem: " + "; ".join(problems))
@@ -548,22 +561,24 @@ def generate(robots: int, graph: str = "ring", **kwargs: Any) -> str:
 # ---------------------------------------------------------------------------- command line
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``nhfleet scenario``."""
-    p.add_argument("--robots", type=int, required=True, metavar="N", help="number of robots")
+    p.add_argument("--robots", type=flags.integer(2), required=True, metavar="N",
+                   help="number of robots")
     p.add_argument("--graph", choices=GRAPHS, required=True, help="graph kind")
-    p.add_argument("--degree", type=int, default=None, metavar="D",
+    p.add_argument("--degree", type=flags.integer(1), default=None, metavar="D",
                    help=f"mean in-degree of random / ring-chords (default {DEFAULT_DEGREE})")
-    p.add_argument("--seed", type=int, default=0, metavar="S",
+    p.add_argument("--seed", type=flags.integer(0), default=0, metavar="S",
                    help="seed of the graph and the initial state (default 0)")
     p.add_argument("--law", type=int, choices=LAWS, default=22,
                    help="the paper's law: 17, 22 (Assumption 1), 27, 31 (Assumption 2)")
-    p.add_argument("--delay", type=float, default=None, metavar="T",
+    p.add_argument("--delay", type=flags.positive, default=None, metavar="T",
                    help="common communication delay, s (laws 27 and 31 only)")
     p.add_argument("--formation", choices=FORMATIONS, default=None,
                    help="formation offsets (Section 4)")
-    p.add_argument("--duration", type=float, default=30.0, metavar="S",
+    p.add_argument("--duration", type=flags.positive, default=30.0, metavar="S",
                    help="simulated time, s (default 30)")
     p.add_argument("--name", default=None, help="scenario name (default from the options)")
-    p.add_argument("--out", required=True, metavar="FILE", help="TOML file to write")
+    p.add_argument("--out", required=True, metavar="FILE", type=flags.out_file(".toml"),
+                   help="TOML file to write")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from nhfleet.net.config import flags
 from nhfleet.recorder import DB_NAME, Recording
 
 __all__ = ["add_arguments", "run", "recover"]
@@ -69,7 +70,7 @@ def recover(run_dir: str | Path, out_dir: str | Path | None = None) -> dict[str,
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``nhfleet recover``."""
     parser.add_argument("dir", metavar="DIR", help=f"run directory holding {DB_NAME}")
-    parser.add_argument("--out", default=None, metavar="DIR",
+    parser.add_argument("--out", default=None, metavar="DIR", type=flags.out_dir,
                         help="write trajectory.npz and summary.json there (default: DIR)")
 
 

@@ -55,6 +55,7 @@ from nhfleet.agents.law import Law
 from nhfleet.agents.plant_integrator import DEFAULT_DELTA, ChartSegment, PlantState, integrate_plant
 from nhfleet.blas import one_blas_thread
 from nhfleet.dde_history import History, StepHistory, step_of
+from nhfleet.net.config import flags
 from nhfleet.net.config.scenario import Scenario, load_scenario, warn_unproven
 
 __all__ = ["Model", "CouplingMode", "ReferenceResult", "solve_reference", "breakpoints",
@@ -399,11 +400,11 @@ def _solve_plant(scenario: Scenario, coupling: _Coupling, grid: Array, cuts: lis
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``nhfleet reference``."""
     p.add_argument("config", help="scenario TOML file")
-    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--out", required=True, type=flags.out_dir, help="output directory")
     p.add_argument("--model", choices=("z", "plant"), default="z",
                    help="integrate the transformed system (4) or the real plants (2)")
-    p.add_argument("--rtol", type=float, default=1e-11, help="relative tolerance")
-    p.add_argument("--atol", type=float, default=1e-12, help="absolute tolerance")
+    p.add_argument("--rtol", type=flags.positive, default=1e-11, help="relative tolerance")
+    p.add_argument("--atol", type=flags.positive, default=1e-12, help="absolute tolerance")
     p.add_argument("--allow-unproven", action="store_true",
                    help="run even if the graph or gains break the law's theorem")
 

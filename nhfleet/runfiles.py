@@ -43,6 +43,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nhfleet.agents.chained import singular_margins
+from nhfleet.agents.errors import RunFileError
 from nhfleet.agents.law import consensus_components
 from nhfleet.net.config.scenario import Scenario
 
@@ -227,6 +228,8 @@ def read_summary(run_dir: str | Path) -> dict[str, Any]:
 _FLOAT_KEYS = ("z", "q", "nu", "u", "margin", "publish_wall_s")
 #: Per-sample flags of a networked run, kept as recorded (bool).
 _FLAG_KEYS = ("received", "saturated")
+#: The last dimension of the per-robot state and input arrays.
+_WIDTHS = {"z": 5, "q": 5, "u": 3, "nu": 3}
 #: Every array :class:`RunData` names; any other array of the file goes to ``extra``.
 _NAMED_KEYS = ("t", *_FLOAT_KEYS, *_FLAG_KEYS, "robots")
 
@@ -360,13 +363,13 @@ def _load_arrays(npz: Path) -> dict[str, NDArray[Any]]:
     try:
         data = np.load(npz, allow_pickle=False)
         if not isinstance(data, np.lib.npyio.NpzFile):  # a bare .npy under the npz's name
-            raise ValueError("a single array, not an archive of named arrays")
+            raise RunFileError("a single array, not an archive of named arrays")
         with data:
             return {k: np.asarray(data[k]) for k in data.files}
     except (ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
         # numpy's own message ("contains pickled data", "not a zip file") does not say
         # which file; a directory passed by mistake must be named
-        raise ValueError(f"{npz}: not a readable .npz archive ({exc})") from exc
+        raise RunFileError(f"{npz}: not a readable .npz archive ({exc})") from exc
 
 
 def _load_summary(run: Path) -> tuple[dict[str, Any], list[str]]:
@@ -410,7 +413,7 @@ def load_run(run_dir: str | Path) -> RunData:
         raise FileNotFoundError(f"{npz}: no trajectory; is {run} a run directory?")
     arrays = _load_arrays(npz)
     if "t" not in arrays:
-        raise ValueError(f"{npz} has no time array 't'")
+        raise RunFileError(f"{npz} has no time array 't'")
     named: dict[str, Any] = {}
     for key in ("t", *_FLOAT_KEYS):
         if key not in arrays:
@@ -418,17 +421,21 @@ def load_run(run_dir: str | Path) -> RunData:
         try:
             named[key] = np.asarray(arrays[key], dtype=float)
         except (TypeError, ValueError) as exc:
-            raise ValueError(f"{npz}: array '{key}' is not numeric ({exc})") from exc
+            raise RunFileError(f"{npz}: array '{key}' is not numeric ({exc})") from exc
     t = named["t"]
-    if t.ndim != 1:
-        raise ValueError(f"{npz}: time array 't' has shape {t.shape}, expected (T,)")
+    if t.ndim != 1 or t.size == 0:
+        raise RunFileError(f"{npz}: time array 't' has shape {t.shape}, expected (T,) with "
+                           "T >= 1 samples")
     for key in (*_FLOAT_KEYS, *_FLAG_KEYS):
         if key in arrays:
             a = named.setdefault(key, arrays[key])
             # one row per sample: anything else would fail deep inside a figure instead
-            if a.ndim < 2 or a.shape[0] != t.size:
-                raise ValueError(f"{npz}: array '{key}' has shape {a.shape}, expected "
-                                 f"({t.size}, N, ...) to match 't'")
+            width = _WIDTHS.get(key)
+            if a.ndim < 2 or a.shape[0] != t.size or (
+                    width is not None and (a.ndim != 3 or a.shape[2] != width)):
+                shown = f"({t.size}, N, {width})" if width else f"({t.size}, N, ...)"
+                raise RunFileError(f"{npz}: array '{key}' has shape {a.shape}, expected "
+                                   f"{shown} to match 't'")
     if "robots" in arrays:
         named["robots"] = arrays["robots"]
     summary, notes = _load_summary(run)

@@ -40,6 +40,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from nhfleet.net.config import flags
 from nhfleet.net.config.runtime import (
     CA_CERTIFICATE,
     DEFAULT_ROUTER_ENDPOINT,
@@ -475,7 +476,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="init: write a CA, certificates, credentials, access rules and "
                         "one Zenoh configuration per identity")
     parser.add_argument("config", help="scenario TOML file (its robots and key prefix)")
-    parser.add_argument("--out", default=None, metavar="DIR",
+    parser.add_argument("--out", default=None, metavar="DIR", type=flags.out_dir,
                         help="directory to write (default: the scenario's [runtime] "
                         "security_dir)")
     parser.add_argument("--prefix", default=None,
@@ -483,7 +484,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", action="append", default=[], metavar="NAME",
                         help="another host name or IP address of the router for the "
                         "certificates (repeatable; localhost and 127.0.0.1 are always in)")
-    parser.add_argument("--days", type=int, default=365,
+    parser.add_argument("--days", type=flags.integer(1, 36500), default=365,
                         help="validity of the certificates, days (default 365)")
     parser.add_argument("--force", action="store_true",
                         help="replace the security files of an existing directory")

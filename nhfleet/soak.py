@@ -26,6 +26,7 @@ from typing import Any
 import tomli_w
 
 from nhfleet.bench_fleet import _free_port
+from nhfleet.net.config import flags
 
 __all__ = ["add_arguments", "run", "soak_config", "process_table", "WARMUP_S"]
 
@@ -120,16 +121,19 @@ def process_table(start: dict[int, tuple[str, dict[str, float]]],
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``nhfleet soak``."""
     parser.add_argument("config", help="scenario TOML file")
-    parser.add_argument("--minutes", type=float, required=True, help="how long to run")
-    parser.add_argument("--out", default=None, metavar="DIR",
+    parser.add_argument("--minutes", type=flags.positive, required=True,
+                        help="how long to run")
+    parser.add_argument("--out", default=None, metavar="DIR", type=flags.out_dir,
                         help="run directory (default runs/soak-<name>)")
-    parser.add_argument("--loss", type=float, default=0.2, help="loss probability (0.2)")
-    parser.add_argument("--jitter", type=float, default=0.002, metavar="S",
+    parser.add_argument("--loss", type=flags.fraction, default=0.2,
+                        help="loss probability (0.2)")
+    parser.add_argument("--jitter", type=flags.nonneg, default=0.002, metavar="S",
                         help="delay jitter, s (0.002)")
-    parser.add_argument("--flaps", type=int, default=20, help="random link outages (20)")
-    parser.add_argument("--kill-every", type=float, default=30.0, metavar="S",
+    parser.add_argument("--flaps", type=flags.integer(0), default=20,
+                        help="random link outages (20)")
+    parser.add_argument("--kill-every", type=flags.nonneg, default=30.0, metavar="S",
                         help="kill -9 a random robot process every S seconds (0: never)")
-    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--seed", type=flags.integer(0), default=1)
 
 
 def run(args: argparse.Namespace) -> int:

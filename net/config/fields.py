@@ -14,9 +14,40 @@ from nhfleet.agents.errors import ConfigError
 from nhfleet.net.checks import is_real
 from numpy.typing import NDArray
 
-__all__ = ["Table", "config_error"]
+__all__ = ["Table", "config_error", "endpoint_problem", "ENDPOINT_PROTOCOLS"]
 
 Array = NDArray[np.float64]
+
+
+#: Zenoh's link protocols; those of the first set take ``host:port``.
+_HOST_PORT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+ENDPOINT_PROTOCOLS = (*_HOST_PORT_PROTOCOLS, "unixsock-stream", "unixpipe", "serial", "vsock")
+_ENDPOINT_EXAMPLE = "tcp/127.0.0.1:7447"
+
+
+def endpoint_problem(text: object) -> str | None:
+    """What is wrong with a Zenoh endpoint such as ``tcp/127.0.0.1:7447`` (None: nothing).
+
+    The protocol must be one Zenoh knows; an IP protocol's address is ``host:port`` with
+    the port in 1..65535 (an IPv6 host in brackets). Zenoh's ``#`` and ``?`` suffixes
+    (interface, options) are left to Zenoh.
+    """
+    if not isinstance(text, str):
+        return f"an endpoint is a string like '{_ENDPOINT_EXAMPLE}', got {text!r}"
+    proto, sep, address = text.partition("/")
+    if not sep or not address:
+        return f"{text!r} is not an endpoint: write protocol/address, e.g. '{_ENDPOINT_EXAMPLE}'"
+    if proto not in ENDPOINT_PROTOCOLS:
+        return f"{text!r}: unknown protocol {proto!r}; use one of {', '.join(ENDPOINT_PROTOCOLS)}"
+    if proto not in _HOST_PORT_PROTOCOLS:
+        return None
+    hostport = address.split("#", 1)[0].split("?", 1)[0]
+    host, colon, port = hostport.rpartition(":")
+    if not colon or not host or host in ("[]",) or ("]" in host) != host.startswith("["):
+        return f"{text!r}: the address must be host:port, e.g. '{_ENDPOINT_EXAMPLE}'"
+    if not (port.isdigit() and 1 <= int(port) <= 65535):
+        return f"{text!r}: the port must be a number in 1..65535, got {port!r}"
+    return None
 
 
 def config_error(source: str, where: str, msg: str) -> ConfigError:
@@ -168,8 +199,11 @@ class Table:
         v = self.data[key]
         if isinstance(v, str):
             v = [v]
-        if not isinstance(v, list) or not v or not all(isinstance(e, str) and "/" in e
-                                                       for e in v):
+        if not isinstance(v, list) or not v:
             raise self.error(key, "must be a list of Zenoh endpoints like "
-                             f"'tcp/127.0.0.1:7447', got {v!r}")
+                             f"'{_ENDPOINT_EXAMPLE}', got {v!r}")
+        for e in v:
+            problem = endpoint_problem(e)
+            if problem is not None:
+                raise self.error(key, problem)
         return tuple(v)

@@ -57,13 +57,16 @@ from typing import Any
 
 import numpy as np
 from nhfleet.agents.errors import ConfigError
+from nhfleet.net.config import flags
 from nhfleet.net.config.fields import Table, config_error
+from nhfleet.net.config.preflight import check_run
 from nhfleet.net.config.scenario import (
     KNOWN_TABLES,
     Scenario,
     load_scenario,
     resolve_scenario_path,
 )
+from nhfleet.net.config.sizes import whole_periods
 
 __all__ = [
     "DEFAULT_ROUTER_ENDPOINT",
@@ -309,8 +312,8 @@ class RuntimeConfig:
 
     def steps(self, duration: float) -> int:
         """Number of control periods in ``duration`` (which must be a whole number of them)."""
-        k = round(duration / self.period_s)
-        if k < 1 or abs(k * self.period_s - duration) > 1e-9 * max(1.0, duration):
+        k = whole_periods(duration, self.period_s)
+        if k is None:
             raise ConfigError(
                 f"[runtime] period_s: the duration {duration} s is not a whole number of "
                 f"control periods of {self.period_s} s"
@@ -530,16 +533,17 @@ def add_run_arguments(parser: argparse.ArgumentParser, *, config: bool = True) -
         parser.add_argument("config", help="scenario TOML file")
     parser.add_argument("--clock", choices=CLOCKS, default=None,
                         help="lockstep (deterministic, default) or realtime (wall clock)")
-    parser.add_argument("--time-scale", type=float, default=None,
+    parser.add_argument("--time-scale", type=flags.positive, default=None,
                         help="realtime: simulated seconds per wall-clock second")
     parser.add_argument("--hold", choices=HOLDS, default=None,
                         help="zoh: hold values and input; foh: extrapolate neighbours (default)")
-    parser.add_argument("--period", type=float, default=None, metavar="SECONDS",
+    parser.add_argument("--period", type=flags.positive, default=None, metavar="SECONDS",
                         help="control period, s (default 0.02)")
-    parser.add_argument("--duration", type=float, default=None, metavar="SECONDS",
+    parser.add_argument("--duration", type=flags.positive, default=None, metavar="SECONDS",
                         help="run for this long instead of the scenario's duration_s")
     parser.add_argument("--prefix", default=None, help="key prefix of this fleet")
     parser.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                        type=flags.endpoint,
                         help="Zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447")
     parser.add_argument("--zenoh-config", default=None, metavar="FILE",
                         help="Zenoh JSON5 configuration to start from (TLS, auth, ...)")
@@ -565,7 +569,8 @@ def resolve_run(args: argparse.Namespace) -> tuple[Scenario, RuntimeConfig]:
         listen=getattr(args, "listen", None),
         security_dir=None if secure is None else str(Path(secure).resolve()),
     )
-    rc.steps(scenario.duration)
+    check_run(scenario, rc, duration_flag=args.duration is not None,
+              period_flag=args.period is not None)
     if rc.security_dir is not None:
         rc = secure_runtime(replace(rc, security_dir=str(Path(rc.security_dir).resolve())),
                             scenario, process_identity(args))

@@ -54,6 +54,7 @@ from nhfleet.agents.errors import AssumptionError, ConfigError, SingularStateErr
 from nhfleet.agents.law import EQUATIONS, PARAMETERS, Law
 from nhfleet.net.config.bridge import BRIDGE_KEYS, parse_bridges
 from nhfleet.net.config.fields import Table, config_error
+from nhfleet.net.config.sizes import require_fits
 from nhfleet.net.graph import NUMPY_LIMIT
 from numpy.typing import NDArray
 
@@ -192,6 +193,9 @@ def _adjacency(graph: Table) -> tuple[Any, Array | None]:
         A = graph.matrix("adjacency_per_s", (None, None))
         if A.ndim != 2 or A.shape[0] != A.shape[1]:
             raise graph.error("adjacency_per_s", f"must be square N x N, got {A.shape}")
+        if "robots" in graph and graph.integer("robots", lo=2) != A.shape[0]:
+            raise graph.error("robots", f"adjacency_per_s is {A.shape[0]} x {A.shape[0]}: "
+                              f"give robots = {A.shape[0]}, or leave robots out")
         return A, None
     n = graph.integer("robots", lo=2)
     E = graph.matrix("edges", (None, 3))
@@ -309,6 +313,9 @@ def parse_scenario(
 
     A, edge_list = _adjacency(table("graph"))
     n = A.shape[0]
+    # the reference's time grid, before anything allocates it (or rounds 1e308 / dt)
+    require_fits(duration, output_dt, n, where=f"{source}: {sc.where('duration_s')}",
+                 step_name="output_dt_s", what="output samples")
     parse_bridges(data.get("bridge"), source, n)  # [[bridge]] tables, refused on load
 
     if "equation" not in law_t:
@@ -423,9 +430,17 @@ def load_scenario(path: str | Path, *, allow_unproven: bool = False) -> Scenario
     """
     path = resolve_scenario_path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such scenario file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a directory; give a scenario TOML file, e.g. "
+                          "configs/paper-case1-eq22.toml") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a text file (byte {exc.start} is not UTF-8); a "
+                          "scenario is TOML text") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read it ({exc.strerror or exc})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     return parse_scenario(data, str(path), allow_unproven=allow_unproven)

@@ -18,6 +18,9 @@ from typing import Any
 
 import numpy as np
 
+from nhfleet.agents.errors import RunFileError
+from nhfleet.net.config import flags
+
 __all__ = ["export_mcap", "add_arguments", "run"]
 
 
@@ -46,7 +49,7 @@ def export_mcap(run_dir: str | Path, out: str | Path, every: int = 1) -> dict[st
 
     run = load_run(run_dir)
     if run.q is None:
-        raise ValueError(f"{run.trajectory_file} has no q: no poses to export")
+        raise RunFileError(f"{run.trajectory_file} has no q: no poses to export")
     if every < 1:
         raise ValueError("--every must be >= 1")
     out = Path(out)
@@ -111,8 +114,9 @@ def export_mcap(run_dir: str | Path, out: str | Path, every: int = 1) -> dict[st
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``nhfleet export``."""
     p.add_argument("run_dir", help="directory with trajectory.npz and summary.json")
-    p.add_argument("--mcap", required=True, metavar="FILE", help="the MCAP file to write")
-    p.add_argument("--every", type=int, default=1, metavar="K",
+    p.add_argument("--mcap", required=True, metavar="FILE", type=flags.out_file(".mcap"),
+                   help="the MCAP file to write")
+    p.add_argument("--every", type=flags.integer(1), default=1, metavar="K",
                    help="export every K-th sample (default 1: all)")
 
 

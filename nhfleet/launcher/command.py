@@ -29,6 +29,7 @@ from nhfleet.launcher.supervise import (
     watch,
     watch_part,
 )
+from nhfleet.net.config import flags
 from nhfleet.net.config.runtime import DEFAULT_ROUTER_ENDPOINT, add_run_arguments, resolve_run
 from nhfleet.net.config.scenario import warn_unproven
 from nhfleet.net.lifecycle import process_main, set_process_title
@@ -43,15 +44,17 @@ __all__ = ["add_arguments", "run", "run_split", "main"]
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``nhfleet run``."""
     add_run_arguments(parser)
-    parser.add_argument("--out", required=True, metavar="DIR", help="run directory to write")
+    parser.add_argument("--out", required=True, metavar="DIR", type=flags.out_dir,
+                        help="run directory to write")
     parser.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                        type=flags.endpoint,
                         help="where the embedded router listens (default: [runtime] listen, "
                         f"else {DEFAULT_ROUTER_ENDPOINT})")
     parser.add_argument("--no-router", action="store_true",
                         help="start no router: connect every process to --connect")
     parser.add_argument("--quiet", action="store_true",
                         help="no progress lines and no live view")
-    parser.add_argument("--foxglove", nargs="?", type=int, const=8765, default=None,
+    parser.add_argument("--foxglove", nargs="?", type=flags.port, const=8765, default=None,
                         metavar="PORT", help="stream the fleet live over the Foxglove "
                         "WebSocket protocol on 127.0.0.1:PORT (default 8765)")
     parser.add_argument("--restart", action="store_true",
@@ -59,7 +62,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         f"{MAX_RESTARTS} times each); it resumes from its last state. The "
                         "emulator and the recorder are restarted too and carry on the "
                         "running fleet (the recorder from its journal)")
-    parser.add_argument("--progress-interval", type=float, default=1.0, metavar="SECONDS",
+    parser.add_argument("--progress-interval", type=flags.positive, default=1.0,
+                        metavar="SECONDS",
                         help="wall seconds between progress lines")
     # a split fleet: this host runs part of it and joins the rest (nhfleet.split)
     parser.add_argument("--only", default=None, metavar="ROLES",
@@ -69,6 +73,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="run only these robots' agents here, e.g. 1-50 or 1-3,7 "
                         "(alone: --only agents)")
     parser.add_argument("--mesh", action="append", default=None, metavar="ENDPOINT",
+                        type=flags.endpoint,
                         help="the router started here also connects to this router "
                         "(repeatable): one router per site, meshed")
 

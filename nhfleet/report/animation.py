@@ -31,6 +31,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Polygon
 from numpy.typing import NDArray
 
+from nhfleet.agents.errors import RunFileError
 from nhfleet.foxglove.scene import links_of, outages_of
 from nhfleet.report.figures import robot_colors
 from nhfleet.report.markdown import title
@@ -135,7 +136,7 @@ class FleetAnimation:
     def __init__(self, run: RunData, fps: float = 10.0, speed: float = 2.0,
                  size_in: float = 6.0, trail_s: float | None = None) -> None:
         if run.q is None:
-            raise ValueError(f"{run.trajectory_file} has no q: nothing to animate")
+            raise RunFileError(f"{run.trajectory_file} has no q: nothing to animate")
         self.run = run
         self.q = run.q
         self.times = frame_times(run.t, fps, speed)

@@ -15,6 +15,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from nhfleet.agents.errors import RunFileError
+from nhfleet.net.config import flags
 from nhfleet.report.markdown import delay_text, fmt, span, table
 from nhfleet.report.styles import RUN_STYLES
 from nhfleet.runfiles import RunData, load_run
@@ -35,7 +37,7 @@ def _load_compared(path: Path, label: str) -> _Compared:
     run = load_run(path)
     z = run.z
     if z is None or z.ndim != 3 or z.shape[-1] != 5:
-        raise ValueError(f"{run.trajectory_file}: no z array of shape (T, N, 5) to compare")
+        raise RunFileError(f"{run.trajectory_file}: no z array of shape (T, N, 5) to compare")
     # only z is drawn: gaps in q or nu do not concern this comparison
     return _Compared(label, run, (*run.notes, *run.nonfinite_notes(("z",))))
 
@@ -168,7 +170,7 @@ def add_compare_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("run_dirs", nargs="+", help="run directories (trajectory.npz, summary.json)")
     p.add_argument("--labels", nargs="+", default=None,
                    help="legend label of each run (default: the directory names)")
-    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--out", required=True, type=flags.out_dir, help="output directory")
     p.add_argument("--title", default=None, help="figure title (default: the labels)")
     p.add_argument("--stem", default="compare", help="prefix of the written files")
 

@@ -36,6 +36,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from numpy.typing import NDArray
 
+from nhfleet.agents.errors import RunFileError
 from nhfleet.report.markdown import fmt, is_number, title
 from nhfleet.report.styles import RUN_STYLES
 from nhfleet.runfiles import RunData
@@ -85,7 +86,7 @@ def _save(fig: Figure, path: Path) -> None:
 def save_z_profiles(run: RunData, path: Path) -> None:
     """Draw ``z_profiles.png`` of ``run`` (which must hold ``z``) into ``path``."""
     if run.z is None:
-        raise ValueError(f"{run.trajectory_file} has no z to draw")
+        raise RunFileError(f"{run.trajectory_file} has no z to draw")
     colors = robot_colors(run.n)
     fig = Figure(figsize=(7.0, 9.0), layout="constrained")
     axes = fig.subplots(5, 1, sharex=True)
@@ -110,7 +111,7 @@ def save_paths(run: RunData, path: Path) -> None:
     """Draw ``paths.png`` of ``run`` (which must hold ``q``) into ``path``."""
     q = run.q
     if q is None:
-        raise ValueError(f"{run.trajectory_file} has no q to draw")
+        raise RunFileError(f"{run.trajectory_file} has no q to draw")
     colors = robot_colors(run.n)
     offsets = run.offsets
     finite = np.isfinite(q[..., :3]).all(axis=-1)  # (T, N)

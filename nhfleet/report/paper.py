@@ -15,6 +15,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from nhfleet.net.config import flags
 from nhfleet.report.compare import write_comparison
 from nhfleet.report.markdown import span, table
 from nhfleet.report.single import write_report
@@ -168,7 +169,7 @@ def _paper_index(
 
 def add_paper_arguments(p: argparse.ArgumentParser) -> None:
     """CLI arguments of ``nhfleet paper``."""
-    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--out", required=True, type=flags.out_dir, help="output directory")
     p.add_argument("--model", choices=("z", "plant"), default="z",
                    help="integrate the transformed system (4), as the paper, or the plants (2)")
     p.add_argument("--configs", default=None,
