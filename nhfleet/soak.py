@@ -150,7 +150,7 @@ def run(args: argparse.Namespace) -> int:
     load_scenario(cfg)  # what was written must load
     port, prefix = _free_port(), f"nhsoak/{uuid.uuid4().hex[:8]}"
     cmd = [sys.executable, "-m", "nhfleet", "run", str(cfg), "--out", str(out / "run"),
-           "--listen", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--restart",
+           "--listen", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--restart", "--force",
            "--progress-interval", "30"]
     rng = random.Random(args.seed)
     t0 = time.time()

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from nhfleet.agents.errors import ConfigError
+from nhfleet.launcher.outdir import prepare_out, recording_bytes
 from nhfleet.launcher.plan import RunPlan, plan_run
 from nhfleet.launcher.progress import Progress, quiet, report_run, say_line
 from nhfleet.launcher.supervise import (
@@ -30,13 +31,17 @@ from nhfleet.launcher.supervise import (
     watch_part,
 )
 from nhfleet.net.config import flags
-from nhfleet.net.config.runtime import DEFAULT_ROUTER_ENDPOINT, add_run_arguments, resolve_run
-from nhfleet.net.config.scenario import warn_unproven
+from nhfleet.net.config.runtime import (
+    DEFAULT_ROUTER_ENDPOINT,
+    RuntimeConfig,
+    add_run_arguments,
+    resolve_run,
+)
+from nhfleet.net.config.scenario import Scenario, warn_unproven
 from nhfleet.net.lifecycle import process_main, set_process_title
 from nhfleet.net.scheduling import yield_cpu
-from nhfleet.net.session import zenoh_config
+from nhfleet.net.session import check_config_file, zenoh_config
 from nhfleet.net.wire import Keys
-from nhfleet.runfiles import RECORDING_DB
 
 __all__ = ["add_arguments", "run", "run_split", "main"]
 
@@ -50,6 +55,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         type=flags.endpoint,
                         help="where the embedded router listens (default: [runtime] listen, "
                         f"else {DEFAULT_ROUTER_ENDPOINT})")
+    parser.add_argument("--force", action="store_true",
+                        help="clear --out first if it holds a run (else it is refused)")
     parser.add_argument("--no-router", action="store_true",
                         help="start no router: connect every process to --connect")
     parser.add_argument("--quiet", action="store_true",
@@ -78,11 +85,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(repeatable): one router per site, meshed")
 
 
-def _clear_stale(out: Path) -> None:
-    """An earlier run's files, its journal among them, must not pass for this run's."""
-    for stale in ("trajectory.npz", "summary.json", *(RECORDING_DB + s
-                                                      for s in ("", "-wal", "-shm"))):
-        (out / stale).unlink(missing_ok=True)
+def _prepare(args: argparse.Namespace, scenario: Scenario, rc: RuntimeConfig, out: Path,
+             records: bool) -> None:
+    """Everything checked before a process starts, beyond the configuration's own fields:
+    the Zenoh configuration file as Zenoh reads it, and the run directory (an earlier run's
+    refused unless --force, writable, room for the recording)."""
+    if rc.zenoh_config is not None:
+        check_config_file(rc.zenoh_config, scenario.source)
+    prepare_out(out, force=args.force, records=records,
+                need_bytes=recording_bytes(scenario.n, rc.steps(scenario.duration)))
 
 
 def _start_router(fleet: Fleet, plan: RunPlan, timeout: float) -> None:
@@ -109,8 +120,7 @@ def run(args: argparse.Namespace) -> int:
     warn_unproven(scenario, "nhfleet run")
     plan = plan_run(args, scenario, rc)
     out = plan.out
-    out.mkdir(parents=True, exist_ok=True)
-    _clear_stale(out)
+    _prepare(args, scenario, rc, out, records=True)
     set_process_title(plan.title)
     fleet = Fleet(out)
     say = quiet if args.quiet else say_line
@@ -199,9 +209,7 @@ def run_split(args: argparse.Namespace) -> int:
     if "emulator" in roles:
         warn_unproven(scenario, "nhfleet run")
     out = plan.out
-    out.mkdir(parents=True, exist_ok=True)
-    if "recorder" in roles:
-        _clear_stale(out)
+    _prepare(args, scenario, rc, out, records="recorder" in roles)
     fleet = Fleet(out)
     say = quiet if args.quiet else say_line
     wall0 = time.time()
