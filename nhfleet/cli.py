@@ -12,6 +12,7 @@ Ctrl-C at any moment, while the command's modules are still being imported too (
 from __future__ import annotations
 
 import errno
+import re
 import sys
 from collections.abc import Sequence
 
@@ -59,7 +60,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             args = build_parser(argv).parse_args(argv)
         except SystemExit as exc:  # --help, or a bad flag (said in one line): its status
             return exc.code if isinstance(exc.code, int) else 2
-        prog = f"nhfleet {args.command}"
+        prog = f"nhfleet {_chosen_command(argv)}"  # args.command may be a flag's value
         return int(args.func(args) or 0)
     except KeyboardInterrupt:  # also while numpy, Zenoh or matplotlib are being imported
         return 130
@@ -81,8 +82,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         # a session Zenoh refuses (no router, wrong credentials) is one line naming it
         if type(exc).__name__ != "ZError":
             raise
-        print(f"{prog}: Zenoh refused the session: {' '.join(str(exc).split())} (is the "
-              "router running? check --connect and --secure)", file=sys.stderr)
+        reason = re.sub(r" at /\S+\.rs:\d+\.?$", "", " ".join(str(exc).split()))
+        print(f"{prog}: Zenoh refused the session: {reason} (is the router running? check "
+              "--connect and --secure)", file=sys.stderr)
         return 1
 
 

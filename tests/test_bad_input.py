@@ -309,3 +309,41 @@ def test_run_out_without_room_for_the_recording(small_disk,
     line = refused(capsys, "run", CASE1, "--out", disk / "run", "--quiet", says="MiB free")
     assert "needs about" in line
     assert not (disk / "run" / "logs").exists()
+
+
+def test_recover_a_truncated_journal_leaves_no_files(tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    import sqlite3
+
+    d = tmp_path / "crashed"
+    d.mkdir()
+    db = sqlite3.connect(d / "recording.sqlite")
+    db.execute("PRAGMA journal_mode=WAL")
+    db.execute("CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT)")
+    db.executemany("INSERT INTO meta VALUES (?, ?)", [(f"k{i}", "x" * 500) for i in range(200)])
+    db.commit()
+    db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    db.close()
+    raw = (d / "recording.sqlite").read_bytes()
+    (d / "recording.sqlite").write_bytes(raw[: len(raw) // 2])
+    for suffix in ("-wal", "-shm"):
+        (d / f"recording.sqlite{suffix}").unlink(missing_ok=True)
+    code, err = cli(capsys, "recover", d)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "recording.sqlite" in err
+    assert sorted(p.name for p in d.iterdir()) == ["recording.sqlite"]
+
+
+def test_bridge_with_no_router_is_one_line(tmp_path: Path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    import socket
+
+    with socket.socket() as s:  # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cfg = write_config(tmp_path, "paper-case1-eq22", runtime={"clock": "realtime"})
+    code, err = cli(capsys, "bridge", cfg, "--robot", "1", "--mavlink", "tcp:127.0.0.1:9",
+                    "--connect", f"tcp/127.0.0.1:{port}", "--tlog", tmp_path / "b.tlog")
+    assert code == 1, err
+    *said, last = err.strip().splitlines()
+    assert "Traceback" not in err and all(line.startswith("bridge 1: ") for line in said)
+    assert last.startswith("nhfleet bridge: Zenoh refused the session") and "router" in last

@@ -341,19 +341,26 @@ class Journaled:
         path = Path(path)
         if not path.is_file():
             raise ValueError(f"{path}: no such file (no recording to recover)")
+        # read-only: a crashed recorder's WAL is read as it is; the -wal and -shm files
+        # SQLite makes to read a WAL database are removed again (a crashed recorder's own
+        # WAL, which holds its last commits, is left as it was)
+        made = [p for p in (Path(f"{path}-wal"), Path(f"{path}-shm")) if not p.exists()]
         try:
-            # read-only: a crashed recorder's WAL is read as it is, nothing is created
-            db = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
-        except sqlite3.Error as exc:
-            raise ValueError(f"{path}: cannot be opened ({exc})") from None
-        try:
-            with contextlib.closing(db):
-                return cls._from_db(db, path)
-        except sqlite3.Error as exc:
-            raise ValueError(f"{path}: not a readable recording ({exc})") from None
-        except (KeyError, TypeError, ValueError, json.JSONDecodeError) as exc:
-            detail = exc.args[0] if isinstance(exc, ValueError) and exc.args else repr(exc)
-            raise ValueError(f"{path}: not a usable recording ({detail})") from None
+            try:
+                db = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
+            except sqlite3.Error as exc:
+                raise ValueError(f"{path}: cannot be opened ({exc})") from None
+            try:
+                with contextlib.closing(db):
+                    return cls._from_db(db, path)
+            except sqlite3.Error as exc:
+                raise ValueError(f"{path}: not a readable recording ({exc})") from None
+            except (KeyError, TypeError, ValueError, json.JSONDecodeError) as exc:
+                detail = exc.args[0] if isinstance(exc, ValueError) and exc.args else repr(exc)
+                raise ValueError(f"{path}: not a usable recording ({detail})") from None
+        finally:
+            for p in made:
+                p.unlink(missing_ok=True)
 
     @classmethod
     def _from_db(cls, db: sqlite3.Connection, path: Path) -> Self:
