@@ -11,14 +11,21 @@ Ctrl-C at any moment, while the command's modules are still being imported too (
 
 from __future__ import annotations
 
-import errno
-import re
-import sys
-from collections.abc import Sequence
+from nhfleet.interrupt import finish, quiet_imports
 
-from nhfleet.agents.errors import NhfleetError, SingularStateError
-from nhfleet.commands import COMMANDS
-from nhfleet.net.config.flags import OneLineParser
+quiet_imports()  # first of all: a Ctrl-C from here on waits for the import it falls in
+
+import errno  # noqa: E402
+import re  # noqa: E402
+import sys  # noqa: E402
+from collections.abc import Sequence  # noqa: E402
+from typing import TYPE_CHECKING  # noqa: E402
+
+from nhfleet.agents.errors import NhfleetError, SingularStateError  # noqa: E402
+from nhfleet.commands import COMMANDS  # noqa: E402
+
+if TYPE_CHECKING:
+    import argparse
 
 __all__ = ["main", "build_parser", "os_error_line"]
 
@@ -28,8 +35,12 @@ def _chosen_command(argv: Sequence[str] | None) -> str | None:
     return next((a for a in args if not a.startswith("-")), None)
 
 
-def build_parser(argv: Sequence[str] | None = None) -> OneLineParser:
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     """The argument parser of ``nhfleet`` (``argv`` selects which sub-command to build)."""
+    # imported here, in main's reach: it loads numpy (the configuration's field reader),
+    # and a Ctrl-C meanwhile must end the command quietly
+    from nhfleet.net.config.flags import OneLineParser
+
     parser = OneLineParser(
         prog="nhfleet",
         description="Distributed cooperative control of type (1,2) nonholonomic robots.",
@@ -54,6 +65,17 @@ def os_error_line(exc: OSError) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``nhfleet`` console script."""
+    quiet_imports()  # an in-process caller (tests) imported this module long ago
+    code = 130
+    try:
+        code = _main(argv)
+    finally:
+        if finish():  # a Ctrl-C in an import that the command outran
+            code = 130
+    return code
+
+
+def _main(argv: Sequence[str] | None) -> int:
     prog = "nhfleet"
     try:
         try:

@@ -1,0 +1,66 @@
+"""Ctrl-C while a command is still importing its modules: no traceback.
+
+Python's own SIGINT handler raises KeyboardInterrupt wherever the main thread is, the
+middle of an import included; an import cut short leaves a half-made module, and numpy's
+C extensions turn the interrupt into an ``ImportError`` with a page of advice. A command's
+first quarter second is mostly imports (numpy, scipy, matplotlib, Zenoh), so a Ctrl-C then
+printed a traceback. :func:`quiet_imports` installs a handler that raises KeyboardInterrupt
+just as Python's does, except inside an import: then the signal is sent again a moment
+later, once that import is over, and the command ends as on any Ctrl-C (exit 130).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+from typing import Any
+
+__all__ = ["quiet_imports", "finish", "RETRY_S"]
+
+#: How soon a Ctrl-C that came in the middle of an import is delivered again, s.
+RETRY_S = 0.02
+
+#: ``pending``: a Ctrl-C came in an import and is not delivered yet; ``finished``: the
+#: command returned (a late delivery would only cut the interpreter's exit short).
+_state = {"pending": False, "finished": False}
+
+
+def _importing(frame: Any) -> bool:
+    """Whether ``frame`` runs inside an import (module code run by importlib)."""
+    while frame is not None:
+        if frame.f_code.co_filename.startswith("<frozen importlib"):
+            return True
+        frame = frame.f_back
+    return False
+
+
+def _deliver() -> None:
+    if not _state["finished"]:
+        os.kill(os.getpid(), signal.SIGINT)
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    if _importing(frame):
+        _state["pending"] = True
+        timer = threading.Timer(RETRY_S, _deliver)
+        timer.daemon = True  # never waited for at exit
+        timer.start()
+        return
+    _state["pending"] = False
+    raise KeyboardInterrupt
+
+
+def finish() -> bool:
+    """The command returned: no Ctrl-C is delivered any more. True if one came in an import
+    and was not delivered yet (the command was interrupted all the same)."""
+    _state["finished"] = True
+    return bool(_state["pending"])
+
+
+def quiet_imports() -> None:
+    """Install the handler (main thread only; elsewhere signals are not ours to set)."""
+    _state.update(pending=False, finished=False)
+    if threading.current_thread() is threading.main_thread() and \
+            signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        signal.signal(signal.SIGINT, _interrupt)
