@@ -27,10 +27,11 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
-# The fast inner loop: ruff and every test that starts no fleet, no container, no browser.
+# The fast inner loop: ruff and every test that starts no fleet, no container, no browser,
+# no autopilot and computes nothing long (CONTRIBUTING.md: the markers).
 check: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -m "not fleet and not docker and not browser and not sitl"
+	$(BIN)/python -m pytest -q -m "not fleet and not docker and not browser and not sitl and not slow"
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -5,7 +5,10 @@ from __future__ import annotations
 import json
 import subprocess
 
+import pytest
 from runtime_helpers import NHFLEET, REPO
+
+pytestmark = pytest.mark.fleet
 
 REALTIME_KEYS = {"n", "publish_lag_p99_ms", "missing", "lost", "cpu_ms_per_robot_period",
                  "agent_pss_mb", "delivery_error_p99_ms", "passed"}

@@ -12,10 +12,13 @@ import json
 import subprocess
 
 import numpy as np
+import pytest
 import tomli_w
 from config_helpers import load_toml
 from runtime_helpers import REPO, fleet_command, free_port, kill_all, unique_prefix
 from vehicles import PX4, PX4_HOLD, PX4_OFFBOARD, Vehicle
+
+pytestmark = pytest.mark.fleet
 
 DURATION_S = 20.0
 TIME_SCALE = 2.0

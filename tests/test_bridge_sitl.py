@@ -25,6 +25,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = [pytest.mark.sitl, pytest.mark.fleet]
+
 REPO = Path(__file__).resolve().parents[1]
 BIN = os.environ.get("NHFLEET_ARDUROVER", "")
 

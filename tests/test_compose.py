@@ -173,6 +173,7 @@ sys.exit(code)
 """
 
 
+@pytest.mark.fleet
 def test_compose_runs_exactly_the_launchers_commands(tmp_path: Path) -> None:
     """One process table: a real `nhfleet run`'s children, captured, against the file."""
     zconf = tmp_path / "zenoh.json5"

@@ -70,8 +70,10 @@ def _fleet(name: str, hold: str, duration: float, step: str) -> tuple[np.ndarray
 
 
 @needs_c
-@pytest.mark.parametrize("hold", ["foh", "zoh"])
-@pytest.mark.parametrize("name", PAPER_CASES)
+@pytest.mark.parametrize("name, hold", [
+    # the two 30 s runs take half a minute of CPU each on the scipy path: `make test` only
+    pytest.param(n, h, marks=pytest.mark.slow) if (n, h) in LONG else (n, h)
+    for n in PAPER_CASES for h in ("foh", "zoh")])
 def test_compiled_and_scipy_paths_give_the_same_lockstep_trajectory(name: str, hold: str):
     duration = 30.0 if (name, hold) in LONG else 2.0
     Zc, flags_c = _fleet(name, hold, duration, "c")
@@ -86,6 +88,7 @@ def test_compiled_and_scipy_paths_give_the_same_lockstep_trajectory(name: str, h
 
 
 @needs_c
+@pytest.mark.slow
 def test_the_long_runs_really_use_the_steering_chart():
     for name, hold in LONG:
         _, flags = _fleet(name, hold, 30.0, "c")

@@ -136,6 +136,8 @@ def test_constraints_pin_every_runtime_dependency() -> None:
             f"{dep.name}=={pins[key]} does not meet {dep}: run `python docker/freeze.py`")
 
 
+@pytest.mark.docker
+@pytest.mark.fleet
 def test_image_runs_nhfleet_as_a_non_root_user(engine: Engine) -> None:
     def run(*args: str) -> subprocess.CompletedProcess[str]:
         return subprocess.run(["docker", "run", "--rm", *args], capture_output=True, text=True,
@@ -157,6 +159,8 @@ def test_image_runs_nhfleet_as_a_non_root_user(engine: Engine) -> None:
     assert "healthcheck.py" in health
 
 
+@pytest.mark.docker
+@pytest.mark.fleet
 def test_case1_lockstep_in_containers_is_bit_identical_to_the_host(
         engine: Engine, host_case1: Path, tmp_path: Path) -> None:
     """Two stacks at once from one folder: own project, own run directory, no ports, the
@@ -216,6 +220,8 @@ def test_case1_lockstep_in_containers_is_bit_identical_to_the_host(
     print(f"\ntwo Case 1 lockstep stacks at once: {wall:.1f} s wall")
 
 
+@pytest.mark.docker
+@pytest.mark.fleet
 def test_case2_realtime_in_containers_converges(engine: Engine, tmp_path: Path) -> None:
     """Plain ``docker compose up`` of a realtime run returns by itself; the engine's view
     of each container: init, non-root, SYS_NICE for the emulator, the recorder's stop grace
@@ -255,6 +261,8 @@ def test_case2_realtime_in_containers_converges(engine: Engine, tmp_path: Path) 
           f"{doc['x-nhfleet']['duration_s']} s simulated; |z| {start:.2f} -> {end:.2e}")
 
 
+@pytest.mark.docker
+@pytest.mark.fleet
 def test_split_router_in_containers_agents_on_the_host(
         engine: Engine, host_case1: Path, tmp_path: Path) -> None:
     """A split file publishes the router's port (on loopback here); the host's agents join
@@ -285,6 +293,8 @@ def test_split_router_in_containers_agents_on_the_host(
     assert_bit_identical(run_dir, host_case1)
 
 
+@pytest.mark.docker
+@pytest.mark.fleet
 def test_secured_stack_tls_and_access_control_in_every_container(
         engine: Engine, host_case1: Path, tmp_path: Path) -> None:
     """``--secure``: the security directory mounted into every service, the router's
@@ -315,6 +325,8 @@ def test_secured_stack_tls_and_access_control_in_every_container(
     assert_bit_identical(run_dir, host_case1)
 
 
+@pytest.mark.docker
+@pytest.mark.fleet
 def test_up_reports_late_periods_as_the_launcher_does(engine: Engine, tmp_path: Path) -> None:
     """``--up`` ends with the launcher's summary lines and, for a realtime run that could
     not keep up (here 25x the wall clock), the launcher's late-periods warning."""
@@ -335,6 +347,8 @@ def test_up_reports_late_periods_as_the_launcher_does(engine: Engine, tmp_path: 
         assert expected.replace("nhfleet run:", "nhfleet compose:") in up.stderr, up.stderr
 
 
+@pytest.mark.docker
+@pytest.mark.fleet
 def test_a_bridge_in_a_container_drives_a_vehicle_on_the_host(engine: Engine,
                                                                  tmp_path: Path) -> None:
     """A ``[[bridge]]`` table becomes a ``bridge-1`` service beside its agent: its
@@ -373,6 +387,8 @@ def test_a_bridge_in_a_container_drives_a_vehicle_on_the_host(engine: Engine,
     assert (run_dir / "bridge-1.tlog").stat().st_size > 1000
 
 
+@pytest.mark.docker
+@pytest.mark.fleet
 def test_an_absent_image_is_never_pulled(engine: Engine, tmp_path: Path) -> None:
     path, doc = _write(tmp_path, "absent.json", CASE1, "nhfleet:absent-" + os.urandom(4).hex(),
                        "--no-build")
@@ -390,6 +406,8 @@ def test_an_absent_image_is_never_pulled(engine: Engine, tmp_path: Path) -> None
     assert time.monotonic() - t0 < 60
 
 
+@pytest.mark.docker
+@pytest.mark.fleet
 def test_a_stop_mid_run_still_writes_the_recording(engine: Engine, tmp_path: Path) -> None:
     """``docker compose stop`` mid-run: the recorder's grace (above its own wait) lets it
     write what it has instead of being killed at Docker's default 10 s."""

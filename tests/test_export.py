@@ -20,6 +20,8 @@ from nhfleet.cli import main
 from nhfleet.foxglove.layout import layout_path
 from nhfleet.runfiles import read_summary, read_trajectory
 
+pytestmark = pytest.mark.fleet
+
 OUTAGE = {"sender": 3, "receiver": 1, "start_s": 1.0, "end_s": 2.0}
 
 

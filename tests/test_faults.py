@@ -104,6 +104,7 @@ def test_faults_table_is_validated(tmp_path) -> None:
     assert load_faults(plain).on_robot_lost == "hold"
 
 
+@pytest.mark.fleet
 def test_kill_9_of_an_agent_in_lockstep_the_others_go_on_to_the_end(tmp_path) -> None:
     summary, _, traj = _run_and_hit(tmp_path, "drop", "lockstep", 20.0, signal.SIGKILL, 300)
     lost = summary["network"]["lost_robots"]
@@ -119,6 +120,7 @@ def test_kill_9_of_an_agent_in_lockstep_the_others_go_on_to_the_end(tmp_path) ->
     assert np.all(np.isfinite(traj["z"][-1, others]))
 
 
+@pytest.mark.fleet
 def test_a_hung_agent_is_noticed_and_held(tmp_path) -> None:
     """SIGSTOP: no crash, just silence; the 2 s link lease turns it into a lost robot."""
     summary, stopped_at, traj = _run_and_hit(tmp_path, "hold", "realtime", 8.0,
@@ -130,6 +132,7 @@ def test_a_hung_agent_is_noticed_and_held(tmp_path) -> None:
     assert traj["received"][:, [0, 1, 3]].all()
 
 
+@pytest.mark.fleet
 def test_restart_a_killed_agent_resumes_from_its_last_state(tmp_path) -> None:
     """--restart: the robot rejoins from the state it last published (held over the gap),
     its neighbours' newest samples re-delivered, and runs to the end with the fleet."""
@@ -147,6 +150,7 @@ def test_restart_a_killed_agent_resumes_from_its_last_state(tmp_path) -> None:
     assert np.all(np.isfinite(traj["z"][-1]))
 
 
+@pytest.mark.fleet
 def test_restart_a_killed_emulator_the_fleet_runs_on(tmp_path) -> None:
     """--restart and kill -9 of the emulator: the agents run on (holding their neighbours'
     last values), the restarted emulator carries on from their next samples, and the
@@ -162,6 +166,7 @@ def test_restart_a_killed_emulator_the_fleet_runs_on(tmp_path) -> None:
     assert np.ptp(traj["z"][-1], axis=0).max() < np.ptp(traj["z"][0], axis=0).max()
 
 
+@pytest.mark.fleet
 def test_restart_a_killed_recorder_carries_on_from_its_journal(tmp_path) -> None:
     """--restart and kill -9 of the recorder: the new one reopens recording.sqlite, keeps
     every sample committed before the kill (bit for bit), and the samples put while no

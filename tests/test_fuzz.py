@@ -14,6 +14,7 @@ import time
 from typing import Any
 
 import msgpack
+import pytest
 from config_helpers import load_toml, with_changes
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -107,6 +108,7 @@ def test_any_value_of_any_scenario_field_loads_or_names_the_field(field: tuple[s
         assert f"[{table}]" in text or table in text or key in text, text
 
 
+@pytest.mark.fleet
 def test_ten_thousand_junk_messages_during_a_run_are_all_counted(tmp_path) -> None:
     """Junk on every kind of fleet key while a lockstep run goes on: no process crashes,
     each counts what it received, and the trajectory is the clean run's, bit for bit."""

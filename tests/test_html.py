@@ -42,6 +42,7 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@pytest.mark.fleet
 def test_the_page_needs_no_other_file(run_dir: Path) -> None:
     text = (run_dir / HTML_NAME).read_text()
     srcs = re.findall(r'(?:src|href)="([^"]*)"', text)
@@ -53,6 +54,8 @@ def test_the_page_needs_no_other_file(run_dir: Path) -> None:
     assert not (run_dir / "animation.gif").exists()  # drawn for the page, not left behind
 
 
+@pytest.mark.browser
+@pytest.mark.fleet
 def test_chromium_renders_every_figure_without_an_error(run_dir: Path, browser: str,
                                                         tmp_path: Path) -> None:
     # moved alone to another directory: what a colleague who got it by mail opens
@@ -85,6 +88,7 @@ def test_chromium_renders_every_figure_without_an_error(run_dir: Path, browser: 
     assert shown["tables"] >= 8
 
 
+@pytest.mark.browser
 def test_the_checker_sees_a_broken_image_and_a_console_error(browser: str,
                                                              tmp_path: Path) -> None:
     """The browser test can fail: a missing figure and a script error are both reported."""
@@ -98,6 +102,7 @@ def test_the_checker_sees_a_broken_image_and_a_console_error(browser: str,
     assert any("nowhere.png" in e or "ERR_FILE_NOT_FOUND" in e for e in shown["errors"])
 
 
+@pytest.mark.browser
 def test_paper_html_shows_every_reproduced_figure(browser: str, tmp_path: Path) -> None:
     configs = tmp_path / "configs"
     configs.mkdir()
@@ -116,6 +121,7 @@ def test_paper_html_shows_every_reproduced_figure(browser: str, tmp_path: Path) 
         assert f"Fig. {fig}\t" in shown["text"]
 
 
+@pytest.mark.fleet
 def test_a_broken_assumption_is_shown(run_dir: Path, tmp_path: Path) -> None:
     """Law (22) needs a balanced graph: an unbalanced one is named on the page."""
     import json

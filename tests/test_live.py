@@ -80,6 +80,7 @@ def test_consensus_error_is_distance_to_the_mean_or_to_zero() -> None:
     assert consensus_errors(z, 22).tolist() == [3.0, 3.0]  # law 22: everything to zero
 
 
+@pytest.mark.fleet
 def test_live_view_in_a_terminal(config: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
     code, text = _run_in_pty(config, out, "--progress-interval", "0.2")
@@ -112,6 +113,7 @@ def test_live_view_in_a_terminal(config: Path, tmp_path: Path) -> None:
     assert "wrote " in text  # the final lines still follow it
 
 
+@pytest.mark.fleet
 def test_plain_lines_when_piped_and_nothing_with_quiet(config: Path, tmp_path: Path) -> None:
     res = run_fleet(config, tmp_path / "piped", tag="live-pipe")
     assert res.returncode == 0, res.stderr
@@ -133,6 +135,7 @@ def _protobuf_decoder(schema_name: str, schema_b64: str) -> Any:
     return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema_name))
 
 
+@pytest.mark.fleet
 def test_foxglove_websocket_stream(config: Path, tmp_path: Path) -> None:
     from websockets.exceptions import ConnectionClosed
     from websockets.sync.client import connect

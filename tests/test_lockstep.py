@@ -116,6 +116,7 @@ def test_links_are_indexed_receiver_first() -> None:
         assert (link.i, link.j) == (i, j) and link.tau == sc.law.tau[i - 1, j - 1]
 
 
+@pytest.mark.fleet
 def test_simulator_equals_a_networked_lockstep_run_bit_for_bit(tmp_path) -> None:
     """The same rules in one process: every z, q the fleet recorded, to the last bit,
     through loss, jitter and an outage."""

@@ -31,6 +31,8 @@ from runtime_helpers import CONFIGS, REPO, kill_all
 
 from nhfleet.runfiles import read_summary, read_trajectory
 
+pytestmark = pytest.mark.fleet
+
 CASE1 = CONFIGS / "paper-case1-eq22.toml"
 CASE2 = CONFIGS / "paper-case2-eq31-tau0.5.toml"
 SUBNET = "10.213.0"

@@ -185,6 +185,7 @@ def test_compare_labels_default_to_directory_names(runs: list[Path], tmp_path: P
     assert "# ring-eq17 vs ring-eq22" in md
 
 
+@pytest.mark.slow  # every paper case through the reference solver and its figures
 def test_paper_reproduces_every_simulation_figure(tmp_path: Path) -> None:
     out = tmp_path / "paper"
     assert main(["paper", "--out", str(out), "--model", "z"]) == 0

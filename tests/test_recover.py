@@ -66,6 +66,7 @@ def _same_bits(a: np.ndarray, b: np.ndarray) -> bool:
 
 # ------------------------------------------------------------------ a whole run, recovered
 
+@pytest.mark.fleet
 def test_a_recovered_run_is_the_run_bit_for_bit(tmp_path):
     out = tmp_path / "run"
     proc = run_fleet(CASE1, out, "--duration", "3", tag="recover")
@@ -143,6 +144,7 @@ def _wait_under_way(proc: subprocess.Popen[str], wall_s: float) -> list[str]:
     raise AssertionError("the run ended early:\n" + "".join(lines))
 
 
+@pytest.mark.fleet
 def test_a_killed_recorder_loses_only_its_last_second(tmp_path):
     proc, out, port, prefix = _long_run(tmp_path, "kill9")
     obs = None
@@ -204,6 +206,7 @@ def test_a_killed_recorder_loses_only_its_last_second(tmp_path):
     assert all(v is not None for v in s["final_spread"].values())
 
 
+@pytest.mark.fleet
 def test_a_killed_launcher_takes_the_fleet_with_it_and_the_run_is_recovered(tmp_path):
     proc, out, port, prefix = _long_run(tmp_path, "kill9l")
     try:
@@ -367,6 +370,7 @@ def test_an_unusable_database_is_one_line_naming_it(tmp_path, damage):
 
 # ------------------------------------------------------------------ process titles
 
+@pytest.mark.fleet
 def test_ps_shows_each_process_role_robot_and_prefix(tmp_path):
     port, prefix = free_port(), unique_prefix("title")
     endpoint = f"tcp/127.0.0.1:{port}"

@@ -186,6 +186,7 @@ def _unperturbed(name: str, hold: str, duration: float, h: float = 0.02) -> np.n
     return lockstep_in_process(name, hold, duration, h)
 
 
+@pytest.mark.fleet
 def test_an_outage_no_longer_drives_the_first_order_hold_off(tmp_path):
     # robot 2 hears nobody for 2.5 s (Case 2, tau = 0.5 s, law 31); measured: max |dz| from
     # the unperturbed run 1.82 (foh, unbounded extrapolation) vs 0.30 (zoh); now 0.31
@@ -217,6 +218,7 @@ def test_an_outage_no_longer_drives_the_first_order_hold_off(tmp_path):
 
 
 # ---------------------------------------------------------------------- 3, 7: realtime
+@pytest.mark.fleet
 def test_realtime_is_causal_and_reports_while_it_runs(tmp_path):
     # a delay 2 ms past a period boundary: the sample arrives inside the quarter-period
     # receive window of t_k but may only be used from t_{k+1}
@@ -263,6 +265,7 @@ def test_realtime_is_causal_and_reports_while_it_runs(tmp_path):
 
 
 # ---------------------------------------------------------------------- 4, 5: bad input
+@pytest.mark.fleet
 def test_malformed_grants_and_non_finite_states_are_dropped(tmp_path):
     port, prefix = free_port(), unique_prefix("badgrant")
     out = tmp_path / "run"
@@ -331,6 +334,7 @@ def test_a_non_finite_neighbour_value_is_never_passed_on():
 
 
 # ---------------------------------------------------------------------- 6: go mismatch
+@pytest.mark.fleet
 def test_a_hand_run_agent_refuses_a_mismatched_go(tmp_path):
     port, prefix = free_port(), unique_prefix("mismatch")
     cfg = str(CONFIGS / "paper-case1-eq22.toml")

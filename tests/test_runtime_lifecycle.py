@@ -17,6 +17,7 @@ import time
 
 import msgpack
 import numpy as np
+import pytest
 from runtime_helpers import (
     CONFIGS,
     NHFLEET,
@@ -35,6 +36,7 @@ from runtime_helpers import (
 from nhfleet.runfiles import read_summary, read_trajectory
 
 
+@pytest.mark.fleet
 def test_ctrl_c_stops_everything_and_flushes_the_recording(tmp_path):
     port, prefix = free_port(), unique_prefix("ctrlc")
     out = tmp_path / "run"
@@ -80,6 +82,7 @@ def test_ctrl_c_stops_everything_and_flushes_the_recording(tmp_path):
     assert s["network"] is not None and s["network"]["final"]
 
 
+@pytest.mark.fleet
 def test_malformed_payloads_are_counted_and_dropped(tmp_path):
     port, prefix = free_port(), unique_prefix("junk")
     out = tmp_path / "run"
@@ -116,6 +119,7 @@ def test_malformed_payloads_are_counted_and_dropped(tmp_path):
     assert "2" not in s["network"]["sequence_gaps"]
 
 
+@pytest.mark.fleet
 def test_a_bad_network_field_is_named_at_launch(tmp_path):
     cfg = write_config(tmp_path, "paper-case1-eq22", network={"loss_probability": 2.0})
     proc = subprocess.run([*NHFLEET, "run", str(cfg), "--out", str(tmp_path / "x")],
@@ -124,6 +128,7 @@ def test_a_bad_network_field_is_named_at_launch(tmp_path):
     assert "[network] loss_probability" in proc.stderr
 
 
+@pytest.mark.fleet
 def test_report_works_on_a_networked_run(tmp_path):
     out = tmp_path / "run"
     proc = run_fleet(CONFIGS / "formation-square-eq22.toml", out, "--duration", "2",
@@ -136,6 +141,7 @@ def test_report_works_on_a_networked_run(tmp_path):
     assert list(out.glob("*.png"))
 
 
+@pytest.mark.fleet
 def test_the_processes_run_on_their_own():
     for module in ("nhfleet.net.router", "nhfleet.net.emulator", "nhfleet.agents.process",
                    "nhfleet.recorder"):
@@ -148,6 +154,7 @@ def test_the_processes_run_on_their_own():
         assert proc.returncode == 0 and "usage" in proc.stdout, proc.stderr
 
 
+@pytest.mark.fleet
 def test_two_fleets_share_one_router_without_crosstalk(tmp_path):
     port = free_port()
     router = subprocess.Popen([*NHFLEET, "router", "--listen", f"tcp/127.0.0.1:{port}"],
@@ -204,6 +211,7 @@ def test_the_hold_names_agree():
     assert HOLDS == CORE_HOLDS
 
 
+@pytest.mark.fleet
 def test_a_busy_router_port_is_refused_with_the_fix(tmp_path):
     port = free_port()
     router = subprocess.Popen([*NHFLEET, "router", "--listen", f"tcp/127.0.0.1:{port}"],

@@ -22,6 +22,8 @@ from runtime_helpers import CONFIGS, run_fleet, write_config
 from nhfleet.reference import solve_reference
 from nhfleet.runfiles import read_summary, read_trajectory
 
+pytestmark = pytest.mark.fleet
+
 PAPER_CASES = ["paper-case1-eq17", "paper-case1-eq22", "paper-case2-eq31-tau0.5",
                "paper-case2-eq31-tau2.5"]
 

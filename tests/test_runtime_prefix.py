@@ -7,6 +7,7 @@ import subprocess
 import time
 from pathlib import Path
 
+import pytest
 from runtime_helpers import (
     NHFLEET,
     REPO,
@@ -16,6 +17,8 @@ from runtime_helpers import (
     wait_for_port,
     write_config,
 )
+
+pytestmark = pytest.mark.fleet
 
 
 def test_a_second_fleet_on_a_prefix_in_use_is_refused(tmp_path: Path) -> None:

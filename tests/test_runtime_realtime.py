@@ -33,6 +33,8 @@ from runtime_helpers import (
 
 from nhfleet.runfiles import read_summary, read_trajectory
 
+pytestmark = pytest.mark.fleet
+
 # Wall-clock tests on a shared 2-core machine: a burst of load from elsewhere can make one
 # run miss its schedule. Such a run is measured again (at most twice); a real regression
 # fails every time.

@@ -244,6 +244,7 @@ def test_publish_lag_and_late_periods_are_measured(tmp_path):
 
 # ---------------------------------------------------------------- real fleets
 
+@pytest.mark.fleet
 def test_junk_kinds_and_odd_statistics_do_not_stop_a_run(tmp_path):
     """The reviewer's repro: a list ``kind`` on a state key used to kill emulator and recorder."""
     port, prefix = free_port(), unique_prefix("junk2")
@@ -277,6 +278,7 @@ def test_junk_kinds_and_odd_statistics_do_not_stop_a_run(tmp_path):
     assert s["network"]["final"]
 
 
+@pytest.mark.fleet
 def test_sigterm_stops_the_fleet_in_order_and_writes_the_recording(tmp_path):
     port, prefix = free_port(), unique_prefix("sigterm")
     out = tmp_path / "run"
@@ -316,6 +318,7 @@ def test_sigterm_stops_the_fleet_in_order_and_writes_the_recording(tmp_path):
     assert read_trajectory(out)["received"][0].all()
 
 
+@pytest.mark.fleet
 def test_an_overloaded_realtime_fleet_is_reported(tmp_path):
     # 2 ms of wall time per period for four robots, the emulator and the router on this
     # machine: the robots cannot publish on time

@@ -224,6 +224,7 @@ def test_security_dir_in_the_scenario_turns_it_on(secure: tuple[Path, str],
 # ------------------------------------------------------------------ who gets in
 
 
+@pytest.mark.fleet
 def test_sessions_without_the_right_credentials_or_certificate_are_refused(
         secure: tuple[Path, str], router: int, tmp_path: Path) -> None:
     d, prefix = secure
@@ -267,6 +268,7 @@ def test_sessions_without_the_right_credentials_or_certificate_are_refused(
             pass
 
 
+@pytest.mark.fleet
 def test_a_moved_security_directory_still_works(secure: tuple[Path, str], router: int,
                                                 tmp_path: Path) -> None:
     d, _ = secure
@@ -281,6 +283,7 @@ def test_a_moved_security_directory_still_works(secure: tuple[Path, str], router
 # ------------------------------------------------------------------ what gets through
 
 
+@pytest.mark.fleet
 def test_a_robot_cannot_put_on_other_keys_nor_read_other_inboxes(
         secure: tuple[Path, str], router: int) -> None:
     d, p = secure
@@ -325,6 +328,7 @@ def test_a_robot_cannot_put_on_other_keys_nor_read_other_inboxes(
             s.undeclare()
 
 
+@pytest.mark.fleet
 def test_operator_stops_and_launcher_sees_who_is_alive(secure: tuple[Path, str],
                                                        router: int) -> None:
     d, p = secure
@@ -350,6 +354,7 @@ def test_operator_stops_and_launcher_sees_who_is_alive(secure: tuple[Path, str],
             x.undeclare()
 
 
+@pytest.mark.fleet
 def test_a_bridge_hears_only_its_robot_and_puts_only_its_own_keys(
         secure: tuple[Path, str], router: int) -> None:
     d, p = secure
@@ -413,6 +418,7 @@ def test_a_bridge_hears_only_its_robot_and_puts_only_its_own_keys(
             x.undeclare()
 
 
+@pytest.mark.fleet
 def test_a_secured_bridge_drives_its_vehicle_and_obeys_the_operators_estop(
         secure: tuple[Path, str], router: int, tmp_path: Path) -> None:
     """``nhfleet bridge --secure``: connected as bridge-1 it streams robot 1's commands
@@ -508,6 +514,7 @@ def _attack(port: int, d: Path, p: str, proc: subprocess.Popen[str],
             time.sleep(0.01)
 
 
+@pytest.mark.fleet
 def test_a_secured_run_equals_the_unsecured_one_under_attack(secure: tuple[Path, str],
                                                              tmp_path: Path) -> None:
     d, prefix = secure

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 
+import pytest
 from config_helpers import load_toml
 from nhfleet.net.config.runtime import load_runtime
 from nhfleet.net.config.scenario import parse_scenario
@@ -23,6 +24,7 @@ def test_the_soak_scenario_adds_loss_jitter_and_flaps_on_real_links() -> None:
     assert all(o.end_s > o.start_s for o in rc.network.outages)
 
 
+@pytest.mark.fleet
 def test_a_short_soak_kills_restarts_and_reports(tmp_path) -> None:
     out = tmp_path / "soak"
     proc = subprocess.run([*NHFLEET, "soak", "configs/paper-case1-eq22.toml", "--minutes",
