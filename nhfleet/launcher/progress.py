@@ -9,6 +9,7 @@ status holds what other processes sent, and a field of the wrong type is shown a
 from __future__ import annotations
 
 import math
+import shutil
 import sys
 from pathlib import Path
 from typing import Any
@@ -110,12 +111,28 @@ def late_warning(summary: dict[str, Any], time_scale: float) -> str | None:
             "realtime figures are not those of a fleet on time")
 
 
+#: Below this many free bytes a run directory's file system counts as full.
+FULL_BELOW_BYTES = 256 * 1024
+
+
+def _disk_full(out: Path) -> str | None:
+    """``"<n> KiB free"`` if ``out``'s file system is (all but) full, else None."""
+    try:
+        free = shutil.disk_usage(out).free
+    except OSError:
+        return None
+    return f"{free // 1024} KiB free" if free < FULL_BELOW_BYTES else None
+
+
 def report_run(out: Path, logs: Path, say: Any, wall: float, time_scale: float,
                code: int) -> int:
     """Print what was written; return ``code``, made non-zero if the recording is not whole."""
     summary_path = out / "summary.json"
     if not summary_path.exists():
-        print(f"nhfleet run: no recording was written; see {logs}", file=sys.stderr)
+        full = _disk_full(out)
+        print("nhfleet run: no recording was written; "
+              + (f"the file system of {out} is full ({full}), its logs too; free some space"
+                 if full else f"see {logs}"), file=sys.stderr)
         if (out / RECORDING_DB).is_file():
             print(f"nhfleet run: the samples committed before the recorder stopped are in "
                   f"{out / RECORDING_DB}; rebuild the run directory with: nhfleet recover "

@@ -84,7 +84,13 @@ def record(scenario: Scenario, rc: RuntimeConfig, out_dir: str | Path, session: 
         declared.enter_context(session.liveliness().declare_token(keys.recorder_alive))
         complete, reason = _record_until_done(rec, keys, mail, session, rc, stop)
         journal.flush()  # a crash while writing the files leaves the whole run here
-        summary = rec.write(out_dir, complete, reason)
+        try:
+            summary = rec.write(out_dir, complete, reason)
+        except OSError as exc:  # a full disk: what the journal committed is recoverable
+            print(f"recorder: cannot write the run's files in {out_dir}: "
+                  f"{exc.strerror or exc}; the samples committed are in {db_path}: free "
+                  f"some space, then `nhfleet recover {out_dir}`", file=sys.stderr, flush=True)
+            return 1
         journal.finish(complete, reason)
     print(f"recorder: wrote {out_dir} ({summary['recording']['samples_received']} of "
           f"{summary['recording']['samples_expected']} samples, {reason})", flush=True)
