@@ -361,6 +361,17 @@ def _prepare_run_dir(run_dir: Path, user: str | None) -> None:
         os.chown(run_dir, int(uid), int(gid or uid))
 
 
+def _publish(text: str) -> str:
+    """``--publish``: ``none``, ``PORT`` or ``ADDR:PORT`` (the port 1..65535)."""
+    if text == "none":
+        return text
+    addr, _, port = text.rpartition(":")
+    flags.port(port)  # an argparse.ArgumentTypeError names what is wrong
+    if _ and not addr:
+        raise argparse.ArgumentTypeError(f"{text!r}: give PORT, ADDR:PORT or none")
+    return text
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``nhfleet compose``."""
     add_run_arguments(parser)
@@ -378,7 +389,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "runs/<scenario>-<clock>-<stamp> beside the file)")
     parser.add_argument("--project", default=None,
                         help="Compose project name (default nhfleet-<scenario>-<clock>-<stamp>)")
-    parser.add_argument("--publish", default=None, metavar="[ADDR:]PORT",
+    parser.add_argument("--publish", default=None, metavar="[ADDR:]PORT", type=_publish,
                         help="publish the router's port on the host there, or 'none' "
                         "(default: 7447 for a file with the router but not the whole fleet, "
                         "else none)")

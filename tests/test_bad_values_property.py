@@ -245,14 +245,51 @@ FLAGS: list[tuple[str, str, str]] = [
       for f in ("--fps", "--speed", "--trail", "--dpi")],
     ("export {run} --mcap {tmp}/x.mcap", "--every", "count1"),
     *[("router", f, "endpoint") for f in ("--listen", "--connect")],
-    (f"agent {CASE1}", "--robot", "count1"),
+    (f"agent {CASE1}", "--robot", "count1"), (f"bridge {CASE1}", "--robot", "count1"),
     *[(f"bridge {CASE1} --robot 1", f, k) for f, k in (
         ("--rate", "positive"), ("--scale", "positive"), ("--max-speed", "positive"),
         ("--max-yaw-rate", "positive"), ("--stale-after", "positive"),
         ("--ready-timeout", "positive"), ("--geofence-margin", "nonneg"))],
-    (f"emulator {CASE1}", "--time-scale", "positive"),
-    (f"recorder {CASE1} --out {{tmp}}/rec", "--period", "positive"),
+    *[(f"{c} {CASE1}", f, k) for c in ("emulator", "recorder --out {tmp}/rec", "agent --robot 1",
+                                       "bridge --robot 1", "compose --out {tmp}/c.json")
+      for f, k in (("--time-scale", "positive"), ("--period", "positive"),
+                   ("--duration", "positive"), ("--connect", "endpoint"))],
+    (f"bridge {CASE1} --robot 1 --geofence-circle 0 0", "", "real"),
+    (f"compose {CASE1} --out {{tmp}}/c.json", "--publish", "port-or-none"),
+    (f"compose {CASE1} --out {{tmp}}/c.json", "--run-dir", "outdir"),
+    # where the output goes: a file for a directory, a directory for a file, a wrong suffix
+    *[(line, "--out", "outdir") for line in (
+        f"run {CASE1}", f"reference {CASE1}", "paper", "compare {run}",
+        f"secure init {CASE1}", f"soak {CASE1} --minutes 1", "recover {run}")],
+    ("bench", "--json", "outfile"), ("scenario --robots 4 --graph ring", "--out", "outfile.toml"),
+    (f"compose {CASE1}", "--out", "outfile"), ("animate {run}", "--out", "outfile.gif"),
+    ("export {run}", "--mcap", "outfile.mcap"),
 ]
+
+
+def _flag_name(before: str, flag: str) -> str:
+    """The flag a FLAGS entry gives a value to (the last of ``before`` if ``flag`` is "")."""
+    return flag or next(w for w in reversed(before.split()) if w.startswith("--"))
+
+
+def test_every_typed_flag_has_a_kind() -> None:
+    """A flag with a type (a range, an endpoint, a place to write) that FLAGS lacks is a flag
+    no one tries bad values on here."""
+    import argparse
+
+    from nhfleet.cli import build_parser
+    from nhfleet.commands import COMMANDS
+
+    listed = {(before.split()[0], _flag_name(before, flag)) for before, flag, _ in FLAGS}
+    missing = set()
+    for cmd in COMMANDS:
+        parser = build_parser([cmd.name])
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        for action in sub.choices[cmd.name]._actions:
+            if action.type is not None and action.option_strings and action.choices is None:
+                if (cmd.name, action.option_strings[-1]) not in listed:
+                    missing.add((cmd.name, action.option_strings[-1]))
+    assert missing == set(), "give these flags a kind in FLAGS"
 
 _word = st.text(st.characters(codec="ascii", categories=["L", "P"], exclude_characters="-"),
                 min_size=1, max_size=6)
@@ -281,6 +318,18 @@ def bad_flag_values(kind: str) -> st.SearchStrategy[str]:
                                                              "tcp/h:0", "bogus/h:1"]))
     if kind == "sizes":
         return st.one_of(_word, st.sampled_from(["", ",", "4,x", "1", "0,4", "-4"]))
+    if kind == "real":
+        return words
+    if kind == "port-or-none":
+        return st.one_of(_word.filter(lambda w: w != "none"), st.sampled_from(
+            ["0", "65536", "127.0.0.1:0", "127.0.0.1:99999", ":7447", "x:"]))
+    # places: {tmp} is a directory, {tmp}/a-file a file (formatted by the test)
+    if kind == "outdir":
+        return st.sampled_from(["{tmp}/a-file", "{tmp}/a-file/sub"])
+    if kind.startswith("outfile"):
+        suffix = kind[len("outfile"):]
+        bad = ["{tmp}", "{tmp}/", "{tmp}/a-file/sub" + suffix]
+        return st.sampled_from([*bad, "{tmp}/x.avi"] if suffix else bad)
     raise AssertionError(kind)
 
 
@@ -296,5 +345,9 @@ def test_a_bad_value_of_any_flag_is_one_line_and_exit_2(
         run.mkdir()
         np.savez(run / "trajectory.npz", t=np.arange(3.0), z=np.zeros((3, N, 5)),
                  q=np.zeros((3, N, 5)))
-    argv = [*before.format(tmp=tmp_path, run=run).split(), f"{flag}={value}"]
-    _refused(argv, capsys, " ".join(argv), flag)
+    (tmp_path / "a-file").write_text("x")
+    if kind.startswith(("outdir", "outfile")):
+        value = value.format(tmp=tmp_path)
+    words = before.format(tmp=tmp_path, run=run).split()
+    argv = [*words, f"{flag}={value}"] if flag else [*words, value]
+    _refused(argv, capsys, " ".join(argv), _flag_name(before, flag))

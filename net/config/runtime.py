@@ -58,7 +58,7 @@ from typing import Any
 import numpy as np
 from nhfleet.agents.errors import ConfigError
 from nhfleet.net.config import flags
-from nhfleet.net.config.fields import Table, config_error
+from nhfleet.net.config.fields import Table, config_error, endpoint_problem
 from nhfleet.net.config.preflight import check_run
 from nhfleet.net.config.scenario import (
     KNOWN_TABLES,
@@ -352,6 +352,11 @@ def _validate(rc: RuntimeConfig, source: str) -> None:
         validate_prefix(rc.prefix)
     except ValueError as exc:
         raise config_error(source, "[runtime] prefix", str(exc)) from None
+    for name in ("connect", "listen"):  # the command line's too (its flags check them first)
+        for e in getattr(rc, name):
+            problem = endpoint_problem(e)
+            if problem is not None:
+                raise config_error(source, f"[runtime] {name}", problem)
     if rc.security_dir is not None:
         read_security_manifest(rc.security_dir, source=source)
         # with security on, zenoh_config is the identity's own file (set by secure_runtime)
