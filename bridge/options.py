@@ -82,7 +82,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "NED, m, in one argument, e.g. '-5,-5 -5,30 30,30 30,-5'")
     parser.add_argument("--geofence-margin", type=flags.nonneg, default=None, metavar="M",
                         help="keep this far inside the geofence (default 0)")
-    parser.add_argument("--command", choices=COMMAND_MODES, default=None,
+    # dest: not "command", the sub-command's name (`nhfleet bridge`), which the bridge's
+    # identity in a secured fleet is told by
+    parser.add_argument("--command", dest="command_mode", choices=COMMAND_MODES, default=None,
                         help="velocity: the robot's body velocity (holonomic bases); track: "
                         "follow the robot's position by forward speed and yaw rate (car-like "
                         "and skid-steer vehicles). Default: [[bridge]] command, else the "
@@ -118,8 +120,8 @@ def options_of(args: argparse.Namespace, scenario: Scenario) -> BridgeOptions:
         changes["arm"] = True
     if args.feedback:
         changes["feedback"] = "default" if args.feedback is True else args.feedback
-    if getattr(args, "command", None) is not None:
-        changes["command"] = args.command
+    if getattr(args, "command_mode", None) is not None:
+        changes["command"] = args.command_mode
     if args.geofence_circle is not None and args.geofence_polygon is not None:
         raise ConfigError("give --geofence-circle or --geofence-polygon, not both")
     if args.geofence_circle is not None:
