@@ -69,6 +69,14 @@ GOAL_CPU_MS = 0.2
 GOAL_PSS_MB = 40.0
 GOAL_DELIVERY_P99_MS = 1.0
 
+def shipped_config(name: str) -> Path:
+    """The paper's scenario ``name`` as shipped (``nhfleet.configs``: a checkout's configs/,
+    or the installed package data), whatever the current folder."""
+    from importlib import resources
+
+    return Path(str(resources.files("nhfleet.configs") / name))
+
+
 DEFAULT_CONFIGS = (
     "configs/paper-case1-eq17.toml",
     "configs/paper-case1-eq22.toml",
@@ -256,7 +264,7 @@ def lockstep_section(tmp: Path, quick: bool, big: int, say: Any = print
     runs = []
     cases = [("paper-case1-eq22", 30.0, 30.0), ("paper-case2-eq31-tau0.5", 30.0, 100.0)]
     for name, duration, goal in cases:
-        cfg = Path(__file__).resolve().parents[1] / "configs" / f"{name}.toml"
+        cfg = shipped_config(f"{name}.toml")
         args = ["--duration", "10"] if quick else []
         r = fleet_run(cfg, tmp / f"ls-{name}", *args)
         sim = 10.0 if quick else duration
@@ -336,12 +344,12 @@ def run_all(quick: bool = False, sections: Sequence[str] = SECTIONS,
     """Run the chosen sections; return the JSON document of ``nhfleet bench --json``."""
     out: dict[str, Any] = {"machine": machine(), "quick": quick}
     tmp = Path(tempfile.mkdtemp(prefix="nhfleet-bench-"))
-    root = Path(__file__).resolve().parents[1]
     if "step" in sections:
         out["step"] = []
         say("step: CPU per robot-period of SampledAgent.step (compiled vs scipy path)")
         for name in ("paper-case1-eq22", "paper-case2-eq31-tau0.5"):
-            r = step_cost(root / "configs" / f"{name}.toml", duration=1.0 if quick else 4.0)
+            r = step_cost(shipped_config(f"{name}.toml"),
+                          duration=1.0 if quick else 4.0)
             out["step"].append(r)
             c, p = r.get("c", {}), r.get("python", {})
             say(f"  {name:28s} compiled {_f(c.get('median_ms'), 7, 4)} ms, scipy "
@@ -360,7 +368,7 @@ def run_all(quick: bool = False, sections: Sequence[str] = SECTIONS,
         out["reference"] = reference_section(quick, say)
     if "plant" in sections:
         configs = DEFAULT_CONFIGS[:2] if quick else DEFAULT_CONFIGS
-        out["plant"] = run_bench([root / c for c in configs])
+        out["plant"] = run_bench([shipped_config(Path(c).name) for c in configs])
     return out
 
 
