@@ -13,6 +13,7 @@ the checkout's folders is in it.
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -52,7 +53,13 @@ def test_the_wheel_installs_cleanly_and_runs_from_an_empty_folder(tmp_path: Path
            if k not in ("PYTHONPATH", "VIRTUAL_ENV", "PYTHONHOME", "NHFLEET_STEP")}
     wheels, venv, empty = tmp_path / "wheels", tmp_path / "venv", tmp_path / "empty"
     empty.mkdir()
-    built = _run([sys.executable, "-m", "pip", "wheel", str(REPO), "--no-deps", "-q",
+    # from a clean copy of the working tree, as from a fresh clone: a stale build/ of the
+    # checkout (a module since moved away) must not ride along
+    src = tmp_path / "src"
+    shutil.copytree(REPO, src, ignore=shutil.ignore_patterns(
+        ".git", ".venv", "build", "*.egg-info", "__pycache__", "*.so", ".*_cache",
+        ".hypothesis", "runs"))
+    built = _run([sys.executable, "-m", "pip", "wheel", str(src), "--no-deps", "-q",
                   "-w", str(wheels)], tmp_path, env)
     assert built.returncode == 0, built.stderr[-2000:]
     (wheel,) = wheels.glob("nhfleet-*.whl")
@@ -62,8 +69,11 @@ def test_the_wheel_installs_cleanly_and_runs_from_an_empty_folder(tmp_path: Path
     assert tops == {"nhfleet", "-".join(wheel.name.split("-")[:2]) + ".dist-info"}, tops
     if cstep.available():  # built here: the wheel carries the compiled step too
         assert any(n.startswith("nhfleet/agents/_cstep") and n.endswith(".so") for n in names)
-    missing = _checkout_files() - names
+    expected = _checkout_files()
+    missing = expected - names
     assert not missing, f"not in the wheel (pyproject.toml packages?): {sorted(missing)}"
+    extra = {n for n in names if n.endswith((".py", ".toml"))} - expected
+    assert not extra, f"in the wheel but not in the checkout: {sorted(extra)}"
 
     made = _run([sys.executable, "-m", "venv", str(venv)], tmp_path, env)
     assert made.returncode == 0, made.stderr
