@@ -14,6 +14,7 @@ __all__ = [
     "RunFileError",
     "WireError",
     "StopRequested",
+    "ConnectError",
 ]
 
 
@@ -43,3 +44,8 @@ class WireError(NhfleetError, ValueError):
 
 class StopRequested(NhfleetError):  # noqa: N818 - a request, not a fault
     """A process was asked to stop (signal, ``stop`` message, parent gone) while waiting."""
+
+
+class ConnectError(NhfleetError):
+    """A fleet process could not open its Zenoh session: the router was not reached (or
+    refused it) however often it tried; the message names the endpoints and the fix."""

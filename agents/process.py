@@ -598,12 +598,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "simulated x, y, theta at the start of each period")
 
 
-def run(args: argparse.Namespace) -> int:
-    """Run robot ``args.robot`` until its last sample or a stop."""
+def run(args: argparse.Namespace, scenario: Scenario | None = None) -> int:
+    """Run robot ``args.robot`` until its last sample or a stop.
+
+    ``scenario``: ``args.config`` already loaded (a fork server's, shared by its children:
+    :mod:`nhfleet.agents.forkserver`).
+    """
     # an agent holds nothing that must be flushed: after SIGTERM or its launcher's death it
     # ends within 2 s even if it is inside a long integration
     stop = StopFlag(exit_grace_s=2.0)
-    scenario, rc = resolve_run(args)
+    scenario, rc = resolve_run(args, scenario)
     if rc.clock == "realtime":
         yield_cpu()
     # --feedback, or this robot's [[bridge]] table asks for it (nhfleet run starts both)
@@ -619,10 +623,11 @@ def run(args: argparse.Namespace) -> int:
         return agent.run()
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``python -m nhfleet.agents.process``."""
+def main(argv: list[str] | None = None, scenario: Scenario | None = None) -> int:
+    """Entry point of ``python -m nhfleet.agents.process`` (and of a forked agent, given the
+    fork server's loaded ``scenario``)."""
     return process_main("python -m nhfleet.agents.process", "One robot agent of a networked fleet.",
-                        add_arguments, run, argv, title="agent")
+                        add_arguments, lambda args: run(args, scenario), argv, title="agent")
 
 
 if __name__ == "__main__":

@@ -26,12 +26,14 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from nhfleet.agents.errors import ConfigError, StopRequested
+from nhfleet.agents.errors import ConfigError, ConnectError, StopRequested
 from nhfleet.net.config.flags import OneLineParser
 
 __all__ = [
     "PARENT_ENV",
     "DEFAULT_EXIT_GRACE_S",
+    "POLL_FIRST_S",
+    "POLL_MAX_S",
     "StopFlag",
     "StopRequested",
     "die_with_parent",
@@ -43,10 +45,18 @@ __all__ = [
 
 #: Environment variable naming the launcher's pid; a child exits when that parent dies.
 PARENT_ENV = "NHFLEET_PARENT_PID"
+#: First and largest wait of one :func:`wait_until` pump, s.
+POLL_FIRST_S = 0.05
+POLL_MAX_S = 0.5
 #: Wall seconds a process may take to stop on its own after SIGINT/SIGTERM or its parent's
 #: death before :class:`StopFlag` ends it. Long enough for the recorder to write its files
 #: (the launcher gives it 10 s before SIGKILL).
 DEFAULT_EXIT_GRACE_S = 10.0
+
+
+#: The parent whose death kills this process (``PR_SET_PDEATHSIG`` set by
+#: :func:`die_with_parent`), else None.
+_DEATH_SIGNAL_OF: int | None = None
 
 
 class StopFlag:
@@ -57,7 +67,9 @@ class StopFlag:
     install_signals : bool
         Handle SIGINT and SIGTERM (main thread only).
     watch_parent : bool
-        Watch the pid in ``NHFLEET_PARENT_PID`` and stop when it is no longer the parent.
+        Watch the pid in ``NHFLEET_PARENT_PID`` and stop when it is no longer the parent
+        (not needed, so not done, once :func:`die_with_parent` has had the kernel kill
+        this process with that parent).
     exit_grace_s : float or None
         After a signal or the parent's death, end the process (``os._exit``, code
         ``128 + signal`` or 1) if it is still running this many wall seconds later: the
@@ -75,7 +87,9 @@ class StopFlag:
             signal.signal(signal.SIGINT, self._on_signal)
             signal.signal(signal.SIGTERM, self._on_signal)
         parent = os.environ.get(PARENT_ENV)
-        if watch_parent and parent and parent.isdigit():
+        # the kernel kills a process whose death signal is set (die_with_parent) the moment
+        # its parent dies: a thread looking twice a second would only cost wake-ups
+        if watch_parent and parent and parent.isdigit() and _DEATH_SIGNAL_OF != int(parent):
             threading.Thread(target=self._watch, args=(int(parent),), daemon=True,
                              name="parent-watch").start()
 
@@ -148,13 +162,17 @@ def die_with_parent() -> bool:
         return False
     if ok and os.getppid() != int(parent):
         os._exit(1)  # the launcher died between the check and the request
+    if ok:
+        global _DEATH_SIGNAL_OF
+        _DEATH_SIGNAL_OF = int(parent)
     return ok
 
 
 def wait_until(cond: Callable[[], bool], timeout: float, what: str, stop: StopFlag,
                pump: Callable[[float], None], who: str = "process",
                stopped: Callable[[], str | None] = lambda: None) -> None:
-    """Call ``pump(0.05)`` (handle messages) until ``cond()`` holds.
+    """Call ``pump(dt)`` (handle messages, waiting up to ``dt`` s for one) until ``cond()``
+    holds; ``dt`` starts at :data:`POLL_FIRST_S` and doubles up to :data:`POLL_MAX_S`.
 
     Raises
     ------
@@ -164,6 +182,10 @@ def wait_until(cond: Callable[[], bool], timeout: float, what: str, stop: StopFl
         After ``timeout`` wall seconds, naming ``who`` and ``what`` it waited for.
     """
     deadline = time.time() + timeout
+    # a pump returns as soon as a message comes; the interval only bounds how late a stop
+    # (or a deadline) is seen. It grows while the wait goes on: a thousand processes
+    # waiting for each other at start woke 20 times a second each, two cores' worth
+    dt = POLL_FIRST_S
     while not cond():
         if stop.is_set():
             raise StopRequested(stop.reason)
@@ -172,7 +194,8 @@ def wait_until(cond: Callable[[], bool], timeout: float, what: str, stop: StopFl
             raise StopRequested(reason)
         if time.time() > deadline:
             raise TimeoutError(f"{who}: timed out after {timeout:.0f} s waiting for {what}")
-        pump(0.05)
+        pump(dt)
+        dt = min(2.0 * dt, POLL_MAX_S)
 
 
 def set_process_title(title: str, keep_args: bool = True) -> bool:
@@ -259,7 +282,8 @@ def process_main(
     title that cannot be made is no reason to fail.
 
     A :class:`~nhfleet.agents.errors.ConfigError` is printed as one line naming the field (exit
-    code 2), never as a traceback.
+    code 2), never as a traceback; so is a session that could not be opened
+    (:class:`~nhfleet.agents.errors.ConnectError` or Zenoh's ``ZError``; exit code 1).
     """
     die_with_parent()
     parser = OneLineParser(prog=prog, description=description)
@@ -276,6 +300,9 @@ def process_main(
     except ConfigError as exc:
         print(f"{prog}: config error: {exc}", file=sys.stderr, flush=True)
         return 2
+    except ConnectError as exc:  # retried for as long as the fleet waits: say why, once
+        print(f"{prog}: {exc}", file=sys.stderr, flush=True)
+        return 1
     except Exception as exc:
         # a session Zenoh refuses (no router, wrong credentials or certificate, a denied
         # access) is a one-line error naming the cause, not a traceback

@@ -13,6 +13,8 @@ with ``--exit-after-fleet PREFIX`` also until the fleet under ``PREFIX`` has com
 router that no launcher stops (a Compose service, a split fleet's site) ends with its fleet.
 Routers mesh by connecting to each other (``--connect tcp/OTHER:7447``): each site has its
 own router and its processes connect to the nearest one; Zenoh routes between them.
+Its transport limits are raised for fleets of thousands of processes
+(:func:`nhfleet.net.session.router_limits`) unless its configuration file sets them.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from nhfleet.net.config.runtime import (
     secure_endpoint,
 )
 from nhfleet.net.lifecycle import StopFlag, process_main
-from nhfleet.net.session import zenoh_config
+from nhfleet.net.session import router_limits, zenoh_config
 
 __all__ = ["add_arguments", "run", "main", "listen_endpoints", "router_config_file",
            "FleetWatch"]
@@ -130,6 +132,7 @@ def run(args: argparse.Namespace) -> int:
     listen = listen_endpoints(args)
     conf = zenoh_config("router", args.connect or (), listen,
                         config_file=router_config_file(args))
+    router_limits(conf)  # sessions of a thousand-robot fleet, accepted together
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:

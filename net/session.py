@@ -12,7 +12,10 @@
 * :class:`Mailbox` is the hand-off from Zenoh callbacks: the callback only appends a
   :class:`Mail` to a queue, never blocks, and the process's own thread decodes and acts.
 * :func:`open_session` runs Zenoh's background work on one thread per process
-  (:data:`ONE_THREAD_RUNTIME`) unless ``ZENOH_RUNTIME`` says otherwise.
+  (:data:`ONE_THREAD_RUNTIME`) unless ``ZENOH_RUNTIME`` says otherwise, and retries a
+  router that is not there yet or busy (:data:`CONNECT_RETRY_S`) before it gives up with a
+  one-line :class:`~nhfleet.agents.errors.ConnectError`.
+* :func:`router_limits`: the router's transport limits raised for fleets of thousands.
 
 Process life cycle (stop requests, dying with the launcher) is :mod:`nhfleet.net.lifecycle`; CPU
 scheduling of realtime processes is :mod:`nhfleet.net.scheduling`.
@@ -21,10 +24,14 @@ scheduling of realtime processes is :mod:`nhfleet.net.scheduling`.
 from __future__ import annotations
 
 import collections
+import functools
 import json
 import os
 import queue
+import random
 import re
+import socket
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -32,7 +39,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import zenoh
-from nhfleet.agents.errors import ConfigError
+from nhfleet.agents.errors import ConfigError, ConnectError
 from nhfleet.net.config.runtime import DEFAULT_ROUTER_ENDPOINT
 
 __all__ = [
@@ -41,7 +48,11 @@ __all__ = [
     "zenoh_config",
     "check_config_file",
     "open_session",
+    "CONNECT_RETRY_S",
+    "NO_LISTENER_RETRY_S",
     "ONE_THREAD_RUNTIME",
+    "ROUTER_SETTINGS",
+    "router_limits",
     "relocate_security_files",
     "Mail",
     "Mailbox",
@@ -53,6 +64,14 @@ __all__ = [
 
 #: Link lease of every fleet session, ms: a hung process is noticed within about this long.
 LEASE_MS = 2000
+#: How long a fleet process keeps trying to open its session, wall s: as long as fleet
+#: processes wait for each other at start (``[runtime] start_timeout_s``' default).
+CONNECT_RETRY_S = 60.0
+#: First pause between two attempts, s; it doubles up to :data:`RETRY_MAX_S`.
+RETRY_FIRST_S = 0.05
+RETRY_MAX_S = 2.0
+#: How long a session is retried while nothing listens at its endpoints at all, s.
+NO_LISTENER_RETRY_S = 1.0
 
 #: ``ZENOH_RUNTIME`` of a fleet client: Zenoh's receive, transmit, acceptor and network
 #: runtimes handed over to its application runtime, one worker thread in all. A client has
@@ -195,8 +214,20 @@ def put_options() -> dict[str, Any]:
     return {"congestion_control": zenoh.CongestionControl.BLOCK}
 
 
-def open_session(connect: Sequence[str], config_file: str | None = None) -> zenoh.Session:
-    """A client session of the fleet's router (use it in a ``with`` block).
+def open_session(connect: Sequence[str], config_file: str | None = None, *,
+                 retry_s: float = CONNECT_RETRY_S, one_thread: bool = True,
+                 who: str | None = None) -> zenoh.Session:
+    """A client session of the fleet's router (use it in a ``with`` block), retried.
+
+    A router busy accepting the other processes of a large fleet (it closes a link at once
+    while more than ``accept_pending`` handshakes are under way, and drops one that takes
+    longer than ``accept_timeout``: see :data:`ROUTER_SETTINGS`) makes ``zenoh.open`` fail
+    at once; so does a refusal. While something listens at the endpoints, each failure is
+    retried after a growing, randomised pause (:data:`RETRY_FIRST_S` doubling up to
+    :data:`RETRY_MAX_S`, so that a thousand processes do not retry in step) until
+    ``retry_s`` wall seconds have passed; the first failure is said once on stderr. Where
+    nothing listens at all, the router truly cannot be reached: Zenoh's own error is raised
+    after :data:`NO_LISTENER_RETRY_S`.
 
     Parameters
     ----------
@@ -206,23 +237,128 @@ def open_session(connect: Sequence[str], config_file: str | None = None) -> zeno
         A Zenoh JSON5 file; with security on, the process's identity's
         ``DIR/<identity>/zenoh.json5`` (``RuntimeConfig.zenoh_config`` after
         :func:`nhfleet.net.config.runtime.resolve_run`).
+    retry_s : float
+        How long to keep trying, wall seconds (0: once).
+    one_thread : bool
+        Run Zenoh's background work on one thread (:data:`ONE_THREAD_RUNTIME`), as every
+        fleet client does; a process with many links of its own keeps Zenoh's default.
+    who : str, optional
+        The process named at the head of the messages (default: none; the caller's own
+        error handling names it, as :func:`nhfleet.net.lifecycle.process_main` does).
 
     Raises
     ------
+    ConnectError
+        If no attempt succeeded within ``retry_s``: one line naming the endpoints, the
+        attempts, Zenoh's last error and what to check.
     zenoh.ZError
-        If the router refuses the session (no or wrong credentials or certificate).
+        If nothing listens at the endpoints (no router there).
     """
+    name = f"{who}: " if who else ""
+    where = ", ".join(connect) or "the configured endpoints"
+    conf_of = functools.partial(zenoh_config, "client", connect, config_file=config_file)
+    t0 = time.monotonic()
+    pause = RETRY_FIRST_S
+    attempts = 0
+    said = heard = False
+    while True:
+        attempts += 1
+        try:
+            return _open(conf_of(), one_thread)
+        except zenoh.ZError as exc:
+            waited = time.monotonic() - t0
+            heard = heard or _listening(connect)  # once there, a router is waited for
+            if not heard:
+                # nothing listens there: no router to wait for, Zenoh's own refusal says so
+                # (process_main: one line); a router a moment from listening gets a second
+                if waited + pause > min(retry_s, NO_LISTENER_RETRY_S):
+                    raise
+            elif waited + pause > retry_s:
+                raise ConnectError(
+                    f"{name}no Zenoh session with the router at {where} after {attempts} "
+                    f"attempt(s) over {waited:.1f} s ({_zenoh_reason(exc)}): is the router "
+                    "running and reachable there? check --connect, and the --secure credentials"
+                ) from None
+            elif not said:
+                said = True
+                print(f"{name}the router at {where} did not take the session yet "
+                      f"({_zenoh_reason(exc)}); "
+                      f"retrying for up to {retry_s:g} s", file=sys.stderr, flush=True)
+        time.sleep(pause * random.uniform(0.5, 1.5))
+        pause = min(2.0 * pause, RETRY_MAX_S)
+
+
+def _listening(connect: Sequence[str]) -> bool:
+    """Whether something accepts TCP connections at one of the ``tcp/`` or ``tls/``
+    endpoints (True for an endpoint of another protocol: nothing to tell)."""
+    for endpoint in connect:
+        proto, _, rest = endpoint.partition("/")
+        if proto not in ("tcp", "tls"):
+            return True
+        host, _, port = re.split(r"[#?]", rest)[0].rpartition(":")
+        try:
+            with socket.create_connection((host.strip("[]"), int(port)), timeout=1.0):
+                return True
+        except (OSError, ValueError):
+            continue
+    return False
+
+
+def _open(conf: zenoh.Config, one_thread: bool) -> zenoh.Session:
+    """``zenoh.open(conf)``, with :data:`ONE_THREAD_RUNTIME` if asked and the user sets none."""
     # read by Zenoh when it starts its runtimes, at the process's first session, and kept
     # for the process's life; a ZENOH_RUNTIME of the user's own wins. Set only for the
     # call: the processes this one starts (a router above all) keep Zenoh's default
-    own = "ZENOH_RUNTIME" not in os.environ
+    own = one_thread and "ZENOH_RUNTIME" not in os.environ
     if own:
         os.environ["ZENOH_RUNTIME"] = ONE_THREAD_RUNTIME
     try:
-        return zenoh.open(zenoh_config("client", connect, config_file=config_file))
+        return zenoh.open(conf)
     finally:
         if own:
             os.environ.pop("ZENOH_RUNTIME", None)
+
+
+#: Transport settings of the fleet's router, changed from Zenoh's defaults (those of
+#: ``zenoh.Config()``, eclipse-zenoh 1.10) for fleets of a thousand processes and more:
+#:
+#: * ``max_sessions`` (default 1000) caps the transports the router keeps at once: a
+#:   1,000-robot fleet has 1,003 clients with the emulator, the recorder and the launcher;
+#: * past ``accept_pending`` (default 100) links in handshake the router closes a new link
+#:   straight away (Zenoh's guard against a flood), and a handshake not done within
+#:   ``accept_timeout`` (default 10 s) is dropped: on 2 cores a thousand processes starting
+#:   together wait that long for a core;
+#: * shared memory off: Zenoh gives every client on the same host a counter of one
+#:   shared-memory segment of the router's, and once they are used up ("No available SHM
+#:   counters" in its debug log) it fails every further local session at once: here
+#:   after ~350 clients (measured), whatever the limits above. The fleet's payloads are a
+#:   few hundred bytes, below Zenoh's shared-memory threshold (3 KB): nothing used it.
+ROUTER_SETTINGS: dict[str, Any] = {
+    "transport/unicast/max_sessions": 10_000,
+    "transport/unicast/accept_pending": 2_000,
+    "transport/unicast/accept_timeout": 60_000,
+    "transport/shared_memory/enabled": False,
+}
+
+
+def router_limits(conf: zenoh.Config) -> dict[str, Any]:
+    """Apply :data:`ROUTER_SETTINGS` to a router's ``conf`` where it keeps Zenoh's defaults
+    (a value the user's configuration file changed is left alone).
+
+    Returns
+    -------
+    dict
+        The settings in force, by key.
+    """
+    default = zenoh.Config()
+    out = {}
+    for key, want in ROUTER_SETTINGS.items():
+        have = json.loads(conf.get_json(key))
+        if have == json.loads(default.get_json(key)):
+            conf.insert_json5(key, json.dumps(want))
+            have = want
+        out[key] = have
+    return out
 
 
 class Mail(NamedTuple):

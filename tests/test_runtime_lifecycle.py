@@ -52,10 +52,10 @@ def test_ctrl_c_stops_everything_and_flushes_the_recording(tmp_path):
             if line.startswith("t = ") and float(line.split()[2]) > 1.0:
                 break
             assert time.time() < deadline, "".join(lines)
-        # launcher, router (--exit-after-fleet PREFIX), emulator, recorder, 4 agents: the
-        # prefix and the port are on every command line
-        assert len(processes_with(prefix)) == 8
-        assert len(processes_with(f"127.0.0.1:{port}")) == 8
+        # launcher, router (--exit-after-fleet PREFIX), emulator, recorder, the agents'
+        # fork server, 4 agents: the prefix and the port are on every command line
+        assert len(processes_with(prefix)) == 9
+        assert len(processes_with(f"127.0.0.1:{port}")) == 9
         proc.send_signal(signal.SIGINT)
         rest, _ = proc.communicate(timeout=60)
         assert proc.returncode == 130, "".join(lines) + rest

@@ -294,8 +294,9 @@ def test_sigterm_stops_the_fleet_in_order_and_writes_the_recording(tmp_path):
             if line.startswith("t = ") and float(line.split()[2]) > 0.5:
                 break
             assert time.time() < deadline, "".join(lines)
-        # launcher, router (--exit-after-fleet PREFIX), emulator, recorder, 4 agents
-        assert len(processes_with(prefix)) == 8
+        # launcher, router (--exit-after-fleet PREFIX), emulator, recorder, the agents'
+        # fork server, 4 agents
+        assert len(processes_with(prefix)) == 9
         proc.send_signal(signal.SIGTERM)
         rest, _ = proc.communicate(timeout=60)
         assert proc.returncode == 143, "".join(lines) + rest

@@ -562,9 +562,16 @@ def add_run_arguments(parser: argparse.ArgumentParser, *, config: bool = True) -
                         help="run even if the graph or gains break the law's theorem")
 
 
-def resolve_run(args: argparse.Namespace) -> tuple[Scenario, RuntimeConfig]:
-    """Scenario and runtime configuration from the shared options of :func:`add_run_arguments`."""
-    scenario = load_scenario(args.config, allow_unproven=args.allow_unproven)
+def resolve_run(args: argparse.Namespace, scenario: Scenario | None = None
+                ) -> tuple[Scenario, RuntimeConfig]:
+    """Scenario and runtime configuration from the shared options of :func:`add_run_arguments`.
+
+    ``scenario``: the scenario already loaded from ``args.config`` (with
+    ``args.allow_unproven``), as a fork server hands its children (loaded once, shared);
+    ``--duration`` and the runtime options are still applied here.
+    """
+    if scenario is None:
+        scenario = load_scenario(args.config, allow_unproven=args.allow_unproven)
     if args.duration is not None:
         scenario = with_duration(scenario, args.duration)
     secure = getattr(args, "secure", None)

@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from nhfleet.agents.errors import ConfigError
+from nhfleet.agents.errors import ConfigError, ConnectError
 from nhfleet.launcher.outdir import prepare_out, recording_bytes
 from nhfleet.launcher.plan import RunPlan, plan_run
 from nhfleet.launcher.progress import Progress, quiet, report_run, say_line
@@ -40,7 +40,7 @@ from nhfleet.net.config.runtime import (
 from nhfleet.net.config.scenario import Scenario, warn_unproven
 from nhfleet.net.lifecycle import process_main, set_process_title
 from nhfleet.net.scheduling import yield_cpu
-from nhfleet.net.session import check_config_file, zenoh_config
+from nhfleet.net.session import check_config_file, open_session
 from nhfleet.net.wire import Keys
 
 __all__ = ["add_arguments", "run", "run_split", "main"]
@@ -69,6 +69,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         f"{MAX_RESTARTS} times each); it resumes from its last state. The "
                         "emulator and the recorder are restarted too and carry on the "
                         "running fleet (the recorder from its journal)")
+    parser.add_argument("--spawn-agents", action="store_true",
+                        help="start each agent as a fresh interpreter instead of forking it "
+                        "from one preloaded parent (the default: a fraction of the start-up "
+                        "time and memory per robot)")
     parser.add_argument("--progress-interval", type=flags.positive, default=1.0,
                         metavar="SECONDS",
                         help="wall seconds between progress lines")
@@ -108,8 +112,6 @@ def _start_router(fleet: Fleet, plan: RunPlan, timeout: float) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the fleet; return 0 if the recording is complete."""
-    import zenoh
-
     if getattr(args, "only", None) or getattr(args, "robots", None):
         return run_split(args)  # part of a fleet on this host
     scenario, rc = resolve_run(args)
@@ -122,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
     out = plan.out
     _prepare(args, scenario, rc, out, records=True)
     set_process_title(plan.title)
-    fleet = Fleet(out)
+    fleet = Fleet(out, fork_agents=not getattr(args, "spawn_agents", False))
     say = quiet if args.quiet else say_line
     wall0 = time.time()
     interrupted: int | None = None  # the signal that stopped the run
@@ -138,8 +140,8 @@ def run(args: argparse.Namespace) -> int:
             yield_cpu()  # after the children are started: they do not inherit it
         keys = Keys(rc.prefix)
         progress = Progress(keys)
-        conf = zenoh_config("client", list(plan.connect), config_file=rc.zenoh_config)
-        with zenoh.open(conf) as session:
+        with open_session(list(plan.connect), rc.zenoh_config, one_thread=False,
+                          who="nhfleet run") as session:
             subs = [session.declare_subscriber(keys.recorder_status, progress.mail)]
             # the live view (a terminal, no --quiet) and --foxglove; else the plain lines
             from nhfleet.live import open_display
@@ -162,7 +164,7 @@ def run(args: argparse.Namespace) -> int:
         interrupted = interrupted_by(exc)
         say(f"nhfleet run: interrupted ({signal.Signals(interrupted).name}); stopping every "
             "process and flushing the recording")
-    except RuntimeError as exc:
+    except (RuntimeError, ConnectError) as exc:
         print(f"nhfleet run: {exc}", file=sys.stderr, flush=True)
     finally:
         shut_down(fleet, previous)
@@ -198,8 +200,6 @@ def run_split(args: argparse.Namespace) -> int:
     process of the fleet is left. The part holding the recorder reports the run and returns 0
     if the recording is complete; other parts return 0 if all their processes ended cleanly.
     """
-    import zenoh
-
     scenario, rc = resolve_run(args)
     plan = plan_run(args, scenario, rc)
     roles = plan.roles
@@ -210,7 +210,7 @@ def run_split(args: argparse.Namespace) -> int:
         warn_unproven(scenario, "nhfleet run")
     out = plan.out
     _prepare(args, scenario, rc, out, records="recorder" in roles)
-    fleet = Fleet(out)
+    fleet = Fleet(out, fork_agents=not getattr(args, "spawn_agents", False))
     say = quiet if args.quiet else say_line
     wall0 = time.time()
     interrupted: int | None = None
@@ -226,8 +226,8 @@ def run_split(args: argparse.Namespace) -> int:
         fleet.start_all(plan.processes)
         keys = Keys(rc.prefix)
         progress = Progress(keys)
-        conf = zenoh_config("client", list(plan.connect), config_file=rc.zenoh_config)
-        with zenoh.open(conf) as session:
+        with open_session(list(plan.connect), rc.zenoh_config, one_thread=False,
+                          who="nhfleet run") as session:
             sub = session.declare_subscriber(keys.recorder_status, progress.mail)
             watch_part(fleet, progress, duration=scenario.duration,
                        interval=args.progress_interval, say=say, wall0=wall0)
@@ -239,7 +239,7 @@ def run_split(args: argparse.Namespace) -> int:
         interrupted = interrupted_by(exc)
         say(f"nhfleet run: interrupted ({signal.Signals(interrupted).name}); stopping this "
             "host's processes")
-    except RuntimeError as exc:
+    except (RuntimeError, ConnectError) as exc:
         print(f"nhfleet run: {exc}", file=sys.stderr, flush=True)
     finally:
         shut_down(fleet, previous)

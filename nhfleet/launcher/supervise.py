@@ -4,8 +4,12 @@ them, restart those that die (``--restart``), and stop them all in order.
 Each process is a fresh interpreter (``subprocess``; a Zenoh session opened before a
 ``fork`` would hang the child), in a session of its own, its output in
 ``DIR/logs/<name>.log``, told the launcher's pid (``NHFLEET_PARENT_PID``: it dies with the
-launcher). :meth:`Fleet.stop_all` stops them in order (bridges, agents, emulator, recorder,
-router), so the recording is flushed and no process is left behind; a second signal
+launcher); except the agents, which are forked from one preloaded parent
+(:mod:`nhfleet.agents.forkserver`, itself a process of the fleet, ``forkserver``) unless
+``fork_agents`` is off (``nhfleet run --spawn-agents``): each is still its own process with
+its own session, and is watched, stopped and restarted as the others are.
+:meth:`Fleet.stop_all` stops them in order (bridges, agents, emulator, recorder, router),
+so the recording is flushed and no process is left behind; a second signal
 meanwhile kills them at once (:func:`shut_down`).
 
 SIGTERM and SIGHUP stop a run as Ctrl-C does (:func:`catch_stop_signals` turns them into
@@ -25,10 +29,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
+from nhfleet.agents.forkserver import ForkedProcess, ForkServer
+from nhfleet.commands import FLEET
 from nhfleet.launcher.plan import ProcessSpec, RunPlan, client_endpoint, tcp_address
 from nhfleet.launcher.progress import Progress, number
 from nhfleet.net.lifecycle import PARENT_ENV
-from nhfleet.net.session import zenoh_config
+from nhfleet.net.session import open_session
 
 __all__ = ["Child", "Fleet", "Terminated", "catch_stop_signals", "shut_down",
            "require_free", "wait_for_router", "refuse_prefix_in_use", "Restarts",
@@ -83,7 +89,7 @@ class Child:
     """One started process."""
 
     name: str
-    proc: subprocess.Popen[bytes]
+    proc: subprocess.Popen[bytes] | ForkedProcess
     log: IO[bytes]
 
     def alive(self) -> bool:
@@ -106,29 +112,62 @@ class Child:
 class Fleet:
     """The processes of one run and their orderly shutdown."""
 
-    def __init__(self, out: Path) -> None:
+    def __init__(self, out: Path, fork_agents: bool = True) -> None:
         self.out = out
         self.logs = out / "logs"
         self.logs.mkdir(parents=True, exist_ok=True)
         self.children: dict[str, Child] = {}
+        self.fork_agents = fork_agents
+        self.forkserver: ForkServer | None = None
 
-    def start(self, name: str, argv: list[str], append: bool = False) -> Child:
+    def _env(self) -> dict[str, str]:
         env = dict(os.environ)
         env[PARENT_ENV] = str(os.getpid())
         env.setdefault("PYTHONUNBUFFERED", "1")
+        return env
+
+    def start(self, name: str, argv: list[str], append: bool = False,
+              role: str | None = None) -> Child:
+        """Start ``python argv`` as ``name``; an agent (``role``) is forked instead."""
         if name in self.children:  # a restart: the old log stays, the new one follows it
             self.children[name].log.close()
         log = open(self.logs / f"{name}.log", "ab" if append else "wb")  # closed in stop_all
-        proc = subprocess.Popen([sys.executable, *argv], stdout=log, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, env=env, start_new_session=True)
+        proc: subprocess.Popen[bytes] | ForkedProcess | None = None
+        if role == "agent" and self.fork_agents:
+            proc = self._fork(argv, log)
+        if proc is None:
+            proc = subprocess.Popen([sys.executable, *argv], stdout=log,
+                                    stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                    env=self._env(), start_new_session=True)
         child = Child(name, proc, log)
         self.children[name] = child
         return child
 
+    def _fork(self, argv: list[str], log: IO[bytes]) -> ForkedProcess | None:
+        """An agent's ``-m <module> COMMON --robot I ...`` forked by the fleet's fork server
+        (started with COMMON at the first agent); None if it cannot be (a command line of
+        another form, or a server that did not come up: see ``logs/forkserver.log``)."""
+        module = FLEET["agent"].module
+        if argv[:2] != ["-m", module] or "--robot" not in argv:
+            return None
+        cut = argv.index("--robot")
+        common, own = argv[2:cut], argv[cut:]
+        if self.forkserver is None:
+            slog = open(self.logs / "forkserver.log", "wb")  # closed in stop_all
+            self.forkserver = ForkServer(common, slog, self._env())
+            self.children["forkserver"] = Child("forkserver", self.forkserver.proc, slog)
+            if not self.forkserver.wait_ready():
+                raise RuntimeError("the agents' fork server did not start (code "
+                                   f"{self.forkserver.proc.poll()}); see {slog.name}")
+        if common != self.forkserver.common:
+            return None
+        log.flush()
+        return self.forkserver.spawn(own, log.name)
+
     def start_all(self, specs: Sequence[ProcessSpec]) -> None:
         """Start each process of ``specs``, in order."""
         for spec in specs:
-            self.start(spec.name, list(spec.argv))
+            self.start(spec.name, list(spec.argv), role=spec.role)
 
     def group(self, prefix: str) -> list[Child]:
         return [c for n, c in self.children.items() if n.startswith(prefix)]
@@ -149,6 +188,8 @@ class Fleet:
         # FINISH_BOUND_S, 4.5 s at most)
         self.stop_group(self.group("bridge-"), 8.0)
         self.stop_group(self.group("agent-"), 5.0)
+        if self.forkserver is not None:  # its children are gone: it exits when told to
+            self.forkserver.close()
         self.stop_group(self.group("emulator"), 5.0)
         rec = self.group("recorder")
         for c in rec:  # let it write on its own first: it has everything it will get
@@ -195,7 +236,7 @@ class Restarts:
         self.say(f"nhfleet run: {who} exited with code {code}; restarting it "
                  f"({n} of {MAX_RESTARTS})" + ("; it carries on the running fleet"
                                                if carries_on else ""))
-        self.fleet.start(spec.name, list(spec.resume_argv), append=True)
+        self.fleet.start(spec.name, list(spec.resume_argv), append=True, role=spec.role)
         return True
 
 
@@ -255,9 +296,8 @@ def refuse_prefix_in_use(prefix: str, connect: Sequence[str], config_file: str |
     Two fleets on one prefix would hear each other's messages; every process of a running
     fleet holds a liveliness token under ``<prefix>/``, so one query tells.
     """
-    import zenoh
-
-    with zenoh.open(zenoh_config("client", list(connect), config_file=config_file)) as session:
+    with open_session(list(connect), config_file, one_thread=False,
+                      who="nhfleet run") as session:
         holders = [str(r.ok.key_expr) for r in session.liveliness().get(f"{prefix}/**",
                                                                          timeout=1.0)
                    if r.ok is not None]
