@@ -87,7 +87,9 @@ class PoseFeedback:
     (:meth:`Agent._apply_feedback`). Kept apart from the mailbox and its deliveries.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, kind: str = "pose") -> None:
+        #: "pose": the measured (x, y, theta); "position": (x, y), theta stays modelled
+        self.kind = kind
         self.payload: bytes | None = None
         self.applied = 0
         self.malformed = 0
@@ -199,14 +201,18 @@ class Agent:
         pose = self.feedback.take(self.robot)
         if pose is None:
             return
-        self.core.set_pose(*pose.pose)
+        x, y, theta = pose.pose
+        if self.feedback.kind == "position":  # a car-like vehicle's heading is not the robot's
+            theta = float(self.core.state.x[0, 2])
+        self.core.set_pose(x, y, theta)
         self.feedback.applied += 1
         self.feedback.age_max_s = max(self.feedback.age_max_s, time.time() - float(pose.tw))
 
     def _feedback_status(self) -> dict[str, Any]:
         fb = self.feedback
         return {} if fb is None else {"feedback": {
-            "applied": fb.applied, "malformed": fb.malformed, "age_max_s": fb.age_max_s}}
+            "kind": fb.kind, "applied": fb.applied, "malformed": fb.malformed,
+            "age_max_s": fb.age_max_s}}
 
     # ---------------------------------------------------------------- messages
     def _handle(self, mail: Mail) -> None:
@@ -592,10 +598,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true",
                         help="a restarted robot (realtime): continue from the last state the "
                         "emulator has of it")
-    parser.add_argument("--feedback", action="store_true",
+    parser.add_argument("--feedback", nargs="?", const="pose", default=None,
+                        choices=("pose", "position"),
                         help="realtime: use the measured pose of this robot's vehicle "
                         "(<prefix>/robot/<i>/bridge/pose, a MAVLink bridge) in place of the "
-                        "simulated x, y, theta at the start of each period")
+                        "simulated x, y, theta (pose, the default) or x, y only (position) "
+                        "at the start of each period")
 
 
 def run(args: argparse.Namespace, scenario: Scenario | None = None) -> int:
@@ -612,14 +620,14 @@ def run(args: argparse.Namespace, scenario: Scenario | None = None) -> int:
         yield_cpu()
     # --feedback, or this robot's [[bridge]] table asks for it (nhfleet run starts both)
     table = bridge_of(scenario, args.robot)
-    feedback = getattr(args, "feedback", False) or (table is not None and table.feedback)
+    feedback = getattr(args, "feedback", None) or (table.feedback_kind if table else "")
     if feedback and rc.clock != "realtime":
         raise ConfigError("--feedback needs --clock realtime: a measured pose belongs to the "
                           "wall clock")
     with open_session(rc.connect, rc.zenoh_config) as session:
         agent = Agent(scenario, rc, args.robot, session, stop, resume=args.resume)
         if feedback:
-            agent.feedback = PoseFeedback()
+            agent.feedback = PoseFeedback(feedback)
         return agent.run()
 
 

@@ -89,6 +89,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "follow the robot's position by forward speed and yaw rate (car-like "
                         "and skid-steer vehicles). Default: [[bridge]] command, else the "
                         "profile's (ardupilot-rover: track, px4: velocity)")
+    parser.add_argument("--lookahead", type=float, default=None, metavar="SECONDS",
+                        help="track: wall seconds of look-ahead on the robot's predicted path "
+                        "(default 1)")
     parser.add_argument("--tlog", default=None, metavar="FILE",
                         help="the .tlog of all MAVLink traffic (default: DIR/bridge-<I>.tlog "
                         "with --out DIR, else runs/bridge-<I>-<UTC time>.tlog; said at start)")
@@ -112,6 +115,7 @@ def options_of(args: argparse.Namespace, scenario: Scenario) -> BridgeOptions:
                        ("scale", "scale_m_per_m"), ("max_speed", "max_speed_m_s"),
                        ("max_yaw_rate", "max_yaw_rate_rad_s"),
                        ("stale_after", "stale_after_s"), ("ready_timeout", "ready_timeout_s"),
+                       ("lookahead", "lookahead_s"),
                        ("signing_key", "signing_key"), ("geofence_margin", "geofence_margin_m")):
         value = getattr(args, flag, None)
         if value is not None:
@@ -205,7 +209,8 @@ def _check(cfg: BridgeConfig) -> None:
     for name, flag in (("rate_hz", "--rate"), ("scale_m_per_m", "--scale"),
                        ("max_speed_m_s", "--max-speed"),
                        ("max_yaw_rate_rad_s", "--max-yaw-rate"),
-                       ("stale_after_s", "--stale-after"), ("ready_timeout_s", "--ready-timeout")):
+                       ("stale_after_s", "--stale-after"), ("ready_timeout_s", "--ready-timeout"),
+                       ("lookahead_s", "--lookahead")):
         positive(name, flag)
     if cfg.stale_after_s > 0.5:
         raise ConfigError(f"--stale-after must be at most 0.5 s (the watchdog stops the "

@@ -49,6 +49,7 @@ from nhfleet.bridge.options import (
     resolve_bridge_run,
 )
 from nhfleet.bridge.stopping import BRAKE_BOUND_S
+from nhfleet.bridge.track import TrackLaw
 from nhfleet.bridge.vehicle import RETRY_S, Driver
 from nhfleet.net.config.runtime import RuntimeConfig
 from nhfleet.net.config.scenario import Scenario
@@ -73,16 +74,27 @@ class Bridge:
                  session: zenoh.Session, link: Link, stop: StopFlag) -> None:
         self.sc, self.rc, self.opts, self.link, self.stop = scenario, rc, opts, link, stop
         self.cfg = opts.config
+        self.track = TrackLaw(scenario.transform.l_r, self.cfg.scale_m_per_m, rc.time_scale,
+                              self.cfg.lookahead_s)
         self.driver = Driver(opts, link, self._command, self._pose)
         self.fleet = FleetSide(session, rc, self.cfg.robot, scenario.n,
                                self.cfg.stale_after_s, self.driver.say)
 
     # ---------------------------------------------------------------- glue
-    def _command(self, state: State) -> tuple[BodyVelocity, Clamped]:
-        """The state's velocity on the vehicle: commanded, and as clamped."""
+    def _command(self, state: State, age_s: float) -> tuple[BodyVelocity, Clamped]:
+        """What to send for the newest state, commanded and as clamped: the robot's body
+        velocity (``velocity``), or pure pursuit of its predicted position (``track``)."""
+        cfg = self.cfg
+        if cfg.command_mode == "track":
+            pose = self.driver.sim_pose
+            if pose is None:  # not anchored yet: nothing to follow from
+                cmd = BodyVelocity(0.0, 0.0, 0.0)
+            else:
+                cmd, _ = self.track.command(state.q, state.nu, age_s, pose)
+            return cmd, clamp(cmd, cfg.max_speed_m_s, cfg.max_yaw_rate_rad_s, False)
         body = body_velocity(state.q, state.nu, self.sc.transform.l_r)
-        cmd = scaled(body, self.cfg.scale_m_per_m, self.rc.time_scale)
-        return cmd, clamp(cmd, self.cfg.max_speed_m_s, self.cfg.max_yaw_rate_rad_s,
+        cmd = scaled(body, cfg.scale_m_per_m, self.rc.time_scale)
+        return cmd, clamp(cmd, cfg.max_speed_m_s, cfg.max_yaw_rate_rad_s,
                           self.opts.profile.lateral)
 
     def _pose(self, now: float, pose: tuple[float, float, float],

@@ -82,14 +82,15 @@ class Driver:
     opts : BridgeOptions
     link : Link
     command : callable
-        ``command(state) -> (commanded, Clamped)``: the velocity to send for a state.
+        ``command(state, age_s) -> (commanded, Clamped)``: the velocity to send for a state
+        ``age_s`` wall seconds behind the fleet's clock.
     publish_pose : callable
         ``publish_pose(now, (x, y, theta), (north, east, yaw))``: a measured pose in the
         simulation's frame, once driving has anchored it.
     """
 
     def __init__(self, opts: BridgeOptions, link: Link,
-                 command: Callable[[State], tuple[BodyVelocity, Clamped]],
+                 command: Callable[[State, float], tuple[BodyVelocity, Clamped]],
                  publish_pose: Callable[[float, tuple[float, float, float],
                                          tuple[float, float, float]], None]) -> None:
         self.opts, self.link = opts, link
@@ -106,6 +107,8 @@ class Driver:
         self.stream_since: float | None = None
         self.anchor: PoseAnchor | None = None
         self.theta_last: float | None = None
+        #: the vehicle's newest measured pose in the simulation's frame (once anchored)
+        self.sim_pose: tuple[float, float, float] | None = None
         self.last_pose_tw: float | None = None
         self.poses = 0
         self.watchdog_ages: list[float] = []  # age of the newest command at each stale stop
@@ -241,6 +244,7 @@ class Driver:
         if self.anchor is not None:
             pose = self.anchor.to_sim(north, east, v.yaw, self.theta_last)
             self.theta_last = pose[2]
+            self.sim_pose = pose
             self._publish_pose(now, pose, (north, east, v.yaw))
             self.poses += 1
 
@@ -253,6 +257,7 @@ class Driver:
         self.anchor = PoseAnchor(float(q[0]), float(q[1]), float(q[2]), v.position[0],
                                  v.position[1], v.yaw, self.cfg.scale_m_per_m)
         self.theta_last = float(q[2])
+        self.sim_pose = (float(q[0]), float(q[1]), float(q[2]))
         self.say(f"anchor: simulated ({q[0]:.3f}, {q[1]:.3f}, {q[2]:.3f}) = vehicle NED "
                  f"({v.position[0]:.3f}, {v.position[1]:.3f}), yaw {v.yaw:.3f}")
 
@@ -280,7 +285,7 @@ class Driver:
         if fleet.state is None or not fleet.fresh:
             self.stale_ticks += 1
             return
-        cmd, out = self._command(fleet.state)
+        cmd, out = self._command(fleet.state, fleet.age_s)
         if self._send(out.sent):
             self.stats.add(cmd, out, 1.0 / self.cfg.rate_hz)
             if self.stream_since is None:

@@ -101,11 +101,13 @@ class FakeFleet:
 
 
 def start_bridge(fleet: FakeFleet, vehicle: Vehicle, tmp: Path | None, *extra: str,
-                 clock: bool = True) -> subprocess.Popen[str]:
+                 clock: bool = True, command: str | None = "velocity"
+                 ) -> subprocess.Popen[str]:
     cmd = [sys.executable, "-m", "nhfleet.bridge.process", str(CONFIG), "--robot", "1",
            "--mavlink", f"tcp:127.0.0.1:{vehicle.port}", "--connect",
            f"tcp/127.0.0.1:{fleet.port}", "--prefix", fleet.prefix,
            *(["--clock", "realtime"] if clock else []),
+           *(["--command", command] if command else []),
            *(["--tlog", str(tmp / "bridge-1.tlog")] if tmp is not None else []), *extra]
     return subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)

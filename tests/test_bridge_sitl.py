@@ -1,4 +1,5 @@
-"""Opt-in: the bridge against a real ArduPilot Rover SITL (``NHFLEET_ARDUROVER=BINARY``).
+"""Opt-in: the bridge against a real ArduPilot Rover SITL (``NHFLEET_ARDUROVER=BINARY``,
+marker ``sitl``).
 
 No registry ships a SITL binary, so this test is skipped unless ``NHFLEET_ARDUROVER``
 names one. SITL binds its MAVLink ports on 0.0.0.0, so everything runs in a network
@@ -7,13 +8,20 @@ namespace with only loopback (``unshare -rn``): this file re-runs itself inside 
 ground station that watches), a Zenoh router and robot 1's states (1 m/s forward, 0.3 rad/s,
 as the notes measured), and the real bridge process with ``--arm``; it prints what the
 watcher saw as JSON, which the test asserts on: the bridge waited for the EKF and pre-arm,
-armed normally, drove in GUIDED, and stopped the vehicle (HOLD within 0.5 s) when the states
-stopped.
+armed normally, drove in GUIDED, and when the states stopped **braked** the vehicle from
+full speed (below 0.1 m/s within 1.6 s of the first zero setpoint, SITL's own figure 1.43 s)
+and asked HOLD only once it stood still.
+
+The second test runs two SITL instances (``-I0``, ``-I1``: TCP 5760 and 5770) and
+``nhfleet run`` of paper Case 1 with robots 1 and 2 bridged, ``command = "track"`` and
+``feedback = "position"``: both vehicles driven to the end and stopped, each measured path
+within 0.3 m RMS of its robot's.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -45,7 +53,11 @@ def test_bridge_drives_a_real_ardurover_sitl() -> None:
     r = json.loads(proc.stdout.strip().splitlines()[-1])
     assert r["guided"] and r["armed"], r
     assert r["max_speed_m_s"] > 0.8, r
-    assert r["hold_after_stale_s"] is not None and r["hold_after_stale_s"] < 0.5, r
+    assert r["zero_after_stale_s"] is not None and r["zero_after_stale_s"] < 0.5, r
+    assert r["speed_at_stop_m_s"] > 0.8, r  # a stop from full speed
+    assert r["below_0_1_after_s"] is not None and r["below_0_1_after_s"] < 1.6, r
+    assert r["hold_asked_after_s"] is not None and \
+        r["speed_at_hold_m_s"] < 0.06, r  # HOLD only once standing
     assert r["speed_5s_after_stop_m_s"] < 0.1, r
     assert r["arm_before_ready"] == 0, r
 
@@ -72,7 +84,6 @@ def _inner(binary: str) -> dict:
     quit_ = threading.Event()
     last_put = [0.0]
     # beta1 = pi/2 - a, beta2 = pi/2 + a: forward = -2 l nu1 cos^2 a, yaw = nu1 sin 2a
-    import math
     a = math.atan(-0.3 * 0.5 / 1.0)
     q = (0.0, 0.0, 0.0, math.pi / 2 - a, math.pi / 2 + a)
     nu = (0.3 / math.sin(2 * a), 0.0, 0.0)
@@ -94,12 +105,13 @@ def _inner(binary: str) -> dict:
                                str(REPO / "configs" / "paper-case1-eq22.toml"), "--robot", "1",
                                "--mavlink", "tcp:127.0.0.1:5760", "--connect",
                                f"tcp/127.0.0.1:{zport}", "--prefix", prefix, "--clock",
-                               "realtime", "--arm", "--max-speed", "1.5", "--ready-timeout",
+                               "realtime", "--command", "velocity", "--arm", "--max-speed",
+                               "1.5", "--ready-timeout",
                                "180", "--tlog", str(work / "bridge.tlog")], cwd=REPO,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     watch = mavutil.mavlink_connection("tcp:127.0.0.1:5762", source_system=250)
     t0 = time.time()
-    out = {"guided": False, "armed": False, "max_speed_m_s": 0.0, "hold_after_stale_s": None,
+    out = {"guided": False, "armed": False, "max_speed_m_s": 0.0,
            "speed_5s_after_stop_m_s": None, "texts": [], "arm_before_ready": 0}
     driving_since = stop_at = None
     speed = 0.0
@@ -135,24 +147,108 @@ def _inner(binary: str) -> dict:
     sitl.wait(10)
     session.close()
     # precise figures from the bridge's .tlog (the watcher sees heartbeats at 1 Hz only):
-    # the HOLD request after the states stopped and the vehicle's acceptance of it
+    # the first zero setpoint after the states stopped, the speed the vehicle reported
+    # (LOCAL_POSITION_NED at 20 Hz), the HOLD request
     tlog = mavutil.mavlink_connection(str(work / "bridge.tlog"))
-    out["hold_after_stale_s"] = None
     refused = 0
+    zero_at = hold_at = None
+    speeds: list[tuple[float, float]] = []
     while True:
-        m = tlog.recv_match(type=["COMMAND_LONG", "COMMAND_ACK"])
+        m = tlog.recv_match(type=["COMMAND_LONG", "COMMAND_ACK", "LOCAL_POSITION_NED",
+                                  "SET_POSITION_TARGET_LOCAL_NED"])
         if m is None:
             break
         ts = getattr(m, "_timestamp", 0.0)
-        if m.get_type() == "COMMAND_ACK" and m.command == 400 and m.result != 0:
+        kind = m.get_type()
+        if kind == "COMMAND_ACK" and m.command == 400 and m.result != 0:
             refused += 1
-        if stop_at is not None and ts > stop_at and m.get_type() == "COMMAND_ACK" and \
-                m.command == 176 and m.result == 0 and out["hold_after_stale_s"] is None:
-            out["hold_after_stale_s"] = ts - stop_at
+        elif kind == "LOCAL_POSITION_NED":
+            speeds.append((ts, math.hypot(m.vx, m.vy)))
+        elif stop_at is not None and ts > stop_at:
+            if kind == "SET_POSITION_TARGET_LOCAL_NED" and zero_at is None and m.vx == 0.0:
+                zero_at = ts
+            elif kind == "COMMAND_LONG" and m.command == 176 and m.param2 == 4.0 and \
+                    hold_at is None:
+                hold_at = ts
+
+    def speed_at(tw: float | None) -> float | None:
+        return next((v for t, v in speeds if t >= tw), None) if tw is not None else None
+
+    out["zero_after_stale_s"] = None if zero_at is None else zero_at - stop_at
+    out["speed_at_stop_m_s"] = speed_at(zero_at)
+    below = next((t for t, v in speeds if zero_at is not None and t >= zero_at and v < 0.1),
+                 None)
+    out["below_0_1_after_s"] = None if below is None else below - zero_at
+    out["hold_asked_after_s"] = None if hold_at is None or zero_at is None else hold_at - zero_at
+    out["speed_at_hold_m_s"] = speed_at(hold_at)
     out["arm_before_ready"] = refused
     out["bridge_log_tail"] = log[-2000:]
     return out
 
 
+def test_two_sitl_rovers_track_case1_with_position_feedback() -> None:
+    if not BIN:
+        pytest.skip("NHFLEET_ARDUROVER does not name an ardurover SITL binary")
+    if not Path(BIN).is_file():
+        pytest.fail(f"NHFLEET_ARDUROVER={BIN} is not a file")
+    if shutil.which("unshare") is None:
+        pytest.skip("unshare is not available: cannot isolate SITL's 0.0.0.0 ports")
+    proc = subprocess.run(["unshare", "-rn", sys.executable, __file__, "--inner-fleet", BIN],
+                          capture_output=True, text=True, timeout=900, cwd=REPO)
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
+    r = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert r["returncode"] == 0, r
+    for i in ("1", "2"):
+        b = r["bridges"][i]
+        assert b["state"] == "done" and b["command"] == "track", b
+        assert b["stream"]["setpoints"] > 100, b["stream"]
+        assert b["stop"]["phase"] == "held" and not b["stop"]["bound_reached"], b["stop"]
+        assert b["measured_vs_simulated"]["position_rms_m"] <= 0.3, b["measured_vs_simulated"]
+
+
+def _inner_fleet(binary: str) -> dict:
+    """Inside the namespace: two SITL instances and ``nhfleet run`` with two bridges."""
+    import tomli_w
+
+    sys.path.insert(0, str(REPO / "tests"))
+    from config_helpers import load_toml
+
+    subprocess.run(["ip", "link", "set", "lo", "up"], check=False)
+    work = Path(tempfile.mkdtemp(prefix="sitl-fleet-"))
+    sitls = []
+    for k in range(2):
+        (work / f"i{k}").mkdir()
+        sitls.append(subprocess.Popen(
+            [binary, "--model", "rover", "--speedup", "1", f"-I{k}", "--home",
+             f"-35.363261,{149.165230 + 0.0005 * k:.6f},584,353"], cwd=work / f"i{k}",
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+    data = load_toml("paper-case1-eq22")
+    # the vehicles are ready after ~45 s: a run long enough to drive them for a minute
+    data["scenario"]["duration_s"] = 60.0
+    data["runtime"] = {"clock": "realtime", "time_scale": 0.5}
+    data["bridge"] = [{"robot": k + 1, "mavlink": f"tcp:127.0.0.1:{5760 + 10 * k}",
+                       "profile": "ardupilot-rover", "command": "track",
+                       "feedback": "position", "arm": True, "scale_m_per_m": 2.0,
+                       "max_speed_m_s": 1.5, "max_yaw_rate_rad_s": 0.5,
+                       "ready_timeout_s": 180.0, "stale_after_s": 0.5} for k in range(2)]
+    cfg = work / "case1-sitl.toml"
+    cfg.write_text(tomli_w.dumps(data))
+    time.sleep(2.0)
+    run = subprocess.run([sys.executable, "-c", "import sys; from nhfleet.cli import main; "
+                          "sys.exit(main())", "run", str(cfg), "--out", str(work / "run"),
+                          "--listen", "tcp/127.0.0.1:7461", "--quiet"], cwd=REPO,
+                         capture_output=True, text=True, timeout=600)
+    for p in sitls:
+        p.terminate()
+        p.wait(10)
+    out = {"returncode": run.returncode, "stderr": run.stderr[-2000:], "bridges": {}}
+    summary = work / "run" / "summary.json"
+    if summary.is_file():
+        out["bridges"] = json.loads(summary.read_text()).get("bridges") or {}
+    return out
+
+
 if __name__ == "__main__" and len(sys.argv) == 3 and sys.argv[1] == "--inner":
     print(json.dumps(_inner(sys.argv[2])))
+if __name__ == "__main__" and len(sys.argv) == 3 and sys.argv[1] == "--inner-fleet":
+    print(json.dumps(_inner_fleet(sys.argv[2])))

@@ -11,6 +11,7 @@ robot; ``nhfleet bridge CONFIG --robot I`` reads the same table, its flags overr
     arm = false                        # arm the vehicle from the bridge (never by default)
     signing_key = ""                   # MAVLink 2 signing key file (32 bytes, or 64 hex)
     command = "velocity"               # or "track" (default: the profile's, see below)
+    lookahead_s = 1.0                  # track: look-ahead on the robot's path, wall s
     feedback = false                   # true, "pose" or "position": measured pose -> agent
     scale_m_per_m = 1.0                # vehicle metres per simulated metre
     max_speed_m_s = 1.0                # clamp of |velocity| sent
@@ -47,9 +48,9 @@ __all__ = ["BRIDGE_KEYS", "BRIDGE_PROFILES", "COMMAND_MODES", "FEEDBACK_KINDS",
 #: bridge).
 BRIDGE_PROFILES: tuple[str, ...] = ("ardupilot-rover", "px4")
 #: What a bridge sends: the robot's body velocity, or a law that tracks its position.
-COMMAND_MODES: tuple[str, ...] = ("velocity",)
+COMMAND_MODES: tuple[str, ...] = ("velocity", "track")
 #: What the agent takes of the measured pose.
-FEEDBACK_KINDS: tuple[str, ...] = ("pose",)
+FEEDBACK_KINDS: tuple[str, ...] = ("pose", "position")
 #: Per profile, the command mode and the feedback kind ``feedback = true`` means. A Rover
 #: (car-like or skid-steer) cannot move sideways: the robot's velocity leaves it drifting off
 #: the robot's path, and the full pose fed back carries that drift into the law; tracking the
@@ -57,13 +58,13 @@ FEEDBACK_KINDS: tuple[str, ...] = ("pose",)
 #: the modelled heading and steering the law needs. A holonomic PX4 base follows the whole
 #: velocity, so the velocity and the whole pose close the loop.
 PROFILE_DEFAULTS: dict[str, tuple[str, str]] = {
-    "ardupilot-rover": ("velocity", "pose"), "px4": ("velocity", "pose")}
+    "ardupilot-rover": ("track", "position"), "px4": ("velocity", "pose")}
 #: pymavlink link kinds with a HOST:PORT.
 NET_LINKS: tuple[str, ...] = ("tcp", "tcpin", "udp", "udpin", "udpout", "udpbcast")
 #: The fields of a ``[[bridge]]`` table.
 BRIDGE_KEYS: set[str] = {
     "robot", "mavlink", "profile", "rate_hz", "arm", "signing_key", "feedback", "command",
-    "scale_m_per_m", "max_speed_m_s", "max_yaw_rate_rad_s", "stale_after_s",
+    "lookahead_s", "scale_m_per_m", "max_speed_m_s", "max_yaw_rate_rad_s", "stale_after_s",
     "ready_timeout_s", "geofence_circle_m", "geofence_polygon_m", "geofence_margin_m",
     "geofence_lookahead_s",
 }
@@ -83,6 +84,8 @@ class BridgeConfig:
     feedback: str = ""
     #: "" (the profile's), "velocity" or "track"
     command: str = ""
+    #: track: wall seconds of look-ahead on the robot's predicted path
+    lookahead_s: float = 1.0
     scale_m_per_m: float = 1.0
     max_speed_m_s: float = 1.0
     max_yaw_rate_rad_s: float = 1.0
@@ -149,6 +152,7 @@ def _one(t: Table, n: int) -> BridgeConfig:
         robot=robot, mavlink=mavlink, profile=prof, rate_hz=rate,
         arm=t.boolean("arm", False), signing_key=t.string("signing_key", ""),
         feedback=_feedback(t), command=t.string("command", "", choices=COMMAND_MODES),
+        lookahead_s=t.number("lookahead_s", 1.0, positive=True, hi=5.0),
         scale_m_per_m=t.number("scale_m_per_m", 1.0, positive=True),
         max_speed_m_s=t.number("max_speed_m_s", 1.0, positive=True),
         max_yaw_rate_rad_s=t.number("max_yaw_rate_rad_s", 1.0, positive=True),

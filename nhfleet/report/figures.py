@@ -39,11 +39,12 @@ from numpy.typing import NDArray
 from nhfleet.agents.errors import RunFileError
 from nhfleet.report.markdown import fmt, is_number, title
 from nhfleet.report.styles import RUN_STYLES
+from nhfleet.report.vehicles import vehicle_paths
 from nhfleet.runfiles import RunData
 
 __all__ = [
     "DPI", "robot_colors", "z_label", "save_z_profiles", "save_paths", "save_actuation",
-    "save_comparison",
+    "save_comparison", "save_vehicle_paths",
 ]
 
 Array = NDArray[np.float64]
@@ -334,3 +335,30 @@ def _comparison_legend(fig: Figure, labels: Sequence[str], colors: Mapping[int, 
     fig.legend(handles=handles, ncol=ncol, loc="outside lower center", fontsize=9,
                frameon=False, handlelength=3.2,  # long enough to show a dash-dot period
                columnspacing=1.6)
+
+
+def save_vehicle_paths(run: RunData, path: Path) -> None:
+    """Draw ``vehicles.png``: every bridged robot's path and its vehicle's."""
+    from matplotlib.figure import Figure
+
+    from nhfleet.report.figures import _save, robot_colors
+
+    paths = vehicle_paths(run)
+    fig = Figure(figsize=(6.5, 6.5), layout="constrained")
+    ax = fig.add_subplot()
+    colors = robot_colors(run.n)
+    for i, m in paths.items():
+        c = colors[(i - 1) % len(colors)]
+        if run.q is not None and i - 1 < run.q.shape[1]:
+            q = run.q[:, i - 1]
+            ok = np.isfinite(q[:, :2]).all(axis=1)
+            ax.plot(q[ok, 0], q[ok, 1], color=c, lw=1.6, label=f"robot {i}")
+        ax.plot(m[:, 1], m[:, 2], color=c, lw=1.2, ls="--", label=f"vehicle {i}")
+        ax.plot(m[-1, 1], m[-1, 2], marker="s", color=c, ms=5)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8, ncol=2)
+    ax.set_title("robots and their vehicles", fontsize=11)
+    _save(fig, path)

@@ -19,6 +19,7 @@ import numpy as np
 
 from nhfleet.net.checks import is_real
 from nhfleet.report.styles import FIGURES
+from nhfleet.report.vehicles import VEHICLES_CAPTION, VEHICLES_FIGURE, vehicle_tables
 from nhfleet.runfiles import RunData
 
 __all__ = [
@@ -132,6 +133,7 @@ def report_markdown(run: RunData, figures: Sequence[str], notes: Sequence[str]) 
         + "tates z_i1 .. z_i5 against time (cf. the paper's Figs. 3-7 and 9-13); dashed: "
         "predicted consensus.",
         **_CAPTIONS,
+        VEHICLES_FIGURE: VEHICLES_CAPTION,
     }
     parts.append("## Figures")
     for f in figures:
@@ -139,6 +141,7 @@ def report_markdown(run: RunData, figures: Sequence[str], notes: Sequence[str]) 
     if summary:
         parts.append("## Summary")
         parts += _summary_tables(run)
+        parts += vehicle_tables(summary)
         missing = [k for k in ("final_spread", "final_abs_max", "consensus",
                                "singular_margin", "peak_abs_nu", "producer", "config")
                    if k not in summary]

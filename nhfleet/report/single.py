@@ -16,6 +16,7 @@ from pathlib import Path
 
 from nhfleet.report.markdown import report_markdown
 from nhfleet.report.styles import FIGURES
+from nhfleet.report.vehicles import VEHICLES_FIGURE, vehicle_paths
 from nhfleet.runfiles import load_run
 
 __all__ = ["write_report", "add_report_arguments", "report_main"]
@@ -59,6 +60,9 @@ def write_report(run_dir: str | Path) -> Path:
     if run.nu is not None or run.q is not None:
         draw.save_actuation(run, run.path / FIGURES[2])
         written.append(FIGURES[2])
+    if vehicle_paths(run):  # a bridged run: each vehicle's measured path
+        draw.save_vehicle_paths(run, run.path / VEHICLES_FIGURE)
+        written.append(VEHICLES_FIGURE)
     notes += run.nonfinite_notes()
 
     path = run.path / "report.md"

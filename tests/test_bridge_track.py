@@ -1,0 +1,81 @@
+"""``--command track`` (nhfleet.bridge.track): pure pursuit of the robot's look-ahead point,
+checked on a unicycle (no process, no network)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from nhfleet.bridge.frames import clamp
+from nhfleet.bridge.track import TrackLaw, predict_position, pursue
+
+L_R = 0.5
+
+
+def test_pursuit_of_a_point_ahead_left_behind() -> None:
+    v = pursue(1.0, 0.0, lookahead_s=1.0)
+    assert (v.forward, v.left, v.yaw_rate) == (1.0, 0.0, 0.0)  # straight at L / T
+    left = pursue(1.0, 1.0, lookahead_s=1.0)
+    assert left.forward > 0 and left.yaw_rate > 0 and left.left == 0.0  # turns left (CCW)
+    # the arc through the point: curvature 2 sin(b) / L
+    assert left.yaw_rate / left.forward == pytest.approx(2 * math.sin(math.pi / 4) / math.sqrt(2))
+    behind = pursue(-1.0, 0.1, lookahead_s=1.0)
+    assert behind.forward > 0 and behind.yaw_rate > 0  # forward only: turns round
+    assert pursue(0.0, 0.0).forward == 0.0
+
+
+def test_prediction_is_the_robots_velocity_under_eq2() -> None:
+    # beta1 = pi/2 - a, beta2 = pi/2 + a: forward only, theta = 0 faces +x
+    a = 0.2
+    q = (1.0, 2.0, 0.0, math.pi / 2 - a, math.pi / 2 + a)
+    nu1 = -1.0 / (2 * L_R * math.cos(a) ** 2)  # forward 1 m/s
+    px, py = predict_position(q, (nu1, 0.0, 0.0), L_R, 0.5)
+    assert px == pytest.approx(1.5) and py == pytest.approx(2.0)
+    assert predict_position(q, (nu1, 0.0, 0.0), L_R, 0.0) == (1.0, 2.0)
+    assert predict_position(q, (math.nan, 0.0, 0.0), L_R, 1.0) == (1.0, 2.0)
+
+
+@pytest.mark.parametrize("lateral", [0.0, 0.3])
+def test_a_unicycle_follows_a_robot_that_moves_sideways_too(lateral: float) -> None:
+    """The robot drives a circle of 2 m radius at 0.5 m/s with a sideways part (a type (1,2)
+    robot's lateral motion); a unicycle with the vehicle's limits, started 1 m off, ends
+    within a few centimetres of the robot's path."""
+    law = TrackLaw(L_R, scale=1.0, time_scale=1.0, lookahead_s=1.0)
+    dt, rr, w = 0.02, 2.0, 0.25
+    x, y, th = 1.0, -1.0, 0.5  # the vehicle
+    errors = []
+    for k in range(int(40 / dt)):
+        t = k * dt
+        # the robot's position and velocity, as a state whose plant velocity is that
+        rx, ry = rr * math.cos(w * t), rr * math.sin(w * t)
+        vx, vy = -rr * w * math.sin(w * t), rr * w * math.cos(w * t)
+        heading = math.atan2(vy, vx) + lateral  # its body is turned: part of it sideways
+        q, nu = _state(rx, ry, heading, vx, vy)
+        cmd, _ = law.command(q, nu, 0.0, (x, y, th))
+        sent = clamp(cmd, 2.0, 1.0, False).sent
+        x += sent.forward * math.cos(th) * dt
+        y += sent.forward * math.sin(th) * dt
+        th += sent.yaw_rate * dt
+        if t > 20:
+            errors.append(math.hypot(x - rx, y - ry))
+    assert np.sqrt(np.mean(np.square(errors))) < 0.1, max(errors)
+
+
+def _state(x: float, y: float, theta: float, vx: float, vy: float
+           ) -> tuple[tuple[float, ...], tuple[float, float, float]]:
+    """A plant state at (x, y, theta) whose velocity under Eq. (2) is (vx, vy): the body
+    velocity (forward f, left g) from betas with nu1 = 1: f = -2 l s1 s2, g = l sin(b1+b2)."""
+    c, s = math.cos(theta), math.sin(theta)
+    f, g = c * vx + s * vy, -s * vx + c * vy
+    # solve for beta1, beta2 with nu1 chosen: take b1 = b2 + pi - d (small d gives speed)
+    from scipy.optimize import least_squares
+
+    def res(p: np.ndarray) -> np.ndarray:
+        b1, b2, n1 = p
+        return np.array([-2 * L_R * n1 * math.sin(b1) * math.sin(b2) - f,
+                         L_R * n1 * math.sin(b1 + b2) - g, n1 * math.sin(b2 - b1)])
+
+    sol = least_squares(res, np.array([1.2, 1.9, -1.0]))
+    b1, b2, n1 = sol.x
+    return (x, y, theta, b1, b2), (n1, 0.0, 0.0)
