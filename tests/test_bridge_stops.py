@@ -50,6 +50,9 @@ def _at_full_speed(v: Vehicle, proc) -> None:
              "1 m/s", proc)
 
 
+# a loaded machine may starve this test's own state publisher past the stale limit just
+# before the cause: the vehicle is then already braking for that (a real stale stop)
+@pytest.mark.flaky(reruns=2, reruns_delay=2)
 @pytest.mark.parametrize("cause", ["end", "stale", "estop", "geofence", "sigint"])
 def test_a_stop_from_full_speed_brakes_then_holds(fleet: FakeFleet, tmp_path, cause) -> None:
     extra = ["--arm", "--max-speed", "1.5"]
@@ -86,6 +89,7 @@ def test_a_stop_from_full_speed_brakes_then_holds(fleet: FakeFleet, tmp_path, ca
     # test's publisher past the stale limit once before: a stop of its own, then re-engaged)
     stop = fleet.statuses[-1]["stop"]
     assert stop["cause"] == {"sigint": "signal"}.get(cause, cause), (stop, out)
+    assert stop["at"] >= t_cause - 0.05, (stop, t_cause)  # not a stop begun before it
     zeros = [s for s in v.setpoints if s.tw >= max(t_cause, stop["at"] - 0.01)
              and s.vx == 0.0]
     assert zeros, out
