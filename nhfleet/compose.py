@@ -26,9 +26,11 @@ What the file guarantees:
   (two fleets, or a host ``nhfleet run``, live side by side); a file holding the router but
   not every service publishes its port (``--publish``, default ``7447`` on every interface).
 * **One run, one directory and one project**: the recorder writes to ``--run-dir`` (default
-  ``runs/<scenario>-<clock>-<stamp>`` beside the file, created beforehand and writable for
-  the container's user) and the project is named after that run, so files never overwrite
-  each other's recording nor share containers or networks.
+  ``runs/<scenario>-<clock>-<stamp>`` beside the file) and the project is named after that
+  run, so files never overwrite each other's recording nor share containers or networks.
+  Writing the file creates nothing: at ``up`` Docker makes the directory and a one-shot
+  ``run-dir`` service (root, no network) hands it to the services' user before the recorder
+  and the bridges start.
 * **Zenoh configuration and security directory mounted** read-only into every service,
   the router included (``/fleet/zenoh.json5``, ``/fleet/secure``).
 * **Non-root**: the image's user ``nhfleet`` (uid 10001), or the invoking user's uid:gid
@@ -88,6 +90,7 @@ __all__ = [
     "SECURE_IN_CONTAINER",
     "IMAGE_UID",
     "RECORDER_STOP_GRACE_S",
+    "RUN_DIR_SERVICE",
 ]
 
 #: Where every service sees the scenario file (mounted read-only from the host).
@@ -118,6 +121,8 @@ HEALTHCHECK = {"test": ["CMD", "python3", "/opt/nhfleet/healthcheck.py"],
 #: Where the Dockerfile is, relative to a checkout (``build:`` only when it exists).
 _REPO = Path(__file__).resolve().parents[1]
 _SERVICES = ("router", "emulator", "recorder", "agents")
+#: The one-shot service that makes the run directory the services' own (:func:`compose_file`).
+RUN_DIR_SERVICE = "run-dir"
 
 
 def _slug(text: str) -> str:
@@ -293,6 +298,12 @@ def compose_file(
                 [FLEET["bridge"].name, *common, "--robot", str(b.robot), "--mavlink", conn,
                  *key, "--tlog", f"{RUN_IN_CONTAINER}/bridge-{b.robot}.tlog"],
                 volumes=tuple(volumes), depends_on=deps, **link)
+    writers = [name for name in svc if name == "recorder" or name.startswith("bridge-")]
+    if writers:  # the run directory: made at `up`, by Docker, then given to the services
+        svc[RUN_DIR_SERVICE] = _run_dir_service(image, host_path(run_dir), user)
+        for name in writers:
+            svc[name]["depends_on"] = {**svc[name].get("depends_on", {}), RUN_DIR_SERVICE: {
+                "condition": "service_completed_successfully"}}
     if build_section and svc:
         next(iter(svc.values()))["build"] = build_section
     doc["x-nhfleet"] = {"run_dir": str(run_dir.resolve()), "prefix": rc.prefix,
@@ -351,6 +362,21 @@ def bridge_link(mavlink: str) -> tuple[str, dict[str, Any]]:
         return (f"{proto}:{DOCKER_HOST_NAME}:{port}",
                 {"extra_hosts": [f"{DOCKER_HOST_NAME}:host-gateway"]})
     return mavlink, {}
+
+
+def _run_dir_service(image: str, host_dir: str, user: str | None) -> dict[str, Any]:
+    """The one-shot service that hands the run directory to the services' user.
+
+    Docker creates a bind mount's missing host directory, as root; this service (root, no
+    network) gives it to the user the recorder and the bridges run as, before they start
+    (``service_completed_successfully``). So ``nhfleet compose`` creates nothing on the host
+    (no empty ``runs/...`` folder per call) and a plain ``docker compose up`` still works.
+    """
+    uid, _, gid = (user or f"{IMAGE_UID}:{IMAGE_UID}").partition(":")
+    chown = f"import os; os.chown({RUN_IN_CONTAINER!r}, {int(uid)}, {int(gid or uid)})"
+    return {"image": image, "pull_policy": "never", "restart": "no", "user": "0:0",
+            "network_mode": "none", "entrypoint": ["python3", "-c", chown],
+            "volumes": [f"{host_dir}:{RUN_IN_CONTAINER}"]}
 
 
 def _prepare_run_dir(run_dir: Path, user: str | None) -> None:
@@ -533,8 +559,6 @@ def run(args: argparse.Namespace) -> int:
                        build=not args.no_build, user=user,
                        sched_fifo=not args.no_sched_fifo,
                        cpu_rt_runtime_us=args.cpu_rt_runtime)
-    if "recorder" in services:
-        _prepare_run_dir(Path(doc["x-nhfleet"]["run_dir"]), user)
     out.write_text(json.dumps(doc, indent=2) + "\n")
     print(f"wrote {out}: {len(doc['services'])} services, project {doc['name']}, run "
           f"directory {doc['x-nhfleet']['run_dir']}")
@@ -542,6 +566,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"run it with `nhfleet compose ... --up` or `docker compose -f {out} up` "
               "(it ends by itself with the run)")
         return 0
+    if "recorder" in services:  # there to hold the logs of `up` from the start
+        _prepare_run_dir(Path(doc["x-nhfleet"]["run_dir"]), user)
     duration = float(doc["x-nhfleet"]["duration_s"])
     scale = float(doc["x-nhfleet"]["time_scale"])
     # generous: lockstep is not paced by the wall clock, a slow host is still not stuck

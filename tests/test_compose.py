@@ -19,6 +19,7 @@ from runtime_helpers import CONFIGS, REPO, free_port, kill_all, unique_prefix
 from nhfleet.cli import build_parser, main
 from nhfleet.commands import FLEET
 from nhfleet.compose import (
+    RUN_DIR_SERVICE,
     RUN_IN_CONTAINER,
     SCENARIO_IN_CONTAINER,
     ZENOH_CONFIG_IN_CONTAINER,
@@ -37,8 +38,12 @@ def _compose(tmp_path: Path, *extra: str, name: str = "compose.json") -> dict:
 
 def test_one_service_per_process_and_each_command_parses(tmp_path: Path) -> None:
     doc = _compose(tmp_path, "--clock", "realtime")
-    services = doc["services"]
-    assert set(services) == {"router", "emulator", "recorder", *(f"agent-{i}" for i in range(1, 5))}
+    services = dict(doc["services"])
+    assert set(services) == {"router", "emulator", "recorder", RUN_DIR_SERVICE,
+                             *(f"agent-{i}" for i in range(1, 5))}
+    run_dir = services.pop(RUN_DIR_SERVICE)  # one-shot: the run directory to the services
+    assert run_dir["user"] == "0:0" and run_dir["network_mode"] == "none"
+    assert run_dir["entrypoint"][:2] == ["python3", "-c"] and "os.chown" in run_dir["entrypoint"][2]
     for name, svc in services.items():
         cmd = svc["command"]  # the image's entry point is `nhfleet`
         args = build_parser(cmd).parse_args(cmd)  # SystemExit on a bad command
@@ -48,12 +53,14 @@ def test_one_service_per_process_and_each_command_parses(tmp_path: Path) -> None
             assert args.config == SCENARIO_IN_CONTAINER
             assert args.connect == ["tcp/router:7447"]
             assert args.clock == "realtime"
-            assert svc["depends_on"] == {"router": {"condition": "service_healthy"}}
+            assert svc["depends_on"]["router"] == {"condition": "service_healthy"}
             assert any(v.endswith(f":{SCENARIO_IN_CONTAINER}:ro") for v in svc["volumes"])
     assert services["agent-3"]["command"][-2:] == ["--robot", "3"]
     assert "healthcheck" in services["router"]
     assert "ports" not in services["router"]  # the whole fleet in one file: nothing published
     assert services["emulator"]["cap_add"] == ["SYS_NICE"]
+    assert services["recorder"]["depends_on"][RUN_DIR_SERVICE] == {
+        "condition": "service_completed_successfully"}
     assert "build" in next(iter(services.values()))
 
 
@@ -143,7 +150,11 @@ def test_each_file_its_own_project_and_run_directory(tmp_path: Path) -> None:
     assert a["x-nhfleet"]["run_dir"] != b["x-nhfleet"]["run_dir"]
     for doc in (a, b):
         run_dir = Path(doc["x-nhfleet"]["run_dir"])
-        assert run_dir.is_dir()  # made before Docker would make it (as root)
+        # writing the file creates nothing (issue 18: no empty runs/... folder per call);
+        # at `up`, the run-dir service hands the directory Docker makes to the services
+        assert not run_dir.exists() and not (tmp_path / "runs").exists()
+        assert any(v == f"{run_dir}:{RUN_IN_CONTAINER}" or v.endswith(f":{RUN_IN_CONTAINER}")
+                   for v in doc["services"][RUN_DIR_SERVICE]["volumes"])
         rec = doc["services"]["recorder"]
         assert any(v.endswith(f":{RUN_IN_CONTAINER}") for v in rec["volumes"])
 
@@ -152,7 +163,9 @@ def test_zenoh_config_mounted_into_every_service(tmp_path: Path) -> None:
     zconf = tmp_path / "zenoh.json5"
     zconf.write_text('{ metadata: { site: "compose-test" } }\n')
     doc = _compose(tmp_path, "--zenoh-config", str(zconf))
-    for svc in doc["services"].values():
+    for name, svc in doc["services"].items():
+        if name == RUN_DIR_SERVICE:  # no fleet process: it only hands over the run directory
+            continue
         assert f"./zenoh.json5:{ZENOH_CONFIG_IN_CONTAINER}:ro" in svc["volumes"]
         cmd = svc["command"]
         assert cmd[cmd.index("--zenoh-config") + 1] == ZENOH_CONFIG_IN_CONTAINER
@@ -196,7 +209,7 @@ def test_compose_runs_exactly_the_launchers_commands(tmp_path: Path) -> None:
                 str(zconf): ZENOH_CONFIG_IN_CONTAINER,
                 f"tcp/127.0.0.1:{port}": "tcp/router:7447"}.get(arg, arg)
 
-    assert set(launched) == set(doc["services"])
+    assert set(launched) == set(doc["services"]) - {RUN_DIR_SERVICE}
     for name, argv in launched.items():
         role = "agent" if name.startswith("agent-") else name
         assert argv[:2] == ["-m", FLEET[role].module]

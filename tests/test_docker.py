@@ -40,7 +40,13 @@ from docker_setup import (
 )
 from runtime_helpers import CONFIGS, NHFLEET, REPO, free_port, kill_all
 
-from nhfleet.compose import IMAGE_UID, RECORDER_STOP_GRACE_S, RUN_IN_CONTAINER, wait_exited
+from nhfleet.compose import (
+    IMAGE_UID,
+    RECORDER_STOP_GRACE_S,
+    RUN_DIR_SERVICE,
+    RUN_IN_CONTAINER,
+    wait_exited,
+)
 from nhfleet.recorder import STATS_TIMEOUT_S
 from nhfleet.runfiles import read_summary, read_trajectory
 
@@ -196,8 +202,12 @@ def test_case1_lockstep_in_containers_is_bit_identical_to_the_host(
         assert {s: st["ExitCode"] for s, st in states.items() if st["ExitCode"]} == {}
         # the router came up 3 s late and nobody died of it (health check + service_healthy)
         assert "Unable to connect" not in fg_out
-        for svc in _containers(slow_path).values():
+        for name, svc in _containers(slow_path).items():
             assert not svc["HostConfig"]["PortBindings"]  # nothing published
+            if name == RUN_DIR_SERVICE:  # root, no network, once: the run directory's owner
+                assert svc["Config"]["User"] == "0:0"
+                assert svc["HostConfig"]["NetworkMode"] == "none"
+                continue
             assert svc["HostConfig"]["Init"] is True
             # lockstep: every service, the emulator too, as the image's non-root user
             assert svc["Config"]["User"] == ("nhfleet" if os.geteuid() == 0
@@ -237,6 +247,8 @@ def test_case2_realtime_in_containers_converges(engine: Engine, tmp_path: Path) 
         cs = _containers(path)
         assert {s: c["State"]["ExitCode"] for s, c in cs.items()} == dict.fromkeys(cs, 0)
         for name, c in cs.items():
+            if name == RUN_DIR_SERVICE:  # the one-shot owner of the run directory
+                continue
             assert c["HostConfig"]["Init"] is True
             if name != "emulator":  # the image's user (or the invoking user's uid:gid)
                 assert c["Config"]["User"] in ("", "nhfleet") or os.geteuid() != 0
@@ -313,7 +325,9 @@ def test_secured_stack_tls_and_access_control_in_every_container(
                         capture_output=True, text=True, cwd=REPO, timeout=300)
     assert up.returncode == 0, up.stdout + up.stderr
     doc = json.loads(path.read_text())
-    for svc in doc["services"].values():
+    for name, svc in doc["services"].items():
+        if name == RUN_DIR_SERVICE:  # no fleet process: it only hands over the run directory
+            continue
         assert any(v.endswith(":/fleet/secure:ro") for v in svc["volumes"])
         assert "--secure" in svc["command"]
         if os.geteuid() == 0:
