@@ -176,9 +176,9 @@ import json, sys
 from nhfleet import launcher
 seen = []
 start = launcher.Fleet.start
-def recording_start(self, name, argv, append=False):
+def recording_start(self, name, argv, *args, **kwargs):
     seen.append([name, list(argv)])
-    return start(self, name, argv, append)
+    return start(self, name, argv, *args, **kwargs)
 launcher.Fleet.start = recording_start
 code = launcher.main(sys.argv[2:])
 open(sys.argv[1], "w").write(json.dumps(seen))
