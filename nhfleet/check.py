@@ -13,7 +13,7 @@ import argparse
 import json
 
 from nhfleet.net.config.preflight import check_run
-from nhfleet.net.config.runtime import load_runtime
+from nhfleet.net.config.runtime import load_runtime, secure_runtime
 from nhfleet.net.config.scenario import load_scenario
 
 __all__ = ["add_arguments", "run"]
@@ -30,6 +30,8 @@ def run(args: argparse.Namespace) -> int:
     """Validate everything ``nhfleet run`` would read; print the assumptions and predictions."""
     scenario = load_scenario(args.config, allow_unproven=args.allow_unproven)
     rc = load_runtime(scenario)  # [runtime] and [network] too, as `nhfleet run` would
+    # a security directory written for this fleet (its prefix and robots), as run requires
+    rc = secure_runtime(rc, scenario, None, source=scenario.source)
     plan = check_run(scenario, rc)
     if rc.zenoh_config is not None:
         from nhfleet.net.session import check_config_file  # imports Zenoh: only if needed

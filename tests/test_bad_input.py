@@ -347,3 +347,14 @@ def test_bridge_with_no_router_is_one_line(tmp_path: Path,
     *said, last = err.strip().splitlines()
     assert "Traceback" not in err and all(line.startswith("bridge 1: ") for line in said)
     assert last.startswith("nhfleet bridge: Zenoh refused the session") and "router" in last
+
+
+def test_check_refuses_a_security_dir_of_another_fleet(tmp_path: Path,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    sec = tmp_path / "sec"
+    assert cli(capsys, "secure", "init", CASE1, "--out", sec, "--prefix", "nhfleet/other")[0] == 0
+    cfg = write_config(tmp_path, "paper-case1-eq22", runtime={"security_dir": str(sec)})
+    line = refused(capsys, "check", cfg, says="[runtime] security_dir")
+    assert "written for prefix 'nhfleet/other'" in line
+    assert refused(capsys, "run", cfg, "--out", tmp_path / "run", "--quiet") == \
+        line.replace("nhfleet check:", "nhfleet run:")

@@ -41,6 +41,8 @@ from runtime_helpers import (
     write_config,
 )
 
+from nhfleet.compose import RUN_DIR_SERVICE
+
 CASE = CONFIGS / "paper-case1-eq22.toml"
 ROBOTS = 4
 SETTLE_S = 0.4  # long enough for declarations to reach the router and come back
@@ -566,6 +568,8 @@ def test_compose_mounts_the_directory_and_secures_every_service(tmp_path: Path) 
     assert main([*base, "--secure", str(named)]) == 0
     services = json.loads(out.read_text())["services"]
     for name, svc in services.items():
+        if name == RUN_DIR_SERVICE:  # no fleet process: it only hands over the run directory
+            continue
         cmd = svc["command"]  # the image's entry point is nhfleet: the sub-command first
         args = build_parser(cmd).parse_args(cmd)
         assert args.secure == "/fleet/secure", name

@@ -585,7 +585,8 @@ def resolve_run(args: argparse.Namespace, scenario: Scenario | None = None
               period_flag=args.period is not None)
     if rc.security_dir is not None:
         rc = secure_runtime(replace(rc, security_dir=str(Path(rc.security_dir).resolve())),
-                            scenario, process_identity(args))
+                            scenario, process_identity(args),
+                            "command line" if secure is not None else scenario.source)
     return scenario, rc
 
 
