@@ -2,18 +2,21 @@
 
 The agent simulates robot ``I``'s plant (2) and runs its distributed law
 (:class:`nhfleet.agents.sampled.SampledAgent`). It hears its neighbours only through the network
-emulator (``<prefix>/robot/<I>/inbox/*``) and takes its clock from
-``<prefix>/robot/<I>/clock``; it publishes its state on ``<prefix>/robot/<I>/state`` once per
-control period (reliable, blocking congestion control) and its status on
-``<prefix>/robot/<I>/status``. See :mod:`nhfleet.net.wire` and ``docs/wire.md``.
+emulator's bundles (``<prefix>/robot/<I>/inbox``), which are also its clock, and takes its
+run control from ``<prefix>/robot/<I>/clock``; it publishes its state on
+``<prefix>/robot/<I>/state`` (realtime once per control period, lockstep once per round;
+reliable, blocking congestion control) and its status on ``<prefix>/robot/<I>/status``.
+See :mod:`nhfleet.net.wire` and ``docs/wire.md``.
 
 Life cycle: subscribe, declare the liveliness token ``<prefix>/robot/<I>/alive``, wait for
 ``start``, publish the ``init`` sample (the constant history of the delayed law), wait for
-the history of every in-neighbour and ``go``, then for ``k = 0..K``: publish sample ``k``,
-wait until the period may be integrated, integrate it. Lockstep: a period starting at
-``t_k`` is integrated once a ``grant >= t_k`` has come and the deliveries it announces are
-in. Realtime: at wall time ``t0 + t_k / time_scale`` (after a receive window of a quarter
-period), with whatever has arrived.
+the history of every in-neighbour and ``go``, publish sample 0; then the emulator's
+**bundles** on ``<prefix>/robot/<I>/inbox`` are the clock (schema v2): each brings every
+delivery usable by the period's start and lets the agent integrate. Realtime: a bundle
+``t = t_k`` comes just before the wall time of ``t_k``; the agent integrates the period and
+puts sample ``k + 1`` at once (one bundle in, one state out; no timer of its own). Lockstep:
+a bundle is a grant; the agent integrates every period starting at or before it (a round
+of ``L`` periods under a lookahead ``D >= (L - 1) h``) and puts them in one ``states``.
 
 A malformed or foreign message is counted and dropped (so is any message whose handling
 fails: no handler exception ends the agent); a state on the singular set, or a period that
@@ -39,7 +42,7 @@ import numpy as np
 import zenoh
 from nhfleet.agents.errors import ConfigError, StopRequested
 from nhfleet.agents.sampled import Sample, SampledAgent
-from nhfleet.net.checks import MalformedLog, is_int
+from nhfleet.net.checks import MalformedLog
 from nhfleet.net.config import flags
 from nhfleet.net.config.bridge import bridge_of
 from nhfleet.net.config.runtime import RuntimeConfig, add_run_arguments, resolve_run
@@ -49,9 +52,8 @@ from nhfleet.net.lockstep import TIME_EPS, Gate
 from nhfleet.net.scheduling import yield_cpu
 from nhfleet.net.session import Mail, Mailbox, open_session, put_options, state_publisher_options
 from nhfleet.net.wire import (
-    Delivery,
+    BUNDLE_WAIT_PERIODS,
     Go,
-    Grant,
     Init,
     Keys,
     Lost,
@@ -59,10 +61,12 @@ from nhfleet.net.wire import (
     Resume,
     Start,
     State,
+    States,
     Status,
     Stop,
     WireError,
     parse,
+    parse_bundle,
     parse_robot_key,
 )
 
@@ -72,7 +76,7 @@ __all__ = ["Agent", "PoseFeedback", "STATUS_INTERVAL_S", "add_arguments", "run",
 STATUS_INTERVAL_S = 1.0
 #: Wall seconds between two readings of the agent's memory for its status.
 MEMORY_INTERVAL_S = 10.0
-_CLOCK_KINDS = ("start", "go", "grant", "lost", "resume", "stop")
+_CLOCK_KINDS = ("start", "go", "lost", "resume", "stop")
 
 
 class _MismatchError(Exception):
@@ -152,7 +156,8 @@ class Agent:
             foh_horizon=2.0 * rc.period_s + 2.0 * rc.network.jitter_s,
         )
         self.K = rc.steps(scenario.duration)
-        self.mail = Mailbox(wakes=self._wakes)
+        self.mail = Mailbox()
+        #: the newest period start a bundle clocked (realtime) or granted (lockstep)
         self.gate = Gate()
         self.started = False
         self.go: Go | None = None
@@ -160,6 +165,8 @@ class Agent:
         self.malformed = MalformedLog()
         self.foreign_links = 0
         self.overruns = 0
+        #: realtime periods integrated without their bundle (see :meth:`_own_clock`)
+        self.own_clock_periods = 0
         self.singular_events = 0
         self.state_pub = session.declare_publisher(self.keys.state(robot),
                                                    **state_publisher_options())
@@ -175,8 +182,8 @@ class Agent:
         self.lost_neighbours: dict[int, float] = {}
         #: "drop" policy: links to remove at the start of the period at or after the time
         self.pending_drops: dict[int, float] = {}
-        #: deliveries a dropped link had received (a grant may still count them)
-        self.dropped_received: dict[int, int] = {}
+        #: links removed by the "drop" policy: their deliveries still in flight are ignored
+        self.dropped_links: set[int] = set()
         self.next_status = 0.0
         self.running = False  # between the first and the final status: periodic reports
         self.handler_errors = 0
@@ -223,43 +230,34 @@ class Agent:
             self.handler_errors += 1
             self.malformed(f"{mail.key}: handling failed: {type(exc).__name__}: {exc}")
 
-    def _parse_expect(self, raw: Any) -> dict[int, int] | None:
-        """The ``expect`` map of a grant, checked whole: in-neighbour -> count >= 0."""
-        if not isinstance(raw, dict):
-            return None
-        out: dict[int, int] = {}
-        for j, c in raw.items():
-            if isinstance(j, bool) or not isinstance(j, str | int):
-                return None
-            try:
-                jj = int(j)
-            except ValueError:
-                return None
-            known = jj in self.core.links or jj in self.dropped_received
-            if not known or not is_int(c) or c < 0:
-                return None
-            out[jj] = c
-        return out
-
     def _handle_one(self, key: str, payload: bytes) -> None:
         parsed = parse_robot_key(self.rc.prefix, key)
         if parsed is None or parsed[0] != self.robot:
             self.malformed(f"{key}: not one of this robot's keys")
             return
-        _, what, sender = parsed
-        if what == "inbox":
-            msg = Delivery.from_wire(payload)
-            if isinstance(msg, WireError):
-                self.malformed(f"{key}: {msg}")
+        _, what, sub = parsed
+        if what == "inbox" and sub is None:
+            got = parse_bundle(payload, self.robot)
+            if isinstance(got, WireError):
+                self.malformed(f"{key}: {got}")
                 return
-            if msg.sender != sender or msg.receiver != self.robot:
-                self.malformed(f"{key}: delivery of robot {msg.sender} to {msg.receiver} "
-                               "on this key")
-                return
-            sample = Sample(float(msg.td), float(msg.t), msg.z, msg.zdot, int(msg.seq))
-            if not self.core.deliver(sender, sample):
+            bundle, deliveries = got
+            # checked whole before any of it is taken: a half-applied bundle (its grant
+            # above all) would let the agent integrate without what it should have brought
+            links = self.core.links
+            foreign = [d.sender for d in deliveries
+                       if d.sender not in links and d.sender not in self.dropped_links]
+            if foreign:
                 self.foreign_links += 1
-                self.malformed(f"{key}: robot {sender} is not an in-neighbour (a_ij = 0)")
+                self.malformed(f"{key}: bundle with deliveries of robots {foreign[:4]}, not "
+                               "in-neighbours (a_ij = 0): dropped whole")
+                return
+            for d in deliveries:
+                if d.sender in links:
+                    links[d.sender].add(Sample(float(d.td), float(d.t), d.z, d.zdot,
+                                               int(d.seq)))
+            if bundle.tick:
+                self.gate.grant(float(bundle.t))
         elif what == "clock":
             msg = parse(payload, _CLOCK_KINDS)
             if isinstance(msg, WireError) or msg.robot not in (None, self.robot):
@@ -269,15 +267,6 @@ class Agent:
                 self.started = True
             elif isinstance(msg, Go):
                 self.go = msg
-            elif isinstance(msg, Grant):
-                # validate first, then take grant and expect together: a half-applied
-                # grant would let the agent integrate before the deliveries it announces
-                expect = self._parse_expect(msg.expect)
-                if expect is None:
-                    self.malformed(f"{key}: grant with a malformed expect map "
-                                   f"{msg.expect!r:.80}")
-                    return
-                self.gate.grant(float(msg.t), expect)
             elif isinstance(msg, Resume):
                 self.resumed = msg
             elif isinstance(msg, Lost):
@@ -309,35 +298,21 @@ class Agent:
         wait_until(cond, timeout, what, self.stop, pump, who=f"robot {self.robot}",
                    stopped=stopped)
 
-    def _wakes(self, key: str) -> bool:
-        """Whether a message on ``key`` wakes the agent (a Zenoh thread asks, see Mailbox).
-
-        A running lockstep agent waits for its grant, which the emulator sends after the
-        deliveries it announces: those need not wake it one by one (three or four wake-ups
-        a period saved), unless the grant is in and only deliveries are missing.
-        """
-        if not self.running or self.rc.clock != "lockstep" or "/inbox/" not in key:
-            return True
-        return self.gate.t >= self.core.t - TIME_EPS
-
-    def _granted(self, t: float) -> bool:
-        received = {j: link.received for j, link in self.core.links.items()}
-        if self.dropped_received:
-            received.update(self.dropped_received)
-        return self.gate.open(t, received)
-
     def _apply_drops(self, t_k: float) -> None:
         """Remove the links of lost neighbours whose "drop" applies from ``t_k`` on."""
         for j, t_from in list(self.pending_drops.items()):
             if t_from <= t_k + 1e-9:
-                link = self.core.links.get(j)
-                if link is not None:
-                    self.dropped_received[j] = link.received
+                self.dropped_links.add(j)
                 self.core.drop_link(j)
                 del self.pending_drops[j]
 
     # ---------------------------------------------------------------- publishing
     def _publish_state(self, final: bool) -> None:
+        """Put the current sample as one ``state`` (realtime)."""
+        self.state_pub.put(self._sample(final).to_wire())
+
+    def _sample(self, final: bool) -> State:
+        """The current sample, every vector finite."""
         core = self.core
         with np.errstate(all="ignore"):
             z, q = _floats(core.z()), _floats(core.q())
@@ -360,7 +335,7 @@ class Agent:
             saturated=bool(self._saturated_last) or held, chart=int(core.state.chart[0]),
             stale=[int(j) for j in core.stale], last=final, tw=time.time(),
         )
-        self.state_pub.put(msg.to_wire())
+        return msg
 
     def _memory(self, final: bool) -> tuple[float, float]:
         """PSS and RSS, MB, read at most every :data:`MEMORY_INTERVAL_S` (and at the end):
@@ -386,8 +361,9 @@ class Agent:
             stale_periods=core.stale_periods, stale=[int(j) for j in core.stale],
             handler_errors=self.handler_errors, deferred_periods=core.deferred_periods,
             noncausal_periods=core.noncausal_periods,
+            own_clock_periods=self.own_clock_periods,
             lost_neighbours={str(j): t for j, t in self.lost_neighbours.items()},
-            dropped_links=sorted(self.dropped_received),
+            dropped_links=sorted(self.dropped_links),
             **self._feedback_status(),
         )).to_wire(), **put_options())
         self.next_status = time.time() + STATUS_INTERVAL_S
@@ -416,10 +392,10 @@ class Agent:
         """Take part in the run until the emulator's ``stop``; return the exit code."""
         ks = self.keys
         with (
-            # realtime: the deliveries wait for the period's drain (no thread woken per
-            # delivery); lockstep: called back, since a missing one may hold up the grant
-            self.mail.subscribe(self.session, ks.inbox_all(self.robot),
-                                pull=self.rc.clock == "realtime"),
+            # the bundles are the clock: each one wakes the agent (one per period or
+            # round). Integrating in the subscriber's callback instead (no hand-over to
+            # this thread) was measured side by side: 20 % more CPU per period, not kept
+            self.session.declare_subscriber(ks.inbox(self.robot), self.mail),
             self.session.declare_subscriber(ks.clock(self.robot), self.mail),
             self.session.liveliness().declare_token(ks.alive(self.robot)),
             self._feedback_subscription(),
@@ -443,9 +419,11 @@ class Agent:
         self._wait(lambda: all(ln.received > 0 for ln in self.core.links.values()), t_out,
                    "the newest sample of every in-neighbour")
         h, scale = self.rc.period_s, self.rc.time_scale
-        now_k = math.ceil((time.time() - float(self.go.t0_wall)) * scale / h + 0.25)
+        # the first period whose bundle has not gone out yet on the fleet's wall clock
+        now_k = math.ceil((time.time() - float(self.go.t0_wall)) * scale / h)
         k = min(max(self.resumed.seq + 1, now_k), self.K)
         self.core.resume(self.resumed.q, k)
+        self.gate.t = -math.inf  # bundles of the periods gone by no longer clock it
 
     def _join(self) -> None:
         """The start of a run: ``start``, our ``init``, ``go``, every neighbour's history."""
@@ -476,10 +454,7 @@ class Agent:
             resumed = f" (resumed at t = {core.t:.2f} s)" if self.resume else ""
             self._status("running", detail=resumed.strip(" ()"))
             self.running = True
-            if self.rc.clock == "lockstep":
-                self._run_lockstep()
-            else:
-                self._run_realtime()
+            self._run_periods()
             self.running = False
             self._status("done", detail=f"{self.K} periods{resumed}")
             try:  # hold the session (and the last puts) until the emulator ends the run
@@ -508,69 +483,69 @@ class Agent:
         if self.running and time.time() >= self.next_status:
             self._status("running")
 
-    def _run_lockstep(self) -> None:
-        core = self.core
-        for k in range(self.K + 1):
-            self._publish_state(final=k == self.K)
-            if k == self.K:
-                return
-            t_k = core.t
-            t0 = time.perf_counter()
-            if not self._granted(t_k):
-                self._wait(lambda t=t_k: self._granted(t), self.rc.start_timeout_s,
-                           f"the grant of t = {t_k:.4f} s")
-            else:
-                for item in self.mail.drain():
-                    self._handle(item)
-            self.wait_s += time.perf_counter() - t0
-            if self.pending_drops:
-                self._apply_drops(t_k)
-            core.advance_links(t_k)
-            self._step()
+    def _own_clock(self, t_k: float) -> bool:
+        """Realtime: no bundle of ``t_k`` by :data:`BUNDLE_WAIT_PERIODS` periods after its
+        wall time: integrate on the agent's own clock (the emulator is gone or far
+        behind; the fleet runs on, each robot holding what it last heard)."""
+        if self.rc.clock != "realtime" or self.go is None:
+            return False
+        late = time.time() - float(self.go.t0_wall) - t_k / self.rc.time_scale
+        return late * self.rc.time_scale >= BUNDLE_WAIT_PERIODS * self.rc.period_s
 
-    def _sleep_until(self, wall: float) -> float:
-        """Sleep until ``wall``, then handle what arrived meanwhile; return the time.
+    def _run_periods(self) -> None:
+        """Sample ``k``, then on each bundle the periods it opens, until sample ``K``.
 
-        Messages wait in the mailbox while the agent sleeps: nothing wakes it per delivery
-        (a wake-up costs tens of microseconds of CPU here, several per period add up), and
-        they are handled in one batch. It wakes at least every 50 ms to see a stop.
+        Lockstep: the samples of one grant (a round) go out in one ``states``; realtime:
+        each as a ``state`` as soon as its period is integrated (a bridge drives by them).
         """
-        while True:
-            now = time.time()
-            if now < wall:
-                time.sleep(min(wall - now, 0.05))
-            for item in self.mail.drain():
-                self._handle(item)
+        core = self.core
+        lockstep = self.rc.clock == "lockstep"
+        first = self._sample(final=core.k == self.K)
+        if lockstep:
+            self.state_pub.put(States(robot=self.robot, s=[first.fields_map()]).to_wire())
+        else:
+            self.state_pub.put(first.to_wire())
+        while core.k < self.K:
             if self.stop.is_set() or self.stopped_by is not None:
                 raise StopRequested(self.stop.reason or str(self.stopped_by))
-            now = time.time()
-            if now >= wall:
-                return now
+            t_k = core.t
+            t0 = time.perf_counter()
+            if not self.gate.open(t_k):
+                self._wait(lambda t=t_k: self.gate.open(t) or self._own_clock(t),
+                           self.rc.start_timeout_s, f"the bundle of t = {t_k:.4f} s")
+            for item in self.mail.drain():
+                self._handle(item)
+            self.wait_s += time.perf_counter() - t0
+            self._integrate_open()
 
-    def _run_realtime(self) -> None:
+    def _integrate_open(self) -> None:
+        """Integrate every period the gate (or, realtime, the agent's own clock) opens;
+        put the samples (lockstep: one ``states``)."""
         core = self.core
-        assert self.go is not None
-        t0_wall = float(self.go.t0_wall)
-        scale = self.rc.time_scale
-        window = 0.25 * self.rc.period_s / scale
-        while True:
-            due = t0_wall + core.t / scale
-            now = self._sleep_until(due)
-            if now > due + self.rc.period_s / scale:
-                self.overruns += 1
-            if self.feedback is not None:
-                self._apply_feedback()
-            self._publish_state(final=core.k == self.K)
-            if core.k >= self.K:
-                return
-            self._sleep_until(time.time() + window)
+        lockstep = self.rc.clock == "lockstep"
+        batch = []
+        while core.k < self.K:
+            if not self.gate.open(core.t):
+                if not self._own_clock(core.t):
+                    break
+                self.own_clock_periods += 1
+            if not lockstep:
+                if core.t < self.gate.t - TIME_EPS:
+                    self.overruns += 1  # a period whose bundle came while it was busy
+                if self.feedback is not None:
+                    self._apply_feedback()
             if self.pending_drops:
                 self._apply_drops(core.t)
-            # causal: a sample usable only after t_k (an agent running late, or a delay
-            # landing just past the boundary) waits, pending, for the period it belongs to
+            # causal: a sample usable only after t_k waits, pending, for its period
             core.advance_links(core.t)
             self._step()
-
+            sample = self._sample(final=core.k == self.K)
+            if lockstep:
+                batch.append(sample.fields_map())
+            else:
+                self.state_pub.put(sample.to_wire())
+        if batch:
+            self.state_pub.put(States(robot=self.robot, s=batch).to_wire())
 
 def _memory_mb() -> tuple[float, float]:
     """This process's proportional and resident memory (PSS, RSS), MB (Linux; else -1).

@@ -1,32 +1,39 @@
 """The network emulator: the only path from one robot to another, and the fleet's clock.
 
 It subscribes to every robot's state (``<prefix>/robot/*/state``) and, for every link
-``j -> i`` with ``a_ij > 0`` and only for those, delivers the sample to
-``<prefix>/robot/<i>/inbox/<j>`` after the link's constant delay ``tau_ij`` (the scenario's
-``[delay]``, resolved per link), optionally dropping it (independent loss, Gilbert-Elliott
-bursts, scheduled outages) or adding jitter (``[network]``). Every random draw comes from a
-generator seeded by ``(seed, i, j)`` and consumed in sequence order, so a lockstep run is
-reproducible bit for bit.
+``j -> i`` with ``a_ij > 0`` and only for those, delivers the sample to robot ``i`` after
+the link's constant delay ``tau_ij`` (the scenario's ``[delay]``, resolved per link),
+optionally dropping it (independent loss, Gilbert-Elliott bursts, scheduled outages) or
+adding jitter (``[network]``). Every random draw comes from a generator seeded by
+``(seed, i, j)`` and consumed in sequence order, so a lockstep run is reproducible bit for
+bit.
+
+Deliveries travel in **bundles** (schema v2): one message per receiver and period on
+``<prefix>/robot/<i>/inbox`` holding every delivery usable by the period's start. Sampled
+control uses a neighbour's sample only at the receiver's next period start (a sample
+usable from ``td`` in ``(t_{k-1}, t_k]`` is used at ``t_k``), so handing it over just before
+``t_k`` changes nothing the robot computes, and the bundle is the receiver's clock.
 
 Clocks
 ------
 ``lockstep``
-    A delivery is put at once, stamped with its simulated delivery time
-    ``td = t + tau_ij (+ jitter)``; the receiver uses it from ``td`` on. The emulator grants
-    time: with ``D`` the smallest delay a message can see (the lookahead) and ``t_min`` the
-    oldest newest-sample time over the robots, every delivery with ``td <= t_min + D`` has
-    been sent, so robot ``i`` may integrate up to there. A ``grant`` tells it that time and
-    how many deliveries per link it must hold first. ``D = 0`` makes this a barrier per
-    period; ``D >= h`` lets agents run ahead by ``D``, as conservative parallel simulation.
+    A delivery is stamped with its simulated delivery time ``td = t + tau_ij (+ jitter)``;
+    the receiver uses it from ``td`` on. The emulator grants time: with ``D`` the smallest
+    delay a message can see (the lookahead) and ``t_min`` the oldest newest-sample time over
+    the robots, every delivery with ``td <= t_min + D`` is known, so robot ``i`` may
+    integrate every period starting up to there: its bundle carries the grant and those
+    deliveries. ``D = 0`` makes this a barrier per period; ``D >= L h`` a **round** of
+    ``L + 1`` periods per grant, answered by one ``states`` batch per robot.
 ``realtime``
-    The emulator's one thread puts each delivery at the wall time ``tw + (tau_ij + jitter) /
-    time_scale`` (``tw``: the sender's publish time) and records how late it was.
+    The bundle of period ``k`` goes out :data:`~nhfleet.net.wire.BUNDLE_MARGIN_S` before the
+    wall time ``t0_wall + t_k / time_scale`` with every delivery whose ``td <= t_k``; the
+    emulator records how late each delivery went out against that schedule.
 
 Start: the emulator waits for the liveliness tokens of robots 1..N and of the recorder,
 sends ``start``; each robot publishes its ``init`` sample, which goes to its out-neighbours
-at once as the constant history (``hist = true``, never dropped); then ``go``.
-End: once every robot has sent its last sample, the emulator publishes its final
-``netstats`` and sends ``stop``.
+at once as the constant history (``hist = true``, never dropped; a bundle with ``tick =
+false``); then ``go``. End: once every robot has sent its last sample, the emulator
+publishes its final ``netstats`` and sends ``stop``.
 """
 
 from __future__ import annotations
@@ -51,14 +58,15 @@ from nhfleet.net.config.runtime import RuntimeConfig, add_run_arguments, min_lin
 from nhfleet.net.config.scenario import Scenario
 from nhfleet.net.estop import EstopHolder, EstopLatch
 from nhfleet.net.lifecycle import StopFlag, process_main, wait_until
-from nhfleet.net.lockstep import GrantLedger, LinkModel, links_of
+from nhfleet.net.lockstep import TIME_EPS, GrantLedger, LinkModel, links_of
 from nhfleet.net.scheduling import claim_cpu
 from nhfleet.net.session import Mail, Mailbox, open_session, put_options, state_publisher_options
 from nhfleet.net.wire import (
-    Delivery,
+    BUNDLE_MARGIN_S,
+    BUNDLE_WAIT_PERIODS,
+    Bundle,
     DeliveryPacker,
     Go,
-    Grant,
     Init,
     Keys,
     Lost,
@@ -70,15 +78,17 @@ from nhfleet.net.wire import (
     Stop,
     WireError,
     parse_robot_key,
-    parse_state,
+    parse_samples,
 )
 
 __all__ = ["LinkStats", "LinkModel", "Emulator", "add_arguments", "run", "main"]
 
-#: Realtime: no incoming sample is handled when a delivery is due within this, s.
+#: Realtime: no incoming sample is handled when a bundle is due within this, s.
 _EARLY_S = 0.001
 #: Realtime: the loop sleeps in steps of at most this close to a due time, s.
 _POLL_S = 0.0002
+#: A pending delivery: (td, tie, sender, configured-delay error, the delivery's map).
+_Pending = tuple[float, int, int, float, dict[str, Any]]
 
 
 class Reservoir:
@@ -172,8 +182,12 @@ class Emulator:
         self.ledger = GrantLedger(self.links, self.n, self.lookahead, scenario.duration)
         self.mail = Mailbox()
         opts = state_publisher_options()
-        self.inbox_pub = {(i, j): session.declare_publisher(self.keys.inbox(i, j), **opts)
-                          for i, j in self.links}
+        self.inbox_pub = {i: session.declare_publisher(self.keys.inbox(i), **opts)
+                          for i in range(1, self.n + 1)}
+        #: per receiver, the deliveries not yet bundled, by td (a heap)
+        self.pending: dict[int, list[_Pending]] = {i: [] for i in range(1, self.n + 1)}
+        #: realtime: the next period whose bundles are due
+        self.next_tick = 0
         self.clock_pub = {i: session.declare_publisher(self.keys.clock(i), **opts)
                           for i in range(1, self.n + 1)}
         self.malformed = MalformedLog()
@@ -187,15 +201,13 @@ class Emulator:
         self.gone: dict[int, float] = {}
         #: robots declared lost: their record in the statistics
         self.lost: dict[int, dict[str, Any]] = {}
-        #: each robot's newest state, and each link's newest delivery put: what a restarted
-        #: robot resumes from (realtime)
+        #: each robot's newest state, and each link's newest delivery bundled: what a
+        #: restarted robot resumes from (realtime)
         self.last_state: dict[int, State] = {}
-        self.last_put: dict[tuple[int, int], bytes] = {}
+        self.last_put: dict[tuple[int, int], dict[str, Any]] = {}
         self.rejoins: list[dict[str, Any]] = []
         self.alive: set[str] = set()
-        # realtime scheduler: (due wall time, tie, link, payload, delay)
         self.t0_wall = 0.0
-        self._heap: list[tuple[float, int, tuple[int, int], bytes, float]] = []
         self._tie = itertools.count()
         self.started_wall = time.time()
         self.messages_in = 0
@@ -208,7 +220,7 @@ class Emulator:
         return self.ledger.t
 
     # ---------------------------------------------------------------- helpers
-    def _clock(self, i: int, msg: Start | Go | Grant | Stop) -> None:
+    def _clock(self, i: int, msg: Start | Go | Lost | Resume | Stop) -> None:
         self.clock_pub[i].put(msg.to_wire())
 
     def _pump(self, timeout: float) -> None:
@@ -246,16 +258,13 @@ class Emulator:
         if parsed is None or parsed[1] != "state" or parsed[2] is not None:
             return
         robot = parsed[0]
-        # parse_state refuses a non-finite vector: inf/nan is never forwarded to a law.
-        msg = parse_state(mail.payload, robot, self.n)
-        if isinstance(msg, WireError):
-            self.malformed(f"{key}: {msg}")
+        # parse_samples refuses a non-finite vector: inf/nan is never forwarded to a law.
+        samples = parse_samples(mail.payload, robot, self.n)
+        if isinstance(samples, WireError):
+            self.malformed(f"{key}: {samples}")
             return
         self.messages_in += 1
-        if isinstance(msg, Init):
-            self._on_init(msg)
-        else:
-            self._on_state(msg, mail.arrival)
+        self._on_samples(samples, mail.arrival)
 
     def _vanished(self, token: str) -> None:
         """A liveliness token went away: a robot is lost once it stays away long enough."""
@@ -276,10 +285,9 @@ class Emulator:
         self._clock(j, Go(robot=j, clock=self.rc.clock, t0_wall=self.t0_wall,
                           time_scale=self.rc.time_scale, steps=self.K, period=self.h))
         self._clock(j, Resume(robot=j, seq=last.seq, t=last.t, q=last.q, z=last.z))
-        # what it heard last of each neighbour, again (the newer ones are still scheduled)
-        for (i, sender), payload in self.last_put.items():
-            if i == j:
-                self.inbox_pub[(i, sender)].put(payload)
+        # what it heard last of each neighbour, again (the newer ones are still pending)
+        items = [item for (i, _sender), item in self.last_put.items() if i == j]
+        self._bundle(j, last.t, False, items)
         self.rejoins.append({"robot": j, "seq": last.seq, "t_s": last.t, "wall": time.time()})
         self.status_note = f"robot {j} restarted: resumes from t = {last.t} s"
         print(f"emulator: {self.status_note}", file=sys.stderr, flush=True)
@@ -301,7 +309,7 @@ class Emulator:
             self.lost[j] = {"robot": j, "t_last_sample_s": self.latest_t[j]
                             if math.isfinite(self.latest_t[j]) else None,
                             "declared_wall": now, "policy": policy, "t_policy_s": t_from}
-            self.ledger.forget(j, drop_links=policy == "drop")
+            self.ledger.forget(j)
             for link in self.out_links[j]:
                 self._clock(link.i, Lost(robot=link.i, lost=j, t=t_from, policy=policy))
             self.status_note = (f"robot {j} lost (last sample t = "
@@ -312,30 +320,42 @@ class Emulator:
         """Every robot has sent its last sample or is lost."""
         return len(self.finished | set(self.lost)) >= self.n
 
+    def _bundle(self, i: int, t: float, tick: bool, items: list[dict[str, Any]]) -> None:
+        """Put one bundle on robot ``i``'s inbox."""
+        self.inbox_pub[i].put(Bundle(robot=i, t=t, tick=tick, d=items).to_wire())
+
     def _on_init(self, msg: Init) -> None:
         j = msg.robot
         if j in self.inits:
             return
         self.inits.add(j)
         zeros = (0.0,) * 5
+        hist = DeliveryPacker(j, -1, 0.0, msg.z, zeros, msg.q, time.time(), hist=True)
         for link in self.out_links[j]:
             self.link_stats[(link.i, j)].history += 1
-            hist = Delivery(sender=j, receiver=link.i, seq=-1, t=0.0, td=0.0, z=msg.z,
-                            zdot=zeros, hist=True, q=msg.q, tw=time.time())
-            payload = hist.to_wire()
-            self.inbox_pub[(link.i, j)].put(payload)
-            self.last_put[(link.i, j)] = payload
-            self.ledger.sent(link.i, j, 0.0)
+            item = hist.item(0.0)
+            self._bundle(link.i, 0.0, False, [item])
+            self.last_put[(link.i, j)] = item
+
+    def _on_samples(self, samples: list[Init | State], arrival: float) -> None:
+        if isinstance(samples[0], Init):
+            self._on_init(samples[0])
+            return
+        for msg in samples:
+            self._on_state(msg, arrival)  # type: ignore[arg-type]
 
     def _on_state(self, msg: State, arrival: float) -> None:
         j, seq, t = msg.robot, msg.seq, float(msg.t)
         if self.resume and j not in self._resumed_robots:
             self._resumed_robots.add(j)
             self.last_seq[j] = seq - 1  # what came before the restart is not a gap here
-            if isinstance(msg.tw, float):
-                # the agents publish on t0_wall + t / time_scale plus a lag >= 0: the
-                # smallest estimate is the closest (the old emulator's go is gone)
-                est = msg.tw - t / self.rc.time_scale
+            if isinstance(msg.tw, float) and seq > 0:
+                # with no emulator the agents run on their own clocks: sample k is put once
+                # period k - 1 is integrated, BUNDLE_WAIT_PERIODS after the wall time of
+                # t_(k-1) or later; the smallest estimate is the closest (the old
+                # emulator's go is gone)
+                wait = BUNDLE_WAIT_PERIODS * self.h
+                est = msg.tw - (t - self.h + wait) / self.rc.time_scale
                 self.t0_wall = est if self.t0_wall == 0.0 else min(self.t0_wall, est)
         if seq <= self.last_seq[j]:
             self.malformed(f"robot {j}: repeated or old seq {seq}")
@@ -348,38 +368,45 @@ class Emulator:
         if seq >= self.K:
             self.finished.add(j)
         tw = float(msg.tw) if isinstance(msg.tw, float) else arrival
-        lockstep = self.rc.clock == "lockstep"
         packer = DeliveryPacker(j, seq, t, msg.z, msg.zdot, msg.q, tw)
         for link in self.out_links[j]:
             fate = link.decide(t)
-            key = (link.i, j)
-            st = self.link_stats[key]
+            st = self.link_stats[(link.i, j)]
             st.sent += 1
             if fate.dropped is not None:
                 setattr(st, f"dropped_{fate.dropped}", getattr(st, f"dropped_{fate.dropped}") + 1)
                 continue
             td = t + fate.delay
-            payload = packer.pack(link.i, td)
-            if lockstep:
-                self.inbox_pub[key].put(payload)
-                self.ledger.sent(link.i, j, td)
-                st.delivered += 1
-                st.delay_minus_configured.append(fate.delay - link.tau)
-                st.lateness.append(0.0)
-            else:
-                due = tw + fate.delay / self.rc.time_scale
-                heapq.heappush(self._heap, (due, next(self._tie), key, payload, fate.delay))
-        if lockstep:
+            heapq.heappush(self.pending[link.i], (td, next(self._tie), j,
+                                                  fate.delay - link.tau, packer.item(td)))
+        if self.rc.clock == "lockstep":
             self.ledger.sample(j, t)
+
+    def _due(self, i: int, t: float) -> list[_Pending]:
+        """Take receiver ``i``'s pending deliveries usable by ``t`` (``td <= t``)."""
+        heap = self.pending[i]
+        out = []
+        while heap and heap[0][0] <= t + TIME_EPS:
+            out.append(heapq.heappop(heap))
+        return out
 
     # ---------------------------------------------------------------- lockstep grants
     def _update_grant(self) -> None:
+        """A new grant: each robot's bundle of every delivery usable by then."""
         grant = self.ledger.advance()
         if grant is None:
             return
         for i in range(1, self.n + 1):
-            expect = {str(j): c for j, c in self.ledger.expect(i).items()}
-            self._clock(i, Grant(robot=i, t=grant, expect=expect))
+            if i in self.lost:
+                continue
+            items = []
+            for _td, _tie, j, err, item in self._due(i, grant):
+                st = self.link_stats[(i, j)]
+                st.delivered += 1
+                st.delay_minus_configured.append(err)
+                st.lateness.append(0.0)
+                items.append(item)
+            self._bundle(i, grant, True, items)
 
     def _lockstep_loop(self) -> None:
         next_stats = time.time() + self.rc.network.stats_interval_s
@@ -395,42 +422,71 @@ class Emulator:
             if time.time() >= next_stats:
                 self._publish_stats(final=False)
                 next_stats = time.time() + self.rc.network.stats_interval_s
+        # the deliveries usable only after the end (td > duration): put as lockstep always
+        # put every delivery the network did not drop (the agents are done with them)
+        for i in range(1, self.n + 1):
+            rest = self._due(i, math.inf)
+            for _td, _tie, j, err, _item in rest:
+                st = self.link_stats[(i, j)]
+                st.delivered += 1
+                st.delay_minus_configured.append(err)
+                st.lateness.append(0.0)
+            if rest and i not in self.lost:
+                self._bundle(i, self.sc.duration, False, [p[4] for p in rest])
 
-    # ---------------------------------------------------------------- realtime deliveries
-    def _deliver_due(self) -> float:
-        """Put every delivery that is due; return the wall time of the next one (inf)."""
-        heap = self._heap
-        while heap:
-            due = heap[0][0]
-            left = due - time.time()
-            if left > _POLL_S:
-                return due
-            while left > 0:  # close in on the due time with short sleeps
-                time.sleep(left)
-                left = due - time.time()
-            _, _, key, payload, delay = heapq.heappop(heap)
-            self.inbox_pub[key].put(payload)
-            self.last_put[key] = payload
-            late = (time.time() - due) * self.rc.time_scale
-            st = self.link_stats[key]
-            st.delivered += 1
-            st.lateness.append(late)
-            st.delay_minus_configured.append(delay + late - self.links[key].tau)
-        return math.inf
+    # ---------------------------------------------------------------- realtime bundles
+    def _tick_wall(self, k: int) -> float:
+        """Wall time at which the bundles of period ``k`` are due."""
+        return self.t0_wall + k * self.h / self.rc.time_scale - BUNDLE_MARGIN_S
+
+    def _send_tick(self, k: int) -> None:
+        """Every robot's bundle of period ``k``: the deliveries usable by ``t_k``."""
+        t_k = k * self.h
+        scale = self.rc.time_scale
+        for i in range(1, self.n + 1):
+            if i in self.lost:
+                continue
+            due = self._due(i, t_k)
+            items = [p[4] for p in due]
+            self._bundle(i, t_k, True, items)
+            now = time.time()
+            for td, _tie, j, err, item in due:
+                # late: against the bundle it belonged in (the first period start >= td)
+                m = math.ceil(td / self.h - 1e-9)
+                late = max(0.0, (now - self._tick_wall(m)) * scale)
+                st = self.link_stats[(i, j)]
+                st.delivered += 1
+                st.lateness.append(late)
+                st.delay_minus_configured.append(err + late)
+                self.last_put[(i, j)] = item
 
     def _realtime_loop(self) -> None:
-        """One thread for incoming samples and deliveries, deliveries first.
+        """One thread: a tick's bundles first, incoming samples between ticks.
 
-        An incoming sample is handled only when no delivery is due within ``_EARLY_S``;
-        handling one takes ~0.1 ms, so a delivery waits for at most that. (A separate
-        delivery thread competes for the GIL and is woken 1-2 ms late on a loaded machine.)
+        An incoming sample is handled only when no tick is due within ``_EARLY_S``;
+        handling one takes ~0.1 ms, so a tick waits for at most that.
         """
         interval = self.rc.network.stats_interval_s
         next_stats = time.time() + interval
         while not self._done() and not self.stop.is_set():
             if self.gone:
                 self._declare_lost()
-            next_due = self._deliver_due()
+            next_due = math.inf
+            if self.resume and self.t0_wall == 0.0:
+                pass  # resumed: no schedule until the first sample tells it
+            elif self.next_tick < self.K:
+                if self.resume and self.next_tick == 0:  # resumed: from the present on
+                    self.next_tick = min(self.K, max(0, math.ceil(
+                        (time.time() - self.t0_wall) * self.rc.time_scale / self.h)))
+                next_due = self._tick_wall(self.next_tick)
+                left = next_due - time.time()
+                if left <= _POLL_S:
+                    while left > 0:  # close in on the due time with short sleeps
+                        time.sleep(left)
+                        left = next_due - time.time()
+                    self._send_tick(self.next_tick)
+                    self.next_tick += 1
+                    continue
             now = time.time()
             # statistics go out in an idle moment if there is one, but at the latest a
             # quarter interval late: under load there may be none, and they must not go stale
@@ -438,18 +494,22 @@ class Emulator:
                                       or now >= next_stats + 0.25 * interval):
                 self._publish_stats(final=False)
                 next_stats = now + interval
-                continue  # deliveries first again
+                continue  # ticks first again
             wait = min(next_due - time.time() - _EARLY_S, 0.05)
-            if wait <= 0:  # a delivery is due within _EARLY_S: incoming samples wait
+            if wait <= 0:  # a tick is due within _EARLY_S: incoming samples wait
                 time.sleep(max(0.0, min(next_due - time.time() - _POLL_S, _EARLY_S)))
                 continue
             item = self.mail.get(timeout=wait)
             if item is not None:
                 self._handle(item)
-        # deliveries still queued come after every robot's last sample: count them
-        for _, _, key, _, _ in self._heap:
-            self.link_stats[key].undelivered_at_end += 1
-        self._heap.clear()
+        # deliveries still pending come after every robot's last sample: count them
+        self._count_undelivered()
+
+    def _count_undelivered(self) -> None:
+        for i, heap in self.pending.items():
+            for _td, _tie, j, _err, _item in heap:
+                self.link_stats[(i, j)].undelivered_at_end += 1
+            heap.clear()
 
     # ---------------------------------------------------------------- statistics
     def stats(self, final: bool) -> dict[str, Any]:

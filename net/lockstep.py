@@ -5,25 +5,24 @@ for bit lives here, free of Zenoh, so that it is unit-tested directly and the ne
 fleet, the in-process simulator and the tests share one implementation.
 
 Links are indexed as the paper's ``a_ij``: **receiver** ``i`` hears **sender** ``j``; a link
-is the pair ``(i, j)`` everywhere (keys ``robot/<i>/inbox/<j>``, ``tau[i - 1, j - 1]``).
+is the pair ``(i, j)`` everywhere (``tau[i - 1, j - 1]``; the bundles on ``robot/<i>/inbox``).
 
 * :class:`LinkModel`: loss, Gilbert-Elliott bursts, outages and jitter of one link, with its
   own random stream seeded by ``(seed, i, j)`` and consumed once per sample in ``seq`` order.
 * :class:`GrantLedger` (emulator side): with ``D`` the smallest delay a message can see
   (the lookahead) and ``t_min`` the oldest newest-sample time over the robots, every
-  delivery with ``td <= t_min + D`` has been sent; it tells each receiver that time and how
-  many deliveries per link it must hold first.
+  delivery with ``td <= t_min + D`` is known; the grant is that time, and each receiver's
+  bundle carries it with those deliveries (one message: no count to check).
 * :class:`Gate` (agent side): a period starting at ``t_k`` may be integrated once a grant
-  ``>= t_k`` has come and the deliveries it announces are in.
+  ``>= t_k`` has come (its bundle brought the deliveries with it).
 * :func:`simulate_lockstep`: the whole fleet in one process under exactly these rules.
 """
 
 from __future__ import annotations
 
-import heapq
 import math
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -69,6 +68,13 @@ class LinkModel:
         self.bad = False  # Gilbert-Elliott state
         self.outages = [(o.start_s, o.end_s) for o in net.outages
                         if o.sender == self.j and o.receiver == self.i]
+        #: draws taken from the stream ahead, a block at a time (the same numbers in the
+        #: same order as four at a time: one call to numpy per block, not per sample)
+        self._draws: list[list[float]] = []
+        self._next = 0
+
+    #: Samples whose draws are taken from the stream at once.
+    BLOCK = 256
 
     def decide(self, t: float) -> Fate:
         """Fate of the sample taken at ``t``.
@@ -76,7 +82,10 @@ class LinkModel:
         Four draws per sample whatever the configuration, so streams stay aligned between
         configurations that differ only in their loss or jitter.
         """
-        r_ge, r_ge_loss, r_loss, r_jit = self.rng.random(4)
+        if self._next >= len(self._draws):
+            self._draws, self._next = self.rng.random((self.BLOCK, 4)).tolist(), 0
+        r_ge, r_ge_loss, r_loss, r_jit = self._draws[self._next]
+        self._next += 1
         ge = self.net.gilbert_elliott
         reason = None
         if ge is not None:
@@ -85,7 +94,7 @@ class LinkModel:
                 reason = "burst"
         if reason is None and r_loss < self.net.loss_probability:
             reason = "loss"
-        if any(a <= t < b for a, b in self.outages):
+        if self.outages and any(a <= t < b for a, b in self.outages):
             reason = "outage"
         delay = self.tau
         if self.net.jitter_s > 0:
@@ -101,7 +110,7 @@ def links_of(scenario: Scenario, net: NetworkConfig) -> dict[tuple[int, int], Li
 
 
 class GrantLedger:
-    """The emulator's account of what each receiver may integrate (lockstep).
+    """The emulator's account of how far every receiver may integrate (lockstep).
 
     Parameters
     ----------
@@ -113,6 +122,11 @@ class GrantLedger:
         ``D``, the smallest delay a message can see, s (``inf`` without links).
     end : float
         The run's duration: no grant goes past it.
+
+    With ``t_min`` the oldest newest-sample time over the robots, every delivery with
+    ``td <= t_min + D`` is known (a sample not yet in has ``t > t_min``, so ``td >= t + D
+    > t_min + D``): the grant. A robot whose samples come in batches of a round (``states``)
+    moves ``t_min`` once per round, so a grant opens the next round.
     """
 
     def __init__(self, links: Iterable[tuple[int, int]], robots: int, lookahead: float,
@@ -120,34 +134,18 @@ class GrantLedger:
         self.links = list(links)
         self.lookahead, self.end = float(lookahead), float(end)
         self.latest = {r: -math.inf for r in range(1, robots + 1)}
-        self._pending: dict[tuple[int, int], list[float]] = {ln: [] for ln in self.links}
-        self._counted: dict[tuple[int, int], int] = dict.fromkeys(self.links, 0)
-        self._in: dict[int, list[int]] = {r: [] for r in range(1, robots + 1)}
-        for i, j in self.links:
-            self._in[i].append(j)
         self.t = -math.inf  # the last grant
 
-    def sent(self, i: int, j: int, td: float) -> None:
-        """A delivery on ``j -> i`` usable from ``td`` has been put."""
-        heapq.heappush(self._pending[(i, j)], td)
-
     def sample(self, j: int, t: float) -> None:
-        """Robot ``j``'s newest sample is at ``t`` (its deliveries already :meth:`sent`)."""
+        """Robot ``j``'s newest sample is at ``t`` (its deliveries already taken)."""
         self.latest[j] = t
 
-    def forget(self, j: int, drop_links: bool = False) -> None:
-        """Robot ``j`` is lost: the clock no longer waits for its samples.
-
-        ``drop_links``: its out-links leave the graph, so no grant announces them again.
-        """
+    def forget(self, j: int) -> None:
+        """Robot ``j`` is lost: the clock no longer waits for its samples."""
         self.latest.pop(j, None)
-        if drop_links:
-            for senders in self._in.values():
-                if j in senders:
-                    senders.remove(j)
 
     def advance(self) -> float | None:
-        """The new grant time if it moved forward (then :meth:`expect` is current), else None."""
+        """The new grant time if it moved forward, else None."""
         if not self.latest:  # every robot lost: nothing left to grant
             return None
         t_min = min(self.latest.values())
@@ -157,34 +155,23 @@ class GrantLedger:
         if grant <= self.t + TIME_EPS:
             return None
         self.t = grant
-        for key, heap in self._pending.items():
-            while heap and heap[0] <= grant + TIME_EPS:
-                heapq.heappop(heap)
-                self._counted[key] += 1
         return grant
-
-    def expect(self, i: int) -> dict[int, int]:
-        """Deliveries per in-neighbour ``j`` that receiver ``i`` must hold for the grant."""
-        return {j: self._counted[(i, j)] for j in self._in[i]}
 
 
 class Gate:
-    """The agent's side of the lockstep clock: the newest grant and what it announces."""
+    """The agent's side of the lockstep clock: the newest grant."""
 
     def __init__(self) -> None:
         self.t = -math.inf
-        self.expect: dict[int, int] = {}
 
-    def grant(self, t: float, expect: Mapping[int, int]) -> None:
-        """Take a grant; an older or equal one changes nothing (grant and expect together)."""
+    def grant(self, t: float) -> None:
+        """Take a grant; an older or equal one changes nothing."""
         if t > self.t:
-            self.t, self.expect = float(t), dict(expect)
+            self.t = float(t)
 
-    def open(self, t: float, received: Mapping[int, int]) -> bool:
-        """May the period starting at ``t`` be integrated, given the deliveries received?"""
-        if self.t < t - TIME_EPS:
-            return False
-        return all(received.get(j, 0) >= c for j, c in self.expect.items())
+    def open(self, t: float) -> bool:
+        """May the period starting at ``t`` be integrated?"""
+        return self.t >= t - TIME_EPS
 
 
 @dataclass

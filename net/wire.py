@@ -7,9 +7,12 @@ share one router without crosstalk. Robots are numbered 1..N, as in the paper.
 =====================================  =============  ===============================
 key                                    put by         payload ``kind``
 =====================================  =============  ===============================
-``<prefix>/robot/<i>/state``           agent i        ``init`` then ``state``
-``<prefix>/robot/<i>/inbox/<j>``       emulator       ``delivery`` (what i hears of j)
-``<prefix>/robot/<i>/clock``           emulator       ``start``, ``go``, ``grant``, ``stop``
+``<prefix>/robot/<i>/state``           agent i        ``init``, ``state`` (realtime),
+                                                      ``states`` (lockstep: a round)
+``<prefix>/robot/<i>/inbox``           emulator       ``bundle`` (what i hears, one per
+                                                      period: the period's clock)
+``<prefix>/robot/<i>/clock``           emulator       ``start``, ``go``, ``lost``,
+                                                      ``resume``, ``stop``
 ``<prefix>/robot/<i>/status``          agent i        ``status``
 ``<prefix>/emulator/stats``            emulator       ``netstats``
 ``<prefix>/emulator/status``           emulator       ``status``
@@ -25,6 +28,11 @@ Liveliness tokens (not payloads): ``<prefix>/robot/<i>/alive``, ``<prefix>/emula
 
 Every payload is a msgpack map with string keys, ``v`` (:data:`WIRE_VERSION`) and
 ``kind``; floats are IEEE doubles, vectors are arrays of floats. See ``docs/wire.md``.
+Schema v2 (issue 16) carries one message per robot per period each way: the emulator
+hands each receiver one ``bundle`` of every delivery due by the period's start, which is
+also its clock (realtime: sent :data:`BUNDLE_MARGIN_S` before the period's wall time;
+lockstep: the grant), and a lockstep agent answers a grant with one ``states`` batch of
+the periods it integrated. A v1 payload is refused with a message saying so.
 :func:`decode` never raises: a malformed or foreign payload gives a
 :class:`WireError` that the caller counts and drops.
 """
@@ -52,9 +60,12 @@ __all__ = [
     "State",
     "Delivery",
     "DeliveryPacker",
+    "Bundle",
+    "States",
+    "BUNDLE_MARGIN_S",
+    "BUNDLE_WAIT_PERIODS",
     "Start",
     "Go",
-    "Grant",
     "Stop",
     "Lost",
     "Resume",
@@ -63,19 +74,30 @@ __all__ = [
     "Pose",
     "Estop",
     "MESSAGES",
+    "ITEMS",
     "encode",
     "decode",
     "parse",
     "decode_state",
     "parse_state",
+    "parse_samples",
+    "parse_bundle",
     "decode_kind",
     "validate_prefix",
     "parse_robot_key",
     "schema_markdown",
 ]
 
-#: Version of the payload schema (the ``v`` field of every message).
-WIRE_VERSION = 1
+#: Version of the payload schema (the ``v`` field of every message). 2: bundled
+#: deliveries and lockstep rounds (issue 16); 1 had a key per link and a grant apart.
+WIRE_VERSION = 2
+#: Realtime: the emulator puts the bundle of period ``k`` this many wall seconds before
+#: the wall time of ``t_k`` (the agent wakes on it, integrates, puts its next state).
+BUNDLE_MARGIN_S = 0.002
+#: Realtime: an agent that has had no bundle of period ``k`` this many periods after the
+#: wall time of ``t_k`` integrates it on its own clock with what it holds (an emulator that
+#: died and restarts, or one far behind); a bundle that comes later only brings deliveries.
+BUNDLE_WAIT_PERIODS = 2
 
 M = TypeVar("M", bound="Message")
 
@@ -103,7 +125,12 @@ class Message:
 
     def to_map(self) -> dict[str, Any]:
         """The msgpack map (absent optionals left out, ``extra`` merged in)."""
-        out: dict[str, Any] = {"v": WIRE_VERSION, "kind": self.KIND, **self.extra}
+        return {"v": WIRE_VERSION, "kind": self.KIND, **self.fields_map()}
+
+    def fields_map(self) -> dict[str, Any]:
+        """The fields alone, without ``v`` and ``kind``: an element of a ``bundle``'s ``d``
+        or of a ``states``' ``s``."""
+        out: dict[str, Any] = dict(self.extra)
         for name, wire_name, _spec, _req in _FIELDS[self.KIND]:
             value = getattr(self, name)
             if value is not None:
@@ -186,14 +213,11 @@ class State(Message):
 
 @dataclass(frozen=True)
 class Delivery(Message):
-    """What ``receiver`` hears of ``sender``'s sample, on ``robot/<receiver>/inbox/<sender>``.
-
-    On the wire the sender is ``robot`` and the receiver ``to`` (schema v1 names).
-    """
+    """What the receiver hears of ``sender``'s sample: an element of a :class:`Bundle`'s
+    ``d`` (not a payload of its own; the receiver is the bundle's robot)."""
 
     KIND: ClassVar[str] = "delivery"
-    sender: int = _f("int", "sender j (must match the key)", wire="robot")
-    receiver: int = _f("int", "receiver i (must match the key)", wire="to")
+    sender: int = _f("int", "sender j (a_ij > 0)", wire="robot")
     seq: int = _f("int", "the sender's seq (-1 for the history)")
     t: float = _f("float", "the sender's sample time, s")
     td: float = _f("float", "simulated time from which the receiver may use it, s")
@@ -205,28 +229,57 @@ class Delivery(Message):
 
 
 class DeliveryPacker:
-    """The payloads of one sample's deliveries, one per receiver, the map built once.
+    """The deliveries of one sample, one map per receiver, the common part built once.
 
-    ``pack(receiver, td)`` gives the bytes of ``Delivery(sender, receiver, seq, t, td, z,
-    zdot, hist, q, tw).to_wire()`` (the same bytes), at the cost of one ``msgpack.packb``:
-    the emulator sends ~4 deliveries per sample, ~20,000 a second in a 100-robot fleet.
+    ``item(td)`` gives ``Delivery(sender, seq, t, td, z, zdot, hist, q, tw).fields_map()``
+    (the same map) for a receiver that may use it from ``td``; the emulator puts it in
+    that receiver's next :class:`Bundle`.
     """
 
     def __init__(self, sender: int, seq: int, t: float, z: Vec, zdot: Vec, q: Vec | None,
                  tw: float | None, hist: bool = False) -> None:
-        self._map: dict[str, Any] = {"v": WIRE_VERSION, "kind": "delivery", "robot": sender,
-                                     "to": 0, "seq": seq, "t": t, "td": 0.0, "z": z,
+        self._map: dict[str, Any] = {"robot": sender, "seq": seq, "t": t, "td": 0.0, "z": z,
                                      "zdot": zdot, "hist": hist}
         if q is not None:
             self._map["q"] = q
         if tw is not None:
             self._map["tw"] = tw
 
-    def pack(self, receiver: int, td: float) -> bytes:
-        """The delivery to ``receiver``, usable from ``td``."""
-        m = self._map
-        m["to"], m["td"] = receiver, td
-        return msgpack.packb(m, use_bin_type=True)
+    def item(self, td: float) -> dict[str, Any]:
+        """The delivery usable from ``td`` (a new map)."""
+        m = dict(self._map)
+        m["td"] = td
+        return m
+
+
+@dataclass(frozen=True)
+class Bundle(Message):
+    """Everything robot ``robot`` hears in one message, on ``robot/<i>/inbox``.
+
+    ``tick = true``: the period's clock. Realtime: every delivery due by the period start
+    ``t`` (``td <= t``), put :data:`BUNDLE_MARGIN_S` before its wall time; the agent
+    integrates the period starting at ``t`` on it and puts its next state. Lockstep: the
+    grant ``t``: every delivery with ``td <= t`` not sent before; the agent integrates
+    every period starting at or before ``t`` and puts them in one ``states``. ``tick =
+    false``: deliveries only (the constant history at the start, a restart's catch-up).
+    """
+
+    KIND: ClassVar[str] = "bundle"
+    robot: int = _f("int", "receiver i (must match the key)")
+    t: float = _f("float", "realtime: the period start it clocks; lockstep: the grant, s")
+    tick: bool = _f("bool", "true: a period's clock or a grant; false: deliveries only")
+    d: list[dict[str, Any]] = _f("list", "the deliveries, each a map of the fields of "
+                                 "delivery below")
+
+
+@dataclass(frozen=True)
+class States(Message):
+    """Lockstep: the consecutive samples one grant let robot ``robot`` integrate."""
+
+    KIND: ClassVar[str] = "states"
+    robot: int = _f("int", "robot number i (must match the key)")
+    s: list[dict[str, Any]] = _f("list", "consecutive samples, each a map of the fields of "
+                                 "state above")
 
 
 @dataclass(frozen=True)
@@ -249,16 +302,6 @@ class Go(Message):
     time_scale: float = _f("float", "simulated seconds per wall second")
     steps: int | None = _f("int", "number of control periods K", optional=True)
     period: float | None = _f("float", "control period, s", optional=True)
-
-
-@dataclass(frozen=True)
-class Grant(Message):
-    """Lockstep: integrate every period starting at or before ``t`` once ``expect`` is in."""
-
-    KIND: ClassVar[str] = "grant"
-    robot: int = _f("int", "robot i")
-    t: float = _f("float", "granted simulated time, s")
-    expect: dict[str, int] = _f("map", "str(j) -> deliveries on j -> i with td <= t")
 
 
 @dataclass(frozen=True)
@@ -351,15 +394,19 @@ class Estop(Message):
 
 #: Every message class by kind.
 MESSAGES: dict[str, type[Message]] = {
-    cls.KIND: cls for cls in (Init, State, Delivery, Start, Go, Grant, Stop, Lost, Resume,
+    cls.KIND: cls for cls in (Init, State, States, Bundle, Start, Go, Stop, Lost, Resume,
                               Status, NetStats, Pose, Estop)
 }
+#: Kinds that are elements of another kind's list, never a payload of their own.
+ITEMS: dict[str, type[Message]] = {"delivery": Delivery}
+#: The list field of a kind whose elements are maps of another kind's fields.
+_NESTED: dict[str, tuple[str, str]] = {"bundle": ("d", "delivery"), "states": ("s", "state")}
 
 
 def _schema() -> tuple[dict[str, list[tuple[str, str, Any, bool]]], dict[str, dict[str, str]]]:
     fields: dict[str, list[tuple[str, str, Any, bool]]] = {}
     docs: dict[str, dict[str, str]] = {}
-    for kind, cls in MESSAGES.items():
+    for kind, cls in {**MESSAGES, **ITEMS}.items():
         rows = []
         for f in dataclasses.fields(cls):
             if f.name == "extra":
@@ -399,13 +446,9 @@ class Keys:
         """Robot ``i``'s published state."""
         return f"{self.prefix}/robot/{int(i)}/state"
 
-    def inbox(self, i: int, j: int) -> str:
-        """What the emulator delivers to robot ``i`` of robot ``j``'s state."""
-        return f"{self.prefix}/robot/{int(i)}/inbox/{int(j)}"
-
-    def inbox_all(self, i: int) -> str:
-        """Every inbox of robot ``i``."""
-        return f"{self.prefix}/robot/{int(i)}/inbox/*"
+    def inbox(self, i: int) -> str:
+        """Robot ``i``'s bundles: what the emulator delivers to it, one per period."""
+        return f"{self.prefix}/robot/{int(i)}/inbox"
 
     def clock(self, i: int) -> str:
         """Clock and control messages to robot ``i``."""
@@ -529,7 +572,15 @@ def _vector(n: int) -> Callable[[Any], bool]:
     def ok(value: Any) -> bool:
         # exactly n finite numbers: a NaN or inf state would propagate into every
         # neighbour's law and into the recording without any trace of where it came from
-        return type(value) in (list, tuple) and len(value) == n and all(map(_real, value))
+        if type(value) not in (list, tuple) or len(value) != n:
+            return False
+        for x in value:  # inline: a call per element costs more than the test
+            if type(x) is float:
+                if x - x != 0.0:  # nan or +-inf
+                    return False
+            elif not is_real(x):
+                return False
+        return True
     return ok
 
 
@@ -590,15 +641,29 @@ def _decode(payload: bytes | bytearray | memoryview, kinds: tuple[str, ...] | No
     v = msg.get("v")
     # type() rather than ==: True == 1 and 1.0 == 1, but neither is schema version 1
     if type(v) is not int or v != WIRE_VERSION:
+        if type(v) is int and 0 < v < WIRE_VERSION:
+            return WireError(f"schema v{v} payload from an older nhfleet (this process reads "
+                             f"v{WIRE_VERSION}: bundled deliveries, lockstep rounds): run "
+                             "every process of a fleet from the same nhfleet version")
         return WireError(f"foreign schema version v={v!r:.40} (expected {WIRE_VERSION})")
     kind = msg.get("kind")
     # isinstance first: a list or map kind is unhashable and would raise in the lookup
-    if not isinstance(kind, str) or kind not in _REQUIRED:
+    if not isinstance(kind, str) or kind not in MESSAGES:
         return WireError(f"unknown kind {kind!r:.40}")
     if kinds is not None and kind not in kinds:
         return WireError(f"unexpected kind {kind!r} here (expected one of {kinds})")
     try:
         _check(kind, msg)
+        nested = _NESTED.get(kind)
+        if nested is not None:
+            name, item_kind = nested
+            for n, item in enumerate(msg[name]):
+                if not isinstance(item, dict):
+                    raise WireError(f"{kind} element {name}[{n}] is not a map")
+                try:
+                    _check(item_kind, item)
+                except WireError as exc:
+                    raise WireError(f"{kind} element {name}[{n}]: {exc}") from None
     except WireError as exc:
         return exc
     return msg
@@ -648,6 +713,46 @@ def parse_state(payload: bytes | bytearray | memoryview, robot: int, n: int
     return (Init if msg["kind"] == "init" else State).from_map(msg)
 
 
+def parse_samples(payload: bytes | bytearray | memoryview, robot: int, n: int
+                  ) -> list[Init | State] | WireError:
+    """What robot ``robot`` put on its state key: an ``init``, a ``state`` or the samples
+    of a ``states`` batch, as typed messages in order (never raises).
+
+    Every sample's ``robot`` must equal the key's robot (one of 1..``n``), and a batch's
+    ``seq`` must be consecutive.
+    """
+    msg = decode(payload, ("init", "state", "states"))
+    if isinstance(msg, WireError):
+        return msg
+    if msg["robot"] != robot or not 1 <= robot <= n:
+        return WireError(f"robot field {msg['robot']} does not match the key "
+                         f"(robot {robot} of 1..{n})")
+    if msg["kind"] == "init":
+        return [Init.from_map(msg)]
+    if msg["kind"] == "state":
+        return [State.from_map(msg)]
+    out = [State.from_map(item) for item in msg["s"]]
+    for n_, st in enumerate(out):
+        if st.robot != robot:
+            return WireError(f"states element s[{n_}] of robot {st.robot} on robot "
+                             f"{robot}'s key")
+        if n_ and st.seq != out[n_ - 1].seq + 1:
+            return WireError(f"states elements not consecutive: seq {out[n_ - 1].seq} "
+                             f"then {st.seq}")
+    return out
+
+
+def parse_bundle(payload: bytes | bytearray | memoryview, robot: int
+                 ) -> tuple[Bundle, list[Delivery]] | WireError:
+    """A ``bundle`` for robot ``robot`` and its deliveries, typed (never raises)."""
+    msg = decode(payload, ("bundle",))
+    if isinstance(msg, WireError):
+        return msg
+    if msg["robot"] != robot:
+        return WireError(f"bundle for robot {msg['robot']} on robot {robot}'s inbox")
+    return Bundle.from_map(msg), [Delivery.from_map(item) for item in msg["d"]]
+
+
 def _type_name(spec: Any) -> str:
     if isinstance(spec, int):
         return f"{spec} floats"
@@ -657,7 +762,7 @@ def _type_name(spec: Any) -> str:
 def schema_markdown() -> str:
     """The field tables of docs/wire.md, one per kind, generated from the dataclasses."""
     parts = []
-    for kind, cls in MESSAGES.items():
+    for kind, cls in {**MESSAGES, **ITEMS}.items():
         rows = [f"| `{name}` | {_type_name(spec)} | {'yes' if req else 'no'} | {doc} |"
                 for name, (spec, req, doc) in cls.fields_doc().items()]
         parts.append("\n".join([f"#### `{kind}`", "", "| field | type | required | meaning |",

@@ -7,16 +7,20 @@ Sections (each with its goal or baseline beside it; ``--json FILE`` writes them 
     path), in-process, and their largest difference in ``z``.
 ``realtime``
     N robot processes (ring with chords, degree 4, law 22, 50 Hz, foh, no configured loss)
-    on the realtime clock: publish lag p99 (goal <= 10 % of the period), missing samples and
-    lost messages (goal 0), emulator delivery error p99 (goal <= 1 ms): the capacity goal,
-    ``passed``; CPU per robot-period (goal <= 0.2 ms) and agent PSS (goal <= 40 MB): the
-    per-robot goal, ``per_robot_passed``; start-up time. The sweep goes on while the fleet
-    keeps up with the wall clock and names the largest N meeting the capacity goal.
+    on the realtime clock, each N beside the bare floor of the same pattern
+    (:mod:`nhfleet.bench_floor`: one process sends every client one bundle per period, each
+    client wakes on it and puts one state). Issue 16's capacity criterion for both
+    (``passed``: no sample more than a period late, publish lag p99 <= half a period,
+    nothing missing or lost); goal 1 (``goals.realtime_capacity``): the fleet's largest
+    passing N >= 0.8 x the floor's, agent CPU per robot-period <= 1.3 x the floor's; and
+    N = 100 at 20 Hz passes (``realtime_20hz``). The per-robot goal (CPU <= 0.2 ms, PSS <=
+    40 MB) is ``per_robot_passed``.
 ``lockstep``
-    The paper's Case 1 (no delay) and Case 2 (tau = 0.5 s, lookahead), and an N-robot fleet,
-    on the lockstep clock: simulated seconds per wall second from ``go`` to the last
-    sample, and the whole command; beside them the Zenoh round trip measured in the same
-    run, the floor of a barrier per period.
+    Goal 2: the paper's Case 1 (no delay, >= 20x, command <= 4 s) and Case 2 (tau = 0.5 s,
+    rounds of 26 periods, >= 100x), and ring-chords fleets of N robots without delay
+    (>= 1x) and with tau = 0.5 s (>= 10x): simulated seconds per wall second from ``go`` to
+    the last sample, and the whole command; beside them the floor from the Zenoh round
+    trip measured in the same run (a round's simulated time per round trip).
 ``floor``
     CPU per period of a bare 50 Hz loop doing what an agent does besides its law (sleep to
     the period, take 1 or 4 messages, put one), without and with a Zenoh session: the
@@ -41,6 +45,7 @@ import argparse
 import dataclasses
 import importlib.metadata
 import json
+import math
 import os
 import platform
 import tempfile
@@ -62,12 +67,10 @@ __all__ = ["run_bench", "run_all", "step_cost", "add_arguments", "run", "SECTION
 
 #: The sections of ``nhfleet bench``, in the order they run.
 SECTIONS = ("step", "floor", "realtime", "lockstep", "emulator", "reference", "plant")
-#: Realtime capacity goals (issue: 100 robot processes at 50 Hz on 2 cores).
+#: The realtime sweep's period, and the per-robot goals (issue 7).
 PERIOD_S = 0.02
-GOAL_LAG_P99_MS = 0.1 * PERIOD_S * 1e3
 GOAL_CPU_MS = 0.2
 GOAL_PSS_MB = 40.0
-GOAL_DELIVERY_P99_MS = 1.0
 
 def shipped_config(name: str) -> Path:
     """The paper's scenario ``name`` as shipped (``nhfleet.configs``: a checkout's configs/,
@@ -191,103 +194,160 @@ def _fleet_config(tmp: Path, robots: int, duration: float, **kw: Any) -> Path:
     from nhfleet.generate import generate
 
     path = tmp / f"ring-chords-{robots}.toml"
-    # degree 4, or N - 1 where a directed ring with chords cannot have 4 (N = 4)
-    path.write_text(generate(robots=robots, graph="ring-chords", degree=min(4, robots - 1),
-                             law=22, duration=duration, seed=1, **kw))
+    law = kw.pop("law", 22)
+    if law == 31 and robots < 6:  # a bidirectional ring with chords needs N >= 6
+        graph = {"graph": "ring"}
+    else:  # degree 4, or N - 1 where a directed ring with chords cannot have 4 (N = 4)
+        graph = {"graph": "ring-chords", "degree": min(4, robots - 1)}
+    path.write_text(generate(robots=robots, **graph, law=law, duration=duration, seed=1,
+                             **kw))
     return path
 
 
 #: A realtime run whose samples are more than a period late this often is overloaded: the
 #: sweep goes no further (a larger fleet on the same cores only falls further behind).
 OVERLOADED_LATE_FRACTION = 0.1
+#: Issue 16, goal 1: the fleet's largest passing N against the floor's, and its CPU.
+GOAL_CAPACITY_RATIO = 0.8
+GOAL_CPU_RATIO = 1.3
+
+
+def _fleet_row(n: int, duration: float, period: float, tmp: Path) -> dict[str, Any]:
+    """One realtime fleet run of ``n`` robots at ``period`` and its issue-16 verdict."""
+    from nhfleet.bench_fleet import fleet_run
+    from nhfleet.bench_floor import floor_passes
+
+    cfg = _fleet_config(tmp, n, duration)
+    r = fleet_run(cfg, tmp / f"rt-{n}-{period:g}", "--clock", "realtime", "--period",
+                  str(period), timeout=120 + 3 * duration + n)
+    row = {"n": n, "period_s": period, "duration_s": duration, **{k: r.get(k) for k in (
+        "publish_lag_p99_ms", "max_publish_lag_ms", "late_periods", "missing", "lost",
+        "cpu_ms_per_robot_period", "agent_pss_mb", "agent_rss_mb",
+        "delivery_error_p99_ms", "startup_s", "command_wall_s", "returncode")}}
+    row["passed"] = bool(r.get("returncode") == 0 and floor_passes(row, period))
+    row["per_robot_passed"] = bool(_le(r.get("cpu_ms_per_robot_period"), GOAL_CPU_MS)
+                                   and _le(r.get("agent_pss_mb"), GOAL_PSS_MB))
+    return row
+
+
+def _overloaded(row: dict[str, Any], period: float) -> bool:
+    samples = row["n"] * (round(row["duration_s"] / period) + 1)
+    late = row.get("late_periods")
+    return not isinstance(late, int) or late > OVERLOADED_LATE_FRACTION * samples
 
 
 def realtime_section(sizes: Sequence[int], duration: float, tmp: Path,
-                     say: Any = print) -> list[dict[str, Any]]:
-    """Realtime runs of ``sizes`` robots, until one is overloaded.
+                     say: Any = print, period: float = PERIOD_S) -> list[dict[str, Any]]:
+    """Realtime fleets of ``sizes`` robots, each beside the bare floor of the same N.
 
-    Each row says whether it meets the capacity goal (``passed``: lag p99, nothing
-    missing or lost, delivery error p99) and, apart, the per-robot goal
-    (``per_robot_passed``: CPU per robot-period, agent PSS); the sweep goes on past a
-    failed goal while the fleet keeps up with the wall clock (at most
-    :data:`OVERLOADED_LATE_FRACTION` of its samples a period late), so the table shows
-    how the figures grow with N up to where the machine runs out.
+    The floor (:func:`nhfleet.bench_floor.bundle_floor`) is the fleet's message pattern
+    without the fleet: one process sends every client a bundle before each period boundary,
+    each client wakes on it and puts one state. Both are judged by issue 16's capacity
+    criterion (``passed``: no sample more than a period late, publish lag p99 <= half a
+    period, nothing missing or lost); the per-robot goal (CPU, PSS) apart. The sweep goes on
+    while either keeps up with the wall clock (at most :data:`OVERLOADED_LATE_FRACTION` of
+    its samples a period late); :func:`capacity_goal` compares the largest passing N.
     """
-    from nhfleet.bench_fleet import fleet_run
+    from nhfleet.bench_floor import bundle_floor, floor_passes
 
     rows = []
-    say(f"realtime: ring with chords, degree 4, law 22, {1 / PERIOD_S:.0f} Hz, foh, "
-        f"{duration:g} s; capacity goal: lag p99 <= {GOAL_LAG_P99_MS:g} ms, nothing missing "
-        f"or lost, delivery p99 <= {GOAL_DELIVERY_P99_MS:g} ms; per robot: CPU <= "
-        f"{GOAL_CPU_MS} ms per robot-period, PSS <= {GOAL_PSS_MB:g} MB")
-    say(f"{'N':>5s} {'lag p99 ms':>10s} {'late':>6s} {'missing':>8s} {'lost':>5s} "
-        f"{'CPU ms':>7s} {'PSS MB':>7s} {'deliv p99 ms':>12s} {'start s':>7s} "
-        f"{'passed':>6s} {'per robot':>9s}")
+    say(f"realtime: ring with chords, degree 4, law 22, {1 / period:.0f} Hz, foh, "
+        f"{duration:g} s, each fleet beside the bare floor of the same N (one bundle in, "
+        f"one state out); passes: none a period late, lag p99 <= {500 * period:g} ms, "
+        "nothing missing or lost")
+    say(f"{'N':>5s} | {'fleet: lag p99':>14s} {'late':>6s} {'miss':>6s} {'lost':>5s} "
+        f"{'CPU ms':>7s} {'PSS MB':>6s} {'pass':>5s} | {'floor: lag p99':>14s} {'late':>6s} "
+        f"{'miss':>6s} {'CPU ms':>7s} {'pass':>5s} | {'CPU x floor':>11s}")
+    fleet_over = floor_over = False
     for n in sizes:
-        cfg = _fleet_config(tmp, n, duration)
-        r = fleet_run(cfg, tmp / f"rt-{n}", "--clock", "realtime",
-                      timeout=120 + 3 * duration + n)
-        passed = (r.get("returncode") == 0 and r.get("missing") == 0 and r.get("lost") == 0
-                  and _le(r.get("publish_lag_p99_ms"), GOAL_LAG_P99_MS)
-                  and _le(r.get("delivery_error_p99_ms"), GOAL_DELIVERY_P99_MS))
-        per_robot = (_le(r.get("cpu_ms_per_robot_period"), GOAL_CPU_MS)
-                     and _le(r.get("agent_pss_mb"), GOAL_PSS_MB))
-        row = {"n": n, "duration_s": duration, **{k: r.get(k) for k in (
-            "publish_lag_p99_ms", "max_publish_lag_ms", "late_periods", "missing", "lost",
-            "cpu_ms_per_robot_period", "agent_pss_mb", "agent_rss_mb",
-            "delivery_error_p99_ms", "startup_s", "command_wall_s")}, "passed": bool(passed),
-            "per_robot_passed": bool(per_robot)}
+        fl = bundle_floor(n, duration, period, tmp=Path(tempfile.mkdtemp(dir=tmp)))
+        fl["passed"] = fl.get("returncode") == 0 and floor_passes(fl, period)
+        row = _fleet_row(n, duration, period, tmp) if not fleet_over else {
+            "n": n, "period_s": period, "duration_s": duration, "skipped": "overloaded",
+            "passed": False, "per_robot_passed": False}
+        row["floor"] = fl
+        cpu, fcpu = row.get("cpu_ms_per_robot_period"), fl.get("cpu_ms_per_robot_period")
+        row["cpu_vs_floor"] = cpu / fcpu if _ge(cpu, 0) and _ge(fcpu, 1e-9) else None
         rows.append(row)
-        say(f"{n:5d} {_f(row['publish_lag_p99_ms'], 10, 2)} {_f(row['late_periods'], 6, 0)} "
-            f"{_f(row['missing'], 8, 0)} {_f(row['lost'], 5, 0)} "
-            f"{_f(row['cpu_ms_per_robot_period'], 7, 3)} {_f(row['agent_pss_mb'], 7, 1)} "
-            f"{_f(row['delivery_error_p99_ms'], 12, 2)} {_f(row['startup_s'], 7, 1)} "
-            f"{row['passed']!s:>6s} {row['per_robot_passed']!s:>9s}")
-        samples = n * (round(duration / PERIOD_S) + 1)
-        late = row["late_periods"]
-        if r.get("returncode") != 0 or not isinstance(late, int) or \
-                late > OVERLOADED_LATE_FRACTION * samples:
+        say(f"{n:5d} | {_f(row.get('publish_lag_p99_ms'), 14, 2)} "
+            f"{_f(row.get('late_periods'), 6, 0)} {_f(row.get('missing'), 6, 0)} "
+            f"{_f(row.get('lost'), 5, 0)} {_f(cpu, 7, 3)} {_f(row.get('agent_pss_mb'), 6, 1)} "
+            f"{row['passed']!s:>5s} | {_f(fl.get('publish_lag_p99_ms'), 14, 2)} "
+            f"{_f(fl.get('late_periods'), 6, 0)} {_f(fl.get('missing'), 6, 0)} "
+            f"{_f(fcpu, 7, 3)} {fl['passed']!s:>5s} | {_f(row['cpu_vs_floor'], 11, 2)}")
+        fleet_over = fleet_over or "skipped" in row or _overloaded(row, period)
+        floor_over = floor_over or _overloaded(fl, period)
+        if fleet_over and floor_over:
             break
-    passing = [row["n"] for row in rows if row["passed"]]
-    say(f"  largest N meeting the capacity goal: {max(passing) if passing else 'none'}; "
-        f"the sweep ends at the first fleet more than {OVERLOADED_LATE_FRACTION:.0%} late")
     return rows
+
+
+def capacity_goal(rows: Sequence[dict[str, Any]], say: Any = print) -> dict[str, Any]:
+    """Goal 1 of issue 16 from a sweep: the fleet's largest passing N >= 0.8 x the floor's,
+    and the agents' CPU per robot-period within 1.3 x the floor clients' (at the largest N
+    both ran)."""
+    fleet = [r["n"] for r in rows if r.get("passed")]
+    floor = [r["n"] for r in rows if r.get("floor", {}).get("passed")]
+    nf, nb = (max(fleet) if fleet else 0), (max(floor) if floor else 0)
+    ratios = [r["cpu_vs_floor"] for r in rows if isinstance(r.get("cpu_vs_floor"), float)]
+    cpu_ratio = ratios[-1] if ratios else None
+    out = {"largest_n_fleet": nf, "largest_n_floor": nb,
+           "ratio": nf / nb if nb else None, "goal_ratio": GOAL_CAPACITY_RATIO,
+           "cpu_vs_floor": cpu_ratio, "goal_cpu_vs_floor": GOAL_CPU_RATIO,
+           "sizes": [r["n"] for r in rows]}
+    out["passed"] = bool(nb and nf >= GOAL_CAPACITY_RATIO * nb
+                         and _le(cpu_ratio, GOAL_CPU_RATIO))
+    say(f"  largest N passing: fleet {nf}, floor {nb} (ratio "
+        f"{_f(out['ratio'], 0, 2).strip()}, goal >= {GOAL_CAPACITY_RATIO}); agent CPU per "
+        f"robot-period {_f(cpu_ratio, 0, 2).strip()} x the floor's (goal <= "
+        f"{GOAL_CPU_RATIO}); passed: {out['passed']}")
+    return out
 
 
 def lockstep_section(tmp: Path, quick: bool, big: int, say: Any = print
                      ) -> dict[str, Any]:
-    """Lockstep speed on the paper's cases and an N-robot fleet, beside the Zenoh floor."""
+    """Lockstep speed (issue 16, goal 2) beside the Zenoh round trip of the same run.
+
+    The floor of each case: one round trip per grant, ``L h`` simulated seconds per grant
+    (``L`` periods a round: 1 without delay, ``floor(D / h) + 1`` with a lookahead ``D``).
+    Paper Case 1 (no delay) >= 20x with the whole command <= 4 s, Case 2 (tau = 0.5 s)
+    >= 100x, ring-chords N = ``big`` zero delay >= 1x and tau = 0.5 s >= 10x.
+    """
     from nhfleet.bench_fleet import fleet_run, zenoh_round_trip
 
     floor = zenoh_round_trip(500 if quick else 2000)
     rtt = floor.get("rtt_p50_ms")
+    paper = [("paper-case1-eq22", shipped_config("paper-case1-eq22.toml"), 4, 30.0, 0.0,
+              20.0, 4.0),
+             ("paper-case2-eq31-tau0.5", shipped_config("paper-case2-eq31-tau0.5.toml"), 4,
+              30.0, 0.5, 100.0, None)]
+    dur = 2.0 if quick else 10.0
+    fleets = [(f"ring-chords-{big}", None, big, dur, 0.0, 1.0, None),
+              (f"ring-chords-{big}-tau0.5", None, big, dur, 0.5, 10.0, None)]
     runs = []
-    cases = [("paper-case1-eq22", 30.0, 30.0), ("paper-case2-eq31-tau0.5", 30.0, 100.0)]
-    for name, duration, goal in cases:
-        cfg = shipped_config(f"{name}.toml")
-        args = ["--duration", "10"] if quick else []
-        r = fleet_run(cfg, tmp / f"ls-{name}", *args)
-        sim = 10.0 if quick else duration
-        floor_x = None if not rtt else sim / (sim / PERIOD_S * rtt * 1e-3)
-        runs.append({"case": name, "n": 4, "duration_s": sim, "speedup": r.get("speedup"),
-                     "goal_speedup": goal, "floor_speedup": floor_x,
-                     "command_wall_s": r.get("command_wall_s"),
-                     "passed": _ge(r.get("speedup"), goal) and r.get("returncode") == 0})
-    cfg = _fleet_config(tmp, big, 2.0 if quick else 10.0)
-    r = fleet_run(cfg, tmp / f"ls-{big}", timeout=600)
-    runs.append({"case": f"ring-chords-{big}", "n": big, "duration_s": 2.0 if quick else 10.0,
-                 "speedup": r.get("speedup"), "goal_speedup": 5.0 if big >= 100 else None,
-                 "command_wall_s": r.get("command_wall_s"),
-                 "passed": r.get("returncode") == 0 and (big < 100 or _ge(r.get("speedup"),
-                                                                         5.0))})
+    for name, cfg, n, duration, tau, goal, command_goal in [*paper, *fleets]:
+        sim = 10.0 if quick and cfg is not None else duration
+        if cfg is None:
+            cfg = _fleet_config(tmp, n, duration, **({"law": 31, "delay": tau} if tau else {}))
+        args = ["--duration", "10"] if quick and n == 4 else []
+        r = fleet_run(cfg, tmp / f"ls-{name}", *args, timeout=900)
+        per_round = (math.floor(tau / PERIOD_S + 1e-9) + 1) * PERIOD_S
+        floor_x = None if not rtt else per_round / (rtt * 1e-3)
+        ok = r.get("returncode") == 0 and _ge(r.get("speedup"), goal) and (
+            command_goal is None or _le(r.get("command_wall_s"), command_goal))
+        runs.append({"case": name, "n": n, "duration_s": sim, "tau_s": tau,
+                     "speedup": r.get("speedup"), "goal_speedup": goal,
+                     "floor_speedup": floor_x, "command_wall_s": r.get("command_wall_s"),
+                     "goal_command_s": command_goal, "passed": bool(ok)})
     say(f"lockstep: Zenoh round trip p50 {_f(rtt, 0, 3).strip()} ms, p99 "
-        f"{_f(floor.get('rtt_p99_ms'), 0, 3).strip()} ms (a barrier per period costs one)")
+        f"{_f(floor.get('rtt_p99_ms'), 0, 3).strip()} ms (a grant costs at least one; the "
+        "floor: a round's simulated time per round trip)")
     say(f"{'case':28s} {'N':>4s} {'x real time':>11s} {'goal':>5s} {'floor':>6s} "
-        f"{'command s':>9s}")
+        f"{'command s':>9s} {'passed':>6s}")
     for x in runs:
         say(f"{x['case']:28s} {x['n']:4d} {_f(x['speedup'], 11, 1)} "
             f"{_f(x.get('goal_speedup'), 5, 0)} {_f(x.get('floor_speedup'), 6, 0)} "
-            f"{_f(x['command_wall_s'], 9, 1)}")
+            f"{_f(x['command_wall_s'], 9, 1)} {x['passed']!s:>6s}")
     return {"zenoh_rtt": floor, "runs": runs}
 
 
@@ -357,11 +417,24 @@ def run_all(quick: bool = False, sections: Sequence[str] = SECTIONS,
     if "floor" in sections:
         out["floor"] = floor_section(quick, say)
     if "realtime" in sections:
-        sz = sizes or ((4, 16) if quick else (4, 16, 32, 64, 100, 128, 200))
-        out["realtime"] = realtime_section(sz, duration or (5.0 if quick else 60.0), tmp, say)
+        sz = sizes or ((4, 16) if quick else (8, 16, 24, 32, 40, 48, 64))
+        dur = duration or (5.0 if quick else 60.0)
+        out["realtime"] = realtime_section(sz, dur, tmp, say)
+        goals = out.setdefault("goals", {})
+        goals["realtime_capacity"] = capacity_goal(out["realtime"], say)
+        # N = 100 at 20 Hz must pass too (beside its floor)
+        n20 = min(sz) if quick else 100
+        row = realtime_section([n20], dur, tmp, say, period=0.05)[0]
+        out["realtime_20hz"] = row
+        goals["realtime_100_at_20hz"] = {"n": n20, "passed": row["passed"],
+                                         "floor_passed": row["floor"]["passed"]}
     if "lockstep" in sections:
         out["lockstep"] = lockstep_section(tmp, quick, lockstep_n or (16 if quick else 100),
                                            say)
+        out.setdefault("goals", {})["lockstep"] = {
+            r["case"]: {k: r[k] for k in ("speedup", "goal_speedup", "floor_speedup",
+                                          "command_wall_s", "goal_command_s", "passed")}
+            for r in out["lockstep"]["runs"]}
     if "emulator" in sections:
         out["emulator"] = emulator_section(quick, say)
     if "reference" in sections:

@@ -206,9 +206,18 @@ def _sink(port: int, key: str, seconds: float, out: str) -> None:
     most ``seconds`` (a loaded machine may start the emulator late: a fixed window cut the
     stream off before its first delivery).
     """
+    import msgpack
+
     stamps: list[float] = []
-    with _client(port) as session, session.declare_subscriber(
-            key, lambda s: stamps.append(time.time())):
+
+    def count(sample: Any) -> None:
+        if key.endswith("/inbox"):  # bundles: count the deliveries they carry
+            now = time.time()
+            stamps.extend([now] * len(msgpack.unpackb(sample.payload.to_bytes())["d"]))
+        else:
+            stamps.append(time.time())
+
+    with _client(port) as session, session.declare_subscriber(key, count):
         Path(out + ".ready").write_text("")
         deadline = time.time() + seconds
         while time.time() < deadline:
@@ -242,8 +251,8 @@ def emulator_saturation(robots: int = 16, seconds: float = 4.0) -> dict[str, Any
 
     A driver process stands in for ``robots`` agents on a ring with chords (degree 4): it
     holds their liveliness tokens, answers ``start`` with their ``init`` samples and then
-    puts state samples as fast as it can; a sink process counts what the emulator delivers
-    on every inbox. The raw figure is the same driver putting the same payloads on one key
+    puts state samples as fast as it can; a sink process counts the deliveries the emulator
+    bundles on every inbox. The raw figure is the same driver putting the same payloads on one key
     that the sink counts, through the same router.
     """
     from nhfleet.generate import generate
@@ -269,7 +278,7 @@ def emulator_saturation(robots: int = 16, seconds: float = 4.0) -> dict[str, Any
         common = [str(cfg), "--connect", f"tcp/127.0.0.1:{port}", "--prefix", prefix]
         emu = subprocess.Popen([*_NHFLEET, "emulator", *common], stdout=subprocess.DEVNULL,
                                stderr=subprocess.DEVNULL)
-        sink = _start_sink(port, f"{prefix}/robot/*/inbox/*", seconds + 60.0,
+        sink = _start_sink(port, f"{prefix}/robot/*/inbox", seconds + 60.0,
                            tmp / "emu.json")
         subprocess.run([sys.executable, "-m", "nhfleet.bench_fleet", "drive-fleet",
                         str(port), str(cfg), prefix, str(seconds)], check=True, timeout=60)

@@ -152,10 +152,14 @@ class FleetMonitor:
             else:
                 view.status = msg
         elif what == "state":
-            msg = decode(payload, ("state",))
-            if isinstance(msg, WireError):
+            msg = decode(payload, ("state", "states"))
+            if isinstance(msg, WireError) or msg["robot"] != robot:
                 self.malformed += 1
                 return
+            if msg["kind"] == "states":  # a lockstep round: the view shows its newest
+                if not msg["s"]:
+                    return
+                msg = msg["s"][-1]
             view.t = float(msg["t"])
             view.z = np.asarray(msg["z"], dtype=float)
             m = msg.get("margins_min") or msg.get("margins")

@@ -83,14 +83,14 @@ def access_control(prefix: str, robots: int) -> dict[str, Any]:
     expressions include it. What each identity may do, ``P`` the prefix:
 
     * ``robot-<i>``: put ``P/robot/<i>/state`` and ``/status``; subscribe to and receive
-      ``P/robot/<i>/inbox/*``, ``/clock`` and its vehicle's ``/bridge/pose`` (the agent's
-      ``--feedback``); hold the liveliness token ``P/robot/<i>/alive``.
+      ``P/robot/<i>/inbox`` (its bundles), ``/clock`` and its vehicle's ``/bridge/pose``
+      (the agent's ``--feedback``); hold the liveliness token ``P/robot/<i>/alive``.
     * ``bridge-<i>``: put ``P/robot/<i>/bridge/status`` and ``/bridge/pose``; subscribe to
       and receive ``P/robot/<i>/state``, ``/clock``, ``P/control/stop`` and
       ``P/control/estop``; hold ``P/robot/<i>/bridge/alive``; ask the fleet (the emulator,
       the other bridges) for a latched emergency stop and answer it (query, queryable and
       reply on ``P/control/estop`` only).
-    * ``emulator``: put ``P/robot/*/inbox/*``, ``P/robot/*/clock`` and ``P/emulator/*``;
+    * ``emulator``: put ``P/robot/*/inbox``, ``P/robot/*/clock`` and ``P/emulator/*``;
       subscribe to and receive ``P/robot/*/state``, ``P/control/stop`` and
       ``P/control/estop``; hold ``P/emulator/alive``; watch the tokens ``P/robot/*/alive``
       and ``P/recorder/alive``; ask and answer for the estop latch, as the bridges do.
@@ -142,7 +142,7 @@ def access_control(prefix: str, robots: int) -> dict[str, Any]:
                   flow, [estop]) for flow in ("ingress", "egress")]
     for i in range(1, robots + 1):
         me, r = robot_identity(i), f"{p}/robot/{i}"
-        heard_by_agent = [f"{r}/inbox/*", f"{r}/clock", f"{r}/bridge/pose"]
+        heard_by_agent = [f"{r}/inbox", f"{r}/clock", f"{r}/bridge/pose"]
         policy(me, [
             rule(f"{me}-put", ["put"], "ingress", [f"{r}/state", f"{r}/status"]),
             rule(f"{me}-subscribe", ["declare_subscriber"], "ingress", heard_by_agent),
@@ -163,7 +163,7 @@ def access_control(prefix: str, robots: int) -> dict[str, Any]:
     policy("emulator", [
         *latch,  # the emulator holds the estop latch for bridges started later
         rule("emulator-put", ["put"], "ingress",
-             [f"{p}/robot/*/inbox/*", f"{p}/robot/*/clock", f"{p}/emulator/*"]),
+             [f"{p}/robot/*/inbox", f"{p}/robot/*/clock", f"{p}/emulator/*"]),
         rule("emulator-subscribe", ["declare_subscriber"], "ingress", heard),
         rule("emulator-receive", ["put"], "egress", heard),
         rule("emulator-alive", ["liveliness_token"], "ingress", [f"{p}/emulator/alive"]),
@@ -348,7 +348,7 @@ zenoh.json5; the router (router/zenoh.json5) checks the certificate, the usrpwd 
 
 Identities: {', '.join(manifest['identities'])}.
   robot-<i>  puts {p}/robot/<i>/state and /status only; receives only its own
-             {p}/robot/<i>/inbox/*, /clock and /bridge/pose; holds the token
+             {p}/robot/<i>/inbox, /clock and /bridge/pose; holds the token
              {p}/robot/<i>/alive
   bridge-<i> puts {p}/robot/<i>/bridge/status and /pose only; hears robot i's state
              and clock, the stop and the emergency stop; asks the fleet (emulator,

@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 from nhfleet.agents.errors import ConfigError, WireError
 from nhfleet.net.config.runtime import load_runtime
 from nhfleet.net.config.scenario import KNOWN_TABLES, parse_scenario
-from nhfleet.net.wire import MESSAGES, Message, decode, parse, parse_state
+from nhfleet.net.wire import MESSAGES, WIRE_VERSION, Message, decode, parse, parse_state
 
 FAST = settings(max_examples=300, deadline=None,
                 suppress_health_check=[HealthCheck.too_slow])
@@ -57,12 +57,12 @@ def test_any_bytes_decode_to_a_message_or_an_error(payload: bytes) -> None:
 @given(st.sampled_from(sorted(MESSAGES)), st.data())
 def test_any_map_of_a_kind_is_accepted_only_if_it_meets_the_schema(kind: str, data) -> None:
     fields = data.draw(_field_values(kind))
-    v = data.draw(st.sampled_from([1, 1, 1, 2, True, 1.0, "1"]))
+    v = data.draw(st.sampled_from([WIRE_VERSION] * 3 + [1, True, float(WIRE_VERSION), "2"]))
     payload = msgpack.packb({"v": v, "kind": kind, **fields}, use_bin_type=True)
     out = parse(payload)
     if isinstance(out, WireError):
         return
-    assert type(v) is int and v == 1
+    assert type(v) is int and v == WIRE_VERSION
     for name, (spec, required, _doc) in MESSAGES[kind].fields_doc().items():
         if required:
             assert name in fields
@@ -79,6 +79,8 @@ def test_any_map_of_a_kind_is_accepted_only_if_it_meets_the_schema(kind: str, da
             assert isinstance(value, int) and not isinstance(value, bool)
         elif spec == "bool":
             assert isinstance(value, bool)
+        elif spec == "list" and kind in ("bundle", "states"):
+            assert all(isinstance(item, dict) for item in value)
     assert parse(out.to_wire()) == out  # and it survives a round trip
 
 
@@ -142,9 +144,12 @@ def test_ten_thousand_junk_messages_during_a_run_are_all_counted(tmp_path) -> No
             msgpack.packb({"v": 1, "kind": "delivery", "robot": 1, "to": 2, "seq": 1,
                            "t": float("nan")}),
             msgpack.packb({"v": 1, "kind": "grant", "robot": 2, "t": 1e308, "expect": [1]}),
+            msgpack.packb({"v": 2, "kind": "bundle", "robot": 2, "t": 1e308, "tick": True,
+                           "d": [{"robot": 1}]}),
+            msgpack.packb({"v": 2, "kind": "states", "robot": 1, "s": [{"robot": 1}]}),
             msgpack.packb({"v": 1, "kind": "netstats", "final": "yes"})]
     # robot 2's inbox and clock, robot 1's state (read by emulator and recorder), the stats
-    keys = [f"{prefix}/robot/2/inbox/1", f"{prefix}/robot/2/clock", f"{prefix}/robot/1/state",
+    keys = [f"{prefix}/robot/2/inbox", f"{prefix}/robot/2/clock", f"{prefix}/robot/1/state",
             f"{prefix}/emulator/stats", f"{prefix}/robot/3/status"]
     sent = dict.fromkeys(keys, 0)
     try:

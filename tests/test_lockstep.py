@@ -67,44 +67,37 @@ def test_gilbert_elliott_loss_matches_its_stationary_rate() -> None:
 
 def test_ledger_is_a_barrier_without_delay() -> None:
     led = GrantLedger([(1, 2), (2, 1)], robots=2, lookahead=0.0, end=1.0)
-    for i, j in led.links:
-        led.sent(i, j, 0.0)  # the history
     assert led.advance() is None  # no robot has reported
     led.sample(1, 0.0)
     assert led.advance() is None
     led.sample(2, 0.0)
-    assert led.advance() == 0.0 and led.expect(1) == {2: 1} and led.expect(2) == {1: 1}
-    led.sent(1, 2, 0.02)
+    assert led.advance() == 0.0
     led.sample(2, 0.02)
     assert led.advance() is None  # robot 1 is still at 0
-    led.sent(2, 1, 0.02)
     led.sample(1, 0.02)
-    assert led.advance() == 0.02 and led.expect(1) == {2: 2}
+    assert led.advance() == 0.02
 
 
 def test_ledger_looks_ahead_by_the_smallest_delay_and_stops_at_the_end() -> None:
     led = GrantLedger([(1, 2)], robots=2, lookahead=0.5, end=0.6)
-    led.sent(1, 2, 0.0)
-    led.sent(1, 2, 0.5)   # sample t = 0 of robot 2, usable from 0.5
-    led.sent(1, 2, 0.52)  # sample t = 0.02
     led.sample(1, 0.0)
     led.sample(2, 0.02)
-    assert led.advance() == 0.5
-    assert led.expect(1) == {2: 2}  # td 0.0 and 0.5, not 0.52
+    assert led.advance() == 0.5  # a round: every period starting up to 0.5
     led.sample(1, 0.4)
     led.sample(2, 0.4)
     assert led.advance() == 0.6  # clamped to the run's end
-    assert led.expect(2) == {}
+    led.forget(1)
+    led.sample(2, 0.6)
+    assert led.advance() is None  # nothing past the end
 
 
-def test_gate_takes_grant_and_expect_together_and_never_goes_back() -> None:
+def test_gate_never_goes_back() -> None:
     g = Gate()
-    assert not g.open(0.0, {})
-    g.grant(0.04, {2: 3})
-    assert not g.open(0.02, {2: 2}) and g.open(0.02, {2: 3}) and g.open(0.04, {2: 5})
-    assert not g.open(0.06, {2: 9})
-    g.grant(0.02, {2: 99})  # an old grant changes nothing
-    assert g.t == 0.04 and g.expect == {2: 3}
+    assert not g.open(0.0)
+    g.grant(0.04)
+    assert g.open(0.02) and g.open(0.04) and not g.open(0.06)
+    g.grant(0.02)  # an old grant changes nothing
+    assert g.t == 0.04
 
 
 def test_links_are_indexed_receiver_first() -> None:

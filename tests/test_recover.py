@@ -110,9 +110,14 @@ class _Observer:
 
     def _on(self, sample: zenoh.Sample) -> None:
         msg = msgpack.unpackb(sample.payload.to_bytes())
-        if isinstance(msg, dict) and msg.get("kind") == "state":
-            with self.lock:
-                self.seen[(msg["robot"], msg["seq"])] = (time.time(), msg["z"])
+        if not isinstance(msg, dict):
+            return
+        # a lockstep round comes as one ``states`` (schema v2)
+        rows = msg.get("s", []) if msg.get("kind") == "states" else (
+            [msg] if msg.get("kind") == "state" else [])
+        with self.lock:
+            for row in rows:
+                self.seen[(row["robot"], row["seq"])] = (time.time(), row["z"])
 
     def close(self) -> None:
         self.sub.undeclare()
@@ -246,9 +251,9 @@ def _recording(tmp: Path, skip: set[tuple[int, int]] = frozenset()) -> Recording
                     q=[0.0, -0.0, 0.1, 0.3, -0.2], zdot=[0.0] * 5, u=[0.0, 1.0, 2.0],
                     nu=[0.5] * 3, saturated=k == 2, tw=1000.0 + k))
     for i in (3, 1):
-        rec.handle(keys, keys.status(i), msgpack.packb({"v": 1, "kind": "status",
+        rec.handle(keys, keys.status(i), msgpack.packb({"v": 2, "kind": "status",
                                                         "state": "done", "seq": i}))
-    rec.handle(keys, keys.emulator_stats, msgpack.packb({"v": 1, "kind": "netstats",
+    rec.handle(keys, keys.emulator_stats, msgpack.packb({"v": 2, "kind": "netstats",
                                                          "final": False, "t": 0.1}))
     rec.handle(keys, keys.state(2), b"\xc1junk")
     rec.handle(keys, keys.state(2), encode("state", robot=2, seq=0, t=0.0, z=[0.0] * 5,
@@ -291,7 +296,7 @@ def test_the_bridges_statuses_and_measured_paths_are_recovered(tmp_path):
     rec = _recording(tmp_path)
     keys = Keys("nhtest/unit")
     rec.t0_wall = 1000.0
-    status = {"v": 1, "kind": "status", "state": "running", "robot": 2, "t": 0.1,
+    status = {"v": 2, "kind": "status", "state": "running", "robot": 2, "t": 0.1,
               "phase": "driving", "stream": {"sent": 7, "clamped_s": 0.05}}
     rec.handle(keys, keys.bridge_status(2), msgpack.packb(status))
     for k in range(5):  # two commits: poses appended across them
@@ -319,7 +324,7 @@ def test_samples_after_the_last_commit_are_not_in_the_database(tmp_path):
     rec = _recording(tmp_path)
     rec.journal.flush()
     keys = Keys("nhtest/unit")
-    rec.handle(keys, keys.status(2), msgpack.packb({"v": 1, "kind": "status",
+    rec.handle(keys, keys.status(2), msgpack.packb({"v": 2, "kind": "status",
                                                     "state": "running"}))
     rec.journal.tick()  # less than an interval later: nothing committed
     assert FLUSH_INTERVAL_S >= 0.1

@@ -33,6 +33,7 @@ import zenoh
 from nhfleet.agents.chained import SingularStateError, Transform
 from nhfleet.agents.plant_integrator import IntegrationBudgetError, PlantState, integrate_plant
 from nhfleet.agents.sampled import NeighbourLink, Sample, SampledAgent
+from nhfleet.net.wire import WIRE_VERSION
 from runtime_helpers import (
     CONFIGS,
     NHFLEET,
@@ -220,8 +221,8 @@ def test_an_outage_no_longer_drives_the_first_order_hold_off(tmp_path):
 # ---------------------------------------------------------------------- 3, 7: realtime
 @pytest.mark.fleet
 def test_realtime_is_causal_and_reports_while_it_runs(tmp_path):
-    # a delay 2 ms past a period boundary: the sample arrives inside the quarter-period
-    # receive window of t_k but may only be used from t_{k+1}
+    # a delay 2 ms past a period boundary: the sample may only be used from t_{k+1}; the
+    # emulator bundles it for t_{k+1} (schema v2), never earlier
     cfg = write_config(tmp_path, "paper-case2-eq31-tau0.5", name="late",
                        delay={"tau_s": 0.502})
     port, prefix = free_port(), unique_prefix("rtcausal")
@@ -254,7 +255,9 @@ def test_realtime_is_causal_and_reports_while_it_runs(tmp_path):
     agents = read_summary(tmp_path / "rt")["agents"]
     for r, st in agents.items():
         assert st["noncausal_periods"] == 0, (r, st)
-        assert st["deferred_periods"] > 10, (r, st)  # samples came early and waited
+        # no sample came before the bundle of its period: one waits in the agent only when
+        # the agent, behind, took the next period's bundle with the one it integrated
+        assert st["deferred_periods"] <= st["overruns"], (r, st)
     # a status about every second while running (2.6 s: at least two after the first)
     for i in range(1, 5):
         running = [m for k, m in seen if k == f"{prefix}/robot/{i}/status"
@@ -266,7 +269,7 @@ def test_realtime_is_causal_and_reports_while_it_runs(tmp_path):
 
 # ---------------------------------------------------------------------- 4, 5: bad input
 @pytest.mark.fleet
-def test_malformed_grants_and_non_finite_states_are_dropped(tmp_path):
+def test_malformed_bundles_and_non_finite_states_are_dropped(tmp_path):
     port, prefix = free_port(), unique_prefix("badgrant")
     out = tmp_path / "run"
     cmd = fleet_command(CONFIGS / "paper-case1-eq22.toml", out, port, prefix,
@@ -279,15 +282,20 @@ def test_malformed_grants_and_non_finite_states_are_dropped(tmp_path):
         tag="cleangrant")))
     baseline.start()
     inf = float("inf")
-    junk = [  # each would have crashed robot 3, or advanced its grant without its expect
-        (f"{prefix}/robot/3/clock", {"kind": "grant", "robot": 3, "t": 1e6,
-                                     "expect": {"1": inf}}),
-        (f"{prefix}/robot/3/clock", {"kind": "grant", "robot": 3, "t": 1e6,
-                                     "expect": {"1": -1}}),
-        (f"{prefix}/robot/3/clock", {"kind": "grant", "robot": 3, "t": 1e6,
-                                     "expect": {"x": 1}}),
-        (f"{prefix}/robot/3/clock", {"kind": "grant", "robot": 3, "t": 1e6,
-                                     "expect": {"9": 1}}),
+    inbox = f"{prefix}/robot/3/inbox"
+
+    def bundle(**delivery):
+        d = {"robot": 1, "seq": 5, "t": 0.1, "td": 0.1, "z": [0.0] * 5, "zdot": [0.0] * 5,
+             "hist": False, **delivery}
+        return {"kind": "bundle", "robot": 3, "t": 1e6, "tick": True, "d": [d]}
+
+    junk = [  # each would have crashed robot 3, or advanced its grant without its samples
+        (inbox, bundle(td=inf)),
+        (inbox, bundle(zdot=[0.0, inf, 0.0, 0.0, 0.0])),
+        (inbox, bundle(robot=9)),  # no such robot
+        (inbox, bundle(robot=3)),  # not an in-neighbour of robot 3 (itself)
+        (inbox, {**bundle(), "robot": 2}),  # robot 2's bundle on robot 3's key
+        (inbox, {**bundle(), "d": "none"}),
         # a state the emulator must not forward
         (f"{prefix}/robot/1/state", {"kind": "state", "robot": 1, "seq": 10**6, "t": 0.0,
                                      "z": [inf] * 5, "q": [0.0] * 5, "zdot": [0.0] * 5,
@@ -298,7 +306,7 @@ def test_malformed_grants_and_non_finite_states_are_dropped(tmp_path):
         with _client(port) as session:
             while proc.poll() is None:
                 for key, msg in junk:
-                    session.put(key, msgpack.packb({"v": 1, **msg}))
+                    session.put(key, msgpack.packb({"v": WIRE_VERSION, **msg}))
                 time.sleep(0.02)
         output = proc.stdout.read()
         assert proc.returncode == 0, output

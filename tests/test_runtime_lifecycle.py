@@ -94,10 +94,12 @@ def test_malformed_payloads_are_counted_and_dropped(tmp_path):
         (f"{prefix}/robot/1/state", b"\xc1not msgpack"),
         (f"{prefix}/robot/1/state", msgpack.packb({"v": 99, "kind": "state"})),
         (f"{prefix}/robot/1/state", msgpack.packb({"v": 1, "kind": "state", "robot": 3})),
-        (f"{prefix}/robot/2/inbox/1", msgpack.packb([1, 2, 3])),
-        (f"{prefix}/robot/2/inbox/3", msgpack.packb({"v": 1, "kind": "delivery"})),
+        (f"{prefix}/robot/2/inbox", msgpack.packb([1, 2, 3])),
+        (f"{prefix}/robot/2/inbox", msgpack.packb({"v": 1, "kind": "delivery"})),
+        (f"{prefix}/robot/3/inbox", msgpack.packb({"v": 2, "kind": "bundle", "robot": 3,
+                                                  "t": "soon", "tick": True, "d": []})),
         (f"{prefix}/robot/3/clock", msgpack.packb({"v": 1, "kind": "grant", "robot": 3,
-                                                  "t": "soon", "expect": {}})),
+                                                  "t": 1.0, "expect": {}})),
         (f"{prefix}/emulator/stats", b"\x00\x01\x02"),
     ]
     try:

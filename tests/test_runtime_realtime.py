@@ -4,8 +4,9 @@
   sampling explains (the realtime agent hears a tau = 0 neighbour up to one period late);
 * at the paper's 0.5 s delay (Case 2, law 31) the emulator's delivered delays are within
   1 ms of the configured ones at the 99th percentile;
-* while it runs, a client that knows only docs/wire.md sees one state key per robot,
-  decodes every payload with msgpack alone, and sees no message on a link the graph lacks.
+* while it runs, a client that knows only docs/wire.md sees one state key and one inbox key
+  per robot, decodes every payload with msgpack alone, sees one bundle per robot and period
+  and no delivery on a link the graph lacks.
 """
 
 from __future__ import annotations
@@ -124,29 +125,41 @@ def test_realtime_delays_and_what_a_plain_client_sees(tmp_path):
 
     # --- the plain client's view
     decoded = [(k, msgpack.unpackb(p), t) for k, p, t in obs.items]  # must not raise
-    assert all(isinstance(m, dict) and m.get("v") == 1 for _, m, _ in decoded)
+    assert all(isinstance(m, dict) and m.get("v") == 2 for _, m, _ in decoded)
     keys = {k for k, _, _ in decoded}
     state_keys = {k for k in keys if k.endswith("/state")}
     assert state_keys == {f"{prefix}/robot/{i}/state" for i in range(1, sc.n + 1)}
     A = sc.law.adjacency
     graph_links = {(i + 1, j + 1) for i, j in zip(*np.nonzero(A > 0), strict=True)}
     inbox = {}
+    ticks: dict[int, list[float]] = {}
     for k, m, t in decoded:
         parts = k[len(prefix) + 1:].split("/")
-        if len(parts) == 4 and parts[0] == "robot" and parts[2] == "inbox":
-            i, j = int(parts[1]), int(parts[3])
-            assert (i, j) in graph_links, f"message on {k}, but a_{i}{j} = 0"
-            assert m["kind"] == "delivery" and m["robot"] == j and m["to"] == i
-            inbox.setdefault((i, j), []).append((m, t))
+        if len(parts) == 3 and parts[0] == "robot" and parts[2] == "inbox":
+            i = int(parts[1])
+            assert m["kind"] == "bundle" and m["robot"] == i
+            if m["tick"]:
+                ticks.setdefault(i, []).append(m["t"])
+            for d in m["d"]:
+                j = d["robot"]
+                assert (i, j) in graph_links, f"delivery on {k} from {j}, but a_{i}{j} = 0"
+                inbox.setdefault((i, j), []).append((d, t))
     assert set(inbox) == graph_links  # every link carried messages
+    # one bundle per robot and period start t_k, k = 0..K-1: the agents' clock
+    steps = 300
+    for i in range(1, sc.n + 1):
+        assert np.allclose(sorted(ticks[i]), np.arange(steps) * 0.02, atol=1e-9, rtol=0), i
+    go = next(m for k, m, _ in decoded if k.endswith("/clock") and m["kind"] == "go")
     states = [m for k, m, _ in decoded if k.endswith("/state") and m["kind"] == "state"]
     assert len(states) == sc.n * 301
     for m in states[:50]:
         assert {"robot", "seq", "t", "z", "q", "zdot"} <= set(m)
         assert len(m["z"]) == 5 and len(m["q"]) == 5
-    # end to end, as the client sees it: arrival - sender's publish time - tau. The client
-    # is this test process, at normal priority: its median is ~1 ms on a quiet machine and
-    # a few ms on a busy one, while a wrong delay is off by a period (20 ms) or more
-    e2e = np.array([t - m["tw"] - 0.5 for msgs in inbox.values() for m, t in msgs
+    # as the client sees it: arrival - the wall time from which the receiver may use it
+    # (a bundle goes out 2 ms before its period starts). The client is this test process,
+    # at normal priority: its median is ~1 ms on a quiet machine and a few ms on a busy
+    # one, while a wrong delay is off by a period (20 ms) or more
+    t0, scale = go["t0_wall"], go["time_scale"]
+    e2e = np.array([t - (t0 + m["td"] / scale) for msgs in inbox.values() for m, t in msgs
                     if not m["hist"]])
     assert np.percentile(np.abs(e2e), 50) < 5e-3, np.percentile(e2e, [50, 99])

@@ -82,7 +82,7 @@ def _strict_json(path: Path) -> dict:
 ])
 def test_recorder_progress_survives_odd_netstats(stats):
     rec, keys = _recording()
-    payload = msgpack.packb({"v": 1, "kind": "netstats", **stats})
+    payload = msgpack.packb({"v": 2, "kind": "netstats", **stats})
     rec.handle(keys, keys.emulator_stats, payload)
     report = rec.progress_report()
     assert report["delivered"] >= 0 and report["dropped"] >= 0
@@ -117,11 +117,11 @@ def test_recorder_records_saturated_only_for_a_real_true():
 ])
 def test_launcher_progress_line_survives_odd_status(report):
     prog = _Progress(Keys(PREFIX))
-    prog.report = {"v": 1, "kind": "status", **report}  # as if decode had let it through
+    prog.report = {"v": 2, "kind": "status", **report}  # as if decode had let it through
     line = prog.line(30.0, 1.0)
     assert line.startswith("t =") and "/ 30.00 s" in line
     prog.report = {}
-    prog.mail(_Sample(msgpack.packb({"v": 1, "kind": "status", **report})))
+    prog.mail(_Sample(msgpack.packb({"v": 2, "kind": "status", **report})))
     prog.pump()  # decode refuses the odd ones it knows the type of: counted, not shown
     assert prog.malformed + (prog.report != {}) == 1
     assert prog.line(30.0, 1.0).startswith("t =")
@@ -230,8 +230,9 @@ def test_publish_lag_and_late_periods_are_measured(tmp_path):
     assert rec.t0_wall == 1000.0
     for k in range(rec.K + 1):
         for i in range(1, rec.n + 1):
-            # schedule: 1000 + k 0.02 / 2; robot 4 is 25 ms late from k = 5 on
-            tw = 1000.0 + k * 0.01 + (0.025 if i == 4 and k >= 5 else 0.001)
+            # schedule: sample k ends period k - 1, whose bundle is due at 1000 + (k - 1)
+            # 0.02 / 2; robot 4 is 25 ms late from k = 5 on
+            tw = 1000.0 + (k - 1) * 0.01 + (0.025 if i == 4 and k >= 5 else 0.001)
             rec.handle_safely(keys, keys.state(i), _state(i, k, tw=tw, last=k == rec.K))
     s = rec.write(tmp_path, complete=True, reason="all")
     r = s["recording"]
@@ -254,12 +255,12 @@ def test_junk_kinds_and_odd_statistics_do_not_stop_a_run(tmp_path):
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
     junk = [
-        (f"{prefix}/robot/1/state", msgpack.packb({"v": 1, "kind": [1]})),
-        (f"{prefix}/robot/1/state", msgpack.packb({"v": 1, "kind": {"a": 1}})),
+        (f"{prefix}/robot/1/state", msgpack.packb({"v": 2, "kind": [1]})),
+        (f"{prefix}/robot/1/state", msgpack.packb({"v": 2, "kind": {"a": 1}})),
         (f"{prefix}/robot/01/state", msgpack.packb({"v": True, "kind": "state"})),
-        (f"{prefix}/emulator/stats", msgpack.packb({"v": 1, "kind": "netstats",
+        (f"{prefix}/emulator/stats", msgpack.packb({"v": 2, "kind": "netstats",
                                                     "final": False, "totals": [1]})),
-        (f"{prefix}/recorder/status", msgpack.packb({"v": 1, "kind": "status",
+        (f"{prefix}/recorder/status", msgpack.packb({"v": 2, "kind": "status",
                                                      "state": "recording", "t": "soon"})),
     ]
     try:

@@ -20,12 +20,12 @@ def _state(**over):
 def test_keys_are_per_robot_under_the_prefix():
     k = Keys("fleetA")
     assert k.state(3) == "fleetA/robot/3/state"
-    assert k.inbox(2, 1) == "fleetA/robot/2/inbox/1"
+    assert k.inbox(2) == "fleetA/robot/2/inbox"
     assert k.clock(4) == "fleetA/robot/4/clock"
     assert k.status(1) == "fleetA/robot/1/status"
     assert k.alive(1) == "fleetA/robot/1/alive"
     assert k.everything == "fleetA/**"
-    assert parse_robot_key("fleetA", k.inbox(2, 1)) == (2, "inbox", 1)
+    assert parse_robot_key("fleetA", k.inbox(2)) == (2, "inbox", None)
     assert parse_robot_key("fleetA", k.state(3)) == (3, "state", None)
     assert parse_robot_key("fleetA", "fleetB/robot/3/state") is None
     assert parse_robot_key("fleetA", "fleetA/robot/x/state") is None
@@ -62,7 +62,10 @@ def test_floats_travel_as_exact_doubles():
     (encode("state", **_state(seq="7")), "'seq' is malformed"),
     (encode("state", **_state(t=float("nan"))), "'t' is malformed"),
     (encode("state", **_state(robot=True)), "'robot' is malformed"),
-    (encode("grant", robot=1, t=1.0, expect=[1, 2]), "'expect' is malformed"),
+    (encode("bundle", robot=1, t=1.0, tick=True, d={"1": 2}), "'d' is malformed"),
+    (encode("bundle", robot=1, t=1.0, tick=True, d=[[1, 2]]), "d[0] is not a map"),
+    (encode("states", robot=1, s=[{"robot": 1}]), "states element s[0]"),
+    (msgpack.packb({"v": 1, "kind": "state"}), "older nhfleet"),
 ])
 def test_malformed_payloads_are_reported_not_raised(payload, why):
     out = decode(payload)
@@ -131,21 +134,23 @@ def test_non_finite_vectors_are_malformed(field, size, bad):
     ("state", _state(tw=float("nan")), "tw"),
     ("state", _state(tw=float("inf")), "tw"),
     ("init", dict(robot=1, seq=-1, t=0.0, z=[0.0] * 5, q=[0.0] * 5, tw=-float("inf")), "tw"),
-    ("delivery", dict(robot=1, to=2, seq=0, t=0.0, td=float("inf"), z=[0.0] * 5,
+    ("delivery", dict(robot=1, seq=0, t=0.0, td=float("inf"), z=[0.0] * 5,
                       zdot=[0.0] * 5, hist=False), "td"),
-    ("delivery", dict(robot=1, to=2, seq=0, t=0.0, td=0.5, z=[0.0] * 5,
+    ("delivery", dict(robot=1, seq=0, t=0.0, td=0.5, z=[0.0] * 5,
                       zdot=[0.0] * 4 + [float("nan")], hist=False), "zdot"),
     ("go", dict(robot=1, clock="realtime", t0_wall=float("nan"), time_scale=1.0), "t0_wall"),
     ("state", _state(saturated="no"), "saturated"),
     ("state", _state(saturated=1), "saturated"),
     ("state", _state(last=0), "last"),
-    ("delivery", dict(robot=1, to=2, seq=0, t=0.0, td=0.5, z=[0.0] * 5, zdot=[0.0] * 5,
+    ("delivery", dict(robot=1, seq=0, t=0.0, td=0.5, z=[0.0] * 5, zdot=[0.0] * 5,
                       hist="false"), "hist"),
     ("state", _state(chart=True), "chart"),
     ("status", dict(state="recording", t="soon"), "t"),
     ("netstats", dict(final=True, totals=[1, 2]), "totals"),
 ])
 def test_fields_must_have_their_type_and_be_finite(kind, fields, name):
+    if kind == "delivery":  # an element of a bundle, never a payload of its own
+        kind, fields = "bundle", dict(robot=2, t=0.0, tick=True, d=[fields])
     out = decode(encode(kind, **fields))
     assert isinstance(out, WireError) and f"'{name}' is malformed" in str(out)
 
@@ -180,17 +185,16 @@ _SCHEMA = {
     "init": {"robot": "i", "seq": "i", "t": "f", "z": 5, "q": 5},
     "state": {"robot": "i", "seq": "i", "t": "f", "z": 5, "q": 5, "zdot": 5, "u": 3,
               "nu": 3},
-    "delivery": {"robot": "i", "to": "i", "seq": "i", "t": "f", "td": "f", "z": 5,
-                 "zdot": 5, "hist": "b"},
+    "bundle": {"robot": "i", "t": "f", "tick": "b", "d": "l"},
+    "states": {"robot": "i", "s": "l"},
     "start": {"robot": "i", "clock": "s"},
     "go": {"robot": "i", "clock": "s", "t0_wall": "f", "time_scale": "f"},
-    "grant": {"robot": "i", "t": "f", "expect": "m"},
     "stop": {},
     "status": {"state": "s"},
     "netstats": {"final": "b"},
 }
 _EXTRA = {"state": {"margins": 2, "saturated": "b", "last": "b", "chart": "i", "tw": "f"},
-          "init": {"tw": "f"}, "delivery": {"tw": "f", "q": 5}}
+          "init": {"tw": "f"}}
 
 
 def _finite_number(x) -> bool:
@@ -213,6 +217,8 @@ def _fits(want, x) -> bool:
         return type(x) is bool
     if want == "m":
         return type(x) is dict
+    if want == "l":  # a bundle's deliveries, a round's states: maps (checked apart)
+        return isinstance(x, list) and all(type(e) is dict for e in x)
     return isinstance(x, list) and len(x) == want and all(_finite_number(e) for e in x)
 
 
@@ -227,6 +233,8 @@ def _valid_value(rng, want):
         return bool(rng.integers(2))
     if want == "m":
         return {"1": 2}
+    if want == "l":
+        return []
     return [float(x) for x in rng.normal(size=want)]
 
 
@@ -265,7 +273,8 @@ def _junk_value(rng, depth=0):
 def _fuzz_message(rng):
     kind = list(_SCHEMA)[int(rng.integers(len(_SCHEMA)))]
     fields = {**_SCHEMA[kind], **_EXTRA.get(kind, {})}
-    msg = {"v": 1, "kind": kind, **{k: _valid_value(rng, w) for k, w in fields.items()}}
+    msg = {"v": WIRE_VERSION, "kind": kind,
+           **{k: _valid_value(rng, w) for k, w in fields.items()}}
     for _ in range(int(rng.integers(0, 4))):
         if not msg:
             break
@@ -278,7 +287,7 @@ def _fuzz_message(rng):
     if rng.random() < 0.1:
         msg["kind"] = _junk_value(rng)
     if rng.random() < 0.1:
-        msg["v"] = [True, 1.0, 2, "1", [1], None][int(rng.integers(6))]
+        msg["v"] = [True, 2.0, 1, "2", [2], None][int(rng.integers(6))]
     return msg
 
 
@@ -294,7 +303,7 @@ def test_decode_is_total_on_structured_random_maps():
             refused += 1
             continue
         accepted += 1
-        assert type(out["v"]) is int and out["v"] == 1, msg
+        assert type(out["v"]) is int and out["v"] == WIRE_VERSION, msg
         kind = out["kind"]
         assert type(kind) is str and kind in _SCHEMA, msg
         for name, want in _SCHEMA[kind].items():

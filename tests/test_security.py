@@ -27,7 +27,7 @@ import zenoh
 from nhfleet.agents.errors import ConfigError
 from nhfleet.net.config.runtime import add_run_arguments, resolve_run
 from nhfleet.net.session import zenoh_config
-from nhfleet.net.wire import Delivery, Grant, State, Stop
+from nhfleet.net.wire import Bundle, Delivery, State, Stop
 from runtime_helpers import (
     CONFIGS,
     NHFLEET,
@@ -298,33 +298,33 @@ def test_a_robot_cannot_put_on_other_keys_nor_read_other_inboxes(
         # locally, without the router)
         everything, own_inbox, snooped = _Seen(), _Seen(), _Seen()
         subs = [recorder.declare_subscriber(f"{p}/**", everything),
-                robot1.declare_subscriber(f"{p}/robot/1/inbox/*", own_inbox),
+                robot1.declare_subscriber(f"{p}/robot/1/inbox", own_inbox),
                 robot1.declare_subscriber(f"{p}/robot/1/clock", own_inbox)]
-        for key in (f"{p}/robot/1/inbox/*", f"{p}/robot/1/clock", f"{p}/robot/*/state",
+        for key in (f"{p}/robot/1/inbox", f"{p}/robot/1/clock", f"{p}/robot/*/state",
                     f"{p}/**", "**"):
             subs.append(reader2.declare_subscriber(key, snooped))
         time.sleep(SETTLE_S)
-        forged = Delivery(sender=2, receiver=1, seq=0, t=0.0, td=0.0, z=(9.0,) * 5,
-                          zdot=(0.0,) * 5, hist=False).to_wire()
-        spoofed = [f"{p}/robot/1/state", f"{p}/robot/1/status", f"{p}/robot/1/inbox/2",
-                   f"{p}/robot/2/inbox/1", f"{p}/robot/2/clock", f"{p}/robot/1/clock",
+        forged = _bundle(1, 0.0, [Delivery(sender=2, seq=0, t=0.0, td=0.0, z=(9.0,) * 5,
+                                           zdot=(0.0,) * 5, hist=False)])
+        spoofed = [f"{p}/robot/1/state", f"{p}/robot/1/status", f"{p}/robot/1/inbox",
+                   f"{p}/robot/2/inbox", f"{p}/robot/2/clock", f"{p}/robot/1/clock",
                    f"{p}/emulator/stats", f"{p}/recorder/status", f"{p}/control/stop",
                    f"{p}-other/robot/2/state", "elsewhere/key"]
         for key in spoofed:
             robot2.put(key, forged)
             robot2.declare_publisher(key).put(forged)
         robot2.put(f"{p}/robot/2/state", b"legitimate")  # its own key: allowed
-        emulator.put(f"{p}/robot/1/inbox/2", forged)  # the emulator delivers to robot 1
-        emulator.put(f"{p}/robot/1/clock", Grant(robot=1, t=0.02, expect={}).to_wire())
+        emulator.put(f"{p}/robot/1/inbox", forged)  # the emulator delivers to robot 1
+        emulator.put(f"{p}/robot/1/clock", Stop(robot=1, reason="test").to_wire())
         assert everything.wait_for(f"{p}/robot/2/state"), "the legitimate put did not arrive"
         assert own_inbox.wait_for(f"{p}/robot/1/clock")
         time.sleep(SETTLE_S)
         with everything.lock:
             heard = list(everything.keys)
         # the recorder sees the legitimate puts only: nothing robot 2 spoofed reached it
-        assert sorted(heard) == sorted([f"{p}/robot/2/state", f"{p}/robot/1/inbox/2",
+        assert sorted(heard) == sorted([f"{p}/robot/2/state", f"{p}/robot/1/inbox",
                                         f"{p}/robot/1/clock"]), heard
-        assert sorted(own_inbox.keys) == [f"{p}/robot/1/clock", f"{p}/robot/1/inbox/2"]
+        assert sorted(own_inbox.keys) == [f"{p}/robot/1/clock", f"{p}/robot/1/inbox"]
         assert snooped.keys == [], "robot 2 received what is not its own"
         for s in subs:
             s.undeclare()
@@ -370,7 +370,7 @@ def test_a_bridge_hears_only_its_robot_and_puts_only_its_own_keys(
         everything, heard1, pose_of_1 = _Seen(), _Seen(), _Seen()
         subs = [recorder.declare_subscriber(f"{p}/**", everything),
                 robot1.declare_subscriber(f"{p}/robot/1/bridge/pose", pose_of_1)]
-        for key in (f"{p}/robot/1/state", f"{p}/robot/2/state", f"{p}/robot/1/inbox/*",
+        for key in (f"{p}/robot/1/state", f"{p}/robot/2/state", f"{p}/robot/1/inbox",
                     f"{p}/control/estop", f"{p}/robot/*/bridge/*"):
             # listener1: bridge 1's identity in a session of its own (a session hears
             # its own puts locally, without the router)
@@ -388,7 +388,7 @@ def test_a_bridge_hears_only_its_robot_and_puts_only_its_own_keys(
         time.sleep(SETTLE_S)
         robot1.put(f"{p}/robot/1/state", b"s1")
         robot2.put(f"{p}/robot/2/state", b"s2")  # robot 2's: not for bridge 1
-        forged = [f"{p}/robot/1/state", f"{p}/robot/1/inbox/2", f"{p}/robot/2/bridge/status",
+        forged = [f"{p}/robot/1/state", f"{p}/robot/1/inbox", f"{p}/robot/2/bridge/status",
                   f"{p}/robot/1/clock", f"{p}/control/stop", f"{p}/control/estop"]
         for key in forged:
             bridge1.put(key, b"forged")
@@ -484,17 +484,23 @@ def test_a_secured_bridge_drives_its_vehicle_and_obeys_the_operators_estop(
 # ------------------------------------------------------------------ a whole run
 
 
+def _bundle(robot: int, t: float, deliveries: list[Delivery]) -> bytes:
+    """A ``bundle`` (a grant in lockstep) of ``deliveries`` for ``robot``."""
+    return Bundle(robot=robot, t=t, tick=True, d=[d.fields_map() for d in deliveries]
+                  ).to_wire()
+
+
 def _attack(port: int, d: Path, p: str, proc: subprocess.Popen[str],
             counts: dict[str, int]) -> None:
     """Robot 3's identity, legitimately connected, forges what would change robot 1's run:
-    deliveries straight to its inbox, grants on its clock, its state, a stop."""
+    bundles of deliveries and grants straight to its inbox, its state, a stop."""
     messages = [
-        (f"{p}/robot/1/inbox/2", Delivery(sender=2, receiver=1, seq=k, t=0.02 * k,
-                                          td=0.02 * k, z=(50.0,) * 5, zdot=(1.0,) * 5,
-                                          hist=False).to_wire())
+        (f"{p}/robot/1/inbox", _bundle(1, 0.02 * k, [Delivery(
+            sender=2, seq=k, t=0.02 * k, td=0.02 * k, z=(50.0,) * 5, zdot=(1.0,) * 5,
+            hist=False)]))
         for k in range(0, 100, 10)
     ] + [
-        (f"{p}/robot/1/clock", Grant(robot=1, t=10.0, expect={}).to_wire()),
+        (f"{p}/robot/1/inbox", _bundle(1, 10.0, [])),
         (f"{p}/robot/1/state", State(robot=1, seq=5, t=0.1, z=(0.0,) * 5, q=(0.0,) * 5,
                                      zdot=(0.0,) * 5, u=(0.0,) * 3, nu=(0.0,) * 3).to_wire()),
         (f"{p}/control/stop", Stop(reason="forged").to_wire()),

@@ -7,12 +7,18 @@ from pathlib import Path
 
 import pytest
 from nhfleet.net.wire import (
+    ITEMS,
     MESSAGES,
     WIRE_VERSION,
+    Bundle,
     Delivery,
     Message,
     State,
+    States,
+    WireError,
     parse,
+    parse_bundle,
+    parse_samples,
     schema_markdown,
 )
 
@@ -32,7 +38,7 @@ def _prose_table(kind: str) -> set[str]:
     return {r for r in rows if r != "field"}
 
 
-@pytest.mark.parametrize("cls", [State, Delivery])
+@pytest.mark.parametrize("cls", [State, Bundle, Delivery])
 def test_every_documented_field_is_in_the_dataclass_and_back(cls: type[Message]) -> None:
     documented = _prose_table(cls.KIND)
     in_code = set(cls.fields_doc())
@@ -43,7 +49,7 @@ def test_every_documented_field_is_in_the_dataclass_and_back(cls: type[Message])
 
 
 def test_every_kind_is_documented() -> None:
-    for kind in MESSAGES:
+    for kind in [*MESSAGES, *ITEMS]:
         assert f"`{kind}`" in DOC
 
 
@@ -55,7 +61,7 @@ def test_typed_round_trip(kind: str) -> None:
               "ints": [2]}
     kw = {}
     for f, (spec, req, _doc) in cls.fields_doc().items():
-        name = {"robot": "sender", "to": "receiver"}.get(f, f) if cls is Delivery else f
+        name = f
         value = tuple([0.25] * spec) if isinstance(spec, int) else sample[spec]
         if req or f in ("tw", "q"):
             kw[name] = value
@@ -64,11 +70,44 @@ def test_typed_round_trip(kind: str) -> None:
     assert back == msg and back.to_map()["v"] == WIRE_VERSION
 
 
-def test_a_delivery_names_sender_and_receiver_as_schema_v1_does() -> None:
-    d = Delivery(sender=2, receiver=1, seq=0, t=0.0, td=0.5, z=(0.0,) * 5, zdot=(0.0,) * 5,
-                 hist=False)
-    wire = d.to_map()
-    assert wire["robot"] == 2 and wire["to"] == 1 and "sender" not in wire
+def test_a_delivery_names_its_sender_robot_and_lives_only_in_a_bundle() -> None:
+    d = Delivery(sender=2, seq=0, t=0.0, td=0.5, z=(0.0,) * 5, zdot=(0.0,) * 5, hist=False)
+    item = d.fields_map()
+    assert item["robot"] == 2 and "sender" not in item and "v" not in item
+    # not a payload of its own
+    assert isinstance(parse(d.to_wire()), WireError)
+    b = Bundle(robot=1, t=0.5, tick=True, d=[item])
+    got = parse_bundle(b.to_wire(), 1)
+    assert not isinstance(got, WireError) and got[1] == [d]
+    assert isinstance(parse_bundle(b.to_wire(), 2), WireError)  # another robot's bundle
+
+
+def test_a_bundle_with_a_malformed_delivery_is_refused_naming_it() -> None:
+    bad = {"robot": 2, "seq": 0, "t": 0.0, "td": float("nan"), "z": [0.0] * 5,
+           "zdot": [0.0] * 5, "hist": False}
+    err = parse_bundle(Bundle(robot=1, t=0.0, tick=True, d=[bad]).to_wire(), 1)
+    assert isinstance(err, WireError) and "d[0]" in str(err) and "'td'" in str(err)
+
+
+def test_a_round_of_states_comes_back_sample_by_sample() -> None:
+    rows = [State(robot=3, seq=k, t=0.02 * k, z=(0.5,) * 5, q=(0.25,) * 5, zdot=(0.0,) * 5,
+                  u=(0.0,) * 3, nu=(0.0,) * 3, tw=1.5e9) for k in (4, 5, 6)]
+    batch = States(robot=3, s=[r.fields_map() for r in rows]).to_wire()
+    assert parse_samples(batch, 3, 4) == rows
+    assert isinstance(parse_samples(batch, 2, 4), WireError)  # on another robot's key
+    gap = States(robot=3, s=[rows[0].fields_map(), rows[2].fields_map()]).to_wire()
+    assert "consecutive" in str(parse_samples(gap, 3, 4))
+
+
+def test_a_v1_payload_is_refused_with_a_clear_message() -> None:
+    import msgpack
+
+    old = msgpack.packb({"v": 1, "kind": "delivery", "robot": 2, "to": 1, "seq": 0,
+                         "t": 0.0, "td": 0.0, "z": [0.0] * 5, "zdot": [0.0] * 5,
+                         "hist": False})
+    err = parse(old)
+    assert isinstance(err, WireError)
+    assert "v1" in str(err) and f"v{WIRE_VERSION}" in str(err) and "same nhfleet" in str(err)
 
 
 def test_unknown_fields_pass_through() -> None:
@@ -78,12 +117,12 @@ def test_unknown_fields_pass_through() -> None:
     assert isinstance(back, State) and back.extra == {"future_field": 3}
 
 
-def test_the_packer_gives_the_bytes_of_the_typed_delivery() -> None:
+def test_the_packer_gives_the_map_of_the_typed_delivery() -> None:
     from nhfleet.net.wire import DeliveryPacker
 
     z, zd, q = (0.5, -1.0, 2.0, 0.25, 3.0), (1e-3,) * 5, (1.0, 2.0, 0.5, 0.1, -0.2)
     packer = DeliveryPacker(3, 17, 0.34, z, zd, q, 1.7e9)
-    for receiver, td in ((1, 0.84), (2, 0.85)):
-        typed = Delivery(sender=3, receiver=receiver, seq=17, t=0.34, td=td, z=z, zdot=zd,
-                         hist=False, q=q, tw=1.7e9)
-        assert packer.pack(receiver, td) == typed.to_wire()
+    for td in (0.84, 0.85):
+        typed = Delivery(sender=3, seq=17, t=0.34, td=td, z=z, zdot=zd, hist=False, q=q,
+                         tw=1.7e9)
+        assert packer.item(td) == typed.fields_map()

@@ -28,8 +28,9 @@ on SIGINT/SIGTERM, a ``stop`` message or the launcher's exit. ``recording.comple
 true only if every sample of every robot is in (the last one and no gap before it).
 
 In realtime it also measures how far each publication lagged behind the wall-clock
-schedule ``t0_wall + t / time_scale`` (``t0_wall`` from the emulator's ``go``, heard on
-the robots' clock keys): ``recording.max_publish_lag_s`` and ``recording.late_periods``
+schedule ``t0_wall + (t - period) / time_scale`` (``t0_wall`` from the emulator's ``go``,
+heard on the robots' clock keys; sample ``k`` is put on the bundle of period ``k - 1``):
+``recording.max_publish_lag_s`` and ``recording.late_periods``
 (publications more than one period late: the fleet could not keep up with the clock).
 
 A message the recorder cannot make sense of, whatever it holds, is counted as malformed

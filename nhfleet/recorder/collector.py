@@ -4,7 +4,9 @@ No sample is lost silently: each sample is filed by its sequence number; a missi
 left as NaN, marked in the extra array ``received`` (T, N) and listed, per robot, as the
 ranges of missing sequence numbers in ``summary.json`` (``recording.gaps``). In realtime it
 also measures how far each publication lagged behind the wall-clock schedule
-``t0_wall + t / time_scale`` (:func:`publish_lag`, :meth:`Recording.timing`).
+``t0_wall + (t - period) / time_scale`` (:func:`publish_lag`, :meth:`Recording.timing`):
+sample ``k`` is put once period ``k - 1`` is integrated, on the bundle that opens it
+(schema v2). A lockstep round comes as one ``states`` batch, filed sample by sample.
 
 A message it cannot make sense of, whatever it holds, is counted as malformed and dropped
 (:meth:`Recording.handle` never raises on a bad payload). Its journal and the recovery from
@@ -26,11 +28,12 @@ from nhfleet.net.config.scenario import Scenario
 from nhfleet.net.wire import (
     Init,
     Keys,
+    State,
     WireError,
     decode,
     parse,
     parse_robot_key,
-    parse_state,
+    parse_samples,
 )
 from nhfleet.recorder.journal import Journal, Journaled
 from nhfleet.runfiles import SCHEMA_VERSION, last_complete_row, write_run, write_summary
@@ -47,9 +50,12 @@ def count_of(value: Any) -> int:
     return max(int(value), 0) if is_real(value) else 0
 
 
-def publish_lag(tw: np.ndarray, t: np.ndarray, t0_wall: float, time_scale: float
-                ) -> np.ndarray:
-    """Wall seconds each publication came after its realtime schedule ``t0_wall + t / S``.
+def publish_lag(tw: np.ndarray, t: np.ndarray, t0_wall: float, time_scale: float,
+                period: float = 0.0) -> np.ndarray:
+    """Wall seconds each publication came after its realtime schedule.
+
+    Sample ``k`` ends period ``k - 1``: the agent puts it as soon as that period's bundle,
+    due at ``t0_wall + (t - period) / S``, has been integrated. That is its schedule.
 
     Parameters
     ----------
@@ -59,13 +65,15 @@ def publish_lag(tw: np.ndarray, t: np.ndarray, t0_wall: float, time_scale: float
         Simulated time of each row, s.
     t0_wall, time_scale : float
         The ``go`` message's wall-clock origin and time scale.
+    period : float
+        The control period ``h``, s.
 
     Returns
     -------
     ndarray, shape (T, N)
-        ``tw - (t0_wall + t / time_scale)``; NaN where ``tw`` is.
+        ``tw - (t0_wall + (t - period) / time_scale)``; NaN where ``tw`` is.
     """
-    return tw - (t0_wall + t[:, None] / time_scale)
+    return tw - (t0_wall + (t[:, None] - period) / time_scale)
 
 
 def gap_ranges(received: np.ndarray) -> list[list[int]]:
@@ -185,7 +193,7 @@ class Recording(Journaled):
         robot, what, _ = parsed
         if what == "clock":
             # only the emulator's go matters here: it fixes the realtime schedule
-            clock = parse(payload, ("start", "go", "grant", "stop"))
+            clock = parse(payload, ("start", "go", "lost", "resume", "stop"))
             if isinstance(clock, WireError):
                 self.bad(f"{key}: {clock}")
             elif clock.KIND == "go" and self.t0_wall is None:
@@ -200,10 +208,15 @@ class Recording(Journaled):
             return
         if what != "state":
             return
-        sample = parse_state(payload, robot, self.n)
-        if isinstance(sample, WireError):
-            self.bad(f"{key}: {sample}")
+        samples = parse_samples(payload, robot, self.n)
+        if isinstance(samples, WireError):
+            self.bad(f"{key}: {samples}")
             return
+        for sample in samples:  # a lockstep round comes as one ``states``
+            self._file(robot, sample)
+
+    def _file(self, robot: int, sample: Init | State) -> None:
+        """File one sample of ``robot``."""
         if isinstance(sample, Init):
             self.inits += 1
             return
@@ -220,7 +233,7 @@ class Recording(Journaled):
         self.q[k, i] = sample.q
         self.u[k, i] = sample.u
         self.nu[k, i] = sample.nu
-        # parse_state checked that tw is a finite number and saturated a bool when present
+        # parse_samples checked that tw is a finite number and saturated a bool when present
         tw = float(sample.tw) if sample.tw is not None else None
         self.tw[k, i] = np.nan if tw is None else tw
         saturated = sample.saturated is True
@@ -293,10 +306,10 @@ class Recording(Journaled):
     def timing(self) -> dict[str, Any]:
         """Lag of the publications behind the realtime schedule (None in lockstep).
 
-        ``max_publish_lag_s``: the largest ``tw - (t0_wall + t / time_scale)`` over every
-        received sample; ``late_periods``: samples published more than one period (in
-        wall seconds, ``period / time_scale``) after their schedule, the agent's own
-        overrun criterion.
+        ``max_publish_lag_s``: the largest ``tw - (t0_wall + (t - period) / time_scale)``
+        over every received sample (:func:`publish_lag`); ``late_periods``: samples
+        published more than one period (in wall seconds, ``period / time_scale``) after
+        their schedule: too late for a zero-delay neighbour's next bundle.
         """
         seen = np.isfinite(self.tw)
         none = {"max_publish_lag_s": None, "late_periods": None, "publish_lag_p50_s": None,
@@ -306,7 +319,7 @@ class Recording(Journaled):
         if self.rc.clock != "realtime" or self.t0_wall is None:
             return none
         t = np.arange(self.K + 1) * self.rc.period_s
-        lag = publish_lag(self.tw, t, self.t0_wall, self.rc.time_scale)
+        lag = publish_lag(self.tw, t, self.t0_wall, self.rc.time_scale, self.rc.period_s)
         known = np.isfinite(lag)
         if not known.any():
             return {**none, "late_periods": 0}
