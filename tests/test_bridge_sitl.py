@@ -13,7 +13,8 @@ full speed (below 0.1 m/s within 1.6 s of the first zero setpoint, SITL's own fi
 and asked HOLD only once it stood still.
 
 The second test runs two SITL instances (``-I0``, ``-I1``: TCP 5760 and 5770) and
-``nhfleet run`` of paper Case 1 with robots 1 and 2 bridged, ``command = "track"`` and
+``nhfleet run`` of paper Case 1 with robots 1 and 2 bridged (on 5762 and 5772, a watcher
+on 5760 and 5770 boots them and waits for their EKF), ``command = "track"`` and
 ``feedback = "position"``: both vehicles driven to the end and stopped, each measured path
 within 0.3 m RMS of its robot's.
 """
@@ -206,6 +207,27 @@ def test_two_sitl_rovers_track_case1_with_position_feedback() -> None:
         assert b["measured_vs_simulated"]["position_rms_m"] <= 0.3, b["measured_vs_simulated"]
 
 
+def _wait_using_gps(ports: list[int], timeout: float) -> tuple[list[float | None], list]:
+    """Watch each SITL on its first port (it boots when its first client connects there)
+    until it says "EKF3 IMU0 is using GPS"; then 5 s more (pre-arm settles). Returns the
+    seconds each took (None: not within ``timeout``) and the watchers' connections, to be
+    kept open while the bridges drive on the second ports."""
+    from pymavlink import mavutil
+
+    t0 = time.time()
+    conns = [mavutil.mavlink_connection(f"tcp:127.0.0.1:{p}", source_system=240 + k)
+             for k, p in enumerate(ports)]
+    ready: list[float | None] = [None] * len(ports)
+    while None in ready and time.time() - t0 < timeout:
+        for k, c in enumerate(conns):
+            m = c.recv_match(type="STATUSTEXT", blocking=False)
+            if m is not None and "using GPS" in str(m.text) and ready[k] is None:
+                ready[k] = time.time() - t0
+        time.sleep(0.02)
+    time.sleep(5.0)
+    return ready, conns
+
+
 def _inner_fleet(binary: str) -> dict:
     """Inside the namespace: two SITL instances and ``nhfleet run`` with two bridges."""
     import tomli_w
@@ -216,32 +238,36 @@ def _inner_fleet(binary: str) -> dict:
     subprocess.run(["ip", "link", "set", "lo", "up"], check=False)
     work = Path(tempfile.mkdtemp(prefix="sitl-fleet-"))
     sitls = []
-    for k in range(2):
+    for k in range(2):  # SITL -I k serves 5760 + 10 k (the bridge) and 5762 + 10 k
         (work / f"i{k}").mkdir()
         sitls.append(subprocess.Popen(
             [binary, "--model", "rover", "--speedup", "1", f"-I{k}", "--home",
              f"-35.363261,{149.165230 + 0.0005 * k:.6f},584,353"], cwd=work / f"i{k}",
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+    # the fleet starts once both vehicles say their EKF uses GPS (~42 s on SITL), so that
+    # they drive the robots' whole approach, not only the converged end
+    ready, watchers = _wait_using_gps([5760 + 10 * k for k in range(2)], timeout=240.0)
     data = load_toml("paper-case1-eq22")
-    # the vehicles are ready after ~45 s: a run long enough to drive them for a minute
-    data["scenario"]["duration_s"] = 60.0
+    data["scenario"]["duration_s"] = 30.0
     data["runtime"] = {"clock": "realtime", "time_scale": 0.5}
-    data["bridge"] = [{"robot": k + 1, "mavlink": f"tcp:127.0.0.1:{5760 + 10 * k}",
+    data["bridge"] = [{"robot": k + 1, "mavlink": f"tcp:127.0.0.1:{5762 + 10 * k}",
                        "profile": "ardupilot-rover", "command": "track",
                        "feedback": "position", "arm": True, "scale_m_per_m": 2.0,
                        "max_speed_m_s": 1.5, "max_yaw_rate_rad_s": 0.5,
                        "ready_timeout_s": 180.0, "stale_after_s": 0.5} for k in range(2)]
     cfg = work / "case1-sitl.toml"
     cfg.write_text(tomli_w.dumps(data))
-    time.sleep(2.0)
     run = subprocess.run([sys.executable, "-c", "import sys; from nhfleet.cli import main; "
                           "sys.exit(main())", "run", str(cfg), "--out", str(work / "run"),
                           "--listen", "tcp/127.0.0.1:7461", "--quiet"], cwd=REPO,
                          capture_output=True, text=True, timeout=600)
+    for c in watchers:
+        c.close()
     for p in sitls:
         p.terminate()
         p.wait(10)
-    out = {"returncode": run.returncode, "stderr": run.stderr[-2000:], "bridges": {}}
+    out = {"returncode": run.returncode, "stderr": run.stderr[-2000:], "bridges": {},
+           "ready_after_s": ready}
     summary = work / "run" / "summary.json"
     if summary.is_file():
         out["bridges"] = json.loads(summary.read_text()).get("bridges") or {}
