@@ -9,6 +9,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -127,10 +128,8 @@ def run(args: argparse.Namespace) -> int:
     fleet = Fleet(out, fork_agents=not getattr(args, "spawn_agents", False))
     say = quiet if args.quiet else say_line
     wall0 = time.time()
-    interrupted: int | None = None  # the signal that stopped the run
-    code = 1
-    previous = catch_stop_signals(threading.current_thread() is threading.main_thread())
-    try:
+
+    def start_and_watch() -> int:
         _start_router(fleet, plan, 15.0)
         refuse_prefix_in_use(rc.prefix, plan.connect, rc.zenoh_config)
         say(f"nhfleet run: {scenario.name}, {scenario.n} robots, {rc.clock} clock, "
@@ -159,17 +158,34 @@ def run(args: argparse.Namespace) -> int:
             if died is not None and died not in (0, 3):  # 3: it wrote an incomplete run
                 say(f"nhfleet run: the recorder exited with code {died}; stopping the fleet "
                     f"(see {fleet.logs / 'recorder.log'})")
-        code = 0 if recorder.proc.poll() == 0 else 1
+        return 0 if recorder.proc.poll() == 0 else 1
+
+    def report(code: int) -> int:
+        return report_run(out, fleet.logs, say, time.time() - wall0, rc.time_scale, code)
+
+    return _carry_out(fleet, say, "stopping every process and flushing the recording",
+                      start_and_watch, report)
+
+
+def _carry_out(fleet: Fleet, say: Callable[[str], None], stopping: str,
+               start_and_watch: Callable[[], int], report: Callable[[int], int]) -> int:
+    """Start and watch the fleet with SIGTERM/SIGHUP caught as Ctrl-C is, stop every process
+    in order whatever happens, then report; return the exit code (``128 + signal`` after
+    one). ``stopping`` says what an interrupt leads to."""
+    interrupted: int | None = None  # the signal that stopped the run
+    code = 1
+    previous = catch_stop_signals(threading.current_thread() is threading.main_thread())
+    try:
+        code = start_and_watch()
     except (KeyboardInterrupt, Terminated) as exc:
         interrupted = interrupted_by(exc)
-        say(f"nhfleet run: interrupted ({signal.Signals(interrupted).name}); stopping every "
-            "process and flushing the recording")
+        say(f"nhfleet run: interrupted ({signal.Signals(interrupted).name}); {stopping}")
     except (RuntimeError, ConnectError) as exc:
         print(f"nhfleet run: {exc}", file=sys.stderr, flush=True)
     finally:
         shut_down(fleet, previous)
     try:
-        code = report_run(out, fleet.logs, say, time.time() - wall0, rc.time_scale, code)
+        code = report(code)
     finally:
         _restore(previous)
     return code if interrupted is None else 128 + int(interrupted)
@@ -213,12 +229,10 @@ def run_split(args: argparse.Namespace) -> int:
     fleet = Fleet(out, fork_agents=not getattr(args, "spawn_agents", False))
     say = quiet if args.quiet else say_line
     wall0 = time.time()
-    interrupted: int | None = None
-    code = 1
-    previous = catch_stop_signals(threading.current_thread() is threading.main_thread())
     here = ", ".join(r if r != "agents" else f"agents {args.robots or 'all'}"
                      for r in ("router", "emulator", "recorder", "agents") if r in roles)
-    try:
+
+    def start_and_watch() -> int:
         # the other sites start at their own pace: wait for the router as long as for peers
         _start_router(fleet, plan, rc.start_timeout_s)
         say(f"nhfleet run: {scenario.name}, part of a fleet of {scenario.n} robots "
@@ -234,24 +248,16 @@ def run_split(args: argparse.Namespace) -> int:
             progress.pump()
             sub.undeclare()
         codes = [c.proc.poll() for c in fleet.children.values()]
-        code = 0 if all(c in (0, None) for c in codes) else 1
-    except (KeyboardInterrupt, Terminated) as exc:
-        interrupted = interrupted_by(exc)
-        say(f"nhfleet run: interrupted ({signal.Signals(interrupted).name}); stopping this "
-            "host's processes")
-    except (RuntimeError, ConnectError) as exc:
-        print(f"nhfleet run: {exc}", file=sys.stderr, flush=True)
-    finally:
-        shut_down(fleet, previous)
-    try:
+        return 0 if all(c in (0, None) for c in codes) else 1
+
+    def report(code: int) -> int:
         if "recorder" in roles:
-            code = report_run(out, fleet.logs, say, time.time() - wall0, rc.time_scale, code)
-        else:
-            say(f"nhfleet run: this host's part ({here}) ended; wall "
-                f"{time.time() - wall0:.1f} s; logs in {fleet.logs}")
-    finally:
-        _restore(previous)
-    return code if interrupted is None else 128 + int(interrupted)
+            return report_run(out, fleet.logs, say, time.time() - wall0, rc.time_scale, code)
+        say(f"nhfleet run: this host's part ({here}) ended; wall "
+            f"{time.time() - wall0:.1f} s; logs in {fleet.logs}")
+        return code
+
+    return _carry_out(fleet, say, "stopping this host's processes", start_and_watch, report)
 
 
 def main(argv: list[str] | None = None) -> int:
