@@ -375,7 +375,8 @@ def watch_part(fleet: Fleet, progress: Progress, *, duration: float, interval: f
     emulator or bridges fails: agents are the emulator's to handle, the recorder ends by
     itself)."""
     next_line = time.time()
-    while any(c.alive() for c in fleet.children.values()):
+    # the agents' fork server outlives its agents until stop_all closes it
+    while any(c.alive() for n, c in fleet.children.items() if n != "forkserver"):
         time.sleep(0.1)
         progress.pump()
         if time.time() >= next_line:
