@@ -138,16 +138,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the soak; return 0 if the fleet ran to the end with every restart taken."""
+    from nhfleet.net.config.preflight import check_run
+    from nhfleet.net.config.runtime import load_runtime
     from nhfleet.net.config.scenario import load_scenario, resolve_scenario_path
 
     base = load_scenario(args.config)
+    check_run(base, load_runtime(base))  # the file as given: its own fields named in it
     data = tomllib.loads(resolve_scenario_path(args.config).read_text())
     out = Path(args.out or f"runs/soak-{base.name}")
     out.mkdir(parents=True, exist_ok=True)
     cfg = out / "soak.toml"
     cfg.write_text(tomli_w.dumps(soak_config(data, args.minutes, args.loss, args.jitter,
                                              args.flaps, args.seed)))
-    load_scenario(cfg)  # what was written must load
+    # what was written must pass what `nhfleet run` checks, before anything starts
+    written = load_scenario(cfg)
+    check_run(written, load_runtime(written))
     port, prefix = _free_port(), f"nhsoak/{uuid.uuid4().hex[:8]}"
     cmd = [sys.executable, "-m", "nhfleet", "run", str(cfg), "--out", str(out / "run"),
            "--listen", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--restart", "--force",

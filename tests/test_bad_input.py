@@ -67,6 +67,9 @@ def test_check_and_run_refuse_the_same_config(tmp_path: Path, capsys: pytest.Cap
     assert refused(capsys, "run", cfg, "--out", tmp_path / "run", "--quiet", says=says) == \
         line.replace("nhfleet check:", "nhfleet run:")
     assert not (tmp_path / "run").exists()  # nothing started, nothing written
+    assert refused(capsys, "soak", cfg, "--minutes", "1", "--out", tmp_path / "soak",
+                   says=says) == line.replace("nhfleet check:", "nhfleet soak:")
+    assert not (tmp_path / "soak").exists()
 
 
 @pytest.mark.parametrize("key", ["duration_s", "output_dt_s"])
