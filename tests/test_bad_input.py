@@ -361,3 +361,16 @@ def test_check_refuses_a_security_dir_of_another_fleet(tmp_path: Path,
     assert "written for prefix 'nhfleet/other'" in line
     assert refused(capsys, "run", cfg, "--out", tmp_path / "run", "--quiet") == \
         line.replace("nhfleet check:", "nhfleet run:")
+
+
+def test_run_foxglove_port_in_use_refused_before_the_fleet(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import socket
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        refused(capsys, "run", CASE1, "--out", tmp_path / "run", "--quiet", "--foxglove",
+                str(port), says=f"--foxglove {port}")
+    assert not (tmp_path / "run" / "logs").exists()

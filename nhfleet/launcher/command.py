@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import signal
+import socket
 import sys
 import threading
 import time
@@ -97,6 +98,15 @@ def _prepare(args: argparse.Namespace, scenario: Scenario, rc: RuntimeConfig, ou
     refused unless --force, writable, room for the recording)."""
     if rc.zenoh_config is not None:
         check_config_file(rc.zenoh_config, scenario.source)
+    port = getattr(args, "foxglove", None)
+    if port is not None:  # the live server binds it once the fleet runs: too late to fail
+        with socket.socket() as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError as exc:
+                raise ConfigError(f"--foxglove {port}: 127.0.0.1:{port} cannot be used "
+                                  f"({exc.strerror}); give another port") from None
     prepare_out(out, force=args.force, records=records,
                 need_bytes=recording_bytes(scenario.n, rc.steps(scenario.duration)))
 
