@@ -45,6 +45,7 @@ __all__ = [
     "theta_of_yaw_ned",
     "wrap_pi",
     "PoseAnchor",
+    "lead",
 ]
 
 
@@ -207,6 +208,24 @@ class ClampStats:
             "diff_yaw_rate_max_rad_s": self.diff_yaw_rate_max_rad_s,
             "diff_yaw_rate_rms_rad_s": math.sqrt(self._sq_yaw / t) if t > 0 else 0.0,
         }
+
+
+def lead(now: BodyVelocity, then: BodyVelocity, dt: float, lead_s: float) -> BodyVelocity:
+    """A first-order lead: ``v + lead_s dv/dt``, the slope taken over ``dt`` s.
+
+    A vehicle whose velocity follows its setpoint with a first-order lag of time constant
+    ``tau`` (the PX4-like emulator: 0.3 s, its yaw rate 0.2 s) follows ``v`` itself when sent
+    ``v + tau dv/dt``: the lag of its heading behind the law's, which leaves the heading
+    state ``z1`` a residual of about ``rho x lag`` (docs/bridge.md), shrinks. ``dt`` <= 0 or
+    ``lead_s`` = 0: ``now`` unchanged.
+    """
+    if not (dt > 0 and lead_s > 0):
+        return now
+    k = lead_s / dt
+    out = BodyVelocity(now.forward + k * (now.forward - then.forward),
+                       now.left + k * (now.left - then.left),
+                       now.yaw_rate + k * (now.yaw_rate - then.yaw_rate))
+    return out if all(map(math.isfinite, (out.forward, out.left, out.yaw_rate))) else now
 
 
 def flu_to_frd(v: BodyVelocity) -> tuple[float, float, float]:

@@ -89,9 +89,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "follow the robot's position by forward speed and yaw rate (car-like "
                         "and skid-steer vehicles). Default: [[bridge]] command, else the "
                         "profile's (ardupilot-rover: track, px4: velocity)")
-    parser.add_argument("--lookahead", type=float, default=None, metavar="SECONDS",
+    parser.add_argument("--lookahead", type=flags.positive, default=None, metavar="SECONDS",
                         help="track: wall seconds of look-ahead on the robot's predicted path "
                         "(default 1)")
+    parser.add_argument("--lead", type=flags.nonneg, default=None, metavar="SECONDS",
+                        help="velocity: send v + SECONDS x dv/dt, the vehicle's own velocity "
+                        "lag compensated (default 0: off)")
     parser.add_argument("--tlog", default=None, metavar="FILE",
                         help="the .tlog of all MAVLink traffic (default: DIR/bridge-<I>.tlog "
                         "with --out DIR, else runs/bridge-<I>-<UTC time>.tlog; said at start)")
@@ -115,7 +118,7 @@ def options_of(args: argparse.Namespace, scenario: Scenario) -> BridgeOptions:
                        ("scale", "scale_m_per_m"), ("max_speed", "max_speed_m_s"),
                        ("max_yaw_rate", "max_yaw_rate_rad_s"),
                        ("stale_after", "stale_after_s"), ("ready_timeout", "ready_timeout_s"),
-                       ("lookahead", "lookahead_s"),
+                       ("lookahead", "lookahead_s"), ("lead", "lead_s"),
                        ("signing_key", "signing_key"), ("geofence_margin", "geofence_margin_m")):
         value = getattr(args, flag, None)
         if value is not None:
@@ -218,6 +221,8 @@ def _check(cfg: BridgeConfig) -> None:
     if cfg.profile == "px4" and cfg.rate_hz <= 2.0:
         raise ConfigError(f"--rate: PX4 leaves offboard at 2 Hz or less; give more than 2, got "
                           f"{cfg.rate_hz:g}")
+    if not (math.isfinite(cfg.lead_s) and 0.0 <= cfg.lead_s <= 1.0):
+        raise ConfigError(f"--lead must be 0..1 s, got {cfg.lead_s!r}")
     if cfg.rate_hz > 50.0:
         raise ConfigError(f"--rate must be at most 50 Hz, got {cfg.rate_hz:g}")
 

@@ -39,7 +39,7 @@ from typing import Any
 
 import zenoh
 from nhfleet.bridge.fleet import FleetSide
-from nhfleet.bridge.frames import BodyVelocity, Clamped, body_velocity, clamp, scaled
+from nhfleet.bridge.frames import BodyVelocity, Clamped, body_velocity, clamp, lead, scaled
 from nhfleet.bridge.mav import Link
 from nhfleet.bridge.options import (
     BridgeOptions,
@@ -65,6 +65,9 @@ STATUS_INTERVAL_S = 1.0
 #: The longest the end of a run waits for the vehicle to brake and HOLD, s (within the
 #: 5 s a launcher gives a bridge after SIGTERM).
 FINISH_BOUND_S = BRAKE_BOUND_S + RETRY_S
+#: The window over which ``lead_s`` takes the command's slope, wall s (the law's input is
+#: held per 20 ms period: a shorter slope would be its steps).
+LEAD_WINDOW_S = 0.1
 
 
 class Bridge:
@@ -77,6 +80,8 @@ class Bridge:
         self.track = TrackLaw(scenario.transform.l_r, self.cfg.scale_m_per_m, rc.time_scale,
                               self.cfg.lookahead_s)
         self.driver = Driver(opts, link, self._command, self._pose)
+        #: (wall time of the state, command) of the last LEAD_WINDOW_S, for lead_s
+        self._history: list[tuple[float, BodyVelocity]] = []
         self.fleet = FleetSide(session, rc, self.cfg.robot, scenario.n,
                                self.cfg.stale_after_s, self.driver.say)
 
@@ -94,6 +99,16 @@ class Bridge:
             return cmd, clamp(cmd, cfg.max_speed_m_s, cfg.max_yaw_rate_rad_s, False)
         body = body_velocity(state.q, state.nu, self.sc.transform.l_r)
         cmd = scaled(body, cfg.scale_m_per_m, self.rc.time_scale)
+        if cfg.lead_s > 0:  # the slope over the last ~0.1 s of the robot's own time
+            t = float(state.t) / self.rc.time_scale
+            hist = self._history
+            if not hist or t > hist[-1][0]:
+                hist.append((t, cmd))
+            while len(hist) > 2 and t - hist[1][0] >= LEAD_WINDOW_S:
+                hist.pop(0)
+            t0, then = hist[0]
+            if t - t0 >= 0.5 * LEAD_WINDOW_S:
+                cmd = lead(cmd, then, t - t0, cfg.lead_s)
         return cmd, clamp(cmd, cfg.max_speed_m_s, cfg.max_yaw_rate_rad_s,
                           self.opts.profile.lateral)
 

@@ -70,7 +70,8 @@ FIELDS: dict[tuple[str, str], str] = {
     ("bridge", "max_yaw_rate_rad_s"): "positive", ("bridge", "stale_after_s"): "stale",
     ("bridge", "ready_timeout_s"): "positive", ("bridge", "geofence_circle_m"): "circle",
     ("bridge", "geofence_polygon_m"): "matrix", ("bridge", "geofence_margin_m"): "nonneg",
-    ("bridge", "geofence_lookahead_s"): "nonneg",
+    ("bridge", "geofence_lookahead_s"): "nonneg", ("bridge", "lookahead_s"): "positive",
+    ("bridge", "lead_s"): "nonneg",
 }
 
 
@@ -249,7 +250,8 @@ FLAGS: list[tuple[str, str, str]] = [
     *[(f"bridge {CASE1} --robot 1", f, k) for f, k in (
         ("--rate", "positive"), ("--scale", "positive"), ("--max-speed", "positive"),
         ("--max-yaw-rate", "positive"), ("--stale-after", "positive"),
-        ("--ready-timeout", "positive"), ("--geofence-margin", "nonneg"))],
+        ("--ready-timeout", "positive"), ("--geofence-margin", "nonneg"),
+        ("--lookahead", "positive"), ("--lead", "nonneg"))],
     *[(f"{c} {CASE1}", f, k) for c in ("emulator", "recorder --out {tmp}/rec", "agent --robot 1",
                                        "bridge --robot 1", "compose --out {tmp}/c.json")
       for f, k in (("--time-scale", "positive"), ("--period", "positive"),

@@ -41,7 +41,8 @@ PATH_RMS_MAX_M = 0.3
 KINDS = {
     ROVER: ({"profile": "ardupilot-rover", "command": "track", "feedback": "position",
              "scale_m_per_m": 2.0, "max_yaw_rate_rad_s": 0.5}, 0.5),
-    PX4: ({"profile": "px4", "command": "velocity", "feedback": "pose",
+    # the PX4-like base follows its velocity with a 0.3 s lag (yaw rate 0.2 s): led by 0.25 s
+    PX4: ({"profile": "px4", "command": "velocity", "feedback": "pose", "lead_s": 0.25,
            "scale_m_per_m": 0.5, "max_yaw_rate_rad_s": 1.0}, 1.0),
 }
 

@@ -79,3 +79,29 @@ def _state(x: float, y: float, theta: float, vx: float, vy: float
     sol = least_squares(res, np.array([1.2, 1.9, -1.0]))
     b1, b2, n1 = sol.x
     return (x, y, theta, b1, b2), (n1, 0.0, 0.0)
+
+
+def test_a_lead_cancels_a_first_order_lag() -> None:
+    """nhfleet.bridge.frames.lead: a vehicle whose speed follows its setpoint with a first
+    order lag tau follows a ramp command with no lag when sent v + tau dv/dt."""
+    from nhfleet.bridge.frames import BodyVelocity, lead
+
+    tau, dt, window = 0.3, 0.01, 0.1
+    plain = led = 0.0
+    hist: list[tuple[float, float]] = []
+    for k in range(400):
+        t = k * dt
+        v = 0.5 * t  # a ramp, as the law's slowly turning heading asks
+        hist.append((t, v))
+        while len(hist) > 2 and t - hist[1][0] >= window:
+            hist.pop(0)
+        t0, v0 = hist[0]
+        sent = lead(BodyVelocity(v, 0.0, v), BodyVelocity(v0, 0.0, v0), t - t0, tau)
+        plain += (v - plain) * dt / tau
+        led += (sent.forward - led) * dt / tau
+        assert sent.yaw_rate == sent.forward
+    v_end = 0.5 * 399 * dt
+    assert v_end - plain == pytest.approx(0.5 * tau, rel=0.05)  # lags by rate x tau
+    assert abs(v_end - led) < 0.05 * (v_end - plain)
+    same = lead(BodyVelocity(1.0, 2.0, 3.0), BodyVelocity(0.0, 0.0, 0.0), 0.0, tau)
+    assert (same.forward, same.left, same.yaw_rate) == (1.0, 2.0, 3.0)  # no slope: as is

@@ -12,6 +12,7 @@ robot; ``nhfleet bridge CONFIG --robot I`` reads the same table, its flags overr
     signing_key = ""                   # MAVLink 2 signing key file (32 bytes, or 64 hex)
     command = "velocity"               # or "track" (default: the profile's, see below)
     lookahead_s = 1.0                  # track: look-ahead on the robot's path, wall s
+    lead_s = 0.0                       # velocity: lead for the vehicle's own lag, s
     feedback = false                   # true, "pose" or "position": measured pose -> agent
     scale_m_per_m = 1.0                # vehicle metres per simulated metre
     max_speed_m_s = 1.0                # clamp of |velocity| sent
@@ -64,7 +65,8 @@ NET_LINKS: tuple[str, ...] = ("tcp", "tcpin", "udp", "udpin", "udpout", "udpbcas
 #: The fields of a ``[[bridge]]`` table.
 BRIDGE_KEYS: set[str] = {
     "robot", "mavlink", "profile", "rate_hz", "arm", "signing_key", "feedback", "command",
-    "lookahead_s", "scale_m_per_m", "max_speed_m_s", "max_yaw_rate_rad_s", "stale_after_s",
+    "lookahead_s", "lead_s", "scale_m_per_m", "max_speed_m_s", "max_yaw_rate_rad_s",
+    "stale_after_s",
     "ready_timeout_s", "geofence_circle_m", "geofence_polygon_m", "geofence_margin_m",
     "geofence_lookahead_s",
 }
@@ -86,6 +88,8 @@ class BridgeConfig:
     command: str = ""
     #: track: wall seconds of look-ahead on the robot's predicted path
     lookahead_s: float = 1.0
+    #: velocity: a first-order lead of this many s (the vehicle's own velocity lag)
+    lead_s: float = 0.0
     scale_m_per_m: float = 1.0
     max_speed_m_s: float = 1.0
     max_yaw_rate_rad_s: float = 1.0
@@ -153,6 +157,7 @@ def _one(t: Table, n: int) -> BridgeConfig:
         arm=t.boolean("arm", False), signing_key=t.string("signing_key", ""),
         feedback=_feedback(t), command=t.string("command", "", choices=COMMAND_MODES),
         lookahead_s=t.number("lookahead_s", 1.0, positive=True, hi=5.0),
+        lead_s=t.number("lead_s", 0.0, nonneg=True, hi=1.0),
         scale_m_per_m=t.number("scale_m_per_m", 1.0, positive=True),
         max_speed_m_s=t.number("max_speed_m_s", 1.0, positive=True),
         max_yaw_rate_rad_s=t.number("max_yaw_rate_rad_s", 1.0, positive=True),
