@@ -53,9 +53,11 @@ holds its last finite state and counts it (``nonfinite_periods``), so it never p
 
 from __future__ import annotations
 
+import copy
 import heapq
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from nhfleet.agents import cstep
@@ -94,6 +96,9 @@ HOLDS: tuple[str, str] = ("zoh", "foh")
 FALLBACK_NU_LIMIT = 50.0
 #: Tolerance on sim-time comparisons (delivery time <= t), s.
 TIME_EPS = 1e-9
+#: The counters of a :class:`SampledAgent` its snapshot carries.
+_COUNTERS = ("saturated_periods", "budget_periods", "held_periods", "nonfinite_periods",
+             "stale_periods", "deferred_periods", "noncausal_periods", "last_error", "nfev")
 
 
 @dataclass(frozen=True, order=True)
@@ -394,6 +399,74 @@ class SampledAgent:
         self.u = self._law(t, z, self.neighbour_sum(t))
         self.zdot = chained_rhs(z, self.u, t, self.tf)
         self.margins_min = self.margins()
+
+    def snapshot(self) -> dict[str, Any]:
+        """The stepper's whole state at ``t_k`` as data (no I/O): :meth:`restore` of it
+        continues exactly as this agent would, bit for bit.
+
+        It holds the plant (its chart and the multiples of pi), the input and derivative
+        at ``t_k``, every link's current and pending samples (the heap as it is), the links
+        a "drop" removed (through the ones kept and the in-degree), the compiled step's
+        values at ``t_k`` (what :meth:`z` and :meth:`q` publish: not recomputed, which
+        could differ in the last bit) and every counter. Copies, never views: a later
+        :meth:`step` leaves it unchanged. Picklable (floats, tuples, numpy arrays).
+        """
+        cached = None
+        if self._cached is not None and self._cached[0] is self.state \
+                and self._cached[1] == self.k:
+            cached = (copy.deepcopy(self._cached[3]), self._cached[2] is self.u)
+        return {
+            "robot": self.robot, "k": self.k, "degree": self.degree,
+            "x": self.state.x.copy(), "chart": self.state.chart.copy(),
+            "chart_k": self.state.k.copy(), "u": np.array(self.u, dtype=float),
+            "zdot": np.array(self.zdot, dtype=float),
+            "links": {j: (ln.weight, list(ln.pending), ln.current, ln.received)
+                      for j, ln in self.links.items()},
+            "cached": cached,
+            "counters": {name: getattr(self, name) for name in _COUNTERS},
+            "stale": list(self.stale), "margins_min": tuple(self.margins_min),
+        }
+
+    def restore(self, snap: dict[str, Any]) -> None:
+        """Take the state :meth:`snapshot` gave (of this robot, same configuration).
+
+        Raises
+        ------
+        ValueError
+            A snapshot of another robot, or with a link this agent does not have.
+        """
+        if int(snap["robot"]) != self.robot:
+            raise ValueError(f"a snapshot of robot {snap['robot']}, not of robot {self.robot}")
+        unknown = set(snap["links"]) - set(self.links)
+        if unknown:
+            raise ValueError(f"robot {self.robot}: a snapshot with links from robots "
+                             f"{sorted(unknown)}, not in-neighbours")
+        for j in [j for j in self.links if j not in snap["links"]]:
+            self.drop_link(j)  # removed by a "drop" before the snapshot
+        self.degree = float(snap["degree"])
+        if self._compiled is not None:
+            self._compiled.params[cstep.P_DEGREE] = self.degree
+        for j, (weight, pending, current, received) in snap["links"].items():
+            link = self.links[j]
+            link.weight, link.pending = float(weight), list(pending)
+            link.current, link.received = current, int(received)
+        self.state = PlantState(np.array(snap["x"], dtype=float),
+                                np.array(snap["chart"], dtype=bool),
+                                np.array(snap["chart_k"], dtype=float))
+        self.k = int(snap["k"])
+        self.u = np.array(snap["u"], dtype=float)
+        self.zdot = np.array(snap["zdot"], dtype=float)
+        for name, value in snap["counters"].items():
+            setattr(self, name, value)
+        self.stale = list(snap["stale"])
+        self.margins_min = tuple(snap["margins_min"])
+        self._cached = None
+        if snap["cached"] is not None:
+            out, u_is_out = snap["cached"]
+            out = copy.deepcopy(out)
+            if u_is_out:
+                self.u = out.u  # the published nu belongs to this very input
+            self._cached = (self.state, self.k, self.u, out)
 
     def set_pose(self, x: float, y: float, theta: float) -> None:
         """Replace the plant's ``(x, y, theta)`` by measured ones (a MAVLink bridge's
