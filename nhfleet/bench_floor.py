@@ -33,32 +33,37 @@ _ME = [sys.executable, "-m", "nhfleet.bench_floor"]
 FAN_IN = 4
 
 
-def _bundle_payload(robot: int, k: int, period: float) -> bytes:
-    """A bundle of :data:`FAN_IN` deliveries like the emulator's (msgpack, same fields)."""
+def _bundle_payload(robot: int, k: int, period: float, t0: float) -> bytes:
+    """A bundle of :data:`FAN_IN` deliveries like the emulator's (msgpack, same fields),
+    with the sender's ``t0`` (an extra field: the client's lag is measured from it)."""
     from nhfleet.net.wire import Bundle, Delivery
 
     v5 = (0.125, -0.25, 0.5, 0.75, -1.0)
     d = [Delivery(sender=j, seq=k, t=k * period, td=k * period, z=v5, zdot=v5, hist=False,
                   q=v5, tw=time.time()).fields_map() for j in range(1, FAN_IN + 1)]
-    return Bundle(robot=robot, t=k * period, tick=True, d=d).to_wire()
+    return Bundle(robot=robot, t=k * period, tick=True, d=d, extra={"t0": t0}).to_wire()
 
 
-def _sender(port: int, prefix: str, n: int, period: float, steps: int, t0: float,
-            out: str) -> None:
-    """Put every client its bundle of each period ``k`` at ``t0 + k h - margin``; take the
-    states in between (a mailbox called back per sample, as the emulator's)."""
+def _sender(port: int, prefix: str, n: int, period: float, steps: int, out: str) -> None:
+    """Put every client its bundle of each period ``k`` at ``t0 + k h - margin`` (``t0``
+    half a second after its session is up); take the states in between (a mailbox called
+    back per sample, as the emulator's)."""
     import msgpack
 
     from nhfleet.bench_fleet import _client
+    from nhfleet.net.scheduling import claim_cpu
     from nhfleet.net.session import Mailbox, state_publisher_options
     from nhfleet.net.wire import BUNDLE_MARGIN_S
 
+    sys.setswitchinterval(2e-4)  # as the realtime emulator: the same scheduling
+    claim_cpu()
     mail = Mailbox()
     got = 0
     late: list[float] = []
     with _client(port) as session, session.declare_subscriber(f"{prefix}/c/*/state", mail):
         pubs = [session.declare_publisher(f"{prefix}/c/{i}/inbox", **state_publisher_options())
                 for i in range(1, n + 1)]
+        t0 = time.time() + 0.5  # the router learns of every client's subscription
         cpu0 = time.process_time()
         for k in range(steps):
             due = t0 + k * period - BUNDLE_MARGIN_S
@@ -71,7 +76,7 @@ def _sender(port: int, prefix: str, n: int, period: float, steps: int, t0: float
                 got += 1
             late.append(time.time() - due)
             for i, pub in enumerate(pubs, start=1):
-                pub.put(_bundle_payload(i, k, period))
+                pub.put(_bundle_payload(i, k, period, t0))
         end = time.time() + 2 * period + 1.0
         while got < n * steps and time.time() < end:
             item = mail.get(timeout=0.05)
@@ -86,9 +91,10 @@ def _sender(port: int, prefix: str, n: int, period: float, steps: int, t0: float
         "bundle_late_p99_ms": 1e3 * late[int(0.99 * (len(late) - 1))] if late else None}))
 
 
-def _client_loop(port: int, prefix: str, robot: int, period: float, steps: int, t0: float,
+def _client_loop(port: int, prefix: str, robot: int, period: float, steps: int,
                  out: str) -> None:
-    """Wake on each bundle, decode it, put one state; record each put's lag."""
+    """Wake on each bundle, decode it, put one state; record each put's lag (from the
+    sender's ``t0``, carried by the bundle). Writes ``out + ".ready"`` once subscribed."""
     import msgpack
 
     from nhfleet.bench_fleet import _client, _state_payload
@@ -101,6 +107,9 @@ def _client_loop(port: int, prefix: str, robot: int, period: float, steps: int, 
     with _client(port) as session, mail.subscribe(session, f"{prefix}/c/{robot}/inbox"):
         put = session.declare_publisher(f"{prefix}/c/{robot}/state",
                                         **state_publisher_options()).put
+        msgpack.unpackb(_bundle_payload(robot, 0, period, 0.0))  # warm: imports, first calls
+        _state_payload(robot, 0)
+        Path(out + ".ready").write_text("")
         cpu0 = None
         deadline = time.time() + 30.0 + steps * period
         while len(lags) < steps and time.time() < deadline:
@@ -112,7 +121,7 @@ def _client_loop(port: int, prefix: str, robot: int, period: float, steps: int, 
             bundle = msgpack.unpackb(item.payload)
             k = round(bundle["t"] / period)
             put(_state_payload(robot, k + 1))
-            lags.append(time.time() - (t0 + k * period))
+            lags.append(time.time() - (bundle["t0"] + k * period))
         cpu = 0.0 if cpu0 is None else time.process_time() - cpu0
     Path(out).write_text(json.dumps({"lags": lags, "cpu_s": cpu}))
 
@@ -137,15 +146,17 @@ def bundle_floor(n: int, seconds: float, period: float = 0.02,
     steps = max(1, round(seconds / period))
     router = _router(port)
     procs: list[subprocess.Popen[bytes]] = []
-    # the clients import, connect and subscribe: about 0.1 s each on 2 cores
-    t0 = time.time() + 3.0 + 0.12 * n
     try:
         for i in range(1, n + 1):
             procs.append(subprocess.Popen([*_ME, "client", str(port), prefix, str(i),
-                                           str(period), str(steps), repr(t0),
-                                           str(tmp / f"c{i}.json")]))
+                                           str(period), str(steps), str(tmp / f"c{i}.json")]))
+        # the sender starts once every client is subscribed (each imports and connects)
+        deadline = time.time() + 60.0 + n
+        while time.time() < deadline and not all(
+                (tmp / f"c{i}.json.ready").exists() for i in range(1, n + 1)):
+            time.sleep(0.1)
         sender = subprocess.run([*_ME, "sender", str(port), prefix, str(n), str(period),
-                                 str(steps), repr(t0), str(tmp / "sender.json")],
+                                 str(steps), str(tmp / "sender.json")],
                                 timeout=120 + seconds + n)
         for p in procs:
             p.wait(timeout=60)
@@ -201,11 +212,10 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.pop("NHFLEET_PARENT_PID", None)
     role, rest = args[0], args[1:]
     if role == "sender":
-        _sender(int(rest[0]), rest[1], int(rest[2]), float(rest[3]), int(rest[4]),
-                float(rest[5]), rest[6])
+        _sender(int(rest[0]), rest[1], int(rest[2]), float(rest[3]), int(rest[4]), rest[5])
     elif role == "client":
         _client_loop(int(rest[0]), rest[1], int(rest[2]), float(rest[3]), int(rest[4]),
-                     float(rest[5]), rest[6])
+                     rest[5])
     else:
         raise SystemExit(f"python -m nhfleet.bench_floor: unknown role {role!r}")
     return 0
