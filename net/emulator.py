@@ -199,6 +199,8 @@ class Emulator:
         self.faults = load_faults(scenario)
         #: robots whose liveliness token went away: wall time it did (not yet declared lost)
         self.gone: dict[int, float] = {}
+        #: robots whose token went while this session had no router (not a restart)
+        self.unlinked_gone: set[int] = set()
         #: robots declared lost: their record in the statistics
         self.lost: dict[int, dict[str, Any]] = {}
         #: each robot's newest state, and each link's newest delivery bundled: what a
@@ -246,8 +248,10 @@ class Emulator:
                 self.alive.add(key)
                 parsed = parse_robot_key(self.rc.prefix, key)
                 if parsed is not None and parsed[0] not in self.lost:
-                    if self.gone.pop(parsed[0], None) is not None:
+                    if self.gone.pop(parsed[0], None) is not None \
+                            and parsed[0] not in self.unlinked_gone:
                         self._rejoin(parsed[0])  # back before the timeout: a restart
+                    self.unlinked_gone.discard(parsed[0])  # back with the router
             else:
                 self._vanished(key)
             return
@@ -275,7 +279,16 @@ class Emulator:
         if parsed and parsed[0] not in self.finished and parsed[0] not in self.lost \
                 and self.inits:
             self.gone.setdefault(parsed[0], time.time())
+            if not self._linked():  # the router went, not the robot: it comes back with it
+                self.unlinked_gone.add(parsed[0])
             self.status_note = f"robot {parsed[0]} vanished before its last sample"
+
+    def _linked(self) -> bool:
+        """This session has a router now (every token vanishes when the router does)."""
+        try:
+            return any(True for _ in self.session.info.routers_zid())
+        except Exception:  # a closing session: as good as unlinked
+            return False
 
     def _rejoin(self, j: int) -> None:
         """A restarted robot is back: its clock, its last state, its neighbours' samples."""
@@ -295,6 +308,12 @@ class Emulator:
     def _declare_lost(self) -> None:
         """Robots gone for ``lost_timeout_s``: the fleet goes on without them, by policy."""
         now = time.time()
+        if self.gone and not self._linked():
+            # no router (it died, --restart brings it back): the robots' tokens vanished with
+            # it; the clock of their loss starts once the link is back and they are not
+            self.unlinked_gone.update(self.gone)
+            self.gone = dict.fromkeys(self.gone, now)
+            return
         for j in [j for j, since in self.gone.items()
                   if now - since >= self.faults.lost_timeout_s]:
             del self.gone[j]

@@ -45,6 +45,7 @@ from nhfleet.net.config.runtime import DEFAULT_ROUTER_ENDPOINT
 __all__ = [
     "DEFAULT_ROUTER_ENDPOINT",
     "LEASE_MS",
+    "RECONNECT_RETRY",
     "zenoh_config",
     "check_config_file",
     "open_session",
@@ -64,6 +65,10 @@ __all__ = [
 
 #: Link lease of every fleet session, ms: a hung process is noticed within about this long.
 LEASE_MS = 2000
+#: How a client session retries its router once the link is lost (Zenoh's ``connect/retry``,
+#: ms): first after 100 ms, then at most every 500 ms, so that a restarted router is joined
+#: again within half a second of listening.
+RECONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}
 #: How long a fleet process keeps trying to open its session, wall s: as long as fleet
 #: processes wait for each other at start (``[runtime] start_timeout_s``' default).
 CONNECT_RETRY_S = 60.0
@@ -154,6 +159,11 @@ def zenoh_config(
         conf.insert_json5("scouting/multicast/enabled", "false")
     if mode == "peer":
         conf.insert_json5("scouting/gossip/enabled", "false")
+    if mode == "client":
+        # a router that dies and comes back (nhfleet run --restart) is reconnected to within
+        # a fraction of a second of its return; the session declares again its subscribers,
+        # queryables and liveliness tokens by itself
+        conf.insert_json5("connect/retry", json.dumps(RECONNECT_RETRY))
     if lease_ms is not None:
         conf.insert_json5("transport/link/tx/lease", json.dumps(int(lease_ms)))
         # keep-alives 4 per lease (Zenoh's ratio): a busy but live process is never dropped

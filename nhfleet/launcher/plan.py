@@ -79,8 +79,8 @@ class ProcessSpec:
     argv : tuple of str
         Its command line after the interpreter (``-m <module> ...``).
     resume_argv : tuple of str or None
-        The command line of its restart, carrying on the running fleet (``--resume``);
-        None if it has none.
+        The command line of its restart, carrying on the running fleet (``--resume``; the
+        router's own, on the same endpoints); None if it has none.
     """
 
     name: str
@@ -134,6 +134,8 @@ class RunPlan:
 
 
 def _spec(name: str, role: str, argv: list[str]) -> ProcessSpec:
+    if role == "router":  # it holds no state: started again on the same endpoints
+        return ProcessSpec(name, role, tuple(argv), tuple(argv))
     resume = (*argv, "--resume") if role in RESUMABLE_ROLES else None
     return ProcessSpec(name, role, tuple(argv), resume)
 

@@ -95,7 +95,13 @@ def final_lines(summary: dict[str, Any], out: Path, wall: float) -> tuple[list[s
         t_end = number(summary.get("t_end_s"), math.nan)
         lines.append(f"final spread (t = {t_end:g} s): " + ", ".join(
             f"{k} {number(v, math.nan):.2e}" for k, v in spread.items()))
-    return lines, rec.get("complete") is True
+    outages = rec.get("router_outages")
+    if isinstance(outages, list) and outages:
+        lines.append(f"router outages: {len(outages)}; "
+                     f"{rec.get('missing_outside_outages')} samples missing outside them"
+                     + (" (every gap is the router's)" if rec.get("gaps_explained") is True
+                        else ""))
+    return lines, rec.get("complete") is True or rec.get("gaps_explained") is True
 
 
 def late_warning(summary: dict[str, Any], time_scale: float) -> str | None:

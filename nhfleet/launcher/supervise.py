@@ -328,8 +328,9 @@ def watch(fleet: Fleet, plan: RunPlan, progress: Progress, display: Any, restart
     it, or, with ``restart`` (realtime), it is restarted and resumes from its last state. A
     recorder killed mid-run (not one that wrote its files: exit 0 or 3) is restarted and
     carries on from its journal; an emulator that dies once the fleet runs (realtime) is
-    restarted, the agents holding their neighbours' last values meanwhile. Any other death
-    (the router, the emulator without ``restart``) ends the run.
+    restarted, the agents holding their neighbours' last values meanwhile; so is the router,
+    on the same endpoints, and every client reconnects to it. Any other death (the router or
+    the emulator without ``restart``) ends the run.
     """
     lost_agents: set[str] = set()
     reported_bridges: set[str] = set()
@@ -359,13 +360,20 @@ def watch(fleet: Fleet, plan: RunPlan, progress: Progress, display: Any, restart
                 f"without it (see {fleet.logs / (name + '.log')})")
         _report_bridges(fleet, failed, reported_bridges, say)  # the fleet goes on
         bad = [(n, c) for n, c in failed if not n.startswith(("agent-", "bridge-"))]
-        if (restart and realtime and [n for n, _ in bad] == ["emulator"]
-                and number(progress.report.get("samples"), 0.0) > 0
-                and restarts.restart(plan.spec("emulator"), bad[0][1])):
-            continue
+        # realtime, a router or an emulator that dies once the fleet runs is restarted: the
+        # agents run on, holding their neighbours' last values meanwhile; every client
+        # reconnects to the router on its own (Zenoh's connect/retry) and declares again
+        # what it had declared
+        running = number(progress.report.get("samples"), 0.0) > 0
+        if (restart and realtime and bad
+                and all(n == "router" or (n == "emulator" and running) for n, _ in bad)):
+            if all([restarts.restart(plan.spec(n), c) for n, c in bad]):
+                continue
         if bad:
-            say(f"nhfleet run: {bad[0][0]} exited with code {bad[0][1]}; stopping "
-                f"(see {fleet.logs / (bad[0][0] + '.log')})")
+            hint = "" if restart or bad[0][0] != "router" else \
+                " (nhfleet run --restart starts it again on the same endpoint)"
+            say(f"nhfleet run: {bad[0][0]} exited with code {bad[0][1]}{hint}; stopping "
+                f"the fleet in order (see {fleet.logs / (bad[0][0] + '.log')})")
             break
 
 

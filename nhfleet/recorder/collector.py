@@ -16,6 +16,7 @@ methods); the process around it is :mod:`nhfleet.recorder.process`.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +39,12 @@ from nhfleet.net.wire import (
 from nhfleet.recorder.journal import Journal, Journaled
 from nhfleet.runfiles import SCHEMA_VERSION, last_complete_row, write_run, write_summary
 
-__all__ = ["Recording", "count_of", "publish_lag", "gap_ranges"]
+__all__ = ["Recording", "count_of", "publish_lag", "gap_ranges", "OUTAGE_MARGIN_S"]
+
+#: Wall seconds before and after an outage of the recorder's router link within which a
+#: missing sample counts as lost to it (the other processes' links go down with the router at
+#: once, and come back up to a retry period, 0.5 s, after the recorder's).
+OUTAGE_MARGIN_S = (0.5, 1.5)
 
 
 def count_of(value: Any) -> int:
@@ -148,6 +154,40 @@ class Recording(Journaled):
         self.bridges = BridgeRecord(rc.prefix, expected=bridged_robots(scenario))
         #: restarts of the recorder process, each resumed from the journal
         self.restarts: list[dict[str, Any]] = []
+        #: wall times the recorder had no router (it died; --restart brought it back)
+        self.outages: list[dict[str, float | None]] = []
+
+    def note_link(self, linked: bool, now: float) -> None:
+        """Whether the recorder's session has a router at wall time ``now``: an outage
+        starts when it has none, and ends when it has one again (:attr:`outages`)."""
+        open_ = bool(self.outages) and self.outages[-1]["to_wall"] is None
+        if not linked and not open_:
+            self.outages.append({"from_wall": now, "to_wall": None})
+        elif linked and open_:
+            self.outages[-1]["to_wall"] = now
+
+    def explained(self) -> tuple[list[dict[str, Any]], int]:
+        """The router outages with the samples each explains, and the missing samples none
+        does.
+
+        A sample is explained by an outage if its realtime schedule ``t0_wall + t / S`` falls
+        inside it, widened by :data:`OUTAGE_MARGIN_S` (the processes lose and regain their
+        own links a little apart from the recorder).
+        """
+        missing = ~self.received
+        if not self.outages or self.t0_wall is None or self.rc.clock != "realtime":
+            return [], int(missing.sum())
+        sched = self.t0_wall + np.arange(self.K + 1) * self.rc.period_s / self.rc.time_scale
+        covered = np.zeros(self.K + 1, dtype=bool)
+        out = []
+        for o in self.outages:
+            lo = float(o["from_wall"]) - OUTAGE_MARGIN_S[0]  # type: ignore[arg-type]
+            hi = (float(o["to_wall"]) if o["to_wall"] is not None else math.inf) \
+                + OUTAGE_MARGIN_S[1]
+            inside = (sched >= lo) & (sched <= hi)
+            covered |= inside
+            out.append({**o, "missing_samples": int(missing[inside].sum())})
+        return out, int(missing[~covered].sum())
 
     @property
     def malformed(self) -> int:
@@ -375,6 +415,12 @@ class Recording(Journaled):
             recording["journal_error"] = self.journal_error
         if self.restarts:
             recording["restarts"] = self.restarts
+        outages, unexplained = self.explained()
+        if outages:
+            recording["router_outages"] = outages
+            recording["missing_outside_outages"] = unexplained
+            recording["gaps_explained"] = bool(missing) and unexplained == 0 \
+                and bool(self.received[self.K].all())
         if self.recovered_from is not None:
             recording["recovered"] = True
             recording["recovered_from"] = str(self.recovered_from)

@@ -94,7 +94,17 @@ def record(scenario: Scenario, rc: RuntimeConfig, out_dir: str | Path, session: 
         journal.finish(complete, reason)
     print(f"recorder: wrote {out_dir} ({summary['recording']['samples_received']} of "
           f"{summary['recording']['samples_expected']} samples, {reason})", flush=True)
-    return 0 if complete else 3
+    # a gap the router's outage explains (nhfleet run --restart brought it back) is stated,
+    # not a failure: every other sample is in
+    return 0 if complete or summary["recording"].get("gaps_explained") else 3
+
+
+def _linked(session: zenoh.Session) -> bool:
+    """The session has a router now (a client's link goes with its router)."""
+    try:
+        return any(True for _ in session.info.routers_zid())
+    except Exception:  # a closing session: as good as unlinked
+        return False
 
 
 def _record_until_done(rec: Recording, keys: Keys, mail: Mailbox, session: zenoh.Session,
@@ -132,6 +142,7 @@ def _record_until_done(rec: Recording, keys: Keys, mail: Mailbox, session: zenoh
                 file(more.key, more.payload)
         if rec.journal is not None:
             rec.journal.tick()
+        rec.note_link(_linked(session), now)
         if now >= next_progress:
             report = rec.progress_report()
             status = Status(state=report.pop("state"), t=report.pop("t"), extra=report)

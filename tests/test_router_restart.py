@@ -1,0 +1,113 @@
+"""kill -9 of the router of a realtime fleet: with ``--restart`` the launcher starts it again
+on the same endpoint and every client reconnects (Zenoh's ``connect/retry``); without it the
+run ends in order, with the reason and a recoverable recording.
+
+Asserted on what the run wrote: exit code, ``summary.json`` (the outage the recorder saw,
+the samples it explains, the robots the emulator did not declare lost), ``trajectory.npz``
+(every sample outside the stated gap), and no process of the fleet left behind.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from runtime_helpers import (
+    NHFLEET,
+    REPO,
+    fleet_command,
+    free_port,
+    kill_all,
+    plain_client_config,
+    processes_with,
+    unique_prefix,
+    wait_for_port,
+    write_config,
+)
+from test_faults import _role_pid
+
+pytestmark = pytest.mark.fleet
+
+
+def _kill_router_mid_run(tmp_path: Path, *extra: str, duration: float = 10.0,
+                         after_samples: int = 150) -> tuple[int, str, Path, str, str]:
+    """Run realtime Case 1; kill -9 the router once robot 3 has published
+    ``after_samples``; return (exit code, output, run directory, prefix, endpoint)."""
+    cfg = write_config(tmp_path, "paper-case1-eq22", scenario={"duration_s": duration},
+                       faults={"on_robot_lost": "hold", "lost_timeout_s": 2.0})
+    port, prefix = free_port(), unique_prefix("router-kill")
+    out = tmp_path / "run"
+    proc = subprocess.Popen(fleet_command(cfg, out, port, prefix, "--clock", "realtime",
+                                          *extra),
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    seen, hit = [0], threading.Event()
+    try:
+        wait_for_port(port)
+        with zenoh.open(plain_client_config(port)) as session:
+            def count(_sample: zenoh.Sample) -> None:
+                seen[0] += 1
+                if seen[0] == after_samples:
+                    hit.set()
+
+            with session.declare_subscriber(f"{prefix}/robot/3/state", count):
+                assert hit.wait(120), "robot 3 never got that far"
+                os.kill(_role_pid(prefix, "router"), signal.SIGKILL)
+        output, _ = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        time.sleep(0.5)
+        left = processes_with(prefix) + processes_with(f"127.0.0.1:{port}")
+        kill_all(prefix, f"127.0.0.1:{port}")
+    assert not left, f"processes left behind: {left}"
+    return proc.returncode, output, out, prefix, f"tcp/127.0.0.1:{port}"
+
+
+def test_a_killed_router_is_restarted_and_the_run_completes(tmp_path: Path) -> None:
+    code, output, out, _, _ = _kill_router_mid_run(tmp_path, "--restart")
+    assert code == 0, output
+    assert "router exited with code -9; restarting it (1 of 3)" in output
+    s = json.loads((out / "summary.json").read_text())
+    rec = s["recording"]
+    (outage,) = rec["router_outages"]  # the gap the recording states
+    assert outage["to_wall"] > outage["from_wall"]  # the router came back
+    assert rec["missing_outside_outages"] == 0 and rec["gaps_explained"] is True, rec
+    assert outage["missing_samples"] == rec["missing_samples"]
+    # the robots were not declared lost for the router's death: they ran on, and the
+    # emulator carried them again once they had reconnected
+    assert s["network"]["lost_robots"] == [] and s["network"]["final"] is True
+    traj = np.load(out / "trajectory.npz")
+    received = traj["received"]
+    assert received[-1].all() and received[: 100].all()
+    for robot, gaps in rec["gaps"].items():
+        assert len(gaps) <= 1, (robot, gaps)  # one hole, the outage's
+    assert np.all(np.isfinite(traj["z"][-1]))
+    # the fleet still converges after it
+    assert np.ptp(traj["z"][-1], axis=0).max() < np.ptp(traj["z"][0], axis=0).max()
+
+
+def test_without_restart_the_run_ends_in_order_with_the_reason(tmp_path: Path) -> None:
+    code, output, out, _, _ = _kill_router_mid_run(tmp_path, duration=30.0)
+    assert code == 1, output
+    assert "router exited with code -9" in output and "--restart" in output
+    s = json.loads((out / "summary.json").read_text())
+    rec = s["recording"]
+    assert rec["complete"] is False and rec["gaps_explained"] is False
+    (outage,) = rec["router_outages"]
+    assert outage["to_wall"] is None  # it never came back
+    assert np.load(out / "trajectory.npz")["received"][:100].all()  # written up to then
+    # and the journal rebuilds the same run directory
+    again = subprocess.run([*NHFLEET, "recover", str(out), "--out", str(tmp_path / "again")],
+                           cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0, again.stderr
+    assert np.array_equal(np.load(tmp_path / "again" / "trajectory.npz")["received"],
+                          np.load(out / "trajectory.npz")["received"])
