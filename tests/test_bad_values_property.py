@@ -70,7 +70,7 @@ FIELDS: dict[tuple[str, str], str] = {
     ("bridge", "max_yaw_rate_rad_s"): "positive", ("bridge", "stale_after_s"): "stale",
     ("bridge", "ready_timeout_s"): "positive", ("bridge", "geofence_circle_m"): "circle",
     ("bridge", "geofence_polygon_m"): "matrix", ("bridge", "geofence_margin_m"): "nonneg",
-    ("bridge", "geofence_lookahead_s"): "nonneg", ("bridge", "lookahead_s"): "positive",
+    ("bridge", "geofence_lookahead_s"): "nonneg", ("bridge", "lookahead_s"): "lookahead",
     ("bridge", "lead_s"): "nonneg",
 }
 
@@ -106,6 +106,9 @@ def bad_values(kind: str) -> st.SearchStrategy[Any]:
     if kind == "rate":
         return st.one_of(_not_number, _non_finite, negative, st.just(0),
                          st.floats(min_value=50.001, max_value=1e9))
+    if kind == "lookahead":
+        return st.one_of(_not_number, _non_finite, negative, st.just(0),
+                         st.floats(min_value=5.001, max_value=1e9))
     if kind == "stale":
         return st.one_of(_not_number, _non_finite, negative, st.just(0),
                          st.floats(min_value=0.5001, max_value=1e9))
