@@ -34,8 +34,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 import math
+import os
+import pickle
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -139,7 +142,8 @@ class Agent:
     """The agent process of robot ``robot``; :meth:`run` is its main loop."""
 
     def __init__(self, scenario: Scenario, rc: RuntimeConfig, robot: int,
-                 session: zenoh.Session, stop: StopFlag, resume: bool = False) -> None:
+                 session: zenoh.Session, stop: StopFlag, resume: bool = False,
+                 checkpoint: str | None = None) -> None:
         n = scenario.n
         if not 1 <= robot <= n:
             raise ConfigError(f"--robot must be a robot number 1..{n}, got {robot}")
@@ -192,6 +196,10 @@ class Agent:
         self._saturated_last = False
         #: measured poses of a bridged vehicle (``--feedback``), None: simulated only
         self.feedback: PoseFeedback | None = None
+        #: lockstep, on_robot_lost = "wait": the file this agent's state is checkpointed in
+        #: at every round (and a restart resumes from), None: no checkpoint
+        self.checkpoint = None if checkpoint is None else \
+            Path(checkpoint) / f"robot-{robot}.ckpt"
 
     # ---------------------------------------------------------------- feedback
     def _feedback_subscription(self) -> contextlib.AbstractContextManager[Any]:
@@ -242,6 +250,9 @@ class Agent:
                 self.malformed(f"{key}: {got}")
                 return
             bundle, deliveries = got
+            if bundle.tick and self.resume and self.rc.clock == "lockstep" \
+                    and bundle.t <= self.gate.t + TIME_EPS:
+                return  # the emulator's last grant again, taken before the checkpoint
             # checked whole before any of it is taken: a half-applied bundle (its grant
             # above all) would let the agent integrate without what it should have brought
             links = self.core.links
@@ -425,6 +436,39 @@ class Agent:
         self.core.resume(self.resumed.q, k)
         self.gate.t = -math.inf  # bundles of the periods gone by no longer clock it
 
+    def _save_checkpoint(self, states: bytes) -> None:
+        """Lockstep, "wait": the state after a round and that round's ``states`` message,
+        in one file replaced atomically before the message goes out (a process killed at
+        any point leaves the previous round's or this one's, whole). Not synced to disk:
+        it must survive the process, not the machine."""
+        assert self.checkpoint is not None
+        blob = pickle.dumps({"core": self.core.snapshot(), "grant": self.gate.t,
+                             "states": states}, protocol=pickle.HIGHEST_PROTOCOL)
+        tmp = self.checkpoint.with_suffix(".tmp")
+        tmp.write_bytes(blob)
+        os.replace(tmp, self.checkpoint)
+
+    def _rejoin_checkpoint(self) -> bytes:
+        """A restarted lockstep agent ("wait"): the emulator's ``go``, then the state of
+        the checkpoint; returns the ``states`` message of that round, to put again (the
+        emulator and the recorder ignore what they already have).
+
+        The checkpoint is taken before any message is handled: the grant the emulator puts
+        again may come with the ``go``, and must land in the restored links."""
+        if self.checkpoint is None or not self.checkpoint.is_file():
+            raise _MismatchError(f"robot {self.robot}: no checkpoint to resume from "
+                                 f"({self.checkpoint or 'no --checkpoint given'}): a lockstep "
+                                 "agent resumes only under [faults] on_robot_lost = \"wait\", "
+                                 "after its first round")
+        saved = pickle.loads(self.checkpoint.read_bytes())
+        self.core.restore(saved["core"])
+        self.gate.grant(float(saved["grant"]))
+        self._wait(lambda: self.go is not None, self.rc.start_timeout_s,
+                   "go from the emulator")
+        assert self.go is not None
+        self._check_go(self.go)
+        return bytes(saved["states"])
+
     def _join(self) -> None:
         """The start of a run: ``start``, our ``init``, ``go``, every neighbour's history."""
         core, t_out = self.core, self.rc.start_timeout_s
@@ -443,10 +487,10 @@ class Agent:
         code = 0
         core = self.core
         try:
-            if self.resume:
-                if self.rc.clock != "realtime":
-                    raise _MismatchError(f"robot {self.robot}: --resume needs the realtime "
-                                         "clock (a lockstep fleet cannot wait for a restart)")
+            again = None
+            if self.resume and self.rc.clock == "lockstep":
+                again = self._rejoin_checkpoint()
+            elif self.resume:
                 self._rejoin()
             else:
                 self._join()
@@ -454,7 +498,7 @@ class Agent:
             resumed = f" (resumed at t = {core.t:.2f} s)" if self.resume else ""
             self._status("running", detail=resumed.strip(" ()"))
             self.running = True
-            self._run_periods()
+            self._run_periods(again)
             self.running = False
             self._status("done", detail=f"{self.K} periods{resumed}")
             try:  # hold the session (and the last puts) until the emulator ends the run
@@ -492,19 +536,22 @@ class Agent:
         late = time.time() - float(self.go.t0_wall) - t_k / self.rc.time_scale
         return late * self.rc.time_scale >= BUNDLE_WAIT_PERIODS * self.rc.period_s
 
-    def _run_periods(self) -> None:
+    def _run_periods(self, again: bytes | None = None) -> None:
         """Sample ``k``, then on each bundle the periods it opens, until sample ``K``.
 
         Lockstep: the samples of one grant (a round) go out in one ``states``; realtime:
         each as a ``state`` as soon as its period is integrated (a bridge drives by them).
+        ``again``: a restarted lockstep agent's last ``states``, put again first.
         """
         core = self.core
         lockstep = self.rc.clock == "lockstep"
-        first = self._sample(final=core.k == self.K)
-        if lockstep:
-            self.state_pub.put(States(robot=self.robot, s=[first.fields_map()]).to_wire())
+        if again is not None:
+            self.state_pub.put(again)
+        elif lockstep:
+            first = self._sample(final=core.k == self.K)
+            self._put_states([first.fields_map()])
         else:
-            self.state_pub.put(first.to_wire())
+            self.state_pub.put(self._sample(final=core.k == self.K).to_wire())
         while core.k < self.K:
             if self.stop.is_set() or self.stopped_by is not None:
                 raise StopRequested(self.stop.reason or str(self.stopped_by))
@@ -545,7 +592,14 @@ class Agent:
             else:
                 self.state_pub.put(sample.to_wire())
         if batch:
-            self.state_pub.put(States(robot=self.robot, s=batch).to_wire())
+            self._put_states(batch)
+
+    def _put_states(self, batch: list[dict[str, Any]]) -> None:
+        """Put one round's ``states`` (checkpointed first under "wait")."""
+        payload = States(robot=self.robot, s=batch).to_wire()
+        if self.checkpoint is not None:
+            self._save_checkpoint(payload)
+        self.state_pub.put(payload)
 
 def _memory_mb() -> tuple[float, float]:
     """This process's proportional and resident memory (PSS, RSS), MB (Linux; else -1).
@@ -571,8 +625,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", type=flags.integer(1), required=True,
                         help="robot number, 1..N")
     parser.add_argument("--resume", action="store_true",
-                        help="a restarted robot (realtime): continue from the last state the "
-                        "emulator has of it")
+                        help="a restarted robot: realtime, continue from the last state the "
+                        "emulator has of it; lockstep, from --checkpoint")
+    parser.add_argument("--checkpoint", default=None, metavar="DIR",
+                        help="lockstep, [faults] on_robot_lost = \"wait\": checkpoint the "
+                        "agent's whole state at every round in DIR/robot-<I>.ckpt; with "
+                        "--resume, continue from it (nhfleet run passes <out>/checkpoints)")
     parser.add_argument("--feedback", nargs="?", const="pose", default=None,
                         choices=("pose", "position"),
                         help="realtime: use the measured pose of this robot's vehicle "
@@ -600,7 +658,11 @@ def run(args: argparse.Namespace, scenario: Scenario | None = None) -> int:
         raise ConfigError("--feedback needs --clock realtime: a measured pose belongs to the "
                           "wall clock")
     with open_session(rc.connect, rc.zenoh_config) as session:
-        agent = Agent(scenario, rc, args.robot, session, stop, resume=args.resume)
+        checkpoint = getattr(args, "checkpoint", None)
+        if checkpoint is not None and rc.clock == "lockstep":
+            Path(checkpoint).mkdir(parents=True, exist_ok=True)
+        agent = Agent(scenario, rc, args.robot, session, stop, resume=args.resume,
+                      checkpoint=checkpoint if rc.clock == "lockstep" else None)
         if feedback:
             agent.feedback = PoseFeedback(feedback)
         return agent.run()

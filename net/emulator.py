@@ -208,6 +208,13 @@ class Emulator:
         self.last_state: dict[int, State] = {}
         self.last_put: dict[tuple[int, int], dict[str, Any]] = {}
         self.rejoins: list[dict[str, Any]] = []
+        #: lockstep: each robot's last grant bundle, put again to a robot restarted under
+        #: on_robot_lost = "wait" (it may have died before taking it)
+        self.last_grant: dict[int, bytes] = {}
+        #: robots restarted under "wait": their round put again is no malformed repeat
+        self.waited: set[int] = set()
+        #: "wait": a robot did not come back in time and the run was stopped
+        self.waited_out = False
         self.alive: set[str] = set()
         self.t0_wall = 0.0
         self._tie = itertools.count()
@@ -292,6 +299,9 @@ class Emulator:
 
     def _rejoin(self, j: int) -> None:
         """A restarted robot is back: its clock, its last state, its neighbours' samples."""
+        if self.rc.clock == "lockstep" and self.faults.on_robot_lost == "wait":
+            self._rejoin_waited(j)
+            return
         last = self.last_state.get(j)
         if self.rc.clock != "realtime" or last is None or self.t0_wall == 0.0:
             return
@@ -305,8 +315,27 @@ class Emulator:
         self.status_note = f"robot {j} restarted: resumes from t = {last.t} s"
         print(f"emulator: {self.status_note}", file=sys.stderr, flush=True)
 
+    def _rejoin_waited(self, j: int) -> None:
+        """Lockstep, "wait": a restarted robot is back. It resumes from its own checkpoint
+        (its state after its last round, which it puts again); it gets its ``go`` and its
+        last grant again (taken already if it died after it: then it ignores it). Nothing
+        else: the clock waited for it, so no delivery of the run was missed."""
+        self.waited.add(j)
+        self._clock(j, Go(robot=j, clock=self.rc.clock, t0_wall=self.t0_wall,
+                          time_scale=self.rc.time_scale, steps=self.K, period=self.h))
+        if j in self.last_grant:
+            self.inbox_pub[j].put(self.last_grant[j])
+        t = self.latest_t[j] if math.isfinite(self.latest_t[j]) else None
+        self.rejoins.append({"robot": j, "seq": self.last_seq[j], "t_s": t,
+                             "wall": time.time(), "from": "checkpoint"})
+        self.status_note = f"robot {j} restarted: resumes from its checkpoint (t = {t} s)"
+        print(f"emulator: {self.status_note}", file=sys.stderr, flush=True)
+
     def _declare_lost(self) -> None:
-        """Robots gone for ``lost_timeout_s``: the fleet goes on without them, by policy."""
+        """Robots gone for ``lost_timeout_s``: the fleet goes on without them, by policy.
+
+        "wait" (lockstep): no loss is declared; a robot gone that long stops the run in
+        order (going on without it could not be the undisturbed run)."""
         now = time.time()
         if self.gone and not self._linked():
             # no router (it died, --restart brings it back): the robots' tokens vanished with
@@ -318,6 +347,16 @@ class Emulator:
                   if now - since >= self.faults.lost_timeout_s]:
             del self.gone[j]
             policy = self.faults.on_robot_lost
+            if policy == "wait":
+                self.status_note = (f"robot {j} did not come back within [faults] "
+                                    f"lost_timeout_s = {self.faults.lost_timeout_s:g} s "
+                                    "(on_robot_lost = \"wait\"): stopping the run; run with "
+                                    "--restart, or raise lost_timeout_s above its restart time")
+                print(f"emulator: {self.status_note}", file=sys.stderr, flush=True)
+                # a stop in order: the recorder writes the run with this reason
+                self.waited_out = True
+                self.stop.set(self.status_note)
+                return
             # the policy applies from the first period no robot can have started yet:
             # lockstep, after the last grant; realtime, after the wall clock's period
             if self.rc.clock == "lockstep":
@@ -341,7 +380,10 @@ class Emulator:
 
     def _bundle(self, i: int, t: float, tick: bool, items: list[dict[str, Any]]) -> None:
         """Put one bundle on robot ``i``'s inbox."""
-        self.inbox_pub[i].put(Bundle(robot=i, t=t, tick=tick, d=items).to_wire())
+        payload = Bundle(robot=i, t=t, tick=tick, d=items).to_wire()
+        if tick and self.rc.clock == "lockstep":
+            self.last_grant[i] = payload
+        self.inbox_pub[i].put(payload)
 
     def _on_init(self, msg: Init) -> None:
         j = msg.robot
@@ -377,6 +419,8 @@ class Emulator:
                 est = msg.tw - (t - self.h + wait) / self.rc.time_scale
                 self.t0_wall = est if self.t0_wall == 0.0 else min(self.t0_wall, est)
         if seq <= self.last_seq[j]:
+            if j in self.waited:
+                return  # a restarted robot's last round again: the emulator has it
             self.malformed(f"robot {j}: repeated or old seq {seq}")
             return
         if seq != self.last_seq[j] + 1:
@@ -662,7 +706,7 @@ class Emulator:
             else:
                 self._lockstep_loop()
             complete = len(self.finished) == self.n
-            if not complete and not self.lost:
+            if not complete and not self.lost and not self.waited_out:
                 code = 1 if self.status_note else 0
         except StopRequested:
             complete = False

@@ -104,6 +104,24 @@ def test_faults_table_is_validated(tmp_path) -> None:
     assert load_faults(plain).on_robot_lost == "hold"
 
 
+def test_wait_needs_the_lockstep_clock(tmp_path) -> None:
+    """on_robot_lost = "wait" holds the lockstep clock: refused up front on realtime."""
+    from nhfleet.agents.errors import ConfigError
+    from nhfleet.net.config.preflight import check_run
+    from nhfleet.net.config.runtime import load_runtime
+
+    for clock in ("lockstep", "realtime"):
+        sc = load_scenario(write_config(tmp_path, "paper-case1-eq22", clock,
+                                        faults={"on_robot_lost": "wait"},
+                                        runtime={"clock": clock}))
+        assert load_faults(sc).on_robot_lost == "wait"
+        if clock == "lockstep":
+            check_run(sc, load_runtime(sc))
+        else:
+            with pytest.raises(ConfigError, match=r"\[faults\] on_robot_lost: \"wait\""):
+                check_run(sc, load_runtime(sc))
+
+
 @pytest.mark.fleet
 def test_kill_9_of_an_agent_in_lockstep_the_others_go_on_to_the_end(tmp_path) -> None:
     summary, _, traj = _run_and_hit(tmp_path, "drop", "lockstep", 20.0, signal.SIGKILL, 300)

@@ -7,7 +7,12 @@ Layout (every field optional)::
                              #   horizon, listed as stale), as a broken link would;
                              # "drop": its links are removed, a switching topology: each
                              #   receiver's in-degree d_i and neighbour sum S_i run over the
-                             #   links that remain, from the next period on
+                             #   links that remain, from the next period on;
+                             # "wait" (lockstep only): no loss is declared; the clock waits
+                             #   while `nhfleet run --restart` brings the robot back from its
+                             #   checkpoint (written at every round), and the run equals the
+                             #   undisturbed one bit for bit; gone past lost_timeout_s, the
+                             #   run stops in order (it can no longer be exact)
     lost_timeout_s = 2.0     # how long the emulator waits for a robot whose liveliness token
                              # went away (a crash, or a hang past the 2 s link lease) before
                              # it declares it lost; in lockstep the clock waits that long,
@@ -26,10 +31,12 @@ from typing import Any
 from nhfleet.net.config.fields import Table
 from nhfleet.net.config.scenario import Scenario
 
-__all__ = ["POLICIES", "FAULT_KEYS", "FaultsConfig", "load_faults"]
+__all__ = ["POLICIES", "FAULT_KEYS", "CHECKPOINT_DIR", "FaultsConfig", "load_faults"]
 
 #: What neighbours do when a robot is lost.
-POLICIES: tuple[str, str] = ("hold", "drop")
+POLICIES: tuple[str, ...] = ("hold", "drop", "wait")
+#: The folder of the run directory where lockstep agents checkpoint under "wait".
+CHECKPOINT_DIR = "checkpoints"
 #: The fields of ``[faults]``.
 FAULT_KEYS = {"on_robot_lost", "lost_timeout_s"}
 

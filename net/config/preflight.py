@@ -103,6 +103,11 @@ def check_run(scenario: Scenario, rc: Any, *, duration_flag: bool = False,
     """
     source = scenario.source or scenario.name
     faults = load_faults(scenario)
+    if faults.on_robot_lost == "wait" and rc.clock != "lockstep":
+        raise config_error(source, "[faults] on_robot_lost",
+                           '"wait" holds the lockstep clock while a robot restarts: run '
+                           'with --clock lockstep, or use "hold" or "drop" (realtime '
+                           "restarts resume on the wall clock whatever the policy)")
     bridges = load_bridges(scenario)
     _bridge_files(bridges, source)
     duration, period = scenario.duration, float(rc.period_s)

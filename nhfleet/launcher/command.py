@@ -33,6 +33,7 @@ from nhfleet.launcher.supervise import (
     watch_part,
 )
 from nhfleet.net.config import flags
+from nhfleet.net.config.faults import load_faults
 from nhfleet.net.config.runtime import (
     DEFAULT_ROUTER_ENDPOINT,
     RuntimeConfig,
@@ -126,10 +127,10 @@ def run(args: argparse.Namespace) -> int:
     if getattr(args, "only", None) or getattr(args, "robots", None):
         return run_split(args)  # part of a fleet on this host
     scenario, rc = resolve_run(args)
-    if args.restart and rc.clock != "realtime":
-        raise ConfigError("--restart needs --clock realtime: a restarted robot continues on "
-                          "the fleet's wall clock (a lockstep fleet goes on without a lost "
-                          "robot, per [faults] on_robot_lost)")
+    if args.restart and rc.clock != "realtime" and load_faults(scenario).on_robot_lost != "wait":
+        raise ConfigError("--restart needs --clock realtime, or [faults] on_robot_lost = "
+                          "\"wait\" on the lockstep clock (a lockstep fleet otherwise goes "
+                          "on without a lost robot, per [faults] on_robot_lost)")
     warn_unproven(scenario, "nhfleet run")
     plan = plan_run(args, scenario, rc)
     out = plan.out

@@ -162,6 +162,7 @@ def plan_run(args: argparse.Namespace, scenario: Scenario, rc: RuntimeConfig) ->
         A bad ``--only`` / ``--robots``, or ``[[bridge]]`` tables on the lockstep clock.
     """
     from nhfleet.net.config.bridge import load_bridges
+    from nhfleet.net.config.faults import CHECKPOINT_DIR, load_faults
 
     only, robots_text = getattr(args, "only", None), getattr(args, "robots", None)
     split = bool(only or robots_text)
@@ -206,9 +207,14 @@ def plan_run(args: argparse.Namespace, scenario: Scenario, rc: RuntimeConfig) ->
             "-m", FLEET["recorder"].module, *common, "--out", str(Path(args.out)),
             *(["--identity", "recorder"] if secured else [])]))
     if "agents" in roles:
+        # on_robot_lost = "wait": each agent checkpoints its state at every round in the
+        # run directory, where its restart (--resume) takes it back from
+        ckpt = ["--checkpoint", str(Path(args.out) / CHECKPOINT_DIR)] \
+            if rc.clock == "lockstep" and load_faults(scenario).on_robot_lost == "wait" else []
         for i in robots:
             procs.append(_spec(f"agent-{i}", "agent",
-                               ["-m", FLEET["agent"].module, *common, "--robot", str(i)]))
+                               ["-m", FLEET["agent"].module, *common, "--robot", str(i),
+                                *ckpt]))
         bridges = load_bridges(scenario)
         if bridges and rc.clock != "realtime":
             raise ConfigError("[[bridge]] tables drive vehicles on the wall clock: run with "

@@ -1,0 +1,133 @@
+"""Lockstep restart that is exact: ``[faults] on_robot_lost = "wait"`` and ``--restart``.
+
+kill -9 of one lockstep agent mid-run: the clock waits (no loss declared), the launcher
+restarts the agent, it resumes from its checkpoint of its last round, and the recording
+equals the undisturbed run's bit for bit (issue 18), for Case 1 and Case 2 (tau = 0.5 s).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import threading
+
+import numpy as np
+import pytest
+import zenoh
+from runtime_helpers import (
+    REPO,
+    fleet_command,
+    free_port,
+    kill_all,
+    plain_client_config,
+    processes_with,
+    run_fleet,
+    unique_prefix,
+    wait_for_port,
+    write_config,
+)
+
+pytestmark = pytest.mark.fleet
+
+ARRAYS = ("t", "z", "q", "u", "nu", "received")
+
+
+def _agent_pid(prefix: str, robot: int) -> int:
+    for pid in processes_with(prefix):
+        try:
+            cmd = open(f"/proc/{pid}/cmdline").read().replace("\0", " ")
+        except OSError:
+            continue
+        if f"--robot {robot} " in cmd + " " or f"agent {robot} " in cmd:
+            return pid
+    raise LookupError(f"no agent {robot} running under {prefix}")
+
+
+def _killed_run(cfg, out, robot: int, after: int) -> tuple[subprocess.CompletedProcess, str]:
+    """``nhfleet run --restart`` of ``cfg``; kill -9 of ``robot``'s agent once it has put
+    ``after`` messages on its state key."""
+    port, prefix = free_port(), unique_prefix("restart-wait")
+    proc = subprocess.Popen(fleet_command(cfg, out, port, prefix, "--restart", "--quiet"),
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    seen, killed = [0], threading.Event()
+    try:
+        wait_for_port(port)
+        with zenoh.open(plain_client_config(port)) as session:
+            def count(_sample: zenoh.Sample) -> None:
+                seen[0] += 1
+                if seen[0] == after:  # at once: the fleet is not waiting for the test
+                    os.kill(_agent_pid(prefix, robot), signal.SIGKILL)
+                    killed.set()
+
+            with session.declare_subscriber(f"{prefix}/robot/{robot}/state", count):
+                assert killed.wait(120), f"robot {robot} never got that far"
+            output, _ = proc.communicate(timeout=180)
+        left = processes_with(prefix)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        kill_all(prefix, f"127.0.0.1:{port}")
+    assert left == [], f"processes left behind: {left}"
+    return subprocess.CompletedProcess(proc.args, proc.returncode, output, ""), prefix
+
+
+@pytest.mark.parametrize("name,duration,robot,after", [
+    ("paper-case1-eq22", 3.0, 3, 40),
+    ("paper-case2-eq31-tau0.5", 4.0, 2, 4),
+])
+def test_kill_9_with_wait_equals_the_undisturbed_run(tmp_path, name: str, duration: float,
+                                                     robot: int, after: int) -> None:
+    cfg = write_config(tmp_path, name, scenario={"duration_s": duration},
+                       runtime={"clock": "lockstep"},
+                       faults={"on_robot_lost": "wait", "lost_timeout_s": 30.0})
+    plain = run_fleet(cfg, tmp_path / "plain", "--quiet", tag="restart-plain")
+    assert plain.returncode == 0, plain.stdout + plain.stderr
+    done, _ = _killed_run(cfg, tmp_path / "killed", robot, after)
+    assert done.returncode == 0, done.stdout
+    s = json.loads((tmp_path / "killed" / "summary.json").read_text())
+    assert s["network"]["lost_robots"] == []
+    restarts = s["network"]["restarts"]
+    assert [r["robot"] for r in restarts] == [robot]
+    assert restarts[0]["from"] == "checkpoint"
+    a = np.load(tmp_path / "plain" / "trajectory.npz")
+    b = np.load(tmp_path / "killed" / "trajectory.npz")
+    assert b["received"].all(), "every sample of every robot recorded"
+    for key in ARRAYS:
+        assert np.array_equal(a[key], b[key]), f"{key} differs from the undisturbed run"
+
+
+def test_wait_without_restart_stops_in_order(tmp_path) -> None:
+    """No --restart: the clock waits lost_timeout_s, then the run stops with the reason
+    (going on without the robot could not be the undisturbed run); nothing left behind."""
+    cfg = write_config(tmp_path, "paper-case1-eq22", scenario={"duration_s": 3.0},
+                       runtime={"clock": "lockstep"},
+                       faults={"on_robot_lost": "wait", "lost_timeout_s": 1.0})
+    port, prefix = free_port(), unique_prefix("wait-norestart")
+    out = tmp_path / "run"
+    proc = subprocess.Popen(fleet_command(cfg, out, port, prefix, "--quiet"), cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    seen, killed = [0], threading.Event()
+    try:
+        wait_for_port(port)
+        with zenoh.open(plain_client_config(port)) as session:
+            def count(_sample: zenoh.Sample) -> None:
+                seen[0] += 1
+                if seen[0] == 20:
+                    os.kill(_agent_pid(prefix, 3), signal.SIGKILL)
+                    killed.set()
+
+            with session.declare_subscriber(f"{prefix}/robot/3/state", count):
+                assert killed.wait(120)
+            output, _ = proc.communicate(timeout=180)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        kill_all(prefix, f"127.0.0.1:{port}")
+    assert proc.returncode == 1, output
+    s = json.loads((out / "summary.json").read_text())
+    assert "emulator ended the run" in s["recording"]["reason"]
+    assert "did not come back within [faults] lost_timeout_s" in s["network"]["note"]
+    assert s["network"]["lost_robots"] == []
