@@ -71,7 +71,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"realtime: restart a robot process that dies (up to "
                         f"{MAX_RESTARTS} times each); it resumes from its last state. The "
                         "emulator and the recorder are restarted too and carry on the "
-                        "running fleet (the recorder from its journal)")
+                        "running fleet (the recorder from its journal). Lockstep: only "
+                        "with [faults] on_robot_lost = \"wait\"; a robot resumes from its "
+                        "checkpoint, the run bit for bit the undisturbed one")
     parser.add_argument("--spawn-agents", action="store_true",
                         help="start each agent as a fresh interpreter instead of forking it "
                         "from one preloaded parent (the default: a fraction of the start-up "
