@@ -39,6 +39,7 @@ publishes its final ``netstats`` and sends ``stop``.
 from __future__ import annotations
 
 import argparse
+import collections
 import heapq
 import itertools
 import math
@@ -85,6 +86,11 @@ __all__ = ["LinkStats", "LinkModel", "Emulator", "add_arguments", "run", "main"]
 
 #: Realtime: no incoming sample is handled when a bundle is due within this, s.
 _EARLY_S = 0.001
+#: Wall seconds of each robot's states the emulator keeps for a restarted recorder (realtime;
+#: the recorder is restarted within a second or two of its death).
+RECENT_S = 10.0
+#: At most this many state payloads kept in all (a large fleet keeps fewer seconds each).
+RECENT_TOTAL = 200_000
 #: Realtime: the loop sleeps in steps of at most this close to a due time, s.
 _POLL_S = 0.0002
 #: A pending delivery: (td, tie, sender, configured-delay error, the delivery's map).
@@ -201,6 +207,13 @@ class Emulator:
         self.gone: dict[int, float] = {}
         #: robots whose token went while this session had no router (not a restart)
         self.unlinked_gone: set[int] = set()
+        #: realtime, each robot's last state payloads (about RECENT_S of wall time): what a
+        #: restarted recorder missed while it was down, sent again on its query
+        self.recent: list[collections.deque[bytes]] | None = None
+        if rc.clock == "realtime":
+            keep = min(math.ceil(RECENT_S * rc.time_scale / rc.period_s),
+                       max(16, RECENT_TOTAL // scenario.n))
+            self.recent = [collections.deque(maxlen=keep) for _ in range(scenario.n)]
         #: robots declared lost: their record in the statistics
         self.lost: dict[int, dict[str, Any]] = {}
         #: each robot's newest state, and each link's newest delivery bundled: what a
@@ -274,6 +287,8 @@ class Emulator:
         if isinstance(samples, WireError):
             self.malformed(f"{key}: {samples}")
             return
+        if self.recent is not None:  # what a restarted recorder asks for again
+            self.recent[robot - 1].append(bytes(mail.payload))
         self.messages_in += 1
         self._on_samples(samples, mail.arrival)
 
@@ -624,6 +639,18 @@ class Emulator:
                        extra={k: v for k, v in stats.items() if k != "final"})
         self.session.put(self.keys.emulator_stats, msg.to_wire(), **put_options())
 
+    def _answer_states(self, query: zenoh.Query) -> None:
+        """Reply to a restarted recorder with every state payload kept (:attr:`recent`),
+        each on ``emulator/states/<i>`` (the recorder files them as heard on the robot's
+        state key; what it has already is a duplicate it drops)."""
+        try:
+            for i, kept in enumerate(self.recent or ()):
+                key = self.keys.emulator_states(i + 1)
+                for payload in list(kept):  # a copy: the main thread appends meanwhile
+                    query.reply(key, payload)
+        except Exception as exc:  # a recorder that went away meanwhile: no reason to fail
+            self.malformed(f"{self.keys.emulator_states()}: answering failed: {exc}")
+
     # ---------------------------------------------------------------- main loop
     def run(self) -> int:
         """Start the fleet, carry its messages until the last sample or a stop, then stop it."""
@@ -638,6 +665,7 @@ class Emulator:
             # the fleet's emergency stop outlives its put here too: a bridge started later
             # learns of it even when no other bridge ran to hold it
             EstopHolder(self.session, ks, self._estop_changed),
+            self.session.declare_queryable(ks.emulator_states(), self._answer_states),
         ):
             code = self._run()
             time.sleep(0.2)  # let the last puts leave before the session closes

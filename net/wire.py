@@ -508,6 +508,12 @@ class Keys:
     def emulator_alive(self) -> str:
         return f"{self.prefix}/emulator/alive"
 
+    def emulator_states(self, robot: int | str = "*") -> str:
+        """The emulator's queryable of the robots' recent state payloads (realtime): a
+        restarted recorder asks ``emulator/states/*``, one reply per payload, on
+        ``emulator/states/<i>``."""
+        return f"{self.prefix}/emulator/states/{robot}"
+
     @property
     def recorder_status(self) -> str:
         return f"{self.prefix}/recorder/status"

@@ -93,9 +93,12 @@ def access_control(prefix: str, robots: int) -> dict[str, Any]:
     * ``emulator``: put ``P/robot/*/inbox``, ``P/robot/*/clock`` and ``P/emulator/*``;
       subscribe to and receive ``P/robot/*/state``, ``P/control/stop`` and
       ``P/control/estop``; hold ``P/emulator/alive``; watch the tokens ``P/robot/*/alive``
-      and ``P/recorder/alive``; ask and answer for the estop latch, as the bridges do.
+      and ``P/recorder/alive``; ask and answer for the estop latch, as the bridges do;
+      answer a restarted recorder's query for the robots' recent states
+      (``P/emulator/states/*``: queryable and reply).
     * ``recorder``: put ``P/recorder/*``; subscribe to and receive ``P/**``; hold
-      ``P/recorder/alive``.
+      ``P/recorder/alive``; ask and answer for the estop latch, as the bridges do; ask
+      the emulator for the states it missed while restarting (query ``P/emulator/states/*``).
     * ``launcher``, ``operator``: subscribe to and receive ``P/**``; put ``P/control/stop``
       (the operator also ``P/control/estop``, and may query it: who holds the latch); query
       and watch the liveliness tokens of ``P/**`` (the launcher asks before a run whether a
@@ -105,7 +108,8 @@ def access_control(prefix: str, robots: int) -> dict[str, Any]:
       nothing, so without it no put would leave its session. It carries no payload.
 
     Nothing else, in particular nothing outside ``P``, and no query or queryable but the
-    bridges', the emulator's and the operator's (a query only) on ``P/control/estop``.
+    bridges', the emulator's, the recorder's and the operator's (a query only) on
+    ``P/control/estop``, and the emulator's recent states for the recorder.
 
     Parameters
     ----------
@@ -159,6 +163,7 @@ def access_control(prefix: str, robots: int) -> dict[str, Any]:
             *latch,
         ])
     heard = [f"{p}/robot/*/state", f"{p}/control/stop", estop]
+    states = [f"{p}/emulator/states/*"]  # a restarted recorder asks for what it missed
     watched = [f"{p}/robot/*/alive", f"{p}/recorder/alive"]
     policy("emulator", [
         *latch,  # the emulator holds the estop latch for bridges started later
@@ -169,12 +174,17 @@ def access_control(prefix: str, robots: int) -> dict[str, Any]:
         rule("emulator-alive", ["liveliness_token"], "ingress", [f"{p}/emulator/alive"]),
         rule("emulator-watch", ["declare_liveliness_subscriber"], "ingress", watched),
         rule("emulator-watch-receive", ["liveliness_token"], "egress", watched),
+        rule("emulator-states", ["declare_queryable", "reply"], "ingress", states),
+        rule("emulator-states-asked", ["query"], "egress", states),
     ])
     policy("recorder", [
         rule("recorder-put", ["put"], "ingress", [f"{p}/recorder/*"]),
         rule("recorder-subscribe", ["declare_subscriber"], "ingress", [f"{p}/**"]),
         rule("recorder-receive", ["put"], "egress", [f"{p}/**"]),
         rule("recorder-alive", ["liveliness_token"], "ingress", [f"{p}/recorder/alive"]),
+        *latch,  # the recorder holds the estop latch too: a restarted emulator asks it
+        rule("recorder-states-ask", ["query"], "ingress", states),
+        rule("recorder-states-answer", ["reply"], "egress", states),
     ])
     # the operator's tool asks who holds what it put
     ask = [rule("operator-estop-ask", ["query"], "ingress", [estop]),
@@ -356,7 +366,8 @@ Identities: {', '.join(manifest['identities'])}.
              {p}/robot/<i>/bridge/alive
   emulator   puts the inboxes, the clocks and {p}/emulator/*; hears the states and
              the emergency stop, and holds its latch as the bridges do
-  recorder   puts {p}/recorder/*; hears everything of the fleet
+  recorder   puts {p}/recorder/*; hears everything of the fleet; holds the
+             emergency stop's latch; asks the emulator for the states it missed
   launcher,  hear everything of the fleet, query its liveliness, put
   operator   {p}/control/stop (the operator also puts and queries {p}/control/estop:
              `python -m nhfleet.bridge.estop`; for your own tools, e.g. a stock client:

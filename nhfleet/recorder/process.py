@@ -24,6 +24,7 @@ import zenoh
 
 from nhfleet.net.config.runtime import RuntimeConfig, add_run_arguments, resolve_run
 from nhfleet.net.config.scenario import Scenario
+from nhfleet.net.estop import EstopHolder
 from nhfleet.net.lifecycle import StopFlag, process_main
 from nhfleet.net.scheduling import catch_up_cpu, yield_cpu_recoverably
 from nhfleet.net.session import Mailbox, open_session, put_options
@@ -37,6 +38,8 @@ __all__ = ["record", "add_arguments", "run", "main", "PROGRESS_INTERVAL_S", "STA
 PROGRESS_INTERVAL_S = 0.5
 #: How long the recorder waits for the emulator's final statistics after the last sample.
 STATS_TIMEOUT_S = 10.0
+#: How long a restarted recorder waits for the emulator's replies of the states it missed.
+RECOVER_TIMEOUT_S = 5.0
 #: How long the recorder waits after the last sample for the bridges' final statuses, s
 #: (a bridge brakes its vehicle, then HOLD: 4.5 s at most, nhfleet.bridge.process).
 BRIDGE_FINAL_WAIT_S = 6.0
@@ -82,6 +85,11 @@ def record(scenario: Scenario, rc: RuntimeConfig, out_dir: str | Path, session: 
             # thread woken for each; the control and status keys wake it
             declared.enter_context(mail.subscribe(session, k, pull=k == keys.all_states))
         declared.enter_context(session.liveliness().declare_token(keys.recorder_alive))
+        # the recorder, always there while a fleet runs, holds the emergency stop's latch
+        # too: a restarted emulator (or bridge) asks the holders, the recorder among them
+        declared.enter_context(EstopHolder(session, keys))
+        if resume:
+            _recover_missed(rec, keys, session)
         complete, reason = _record_until_done(rec, keys, mail, session, rc, stop)
         journal.flush()  # a crash while writing the files leaves the whole run here
         try:
@@ -97,6 +105,36 @@ def record(scenario: Scenario, rc: RuntimeConfig, out_dir: str | Path, session: 
     # a gap the router's outage explains (nhfleet run --restart brought it back) is stated,
     # not a failure: every other sample is in
     return 0 if complete or summary["recording"].get("gaps_explained") else 3
+
+
+def _recover_missed(rec: Recording, keys: Keys, session: zenoh.Session,
+                    timeout: float = RECOVER_TIMEOUT_S) -> int:
+    """A restarted recorder asks the emulator for the robots' recent states (realtime: it
+    keeps about 10 s of them) and files those it missed while it was down; returns how
+    many. Once its subscriptions are declared: what is put meanwhile is heard either way,
+    and a sample heard twice is filed once."""
+    before, dup = rec.messages, rec.duplicates
+    n = 0
+    try:
+        # no consolidation: every reply of a robot comes on its one key, each one counts
+        for reply in session.get(keys.emulator_states(), timeout=timeout,
+                                 consolidation=zenoh.ConsolidationMode.NONE):
+            if reply.ok is None:
+                continue
+            robot = str(reply.ok.key_expr).rsplit("/", 1)[-1]
+            rec.handle_safely(keys, keys.state(int(robot)) if robot.isdigit() else "",
+                              reply.ok.payload.to_bytes())
+            n += 1
+    except Exception as exc:  # no emulator, a refused query: the gap stays, and says so
+        print(f"recorder: could not ask the emulator for the missed samples: {exc}",
+              file=sys.stderr, flush=True)
+    got = rec.messages - before
+    rec.duplicates = dup  # what it had already is no duplicate of the fleet's
+    if rec.restarts:
+        rec.restarts[-1]["samples_from_emulator"] = got
+    print(f"recorder: {got} missed samples recovered from the emulator ({n} replies)",
+          file=sys.stderr, flush=True)
+    return got
 
 
 def _linked(session: zenoh.Session) -> bool:

@@ -1,10 +1,17 @@
-"""kill -9 of the router of a realtime fleet: with ``--restart`` the launcher starts it again
-on the same endpoint and every client reconnects (Zenoh's ``connect/retry``); without it the
-run ends in order, with the reason and a recoverable recording.
+"""kill -9 of a realtime fleet's router, recorder or emulator, and what ``--restart`` makes
+of it.
 
-Asserted on what the run wrote: exit code, ``summary.json`` (the outage the recorder saw,
-the samples it explains, the robots the emulator did not declare lost), ``trajectory.npz``
-(every sample outside the stated gap), and no process of the fleet left behind.
+* The router: the launcher starts it again on the same endpoint and every client reconnects
+  (Zenoh's ``connect/retry``); the recording states the outage and misses nothing outside
+  it. Without ``--restart`` the run ends in order, with the reason and a recoverable
+  recording.
+* The recorder: the new one carries on from its journal and asks the emulator for the
+  states it missed meanwhile: the recording is complete.
+* The emulator: the new one takes the emergency stop's latch from its holders (the
+  recorder holds it too), so an estop outlives it even with no bridge.
+
+Asserted on what the run wrote: exit code, ``summary.json``, ``trajectory.npz``, the logs,
+and no process of the fleet left behind.
 """
 
 from __future__ import annotations
@@ -15,11 +22,13 @@ import signal
 import subprocess
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
 import zenoh
+from nhfleet.net.wire import Estop, Keys
 from runtime_helpers import (
     NHFLEET,
     REPO,
@@ -37,10 +46,13 @@ from test_faults import _role_pid
 pytestmark = pytest.mark.fleet
 
 
-def _kill_router_mid_run(tmp_path: Path, *extra: str, duration: float = 10.0,
-                         after_samples: int = 150) -> tuple[int, str, Path, str, str]:
-    """Run realtime Case 1; kill -9 the router once robot 3 has published
-    ``after_samples``; return (exit code, output, run directory, prefix, endpoint)."""
+def _kill_mid_run(tmp_path: Path, *extra: str, target: str = "router",
+                  duration: float = 10.0, after_samples: int = 150,
+                  before: Callable[[zenoh.Session, str], None] | None = None
+                  ) -> tuple[int, str, Path, str, str]:
+    """Run realtime Case 1; kill -9 the ``target`` once robot 3 has published
+    ``after_samples`` (``before(session, prefix)`` first); return (exit code, output, run
+    directory, prefix, endpoint)."""
     cfg = write_config(tmp_path, "paper-case1-eq22", scenario={"duration_s": duration},
                        faults={"on_robot_lost": "hold", "lost_timeout_s": 2.0})
     port, prefix = free_port(), unique_prefix("router-kill")
@@ -60,7 +72,9 @@ def _kill_router_mid_run(tmp_path: Path, *extra: str, duration: float = 10.0,
 
             with session.declare_subscriber(f"{prefix}/robot/3/state", count):
                 assert hit.wait(120), "robot 3 never got that far"
-                os.kill(_role_pid(prefix, "router"), signal.SIGKILL)
+                if before is not None:
+                    before(session, prefix)
+                os.kill(_role_pid(prefix, target), signal.SIGKILL)
         output, _ = proc.communicate(timeout=240)
     finally:
         if proc.poll() is None:
@@ -73,7 +87,7 @@ def _kill_router_mid_run(tmp_path: Path, *extra: str, duration: float = 10.0,
 
 
 def test_a_killed_router_is_restarted_and_the_run_completes(tmp_path: Path) -> None:
-    code, output, out, _, _ = _kill_router_mid_run(tmp_path, "--restart")
+    code, output, out, _, _ = _kill_mid_run(tmp_path, "--restart")
     assert code == 0, output
     assert "router exited with code -9; restarting it (1 of 3)" in output
     s = json.loads((out / "summary.json").read_text())
@@ -96,7 +110,7 @@ def test_a_killed_router_is_restarted_and_the_run_completes(tmp_path: Path) -> N
 
 
 def test_without_restart_the_run_ends_in_order_with_the_reason(tmp_path: Path) -> None:
-    code, output, out, _, _ = _kill_router_mid_run(tmp_path, duration=30.0)
+    code, output, out, _, _ = _kill_mid_run(tmp_path, duration=30.0)
     assert code == 1, output
     assert "router exited with code -9" in output and "--restart" in output
     s = json.loads((out / "summary.json").read_text())
@@ -111,3 +125,32 @@ def test_without_restart_the_run_ends_in_order_with_the_reason(tmp_path: Path) -
     assert again.returncode == 0, again.stderr
     assert np.array_equal(np.load(tmp_path / "again" / "trajectory.npz")["received"],
                           np.load(out / "trajectory.npz")["received"])
+
+
+def test_a_restarted_recorder_misses_nothing(tmp_path: Path) -> None:
+    code, output, out, _, _ = _kill_mid_run(tmp_path, "--restart", target="recorder")
+    assert code == 0, output
+    s = json.loads((out / "summary.json").read_text())
+    rec = s["recording"]
+    (restart,) = rec["restarts"]
+    assert restart["samples_recovered"] > 0  # from its journal
+    assert restart["samples_from_emulator"] > 0  # what it missed while it was down
+    assert rec["complete"] is True and rec["missing_samples"] == 0 and not rec["gaps"], rec
+    assert np.load(out / "trajectory.npz")["received"].all()
+
+
+def test_a_restarted_emulator_keeps_the_estop_latched(tmp_path: Path) -> None:
+    def engage(session: zenoh.Session, prefix: str) -> None:
+        session.put(Keys(prefix).control_estop,
+                    Estop(engaged=True, reason="test: hold everything").to_wire())
+        time.sleep(0.5)  # every holder hears it before the emulator dies
+
+    code, output, out, _, _ = _kill_mid_run(tmp_path, "--restart", target="emulator",
+                                            before=engage)
+    assert code == 0, output
+    log = (out / "logs" / "emulator.log").read_text()
+    # the first emulator heard it; the restarted one took it from the holders (no bridge
+    # runs here: the recorder held it)
+    assert log.count("emergency stop engaged: test: hold everything") == 2, log[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["network"]["emulator_resumed"] is True and s["network"]["lost_robots"] == []
