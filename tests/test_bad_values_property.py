@@ -124,7 +124,8 @@ def bad_values(kind: str) -> st.SearchStrategy[Any]:
             lambda v: v not in (17, 22, 27, 31)), _non_finite)
     if kind in ("choice", "bridge-choice"):
         words = _text.filter(lambda s: s not in (
-            "lockstep", "realtime", "zoh", "foh", "hold", "drop", "constant", "ardupilot-rover",
+            "lockstep", "realtime", "zoh", "foh", "hold", "drop", "wait", "constant",
+            "ardupilot-rover",
             "px4", "velocity", "pose", "none", "", "position", "track"))
         # a bridge's feedback may be true or false too
         return st.one_of(words, _not_string if kind == "choice" else st.integers())
