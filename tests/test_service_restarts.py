@@ -125,6 +125,8 @@ def test_without_restart_the_run_ends_in_order_with_the_reason(tmp_path: Path) -
     assert again.returncode == 0, again.stderr
     assert np.array_equal(np.load(tmp_path / "again" / "trajectory.npz")["received"],
                           np.load(out / "trajectory.npz")["received"])
+    recovered = json.loads((tmp_path / "again" / "summary.json").read_text())["recording"]
+    assert recovered["router_outages"][0]["from_wall"] == outage["from_wall"]  # journaled
 
 
 def test_a_restarted_recorder_misses_nothing(tmp_path: Path) -> None:

@@ -24,6 +24,7 @@ would turn ``-0.0`` into ``0.0``):
 * ``meta(key, value)``: ``schema``, ``source``, ``scenario_toml`` (the scenario file's
   text), ``config`` (the resolved scenario), ``runtime``, ``n``, ``K``, ``float_format``,
   ``t0_wall``, ``emulator_status``, ``malformed_examples``, ``bridge_status``,
+  ``router_outages`` (the wall times the recorder had no router),
   ``restarts``, ``flushed_wall`` (the last commit) and ``end`` (what the recorder
   concluded, once it wrote its files).
 
@@ -47,6 +48,7 @@ from typing import Any, Self
 
 import numpy as np
 
+from nhfleet.net.checks import is_real
 from nhfleet.net.config.runtime import RuntimeConfig, load_runtime, with_duration
 from nhfleet.net.config.scenario import Scenario, parse_scenario
 from nhfleet.runfiles import RECORDING_DB, to_json
@@ -194,8 +196,10 @@ class Journal:
         changed = [(int(r), n, _dumps(st)) for n, (r, st) in enumerate(rec.agent_status.items())
                    if self._statuses.get(r) is not st]
         meta: list[tuple[str, str]] = [("flushed_wall", _dumps(time.time()))]
+        outages = [dict(o) for o in rec.outages]
         for key, value in (("t0_wall", rec.t0_wall), ("emulator_status", rec.emulator_status),
-                           ("malformed_examples", rec.bad.examples[:])):
+                           ("malformed_examples", rec.bad.examples[:]),
+                           ("router_outages", outages)):
             if self._seen.get(key, ()) != value:
                 meta.append((key, _dumps(value)))
         stats = []
@@ -216,7 +220,8 @@ class Journal:
             for robot, st in rec.agent_status.items():
                 self._statuses[robot] = st
             self._seen.update(t0_wall=rec.t0_wall, emulator_status=rec.emulator_status,
-                              malformed_examples=rec.bad.examples[:], netstats=rec.netstats)
+                              malformed_examples=rec.bad.examples[:], netstats=rec.netstats,
+                              router_outages=outages)
 
     def _bridge_steps(self, meta: list[tuple[str, str]]
                       ) -> tuple[list[tuple[str, list[tuple[Any, ...]]]], dict[int, int]]:
@@ -423,6 +428,10 @@ class Journaled:
         rec.ended = meta.get("end")
         rec.flushed_wall = meta.get("flushed_wall")
         rec.restarts = [r for r in meta.get("restarts", []) if isinstance(r, dict)]
+        rec.outages = [{"from_wall": float(o["from_wall"]), "to_wall": o.get("to_wall")}
+                       for o in meta.get("router_outages") or []
+                       if isinstance(o, dict) and is_real(o.get("from_wall"))
+                       and (o.get("to_wall") is None or is_real(o.get("to_wall")))]
 
     def resume_from(self, path: str | Path) -> None:
         """Carry on the recording a crashed recorder of this run had committed to ``path``.
