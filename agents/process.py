@@ -18,6 +18,12 @@ puts sample ``k + 1`` at once (one bundle in, one state out; no timer of its own
 a bundle is a grant; the agent integrates every period starting at or before it (a round
 of ``L`` periods under a lookahead ``D >= (L - 1) h``) and puts them in one ``states``.
 
+Lockstep under ``[faults] on_robot_lost = "wait"`` (``--checkpoint DIR``): before each
+round's ``states`` goes out the agent replaces ``DIR/robot-<I>.ckpt`` with its whole state
+(:meth:`~nhfleet.agents.sampled.SampledAgent.snapshot`, its grant, that ``states``); a
+restarted one (``--resume``) takes it back, puts that round again and goes on exactly as
+the one that died would have.
+
 A malformed or foreign message is counted and dropped (so is any message whose handling
 fails: no handler exception ends the agent); a state on the singular set, or a period that
 spends its evaluation budget, is integrated with saturated wheel inputs and flagged; a
@@ -627,7 +633,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true",
                         help="a restarted robot: realtime, continue from the last state the "
                         "emulator has of it; lockstep, from --checkpoint")
-    parser.add_argument("--checkpoint", default=None, metavar="DIR",
+    parser.add_argument("--checkpoint", default=None, metavar="DIR", type=flags.out_dir,
                         help="lockstep, [faults] on_robot_lost = \"wait\": checkpoint the "
                         "agent's whole state at every round in DIR/robot-<I>.ckpt; with "
                         "--resume, continue from it (nhfleet run passes <out>/checkpoints)")

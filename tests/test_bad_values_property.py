@@ -263,6 +263,7 @@ FLAGS: list[tuple[str, str, str]] = [
     (f"bridge {CASE1} --robot 1 --geofence-circle 0 0", "", "real"),
     (f"compose {CASE1} --out {{tmp}}/c.json", "--publish", "port-or-none"),
     (f"compose {CASE1} --out {{tmp}}/c.json", "--run-dir", "outdir"),
+    (f"agent {CASE1} --robot 1", "--checkpoint", "outdir"),
     # where the output goes: a file for a directory, a directory for a file, a wrong suffix
     *[(line, "--out", "outdir") for line in (
         f"run {CASE1}", f"reference {CASE1}", "paper", "compare {run}",
