@@ -9,7 +9,10 @@ writes to, and so never copies, the pages they live on) and forks one child per 
 request. It never opens a Zenoh session: a session open before ``fork`` would hang the
 child's own. Each child is a whole agent process (:func:`nhfleet.agents.process.main`):
 it sets its process title, opens its own session, declares its own liveliness token and
-runs; what it shares with its siblings is only the copy-on-write memory of the server.
+runs; what it shares with its siblings is only the copy-on-write memory of the server,
+and a pipe of :data:`CONNECT_TOKENS` tokens that bounds how many of them are in their
+session's handshake with the router at once (a thousand at once swamp it: see
+:func:`nhfleet.net.session.open_session`).
 
 The launcher supervises every child as its own process through :class:`ForkServer`:
 :meth:`ForkServer.spawn` returns a :class:`ForkedProcess`, which answers ``poll``,
@@ -44,6 +47,7 @@ from collections.abc import Sequence
 from typing import IO, Any
 
 from nhfleet.net.lifecycle import PARENT_ENV, die_with_parent, set_process_title
+from nhfleet.net.session import CONNECT_GATE_ENV
 
 __all__ = ["ForkServer", "ForkedProcess", "STOP_GRACE_S", "main"]
 
@@ -51,6 +55,10 @@ __all__ = ["ForkServer", "ForkedProcess", "STOP_GRACE_S", "main"]
 STOP_GRACE_S = 5.0
 #: Wall seconds the launcher waits for the server to load the scenario and say it is ready.
 READY_TIMEOUT_S = 120.0
+#: Children opening their Zenoh session at once (the gate of
+#: :func:`nhfleet.net.session.open_session`): enough to keep the router busy, few enough
+#: that no handshake waits past its timeout.
+CONNECT_TOKENS = 16
 
 
 # ---------------------------------------------------------------------------- the server
@@ -77,6 +85,10 @@ def _preload(args: argparse.Namespace) -> Any:
     scenario = load_scenario(args.config, allow_unproven=args.allow_unproven)
     resolve_run(args, scenario)  # what every child does next: the same errors, said once
     cstep.available()
+    # what the law builds on first use is built here, once, and shared: an agent takes its
+    # row of the dense adjacency, which a large scenario holds sparse (N = 1,000: 8 MB that
+    # every child built for itself)
+    scenario.law.adjacency  # noqa: B018
     return scenario
 
 
@@ -95,6 +107,10 @@ class _Server:
         os.dup2(devnull, 0)
         os.close(devnull)
         os.dup2(2, 1)
+        # the connect gate of the children (nhfleet.net.session): this many handshakes
+        # with the router at once
+        self.gate_r, self.gate_w = os.pipe()
+        os.write(self.gate_w, b"." * CONNECT_TOKENS)
         self.wake_r, self.wake_w = os.pipe()
         os.set_blocking(self.wake_w, False)
         os.set_blocking(self.wake_r, False)
@@ -180,6 +196,7 @@ class _Server:
             for fd in (logfd, self.inp.fileno(), self.out.fileno(), self.wake_r, self.wake_w):
                 os.close(fd)
             os.environ[PARENT_ENV] = str(os.getppid())  # it dies with this server
+            os.environ[CONNECT_GATE_ENV] = f"{self.gate_r},{self.gate_w}"
             sys.argv = [sys.argv[0], *argv]  # its process title shows its own options
             from nhfleet.agents.process import main as agent_main
 

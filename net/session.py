@@ -24,17 +24,19 @@ scheduling of realtime processes is :mod:`nhfleet.net.scheduling`.
 from __future__ import annotations
 
 import collections
+import contextlib
 import functools
 import json
 import os
 import queue
 import random
 import re
+import select
 import socket
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -46,11 +48,15 @@ __all__ = [
     "DEFAULT_ROUTER_ENDPOINT",
     "LEASE_MS",
     "RECONNECT_RETRY",
+    "LEASE_ENV",
+    "LARGE_FLEET_N",
+    "fleet_lease_ms",
     "zenoh_config",
     "check_config_file",
     "open_session",
     "CONNECT_RETRY_S",
     "NO_LISTENER_RETRY_S",
+    "CONNECT_GATE_ENV",
     "ONE_THREAD_RUNTIME",
     "ROUTER_SETTINGS",
     "router_limits",
@@ -69,6 +75,16 @@ LEASE_MS = 2000
 #: ms): first after 100 ms, then at most every 500 ms, so that a restarted router is joined
 #: again within half a second of listening.
 RECONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}
+#: Environment variable overriding :data:`LEASE_MS` for every session this process opens
+#: (the launcher sets it for its children and itself: :func:`fleet_lease_ms`).
+LEASE_ENV = "NHFLEET_LEASE_MS"
+#: Fleets above this many robots get :data:`LARGE_FLEET_LEASE_MS` (Zenoh's default):
+#: with a thousand processes on 2 cores a process or the router can go 2 s without a core,
+#: and a 2 s lease then drops live sessions, every declaration of theirs with them
+#: (measured at N = 1,000: the emulator heard no robot's liveliness and its start reached
+#: none; with 10 s, every init sample was in).
+LARGE_FLEET_N = 200
+LARGE_FLEET_LEASE_MS = 10_000
 #: How long a fleet process keeps trying to open its session, wall s: as long as fleet
 #: processes wait for each other at start (``[runtime] start_timeout_s``' default).
 CONNECT_RETRY_S = 60.0
@@ -77,6 +93,11 @@ RETRY_FIRST_S = 0.05
 RETRY_MAX_S = 2.0
 #: How long a session is retried while nothing listens at its endpoints at all, s.
 NO_LISTENER_RETRY_S = 1.0
+#: Environment variable naming a pipe ``"READ_FD,WRITE_FD"`` of tokens, one held while a
+#: session opens (a fork server's children: :func:`_connect_gate`).
+CONNECT_GATE_ENV = "NHFLEET_CONNECT_GATE"
+#: Longest wait for a token of the gate, s.
+GATE_WAIT_S = 10.0
 
 #: ``ZENOH_RUNTIME`` of a fleet client: Zenoh's receive, transmit, acceptor and network
 #: runtimes handed over to its application runtime, one worker thread in all. A client has
@@ -121,7 +142,7 @@ def zenoh_config(
     listen: Sequence[str] = (),
     config_file: str | None = None,
     multicast: bool = False,
-    lease_ms: int | None = LEASE_MS,
+    lease_ms: int | None = -1,
 ) -> zenoh.Config:
     """A Zenoh configuration.
 
@@ -143,7 +164,8 @@ def zenoh_config(
         The link lease: a peer that sends nothing (not even a keep-alive) for this long is
         declared gone and its liveliness tokens vanish. Zenoh's default (10 s) lets a hung
         (SIGSTOP) process go unnoticed for 10 s; :data:`LEASE_MS` notices it within ~2 s.
-        ``None`` keeps the configuration file's (or Zenoh's) value.
+        ``None`` keeps the configuration file's (or Zenoh's) value; the default (-1) is
+        ``$NHFLEET_LEASE_MS`` if set (:data:`LEASE_ENV`), else :data:`LEASE_MS`.
     """
     if mode not in ("client", "peer", "router"):
         raise ValueError(f"zenoh mode must be client, peer or router, got {mode!r}")
@@ -164,11 +186,28 @@ def zenoh_config(
         # a fraction of a second of its return; the session declares again its subscribers,
         # queryables and liveliness tokens by itself
         conf.insert_json5("connect/retry", json.dumps(RECONNECT_RETRY))
+    if lease_ms is not None and lease_ms < 0:
+        lease_ms = _env_lease()
     if lease_ms is not None:
         conf.insert_json5("transport/link/tx/lease", json.dumps(int(lease_ms)))
         # keep-alives 4 per lease (Zenoh's ratio): a busy but live process is never dropped
         conf.insert_json5("transport/link/tx/keep_alive", "4")
     return conf
+
+
+def _env_lease() -> int:
+    """:data:`LEASE_ENV` if it holds a positive whole number of ms, else :data:`LEASE_MS`."""
+    text = os.environ.get(LEASE_ENV, "")
+    return int(text) if text.isdigit() and int(text) > 0 else LEASE_MS
+
+
+def fleet_lease_ms(robots: int) -> int:
+    """The link lease of a fleet of ``robots``: :data:`LEASE_MS`, or for fleets above
+    :data:`LARGE_FLEET_N` robots :data:`LARGE_FLEET_LEASE_MS`; a ``$NHFLEET_LEASE_MS`` of
+    the user's own wins."""
+    if os.environ.get(LEASE_ENV, "").isdigit():
+        return _env_lease()
+    return LARGE_FLEET_LEASE_MS if robots > LARGE_FLEET_N else LEASE_MS
 
 
 def relocate_security_files(conf: zenoh.Config, config_file: str | Path) -> int:
@@ -274,7 +313,8 @@ def open_session(connect: Sequence[str], config_file: str | None = None, *,
     while True:
         attempts += 1
         try:
-            return _open(conf_of(), one_thread)
+            with _connect_gate():
+                return _open(conf_of(), one_thread)
         except zenoh.ZError as exc:
             waited = time.monotonic() - t0
             heard = heard or _listening(connect)  # once there, a router is waited for
@@ -296,6 +336,40 @@ def open_session(connect: Sequence[str], config_file: str | None = None, *,
                       f"retrying for up to {retry_s:g} s", file=sys.stderr, flush=True)
         time.sleep(pause * random.uniform(0.5, 1.5))
         pause = min(2.0 * pause, RETRY_MAX_S)
+
+
+@contextlib.contextmanager
+def _connect_gate() -> Iterator[None]:
+    """Hold one of the tokens of :data:`CONNECT_GATE_ENV`'s pipe while a session opens.
+
+    A thousand processes forked at once all opening their sessions swamp the router: past
+    a handshake's timeout each attempt fails and is retried, and on 2 cores the retries
+    themselves keep the router from finishing any (measured: a few hundred sessions in a
+    minute). The fork server hands its children a pipe holding a few tokens; a child takes
+    one before its attempt and puts it back after, so that only that many handshakes run
+    at once. No token within :data:`GATE_WAIT_S` (one lost with a process killed while
+    connecting): the attempt goes ahead anyway.
+    """
+    fds = os.environ.get(CONNECT_GATE_ENV, "")
+    try:
+        r, w = (int(x) for x in fds.split(","))
+    except ValueError:
+        yield
+        return
+    took = False
+    try:
+        ready, _, _ = select.select([r], [], [], GATE_WAIT_S)
+        took = bool(ready) and len(os.read(r, 1)) == 1
+    except OSError:
+        pass
+    try:
+        yield
+    finally:
+        if took:
+            try:
+                os.write(w, b".")
+            except OSError:
+                pass
 
 
 def _listening(connect: Sequence[str]) -> bool:

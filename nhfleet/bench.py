@@ -34,6 +34,10 @@ Sections (each with its goal or baseline beside it; ``--json FILE`` writes them 
 ``plant``
     ``--model z`` against ``--model plant`` on the paper's cases, and a plant integration
     that never leaves the ``beta`` chart (what a plain adaptive solver achieves).
+``scale``
+    1,000 robot processes forked from one parent, lockstep (ring with chords, law 31, tau
+    0.5 s, 10 s): start-up to every ``init``, x real time, agent PSS, the router's and the
+    emulator's memory (:mod:`nhfleet.bench_scale`).
 
 Timings on a shared machine are noisy: read the ratios within one run, not the absolute
 figures across runs. ``--quick`` runs a reduced version of every section (< 2 minutes).
@@ -66,7 +70,7 @@ from nhfleet.reference import solve_reference
 __all__ = ["run_bench", "run_all", "step_cost", "add_arguments", "run", "SECTIONS"]
 
 #: The sections of ``nhfleet bench``, in the order they run.
-SECTIONS = ("step", "floor", "realtime", "lockstep", "emulator", "reference", "plant")
+SECTIONS = ("step", "floor", "realtime", "lockstep", "emulator", "reference", "plant", "scale")
 #: The realtime sweep's period, and the per-robot goals (issue 7).
 PERIOD_S = 0.02
 GOAL_CPU_MS = 0.2
@@ -442,6 +446,10 @@ def run_all(quick: bool = False, sections: Sequence[str] = SECTIONS,
     if "plant" in sections:
         configs = DEFAULT_CONFIGS[:2] if quick else DEFAULT_CONFIGS
         out["plant"] = run_bench([shipped_config(Path(c).name) for c in configs])
+    if "scale" in sections:
+        from nhfleet.bench_scale import scale_section
+
+        out["scale"] = scale_section(quick, say=say)
     return out
 
 

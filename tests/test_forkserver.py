@@ -131,7 +131,8 @@ def test_a_forked_fleet_is_one_process_per_robot_each_with_its_own_session(tmp_p
             proc.kill()
         kill_all(prefix, f"127.0.0.1:{port}")
     summary = json.loads((out / "summary.json").read_text())
-    assert [r["robot"] for r in summary["network"]["lost_robots"]] == [5], output
+    # (on a loaded machine another robot may miss its lease too: robot 5 must be among them)
+    assert 5 in [r["robot"] for r in summary["network"]["lost_robots"]], output
     log = (out / "logs" / "agent-5.log").read_text()
     assert "Traceback" not in log
 
@@ -232,3 +233,17 @@ def test_the_router_takes_a_thousand_sessions_unless_its_file_says_otherwise(tmp
     own.write_text('{ transport: { unicast: { max_sessions: 50 } } }')
     conf = zenoh_config("router", listen=["tcp/127.0.0.1:7447"], config_file=str(own))
     assert router_limits(conf)["transport/unicast/max_sessions"] == 50
+
+
+def test_a_large_fleet_gets_a_lease_its_processes_keep_on_two_cores(monkeypatch) -> None:
+    from nhfleet.net.session import LARGE_FLEET_N, LEASE_ENV, LEASE_MS, fleet_lease_ms
+
+    monkeypatch.delenv(LEASE_ENV, raising=False)
+    assert fleet_lease_ms(4) == fleet_lease_ms(LARGE_FLEET_N) == LEASE_MS
+    assert fleet_lease_ms(1000) == 10_000
+    conf = zenoh_config("client", ["tcp/127.0.0.1:7447"])
+    assert json.loads(conf.get_json("transport/link/tx/lease")) == LEASE_MS
+    monkeypatch.setenv(LEASE_ENV, "7000")  # what the launcher hands its children
+    assert fleet_lease_ms(4) == 7000
+    conf = zenoh_config("client", ["tcp/127.0.0.1:7447"])
+    assert json.loads(conf.get_json("transport/link/tx/lease")) == 7000

@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import socket
 import sys
@@ -43,7 +44,7 @@ from nhfleet.net.config.runtime import (
 from nhfleet.net.config.scenario import Scenario, warn_unproven
 from nhfleet.net.lifecycle import process_main, set_process_title
 from nhfleet.net.scheduling import yield_cpu
-from nhfleet.net.session import check_config_file, open_session
+from nhfleet.net.session import LEASE_ENV, check_config_file, fleet_lease_ms, open_session
 from nhfleet.net.wire import Keys
 
 __all__ = ["add_arguments", "run", "run_split", "main"]
@@ -135,6 +136,8 @@ def run(args: argparse.Namespace) -> int:
                           "on without a lost robot, per [faults] on_robot_lost)")
     warn_unproven(scenario, "nhfleet run")
     plan = plan_run(args, scenario, rc)
+    # every process of the fleet, and this one, with the fleet's link lease
+    os.environ[LEASE_ENV] = str(fleet_lease_ms(scenario.n))
     out = plan.out
     _prepare(args, scenario, rc, out, records=True)
     set_process_title(plan.title)
@@ -232,6 +235,7 @@ def run_split(args: argparse.Namespace) -> int:
     scenario, rc = resolve_run(args)
     plan = plan_run(args, scenario, rc)
     roles = plan.roles
+    os.environ[LEASE_ENV] = str(fleet_lease_ms(scenario.n))  # as a whole run's
     if args.restart:
         raise ConfigError("--restart restarts agents of a whole fleet on one host; it is not "
                           "supported with --only/--robots")
