@@ -11,6 +11,7 @@ import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -31,6 +32,8 @@ __all__ = [
     "run_fleet",
     "processes_with",
     "wait_for_port",
+    "hit_mid_run",
+    "role_pid",
 ]
 
 REPO = Path(__file__).resolve().parents[1]
@@ -156,3 +159,50 @@ def lockstep_in_process(name: str, hold: str, duration: float, h: float = 0.02,
     assert not (require_regular and run.saturated_periods), \
         f"{run.saturated_periods} periods left the regular set"
     return run.z
+
+
+def hit_mid_run(cmd: list[str], port: int, prefix: str, after_samples: int,
+                hit: Any, robot: int = 3, timeout: float = 240.0
+                ) -> tuple[int, str, list[int]]:
+    """Start the fleet ``cmd`` (``fleet_command``), call ``hit(session)`` once robot
+    ``robot`` has published ``after_samples`` states, and wait for the run to end.
+
+    Returns (exit code, output, the pids of the fleet still alive once it ended), after
+    killing whatever is left.
+    """
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    seen, due = [0], threading.Event()
+    left: list[int] = []
+    try:
+        wait_for_port(port)
+        with zenoh.open(plain_client_config(port)) as session:
+            def count(_sample: zenoh.Sample) -> None:
+                seen[0] += 1
+                if seen[0] == after_samples:
+                    due.set()
+
+            with session.declare_subscriber(f"{prefix}/robot/{robot}/state", count):
+                assert due.wait(120), f"robot {robot} never got that far"
+                hit(session)
+        output, _ = proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        time.sleep(0.5)
+        left = processes_with(prefix) + processes_with(f"127.0.0.1:{port}")
+        kill_all(prefix, f"127.0.0.1:{port}")
+    return proc.returncode, output, left
+
+
+def role_pid(prefix: str, role: str) -> int:
+    """A fleet process by its title, ``nhfleet <role> ...`` (the router's names its
+    ``--exit-after-fleet`` prefix)."""
+    for pid in processes_with(prefix):
+        try:
+            cmd = open(f"/proc/{pid}/cmdline").read().replace("\0", " ")
+        except OSError:
+            continue
+        if cmd.startswith(f"nhfleet {role} "):
+            return pid
+    raise LookupError(f"no {role} running under {prefix}")

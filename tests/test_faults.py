@@ -10,8 +10,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
-import threading
 import time
 
 import numpy as np
@@ -20,14 +18,12 @@ import zenoh
 from nhfleet.net.config.faults import load_faults
 from nhfleet.net.config.scenario import load_scenario
 from runtime_helpers import (
-    REPO,
     fleet_command,
     free_port,
-    kill_all,
-    plain_client_config,
+    hit_mid_run,
     processes_with,
+    role_pid,
     unique_prefix,
-    wait_for_port,
     write_config,
 )
 
@@ -44,18 +40,6 @@ def _agent_pid(prefix: str, robot: int) -> int:
     raise LookupError(f"no agent {robot} running under {prefix}")
 
 
-def _role_pid(prefix: str, role: str) -> int:
-    """The emulator's or the recorder's process (by its title, ``nhfleet <role> <prefix>``)."""
-    for pid in processes_with(prefix):
-        try:
-            cmd = open(f"/proc/{pid}/cmdline").read().replace("\0", " ")
-        except OSError:
-            continue
-        if cmd.startswith(f"nhfleet {role} "):
-            return pid
-    raise LookupError(f"no {role} running under {prefix}")
-
-
 def _run_and_hit(tmp_path, policy: str, clock: str, duration: float, sig: int,
                  after_samples: int, lost_timeout_s: float = 0.5, *extra: str,
                  target: str = "agent") -> tuple[dict, float, np.lib.npyio.NpzFile]:
@@ -65,31 +49,17 @@ def _run_and_hit(tmp_path, policy: str, clock: str, duration: float, sig: int,
                        faults={"on_robot_lost": policy, "lost_timeout_s": lost_timeout_s})
     port, prefix = free_port(), unique_prefix(f"fault-{policy}")
     out = tmp_path / "run"
-    proc = subprocess.Popen(fleet_command(cfg, out, port, prefix, "--clock", clock, "--quiet",
-                                          *extra),
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
-    seen, hit = [0], threading.Event()
     hit_at = [0.0]
-    try:
-        wait_for_port(port)
-        with zenoh.open(plain_client_config(port)) as session:
-            def count(_sample: zenoh.Sample) -> None:
-                seen[0] += 1
-                if seen[0] == after_samples:
-                    hit.set()
 
-            with session.declare_subscriber(f"{prefix}/robot/3/state", count):
-                assert hit.wait(120), "robot 3 never got that far"
-                pid = _agent_pid(prefix, 3) if target == "agent" else _role_pid(prefix, target)
-                hit_at[0] = time.time()
-                os.kill(pid, sig)
-        output, _ = proc.communicate(timeout=180)
-        assert proc.returncode in (0, 1), output
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        kill_all(prefix, f"127.0.0.1:{port}")
+    def hit(_session: zenoh.Session) -> None:
+        pid = _agent_pid(prefix, 3) if target == "agent" else role_pid(prefix, target)
+        hit_at[0] = time.time()
+        os.kill(pid, sig)
+
+    code, output, _ = hit_mid_run(fleet_command(cfg, out, port, prefix, "--clock", clock,
+                                                "--quiet", *extra),
+                                  port, prefix, after_samples, hit, timeout=180)
+    assert code in (0, 1), output
     summary = json.loads((out / "summary.json").read_text())
     return summary, hit_at[0], np.load(out / "trajectory.npz")
 

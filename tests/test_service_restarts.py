@@ -20,7 +20,6 @@ import json
 import os
 import signal
 import subprocess
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -34,14 +33,11 @@ from runtime_helpers import (
     REPO,
     fleet_command,
     free_port,
-    kill_all,
-    plain_client_config,
-    processes_with,
+    hit_mid_run,
+    role_pid,
     unique_prefix,
-    wait_for_port,
     write_config,
 )
-from test_faults import _role_pid
 
 pytestmark = pytest.mark.fleet
 
@@ -57,33 +53,17 @@ def _kill_mid_run(tmp_path: Path, *extra: str, target: str = "router",
                        faults={"on_robot_lost": "hold", "lost_timeout_s": 2.0})
     port, prefix = free_port(), unique_prefix("router-kill")
     out = tmp_path / "run"
-    proc = subprocess.Popen(fleet_command(cfg, out, port, prefix, "--clock", "realtime",
-                                          *extra),
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
-    seen, hit = [0], threading.Event()
-    try:
-        wait_for_port(port)
-        with zenoh.open(plain_client_config(port)) as session:
-            def count(_sample: zenoh.Sample) -> None:
-                seen[0] += 1
-                if seen[0] == after_samples:
-                    hit.set()
 
-            with session.declare_subscriber(f"{prefix}/robot/3/state", count):
-                assert hit.wait(120), "robot 3 never got that far"
-                if before is not None:
-                    before(session, prefix)
-                os.kill(_role_pid(prefix, target), signal.SIGKILL)
-        output, _ = proc.communicate(timeout=240)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        time.sleep(0.5)
-        left = processes_with(prefix) + processes_with(f"127.0.0.1:{port}")
-        kill_all(prefix, f"127.0.0.1:{port}")
+    def hit(session: zenoh.Session) -> None:
+        if before is not None:
+            before(session, prefix)
+        os.kill(role_pid(prefix, target), signal.SIGKILL)
+
+    code, output, left = hit_mid_run(fleet_command(cfg, out, port, prefix, "--clock",
+                                                   "realtime", *extra),
+                                     port, prefix, after_samples, hit)
     assert not left, f"processes left behind: {left}"
-    return proc.returncode, output, out, prefix, f"tcp/127.0.0.1:{port}"
+    return code, output, out, prefix, f"tcp/127.0.0.1:{port}"
 
 
 def test_a_killed_router_is_restarted_and_the_run_completes(tmp_path: Path) -> None:
