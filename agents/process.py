@@ -40,7 +40,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import math
-import os
 import pickle
 import sys
 import time
@@ -49,6 +48,7 @@ from typing import Any
 
 import numpy as np
 import zenoh
+from nhfleet.agents.checkpoint import CheckpointFile, read_checkpoint
 from nhfleet.agents.errors import ConfigError, StopRequested
 from nhfleet.agents.sampled import Sample, SampledAgent
 from nhfleet.net.checks import MalformedLog
@@ -206,6 +206,7 @@ class Agent:
         #: at every round (and a restart resumes from), None: no checkpoint
         self.checkpoint = None if checkpoint is None else \
             Path(checkpoint) / f"robot-{robot}.ckpt"
+        self._ckpt_file: CheckpointFile | None = None
 
     # ---------------------------------------------------------------- feedback
     def _feedback_subscription(self) -> contextlib.AbstractContextManager[Any]:
@@ -444,15 +445,14 @@ class Agent:
 
     def _save_checkpoint(self, states: bytes) -> None:
         """Lockstep, "wait": the state after a round and that round's ``states`` message,
-        in one file replaced atomically before the message goes out (a process killed at
-        any point leaves the previous round's or this one's, whole). Not synced to disk:
-        it must survive the process, not the machine."""
+        saved before the message goes out (a process killed at any point leaves the
+        previous round's or this one's, whole: :mod:`nhfleet.agents.checkpoint`)."""
         assert self.checkpoint is not None
-        blob = pickle.dumps({"core": self.core.snapshot(), "grant": self.gate.t,
-                             "states": states}, protocol=pickle.HIGHEST_PROTOCOL)
-        tmp = self.checkpoint.with_suffix(".tmp")
-        tmp.write_bytes(blob)
-        os.replace(tmp, self.checkpoint)
+        if self._ckpt_file is None:
+            self._ckpt_file = CheckpointFile(self.checkpoint)
+        self._ckpt_file.save(pickle.dumps(
+            {"core": self.core.snapshot(), "grant": self.gate.t, "states": states},
+            protocol=pickle.HIGHEST_PROTOCOL))
 
     def _rejoin_checkpoint(self) -> bytes:
         """A restarted lockstep agent ("wait"): the emulator's ``go``, then the state of
@@ -461,12 +461,13 @@ class Agent:
 
         The checkpoint is taken before any message is handled: the grant the emulator puts
         again may come with the ``go``, and must land in the restored links."""
-        if self.checkpoint is None or not self.checkpoint.is_file():
+        blob = None if self.checkpoint is None else read_checkpoint(self.checkpoint)
+        if blob is None:
             raise _MismatchError(f"robot {self.robot}: no checkpoint to resume from "
                                  f"({self.checkpoint or 'no --checkpoint given'}): a lockstep "
                                  "agent resumes only under [faults] on_robot_lost = \"wait\", "
                                  "after its first round")
-        saved = pickle.loads(self.checkpoint.read_bytes())
+        saved = pickle.loads(blob)
         self.core.restore(saved["core"])
         self.gate.grant(float(saved["grant"]))
         self._wait(lambda: self.go is not None, self.rc.start_timeout_s,

@@ -29,7 +29,8 @@ LAYERS: dict[str, int] = {
     "net.wire": 2, "net.session": 2, "net.lifecycle": 2, "net.scheduling": 2,
     "net.lockstep": 2, "net.estop": 2,
     # 3: the processes
-    "agents.process": 3, "agents.forkserver": 3, "net.emulator": 3, "net.router": 3,
+    "agents.process": 3, "agents.forkserver": 3, "agents.checkpoint": 3, "net.emulator": 3,
+    "net.router": 3,
     "nhfleet.recorder": 3,
     "nhfleet.runfiles": 3, "bridge": 3,
     # 4: tools and the CLI

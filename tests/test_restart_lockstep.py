@@ -12,6 +12,7 @@ import os
 import signal
 import subprocess
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -35,14 +36,20 @@ ARRAYS = ("t", "z", "q", "u", "nu", "received")
 
 
 def _agent_pid(prefix: str, robot: int) -> int:
-    for pid in processes_with(prefix):
-        try:
-            cmd = open(f"/proc/{pid}/cmdline").read().replace("\0", " ")
-        except OSError:
-            continue
-        if f"--robot {robot} " in cmd + " " or f"agent {robot} " in cmd:
-            return pid
-    raise LookupError(f"no agent {robot} running under {prefix}")
+    """The agent's process (its command line, or its title once forked), looked for over
+    a few seconds (a forked child takes its title a moment after it starts)."""
+    deadline = time.time() + 10.0
+    while True:
+        for pid in processes_with(prefix):
+            try:
+                cmd = open(f"/proc/{pid}/cmdline").read().replace("\0", " ")
+            except OSError:
+                continue
+            if f"--robot {robot} " in cmd + " " or f"agent {robot} " in cmd:
+                return pid
+        if time.time() > deadline:
+            raise LookupError(f"no agent {robot} running under {prefix}")
+        time.sleep(0.05)
 
 
 def _killed_run(cfg, out, robot: int, after: int) -> tuple[subprocess.CompletedProcess, str]:
@@ -76,7 +83,7 @@ def _killed_run(cfg, out, robot: int, after: int) -> tuple[subprocess.CompletedP
 
 @pytest.mark.parametrize("name,duration,robot,after", [
     ("paper-case1-eq22", 3.0, 3, 40),
-    ("paper-case2-eq31-tau0.5", 4.0, 2, 4),
+    ("paper-case2-eq31-tau0.5", 8.0, 2, 4),  # rounds of 0.5 s: 17 states messages
 ])
 def test_kill_9_with_wait_equals_the_undisturbed_run(tmp_path, name: str, duration: float,
                                                      robot: int, after: int) -> None:

@@ -75,3 +75,27 @@ def test_snapshot_is_a_copy_and_refuses_another_robot(tmp_path) -> None:
     assert pickle.dumps(snap) == before
     with pytest.raises(ValueError, match="robot 2"):
         a1.restore(a2.snapshot())
+
+
+def test_checkpoint_file_keeps_the_newest_whole_record(tmp_path) -> None:
+    """Two slots, a counter and a CRC: a record torn by a kill mid-write leaves the one
+    before it; a reopened file (a restarted agent) never overwrites the newest record."""
+    from nhfleet.agents.checkpoint import SLOT_BYTES, CheckpointFile, read_checkpoint
+
+    path = tmp_path / "robot-1.ckpt"
+    assert read_checkpoint(path) is None
+    ck = CheckpointFile(path)
+    for r in range(5):
+        ck.save(b"round %d" % r * (r + 1))
+    assert read_checkpoint(path) == b"round 4" * 5
+    ck.close()
+    again = CheckpointFile(path)  # a restart: the next record goes to the other slot
+    again.save(b"round 5")
+    assert read_checkpoint(path) == b"round 5"
+    # tear the newest record (its payload half written): the one before it is the checkpoint
+    slot = again.counter % 2
+    with open(path, "r+b") as fh:
+        fh.seek(slot * SLOT_BYTES + 24 + 3)
+        fh.write(b"\xff")
+    assert read_checkpoint(path) == b"round 4" * 5
+    again.close()
