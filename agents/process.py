@@ -420,6 +420,8 @@ class Agent:
         ):
             code = self._run()
             time.sleep(0.1)
+        if self._ckpt_file is not None:
+            self._ckpt_file.close()
         return code
 
     def _rejoin(self) -> None:

@@ -52,9 +52,10 @@ def _agent_pid(prefix: str, robot: int) -> int:
         time.sleep(0.05)
 
 
-def _killed_run(cfg, out, robot: int, after: int) -> tuple[subprocess.CompletedProcess, str]:
-    """``nhfleet run --restart`` of ``cfg``; kill -9 of ``robot``'s agent once it has put
-    ``after`` messages on its state key."""
+def _killed_run(cfg, out, robot: int, after: tuple[int, ...]
+                ) -> tuple[subprocess.CompletedProcess, str]:
+    """``nhfleet run --restart`` of ``cfg``; kill -9 of ``robot``'s agent each time it has
+    put one of the ``after`` counts of messages on its state key."""
     port, prefix = free_port(), unique_prefix("restart-wait")
     proc = subprocess.Popen(fleet_command(cfg, out, port, prefix, "--restart", "--quiet"),
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
@@ -65,9 +66,10 @@ def _killed_run(cfg, out, robot: int, after: int) -> tuple[subprocess.CompletedP
         with zenoh.open(plain_client_config(port)) as session:
             def count(_sample: zenoh.Sample) -> None:
                 seen[0] += 1
-                if seen[0] == after:  # at once: the fleet is not waiting for the test
+                if seen[0] in after:  # at once: the fleet is not waiting for the test
                     os.kill(_agent_pid(prefix, robot), signal.SIGKILL)
-                    killed.set()
+                    if seen[0] == after[-1]:
+                        killed.set()
 
             with session.declare_subscriber(f"{prefix}/robot/{robot}/state", count):
                 assert killed.wait(120), f"robot {robot} never got that far"
@@ -82,11 +84,12 @@ def _killed_run(cfg, out, robot: int, after: int) -> tuple[subprocess.CompletedP
 
 
 @pytest.mark.parametrize("name,duration,robot,after", [
-    ("paper-case1-eq22", 3.0, 3, 40),
-    ("paper-case2-eq31-tau0.5", 8.0, 2, 4),  # rounds of 0.5 s: 17 states messages
+    ("paper-case1-eq22", 3.0, 3, (40, 100)),  # killed twice: restarted twice
+    ("paper-case2-eq31-tau0.5", 8.0, 2, (4,)),  # rounds of 0.5 s: 17 states messages
 ])
 def test_kill_9_with_wait_equals_the_undisturbed_run(tmp_path, name: str, duration: float,
-                                                     robot: int, after: int) -> None:
+                                                     robot: int, after: tuple[int, ...]
+                                                     ) -> None:
     cfg = write_config(tmp_path, name, scenario={"duration_s": duration},
                        runtime={"clock": "lockstep"},
                        faults={"on_robot_lost": "wait", "lost_timeout_s": 30.0})
@@ -97,8 +100,8 @@ def test_kill_9_with_wait_equals_the_undisturbed_run(tmp_path, name: str, durati
     s = json.loads((tmp_path / "killed" / "summary.json").read_text())
     assert s["network"]["lost_robots"] == []
     restarts = s["network"]["restarts"]
-    assert [r["robot"] for r in restarts] == [robot]
-    assert restarts[0]["from"] == "checkpoint"
+    assert [r["robot"] for r in restarts] == [robot] * len(after)
+    assert {r["from"] for r in restarts} == {"checkpoint"}
     a = np.load(tmp_path / "plain" / "trajectory.npz")
     b = np.load(tmp_path / "killed" / "trajectory.npz")
     assert b["received"].all(), "every sample of every robot recorded"
