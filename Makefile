@@ -28,10 +28,11 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 # The fast inner loop: ruff and every test that starts no fleet, no container, no browser,
-# no autopilot and computes nothing long (CONTRIBUTING.md: the markers).
+# no autopilot and computes nothing long (CONTRIBUTING.md: the markers), on both cores
+# (pytest-xdist: -n 2).
 check: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -m "not fleet and not docker and not browser and not sitl and not slow"
+	$(BIN)/python -m pytest -q -n 2 -m "not fleet and not docker and not browser and not sitl and not slow"
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
