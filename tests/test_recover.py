@@ -404,6 +404,8 @@ def test_ps_shows_each_process_role_robot_and_prefix(tmp_path):
     expected = {f"nhfleet run paper-case1-eq22 {prefix} {endpoint}",
                 f"nhfleet emulator {prefix} {endpoint}",
                 f"nhfleet recorder {prefix} {endpoint}",
+                # the preloaded parent the agents are forked from (agents/forkserver.py)
+                f"nhfleet forkserver {prefix} {endpoint}",
                 *(f"nhfleet agent {i} {prefix} {endpoint}" for i in range(1, 5)),
                 f"nhfleet router {endpoint}"}
     assert set(titles) == expected, titles
