@@ -26,8 +26,8 @@ LAYERS: dict[str, int] = {
     # 1: the scenario and runtime configuration
     "net.config": 1,
     # 2: the wire contract, Zenoh session helpers, the pure lockstep core
-    "net.wire": 2, "net.session": 2, "net.lifecycle": 2, "net.scheduling": 2,
-    "net.lockstep": 2, "net.estop": 2,
+    "net.wire": 2, "net.keys": 2, "net.messages": 2, "net.session": 2, "net.lifecycle": 2,
+    "net.scheduling": 2, "net.lockstep": 2, "net.estop": 2,
     # 3: the processes
     "agents.process": 3, "agents.forkserver": 3, "agents.checkpoint": 3, "net.emulator": 3,
     "net.router": 3,

@@ -1,4 +1,4 @@
-"""docs/wire.md and net/wire.py cannot drift: the field tables are the dataclasses'."""
+"""docs/wire.md and net/messages.py cannot drift: the field tables are the dataclasses'."""
 
 from __future__ import annotations
 
