@@ -43,27 +43,25 @@ import collections
 import heapq
 import itertools
 import math
-import random
 import sys
 import time
-from array import array
-from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
 import zenoh
 from nhfleet.agents.errors import StopRequested
 from nhfleet.net.checks import MalformedLog
 from nhfleet.net.config.faults import load_faults
 from nhfleet.net.config.runtime import RuntimeConfig, add_run_arguments, min_link_delay, resolve_run
 from nhfleet.net.config.scenario import Scenario
+from nhfleet.net.emulator_lockstep import LockstepRounds
+from nhfleet.net.emulator_realtime import RealtimeDelivery
+from nhfleet.net.emulator_stats import LinkStatistics, LinkStats
 from nhfleet.net.estop import EstopHolder, EstopLatch
 from nhfleet.net.lifecycle import StopFlag, process_main, wait_until
 from nhfleet.net.lockstep import TIME_EPS, GrantLedger, LinkModel, links_of
 from nhfleet.net.scheduling import claim_cpu
-from nhfleet.net.session import Mail, Mailbox, open_session, put_options, state_publisher_options
+from nhfleet.net.session import Mail, Mailbox, open_session, state_publisher_options
 from nhfleet.net.wire import (
-    BUNDLE_MARGIN_S,
     BUNDLE_WAIT_PERIODS,
     Bundle,
     DeliveryPacker,
@@ -71,7 +69,6 @@ from nhfleet.net.wire import (
     Init,
     Keys,
     Lost,
-    NetStats,
     Resume,
     Start,
     State,
@@ -84,87 +81,22 @@ from nhfleet.net.wire import (
 
 __all__ = ["LinkStats", "LinkModel", "Emulator", "add_arguments", "run", "main"]
 
-#: Realtime: no incoming sample is handled when a bundle is due within this, s.
-_EARLY_S = 0.001
 #: Wall seconds of each robot's states the emulator keeps for a restarted recorder (realtime;
 #: the recorder is restarted within a second or two of its death).
 RECENT_S = 10.0
 #: At most this many state payloads kept in all (a large fleet keeps fewer seconds each).
 RECENT_TOTAL = 200_000
-#: Realtime: the loop sleeps in steps of at most this close to a due time, s.
-_POLL_S = 0.0002
 #: A pending delivery: (td, tie, sender, configured-delay error, the delivery's map).
 _Pending = tuple[float, int, int, float, dict[str, Any]]
 
 
-class Reservoir:
-    """A distribution's exact count, mean, min and max, and a bounded sample for percentiles.
 
-    Up to ``cap`` values are kept as they come; past that each new value replaces a random
-    kept one with probability ``cap / count`` (reservoir sampling, a stream seeded per
-    link, so a run's statistics are reproducible), so a fleet running for hours keeps a
-    fixed memory per link while short runs (the paper's cases) keep every value.
+class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
+    """The emulator process's state; :meth:`run` is its main loop.
+
+    Its clocks and statistics are mixins of their own modules: :mod:`.emulator_lockstep`,
+    :mod:`.emulator_realtime`, :mod:`.emulator_stats`.
     """
-
-    CAP = 4096
-
-    def __init__(self, seed: int = 0) -> None:
-        self.values = array("d")
-        self.count = 0
-        self.total = 0.0
-        self.low = math.inf
-        self.high = -math.inf
-        self._rng = random.Random(seed)
-
-    def append(self, x: float) -> None:
-        self.count += 1
-        self.total += x
-        self.low = min(self.low, x)
-        self.high = max(self.high, x)
-        if len(self.values) < self.CAP:
-            self.values.append(x)
-        else:
-            k = self._rng.randrange(self.count)
-            if k < self.CAP:
-                self.values[k] = x
-
-    def __len__(self) -> int:
-        return self.count
-
-
-@dataclass
-class LinkStats:
-    """Counts and delay samples of one link ``sender -> receiver``."""
-
-    sent: int = 0
-    delivered: int = 0
-    dropped_loss: int = 0
-    dropped_burst: int = 0
-    dropped_outage: int = 0
-    history: int = 0
-    undelivered_at_end: int = 0
-    delay_minus_configured: Reservoir = field(default_factory=lambda: Reservoir(1))
-    lateness: Reservoir = field(default_factory=lambda: Reservoir(2))
-
-    @property
-    def dropped(self) -> int:
-        return self.dropped_loss + self.dropped_burst + self.dropped_outage
-
-
-def _dist(*parts: Reservoir) -> dict[str, Any] | None:
-    """count, mean, min, max (exact) and p50, p99, abs_p99 (from the kept samples)."""
-    count = sum(p.count for p in parts)
-    if not count:
-        return None
-    a = np.concatenate([np.asarray(p.values) for p in parts])
-    return {"count": int(count), "mean": sum(p.total for p in parts) / count,
-            "min": min(p.low for p in parts), "p50": float(np.percentile(a, 50)),
-            "p99": float(np.percentile(a, 99)), "max": max(p.high for p in parts),
-            "abs_p99": float(np.percentile(np.abs(a), 99))}
-
-
-class Emulator:
-    """The emulator process's state; :meth:`run` is its main loop."""
 
     def __init__(self, scenario: Scenario, rc: RuntimeConfig, session: zenoh.Session,
                  stop: StopFlag, resume: bool = False) -> None:
@@ -235,11 +167,6 @@ class Emulator:
         self.messages_in = 0
         self.status_note = ""
         self.scheduling = "normal"
-
-    @property
-    def grant(self) -> float:
-        """The last lockstep grant (``-inf`` before the first)."""
-        return self.ledger.t
 
     # ---------------------------------------------------------------- helpers
     def _clock(self, i: int, msg: Start | Go | Lost | Resume | Stop) -> None:
@@ -468,176 +395,6 @@ class Emulator:
             out.append(heapq.heappop(heap))
         return out
 
-    # ---------------------------------------------------------------- lockstep grants
-    def _update_grant(self) -> None:
-        """A new grant: each robot's bundle of every delivery usable by then."""
-        grant = self.ledger.advance()
-        if grant is None:
-            return
-        for i in range(1, self.n + 1):
-            if i in self.lost:
-                continue
-            items = []
-            for _td, _tie, j, err, item in self._due(i, grant):
-                st = self.link_stats[(i, j)]
-                st.delivered += 1
-                st.delay_minus_configured.append(err)
-                st.lateness.append(0.0)
-                items.append(item)
-            self._bundle(i, grant, True, items)
-
-    def _lockstep_loop(self) -> None:
-        next_stats = time.time() + self.rc.network.stats_interval_s
-        while not self._done() and not self.stop.is_set():
-            item = self.mail.get(timeout=0.05)
-            if item is not None:
-                self._handle(item)
-                for more in self.mail.drain():
-                    self._handle(more)
-            if self.gone:
-                self._declare_lost()
-            self._update_grant()
-            if time.time() >= next_stats:
-                self._publish_stats(final=False)
-                next_stats = time.time() + self.rc.network.stats_interval_s
-        # the deliveries usable only after the end (td > duration): put as lockstep always
-        # put every delivery the network did not drop (the agents are done with them)
-        for i in range(1, self.n + 1):
-            rest = self._due(i, math.inf)
-            for _td, _tie, j, err, _item in rest:
-                st = self.link_stats[(i, j)]
-                st.delivered += 1
-                st.delay_minus_configured.append(err)
-                st.lateness.append(0.0)
-            if rest and i not in self.lost:
-                self._bundle(i, self.sc.duration, False, [p[4] for p in rest])
-
-    # ---------------------------------------------------------------- realtime bundles
-    def _tick_wall(self, k: int) -> float:
-        """Wall time at which the bundles of period ``k`` are due."""
-        return self.t0_wall + k * self.h / self.rc.time_scale - BUNDLE_MARGIN_S
-
-    def _send_tick(self, k: int) -> None:
-        """Every robot's bundle of period ``k``: the deliveries usable by ``t_k``."""
-        t_k = k * self.h
-        scale = self.rc.time_scale
-        for i in range(1, self.n + 1):
-            if i in self.lost:
-                continue
-            due = self._due(i, t_k)
-            items = [p[4] for p in due]
-            self._bundle(i, t_k, True, items)
-            now = time.time()
-            for td, _tie, j, err, item in due:
-                # late: against the bundle it belonged in (the first period start >= td)
-                m = math.ceil(td / self.h - 1e-9)
-                late = max(0.0, (now - self._tick_wall(m)) * scale)
-                st = self.link_stats[(i, j)]
-                st.delivered += 1
-                st.lateness.append(late)
-                st.delay_minus_configured.append(err + late)
-                self.last_put[(i, j)] = item
-
-    def _realtime_loop(self) -> None:
-        """One thread: a tick's bundles first, incoming samples between ticks.
-
-        An incoming sample is handled only when no tick is due within ``_EARLY_S``;
-        handling one takes ~0.1 ms, so a tick waits for at most that.
-        """
-        interval = self.rc.network.stats_interval_s
-        next_stats = time.time() + interval
-        while not self._done() and not self.stop.is_set():
-            if self.gone:
-                self._declare_lost()
-            next_due = math.inf
-            if self.resume and self.t0_wall == 0.0:
-                pass  # resumed: no schedule until the first sample tells it
-            elif self.next_tick < self.K:
-                if self.resume and self.next_tick == 0:  # resumed: from the present on
-                    self.next_tick = min(self.K, max(0, math.ceil(
-                        (time.time() - self.t0_wall) * self.rc.time_scale / self.h)))
-                next_due = self._tick_wall(self.next_tick)
-                left = next_due - time.time()
-                if left <= _POLL_S:
-                    while left > 0:  # close in on the due time with short sleeps
-                        time.sleep(left)
-                        left = next_due - time.time()
-                    self._send_tick(self.next_tick)
-                    self.next_tick += 1
-                    continue
-            now = time.time()
-            # statistics go out in an idle moment if there is one, but at the latest a
-            # quarter interval late: under load there may be none, and they must not go stale
-            if now >= next_stats and (next_due - now > 10 * _EARLY_S
-                                      or now >= next_stats + 0.25 * interval):
-                self._publish_stats(final=False)
-                next_stats = now + interval
-                continue  # ticks first again
-            wait = min(next_due - time.time() - _EARLY_S, 0.05)
-            if wait <= 0:  # a tick is due within _EARLY_S: incoming samples wait
-                time.sleep(max(0.0, min(next_due - time.time() - _POLL_S, _EARLY_S)))
-                continue
-            item = self.mail.get(timeout=wait)
-            if item is not None:
-                self._handle(item)
-        # deliveries still pending come after every robot's last sample: count them
-        self._count_undelivered()
-
-    def _count_undelivered(self) -> None:
-        for i, heap in self.pending.items():
-            for _td, _tie, j, _err, _item in heap:
-                self.link_stats[(i, j)].undelivered_at_end += 1
-            heap.clear()
-
-    # ---------------------------------------------------------------- statistics
-    def stats(self, final: bool) -> dict[str, Any]:
-        links = []
-        tot = LinkStats()
-        all_err: list[Reservoir] = []
-        all_late: list[Reservoir] = []
-        # listed by sender, then receiver, as schema v1 always did
-        for (i, j), link in sorted(self.links.items(), key=lambda kv: (kv[0][1], kv[0][0])):
-            s = self.link_stats[(i, j)]
-            links.append({
-                "sender": j, "receiver": i, "tau_s": link.tau, "sent": s.sent,
-                "delivered": s.delivered, "dropped": s.dropped,
-                "dropped_loss": s.dropped_loss, "dropped_burst": s.dropped_burst,
-                "dropped_outage": s.dropped_outage, "history": s.history,
-                "undelivered_at_end": s.undelivered_at_end,
-                "delay_minus_configured_s": _dist(s.delay_minus_configured) if final else None,
-                "lateness_s": _dist(s.lateness) if final else None,
-            })
-            for name in ("sent", "delivered", "dropped_loss", "dropped_burst", "dropped_outage",
-                         "history", "undelivered_at_end"):
-                setattr(tot, name, getattr(tot, name) + getattr(s, name))
-            if final:
-                all_err.append(s.delay_minus_configured)
-                all_late.append(s.lateness)
-        return {
-            "final": final, "clock": self.rc.clock, "t": max(self.latest_t.values()),
-            "wall_s": time.time() - self.started_wall, "lookahead_s": self.lookahead,
-            "totals": {"sent": tot.sent, "delivered": tot.delivered, "dropped": tot.dropped,
-                       "dropped_loss": tot.dropped_loss, "dropped_burst": tot.dropped_burst,
-                       "dropped_outage": tot.dropped_outage, "history": tot.history,
-                       "undelivered_at_end": tot.undelivered_at_end,
-                       "messages_in": self.messages_in},
-            "delay_minus_configured_s": _dist(*all_err) if final else None,
-            "lateness_s": _dist(*all_late) if final else None,
-            "malformed": self.malformed.count, "malformed_examples": self.malformed.examples,
-            "sequence_gaps": {str(k): v for k, v in self.sequence_gaps.items()},
-            "links": links, "network": self.rc.network.to_json(), "note": self.status_note,
-            "scheduling": self.scheduling,
-            "faults": self.faults.to_json(),
-            "lost_robots": [self.lost[j] for j in sorted(self.lost)],
-            "restarts": self.rejoins,
-            "emulator_resumed": self.resume,
-        }
-
-    def _publish_stats(self, final: bool) -> None:
-        stats = self.stats(final)
-        msg = NetStats(final=final, totals=stats.pop("totals"), links=stats.pop("links"),
-                       extra={k: v for k, v in stats.items() if k != "final"})
-        self.session.put(self.keys.emulator_stats, msg.to_wire(), **put_options())
 
     def _answer_states(self, query: zenoh.Query) -> None:
         """Reply to a restarted recorder with every state payload kept (:attr:`recent`),

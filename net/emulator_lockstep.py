@@ -1,0 +1,67 @@
+"""The emulator's lockstep clock: grants and the bundles that carry them.
+
+A mixin of :class:`nhfleet.net.emulator.Emulator` (its state lives there): with ``D`` the
+lookahead, every delivery with ``td <= t_min + D`` is known, so each robot's bundle carries
+the grant and those deliveries (see :mod:`nhfleet.net.emulator` and
+:class:`nhfleet.net.lockstep.GrantLedger`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+__all__ = ["LockstepRounds"]
+
+
+class LockstepRounds:
+    """The lockstep clock of the emulator: grants, one bundle per robot per grant."""
+
+    @property
+    def grant(self) -> float:
+        """The last lockstep grant (``-inf`` before the first)."""
+        return self.ledger.t
+
+    # ---------------------------------------------------------------- lockstep grants
+    def _update_grant(self) -> None:
+        """A new grant: each robot's bundle of every delivery usable by then."""
+        grant = self.ledger.advance()
+        if grant is None:
+            return
+        for i in range(1, self.n + 1):
+            if i in self.lost:
+                continue
+            items = []
+            for _td, _tie, j, err, item in self._due(i, grant):
+                st = self.link_stats[(i, j)]
+                st.delivered += 1
+                st.delay_minus_configured.append(err)
+                st.lateness.append(0.0)
+                items.append(item)
+            self._bundle(i, grant, True, items)
+
+    def _lockstep_loop(self) -> None:
+        next_stats = time.time() + self.rc.network.stats_interval_s
+        while not self._done() and not self.stop.is_set():
+            item = self.mail.get(timeout=0.05)
+            if item is not None:
+                self._handle(item)
+                for more in self.mail.drain():
+                    self._handle(more)
+            if self.gone:
+                self._declare_lost()
+            self._update_grant()
+            if time.time() >= next_stats:
+                self._publish_stats(final=False)
+                next_stats = time.time() + self.rc.network.stats_interval_s
+        # the deliveries usable only after the end (td > duration): put as lockstep always
+        # put every delivery the network did not drop (the agents are done with them)
+        for i in range(1, self.n + 1):
+            rest = self._due(i, math.inf)
+            for _td, _tie, j, err, _item in rest:
+                st = self.link_stats[(i, j)]
+                st.delivered += 1
+                st.delay_minus_configured.append(err)
+                st.lateness.append(0.0)
+            if rest and i not in self.lost:
+                self._bundle(i, self.sc.duration, False, [p[4] for p in rest])

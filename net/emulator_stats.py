@@ -1,0 +1,141 @@
+"""The emulator's link statistics: counts and delay distributions, the ``netstats`` payload.
+
+:class:`LinkStats` is one link's record; :class:`LinkStatistics`, a mixin of
+:class:`nhfleet.net.emulator.Emulator` (its state lives there), sums them into what the
+emulator publishes on ``<prefix>/emulator/stats``.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import time
+from array import array
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from nhfleet.net.session import put_options
+from nhfleet.net.wire import NetStats
+
+__all__ = ["Reservoir", "LinkStats", "LinkStatistics"]
+
+
+class Reservoir:
+    """A distribution's exact count, mean, min and max, and a bounded sample for percentiles.
+
+    Up to ``cap`` values are kept as they come; past that each new value replaces a random
+    kept one with probability ``cap / count`` (reservoir sampling, a stream seeded per
+    link, so a run's statistics are reproducible), so a fleet running for hours keeps a
+    fixed memory per link while short runs (the paper's cases) keep every value.
+    """
+
+    CAP = 4096
+
+    def __init__(self, seed: int = 0) -> None:
+        self.values = array("d")
+        self.count = 0
+        self.total = 0.0
+        self.low = math.inf
+        self.high = -math.inf
+        self._rng = random.Random(seed)
+
+    def append(self, x: float) -> None:
+        self.count += 1
+        self.total += x
+        self.low = min(self.low, x)
+        self.high = max(self.high, x)
+        if len(self.values) < self.CAP:
+            self.values.append(x)
+        else:
+            k = self._rng.randrange(self.count)
+            if k < self.CAP:
+                self.values[k] = x
+
+    def __len__(self) -> int:
+        return self.count
+
+
+@dataclass
+class LinkStats:
+    """Counts and delay samples of one link ``sender -> receiver``."""
+
+    sent: int = 0
+    delivered: int = 0
+    dropped_loss: int = 0
+    dropped_burst: int = 0
+    dropped_outage: int = 0
+    history: int = 0
+    undelivered_at_end: int = 0
+    delay_minus_configured: Reservoir = field(default_factory=lambda: Reservoir(1))
+    lateness: Reservoir = field(default_factory=lambda: Reservoir(2))
+
+    @property
+    def dropped(self) -> int:
+        return self.dropped_loss + self.dropped_burst + self.dropped_outage
+
+
+def _dist(*parts: Reservoir) -> dict[str, Any] | None:
+    """count, mean, min, max (exact) and p50, p99, abs_p99 (from the kept samples)."""
+    count = sum(p.count for p in parts)
+    if not count:
+        return None
+    a = np.concatenate([np.asarray(p.values) for p in parts])
+    return {"count": int(count), "mean": sum(p.total for p in parts) / count,
+            "min": min(p.low for p in parts), "p50": float(np.percentile(a, 50)),
+            "p99": float(np.percentile(a, 99)), "max": max(p.high for p in parts),
+            "abs_p99": float(np.percentile(np.abs(a), 99))}
+
+
+class LinkStatistics:
+    """The emulator's statistics over its links, and their ``netstats`` message."""
+
+    # ---------------------------------------------------------------- statistics
+    def stats(self, final: bool) -> dict[str, Any]:
+        links = []
+        tot = LinkStats()
+        all_err: list[Reservoir] = []
+        all_late: list[Reservoir] = []
+        # listed by sender, then receiver, as schema v1 always did
+        for (i, j), link in sorted(self.links.items(), key=lambda kv: (kv[0][1], kv[0][0])):
+            s = self.link_stats[(i, j)]
+            links.append({
+                "sender": j, "receiver": i, "tau_s": link.tau, "sent": s.sent,
+                "delivered": s.delivered, "dropped": s.dropped,
+                "dropped_loss": s.dropped_loss, "dropped_burst": s.dropped_burst,
+                "dropped_outage": s.dropped_outage, "history": s.history,
+                "undelivered_at_end": s.undelivered_at_end,
+                "delay_minus_configured_s": _dist(s.delay_minus_configured) if final else None,
+                "lateness_s": _dist(s.lateness) if final else None,
+            })
+            for name in ("sent", "delivered", "dropped_loss", "dropped_burst", "dropped_outage",
+                         "history", "undelivered_at_end"):
+                setattr(tot, name, getattr(tot, name) + getattr(s, name))
+            if final:
+                all_err.append(s.delay_minus_configured)
+                all_late.append(s.lateness)
+        return {
+            "final": final, "clock": self.rc.clock, "t": max(self.latest_t.values()),
+            "wall_s": time.time() - self.started_wall, "lookahead_s": self.lookahead,
+            "totals": {"sent": tot.sent, "delivered": tot.delivered, "dropped": tot.dropped,
+                       "dropped_loss": tot.dropped_loss, "dropped_burst": tot.dropped_burst,
+                       "dropped_outage": tot.dropped_outage, "history": tot.history,
+                       "undelivered_at_end": tot.undelivered_at_end,
+                       "messages_in": self.messages_in},
+            "delay_minus_configured_s": _dist(*all_err) if final else None,
+            "lateness_s": _dist(*all_late) if final else None,
+            "malformed": self.malformed.count, "malformed_examples": self.malformed.examples,
+            "sequence_gaps": {str(k): v for k, v in self.sequence_gaps.items()},
+            "links": links, "network": self.rc.network.to_json(), "note": self.status_note,
+            "scheduling": self.scheduling,
+            "faults": self.faults.to_json(),
+            "lost_robots": [self.lost[j] for j in sorted(self.lost)],
+            "restarts": self.rejoins,
+            "emulator_resumed": self.resume,
+        }
+
+    def _publish_stats(self, final: bool) -> None:
+        stats = self.stats(final)
+        msg = NetStats(final=final, totals=stats.pop("totals"), links=stats.pop("links"),
+                       extra={k: v for k, v in stats.items() if k != "final"})
+        self.session.put(self.keys.emulator_stats, msg.to_wire(), **put_options())
