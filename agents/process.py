@@ -38,18 +38,18 @@ so a crashed agent's last counters are known.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import math
-import pickle
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
-import numpy as np
 import zenoh
-from nhfleet.agents.checkpoint import CheckpointFile, read_checkpoint
+from nhfleet.agents.checkpoint import CheckpointFile
 from nhfleet.agents.errors import ConfigError, StopRequested
+from nhfleet.agents.feedback import PoseFeedback, VehicleFeedback
+from nhfleet.agents.periods import PeriodLoop
+from nhfleet.agents.rejoin import Rejoining, _MismatchError
+from nhfleet.agents.reporting import STATUS_INTERVAL_S, Reporting, _floats
 from nhfleet.agents.sampled import Sample, SampledAgent
 from nhfleet.net.checks import MalformedLog
 from nhfleet.net.config import flags
@@ -59,19 +59,14 @@ from nhfleet.net.config.scenario import Scenario
 from nhfleet.net.lifecycle import StopFlag, process_main, wait_until
 from nhfleet.net.lockstep import TIME_EPS, Gate
 from nhfleet.net.scheduling import yield_cpu
-from nhfleet.net.session import Mail, Mailbox, open_session, put_options, state_publisher_options
+from nhfleet.net.session import Mail, Mailbox, open_session, state_publisher_options
 from nhfleet.net.wire import (
-    BUNDLE_WAIT_PERIODS,
     Go,
     Init,
     Keys,
     Lost,
-    Pose,
     Resume,
     Start,
-    State,
-    States,
-    Status,
     Stop,
     WireError,
     parse,
@@ -81,71 +76,16 @@ from nhfleet.net.wire import (
 
 __all__ = ["Agent", "PoseFeedback", "STATUS_INTERVAL_S", "add_arguments", "run", "main"]
 
-#: Wall seconds between two status reports of a running agent.
-STATUS_INTERVAL_S = 1.0
-#: Wall seconds between two readings of the agent's memory for its status.
-MEMORY_INTERVAL_S = 10.0
 _CLOCK_KINDS = ("start", "go", "lost", "resume", "stop")
 
 
-class _MismatchError(Exception):
-    """The emulator's ``go`` disagrees with this agent's configuration."""
+class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
+    """The agent process of robot ``robot``; :meth:`run` is its main loop.
 
-
-class PoseFeedback:
-    """The newest measured pose of this robot's vehicle (``--feedback``, a MAVLink bridge).
-
-    The subscriber callback only keeps the newest payload (no queue: an older pose is
-    worthless once a newer one is in); the agent decodes it at the start of a period
-    (:meth:`Agent._apply_feedback`). Kept apart from the mailbox and its deliveries.
+    Its jobs are mixins of their own modules: :mod:`.periods` (the period loop),
+    :mod:`.reporting` (samples, status), :mod:`.rejoin` (restarts, the checkpoint),
+    :mod:`.feedback` (a bridged vehicle's measured pose).
     """
-
-    def __init__(self, kind: str = "pose") -> None:
-        #: "pose": the measured (x, y, theta); "position": (x, y), theta stays modelled
-        self.kind = kind
-        self.payload: bytes | None = None
-        self.applied = 0
-        self.malformed = 0
-        self.last_tw = -math.inf
-        self.age_max_s = 0.0
-
-    def __call__(self, sample: zenoh.Sample) -> None:
-        self.payload = sample.payload.to_bytes()  # one reference swap: no lock needed
-
-    def take(self, robot: int) -> Pose | None:
-        """The newest pose not applied yet, or None."""
-        payload = self.payload
-        if payload is None:
-            return None
-        msg = Pose.from_wire(payload)
-        if isinstance(msg, WireError) or msg.robot != robot:
-            self.payload = None
-            self.malformed += 1
-            return None
-        if msg.tw <= self.last_tw or msg.feedback is not True:
-            return None  # an old pose, or one its bridge publishes for the record only
-        self.last_tw = float(msg.tw)
-        return msg
-
-
-def _floats(a: Any) -> tuple[float, ...]:
-    # tolist() gives Python floats in one call (a loop of float() over numpy is ~5x slower)
-    return tuple(np.asarray(a, dtype=float).reshape(-1).tolist())
-
-
-def _all_finite(values: tuple[float, ...]) -> bool:
-    return all(map(math.isfinite, values))
-
-
-def _finite_or_zero(a: Any) -> tuple[float, ...]:
-    """The values as floats, a non-finite one replaced by 0 (never put inf/nan on the wire)."""
-    values = _floats(a)
-    return values if _all_finite(values) else tuple(
-        x if math.isfinite(x) else 0.0 for x in values)
-
-
-class Agent:
-    """The agent process of robot ``robot``; :meth:`run` is its main loop."""
 
     def __init__(self, scenario: Scenario, rc: RuntimeConfig, robot: int,
                  session: zenoh.Session, stop: StopFlag, resume: bool = False,
@@ -207,34 +147,6 @@ class Agent:
         self.checkpoint = None if checkpoint is None else \
             Path(checkpoint) / f"robot-{robot}.ckpt"
         self._ckpt_file: CheckpointFile | None = None
-
-    # ---------------------------------------------------------------- feedback
-    def _feedback_subscription(self) -> contextlib.AbstractContextManager[Any]:
-        """The subscriber to ``robot/<i>/bridge/pose`` (``--feedback``), else nothing."""
-        if self.feedback is None:
-            return contextlib.nullcontext()
-        return self.session.declare_subscriber(self.keys.bridge_pose(self.robot),
-                                               self.feedback)
-
-    def _apply_feedback(self) -> None:
-        """At the start of a period: the measured (x, y, theta) in place of the simulated
-        ones (the steering angles stay modelled)."""
-        assert self.feedback is not None
-        pose = self.feedback.take(self.robot)
-        if pose is None:
-            return
-        x, y, theta = pose.pose
-        if self.feedback.kind == "position":  # a car-like vehicle's heading is not the robot's
-            theta = float(self.core.state.x[0, 2])
-        self.core.set_pose(x, y, theta)
-        self.feedback.applied += 1
-        self.feedback.age_max_s = max(self.feedback.age_max_s, time.time() - float(pose.tw))
-
-    def _feedback_status(self) -> dict[str, Any]:
-        fb = self.feedback
-        return {} if fb is None else {"feedback": {
-            "kind": fb.kind, "applied": fb.applied, "malformed": fb.malformed,
-            "age_max_s": fb.age_max_s}}
 
     # ---------------------------------------------------------------- messages
     def _handle(self, mail: Mail) -> None:
@@ -324,67 +236,6 @@ class Agent:
                 self.core.drop_link(j)
                 del self.pending_drops[j]
 
-    # ---------------------------------------------------------------- publishing
-    def _publish_state(self, final: bool) -> None:
-        """Put the current sample as one ``state`` (realtime)."""
-        self.state_pub.put(self._sample(final).to_wire())
-
-    def _sample(self, final: bool) -> State:
-        """The current sample, every vector finite."""
-        core = self.core
-        with np.errstate(all="ignore"):
-            z, q = _floats(core.z()), _floats(core.q())
-            margins = core.margins()
-            nu = core.nu()
-        held = False
-        if _all_finite(z) and _all_finite(q):
-            self._last_finite = (z, q)
-        elif self._last_finite is not None:
-            # the core never keeps a non-finite state; this is the last line of defence:
-            # a neighbour must never receive inf/nan
-            self.unpublishable += 1
-            z, q = self._last_finite
-            held = True
-        zdot = _finite_or_zero(core.zdot) if not held else (0.0,) * 5
-        msg = State(
-            robot=self.robot, seq=core.k, t=core.t, z=z, q=q, zdot=zdot,
-            u=_finite_or_zero(core.u), nu=_finite_or_zero(nu),
-            margins=_finite_or_zero(margins), margins_min=_finite_or_zero(core.margins_min),
-            saturated=bool(self._saturated_last) or held, chart=int(core.state.chart[0]),
-            stale=[int(j) for j in core.stale], last=final, tw=time.time(),
-        )
-        return msg
-
-    def _memory(self, final: bool) -> tuple[float, float]:
-        """PSS and RSS, MB, read at most every :data:`MEMORY_INTERVAL_S` (and at the end):
-        the kernel walks every mapping to answer, ~1 ms, too much for every status."""
-        now = time.time()
-        if final or now - self._memory_at >= MEMORY_INTERVAL_S:
-            self._memory_cache, self._memory_at = _memory_mb(), now
-        return self._memory_cache
-
-    def _status(self, state: str, detail: str = "") -> None:
-        core = self.core
-        pss, rss = self._memory(final=state != "running")
-        self.session.put(self.keys.status(self.robot), Status(
-            robot=self.robot, state=state, detail=detail, t=core.t, seq=core.k, extra=dict(
-            hold=self.rc.hold, clock=self.rc.clock, saturated_periods=core.saturated_periods,
-            last_error=core.last_error, malformed=self.malformed.count,
-            malformed_examples=self.malformed.examples, overruns=self.overruns,
-            nfev=core.nfev, wait_s=self.wait_s, compute_s=self.compute_s,
-            cpu_s=0.0 if self.cpu_at_go is None else time.process_time() - self.cpu_at_go,
-            periods=core.k, pss_mb=pss, rss_mb=rss,
-            budget_periods=core.budget_periods, held_periods=core.held_periods,
-            nonfinite_periods=core.nonfinite_periods + self.unpublishable,
-            stale_periods=core.stale_periods, stale=[int(j) for j in core.stale],
-            handler_errors=self.handler_errors, deferred_periods=core.deferred_periods,
-            noncausal_periods=core.noncausal_periods,
-            own_clock_periods=self.own_clock_periods,
-            lost_neighbours={str(j): t for j, t in self.lost_neighbours.items()},
-            dropped_links=sorted(self.dropped_links),
-            **self._feedback_status(),
-        )).to_wire(), **put_options())
-        self.next_status = time.time() + STATUS_INTERVAL_S
 
     def _check_go(self, go: Go) -> None:
         """Refuse a ``go`` that does not match this agent's configuration."""
@@ -424,59 +275,6 @@ class Agent:
             self._ckpt_file.close()
         return code
 
-    def _rejoin(self) -> None:
-        """A restarted process: take the clock and the last state, skip to the present.
-
-        The plant is held at its last published state over the periods the process was
-        gone (they are gaps in the recording); it continues at the first period that has
-        not begun yet on the fleet's wall clock.
-        """
-        t_out = self.rc.start_timeout_s
-        self._wait(lambda: self.go is not None and self.resumed is not None, t_out,
-                   "go and resume from the emulator")
-        assert self.go is not None and self.resumed is not None
-        self._check_go(self.go)
-        self._wait(lambda: all(ln.received > 0 for ln in self.core.links.values()), t_out,
-                   "the newest sample of every in-neighbour")
-        h, scale = self.rc.period_s, self.rc.time_scale
-        # the first period whose bundle has not gone out yet on the fleet's wall clock
-        now_k = math.ceil((time.time() - float(self.go.t0_wall)) * scale / h)
-        k = min(max(self.resumed.seq + 1, now_k), self.K)
-        self.core.resume(self.resumed.q, k)
-        self.gate.t = -math.inf  # bundles of the periods gone by no longer clock it
-
-    def _save_checkpoint(self, states: bytes) -> None:
-        """Lockstep, "wait": the state after a round and that round's ``states`` message,
-        saved before the message goes out (a process killed at any point leaves the
-        previous round's or this one's, whole: :mod:`nhfleet.agents.checkpoint`)."""
-        assert self.checkpoint is not None
-        if self._ckpt_file is None:
-            self._ckpt_file = CheckpointFile(self.checkpoint)
-        self._ckpt_file.save(pickle.dumps(
-            {"core": self.core.snapshot(), "grant": self.gate.t, "states": states},
-            protocol=pickle.HIGHEST_PROTOCOL))
-
-    def _rejoin_checkpoint(self) -> bytes:
-        """A restarted lockstep agent ("wait"): the emulator's ``go``, then the state of
-        the checkpoint; returns the ``states`` message of that round, to put again (the
-        emulator and the recorder ignore what they already have).
-
-        The checkpoint is taken before any message is handled: the grant the emulator puts
-        again may come with the ``go``, and must land in the restored links."""
-        blob = None if self.checkpoint is None else read_checkpoint(self.checkpoint)
-        if blob is None:
-            raise _MismatchError(f"robot {self.robot}: no checkpoint to resume from "
-                                 f"({self.checkpoint or 'no --checkpoint given'}): a lockstep "
-                                 "agent resumes only under [faults] on_robot_lost = \"wait\", "
-                                 "after its first round")
-        saved = pickle.loads(blob)
-        self.core.restore(saved["core"])
-        self.gate.grant(float(saved["grant"]))
-        self._wait(lambda: self.go is not None, self.rc.start_timeout_s,
-                   "go from the emulator")
-        assert self.go is not None
-        self._check_go(self.go)
-        return bytes(saved["states"])
 
     def _join(self) -> None:
         """The start of a run: ``start``, our ``init``, ``go``, every neighbour's history."""
@@ -522,110 +320,6 @@ class Agent:
             self._status("error", detail=str(exc))
             code = 1
         return code
-
-    def _step(self) -> None:
-        t0 = time.perf_counter()
-        ok = self.core.step()
-        self.compute_s += time.perf_counter() - t0
-        self._saturated_last = not ok
-        if not ok:
-            self.singular_events += 1
-            if self.singular_events == 1:
-                self._status("running", detail=f"singular set reached, saturating: "
-                             f"{self.core.last_error}")
-        if self.running and time.time() >= self.next_status:
-            self._status("running")
-
-    def _own_clock(self, t_k: float) -> bool:
-        """Realtime: no bundle of ``t_k`` by :data:`BUNDLE_WAIT_PERIODS` periods after its
-        wall time: integrate on the agent's own clock (the emulator is gone or far
-        behind; the fleet runs on, each robot holding what it last heard)."""
-        if self.rc.clock != "realtime" or self.go is None:
-            return False
-        late = time.time() - float(self.go.t0_wall) - t_k / self.rc.time_scale
-        return late * self.rc.time_scale >= BUNDLE_WAIT_PERIODS * self.rc.period_s
-
-    def _run_periods(self, again: bytes | None = None) -> None:
-        """Sample ``k``, then on each bundle the periods it opens, until sample ``K``.
-
-        Lockstep: the samples of one grant (a round) go out in one ``states``; realtime:
-        each as a ``state`` as soon as its period is integrated (a bridge drives by them).
-        ``again``: a restarted lockstep agent's last ``states``, put again first.
-        """
-        core = self.core
-        lockstep = self.rc.clock == "lockstep"
-        if again is not None:
-            self.state_pub.put(again)
-        elif lockstep:
-            first = self._sample(final=core.k == self.K)
-            self._put_states([first.fields_map()])
-        else:
-            self.state_pub.put(self._sample(final=core.k == self.K).to_wire())
-        while core.k < self.K:
-            if self.stop.is_set() or self.stopped_by is not None:
-                raise StopRequested(self.stop.reason or str(self.stopped_by))
-            t_k = core.t
-            t0 = time.perf_counter()
-            if not self.gate.open(t_k):
-                self._wait(lambda t=t_k: self.gate.open(t) or self._own_clock(t),
-                           self.rc.start_timeout_s, f"the bundle of t = {t_k:.4f} s")
-            for item in self.mail.drain():
-                self._handle(item)
-            self.wait_s += time.perf_counter() - t0
-            self._integrate_open()
-
-    def _integrate_open(self) -> None:
-        """Integrate every period the gate (or, realtime, the agent's own clock) opens;
-        put the samples (lockstep: one ``states``)."""
-        core = self.core
-        lockstep = self.rc.clock == "lockstep"
-        batch = []
-        while core.k < self.K:
-            if not self.gate.open(core.t):
-                if not self._own_clock(core.t):
-                    break
-                self.own_clock_periods += 1
-            if not lockstep:
-                if core.t < self.gate.t - TIME_EPS:
-                    self.overruns += 1  # a period whose bundle came while it was busy
-                if self.feedback is not None:
-                    self._apply_feedback()
-            if self.pending_drops:
-                self._apply_drops(core.t)
-            # causal: a sample usable only after t_k waits, pending, for its period
-            core.advance_links(core.t)
-            self._step()
-            sample = self._sample(final=core.k == self.K)
-            if lockstep:
-                batch.append(sample.fields_map())
-            else:
-                self.state_pub.put(sample.to_wire())
-        if batch:
-            self._put_states(batch)
-
-    def _put_states(self, batch: list[dict[str, Any]]) -> None:
-        """Put one round's ``states`` (checkpointed first under "wait")."""
-        payload = States(robot=self.robot, s=batch).to_wire()
-        if self.checkpoint is not None:
-            self._save_checkpoint(payload)
-        self.state_pub.put(payload)
-
-def _memory_mb() -> tuple[float, float]:
-    """This process's proportional and resident memory (PSS, RSS), MB (Linux; else -1).
-
-    PSS counts a page shared by k processes as 1/k: the memory a fleet of agents really
-    costs per agent, where RSS counts the shared interpreter and libraries in full.
-    """
-    found = {"Pss": -1.0, "Rss": -1.0}
-    try:
-        with open("/proc/self/smaps_rollup") as fh:
-            for line in fh:
-                key = line.split(":", 1)[0]
-                if key in found:
-                    found[key] = int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return found["Pss"], found["Rss"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

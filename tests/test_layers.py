@@ -30,6 +30,7 @@ LAYERS: dict[str, int] = {
     "net.scheduling": 2, "net.lockstep": 2, "net.estop": 2,
     # 3: the processes
     "agents.process": 3, "agents.forkserver": 3, "agents.checkpoint": 3, "net.emulator": 3,
+    "agents.periods": 3, "agents.reporting": 3, "agents.rejoin": 3, "agents.feedback": 3,
     "net.emulator_lockstep": 3, "net.emulator_realtime": 3, "net.emulator_stats": 3,
     "net.router": 3,
     "nhfleet.recorder": 3,

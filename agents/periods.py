@@ -1,0 +1,109 @@
+"""The agent's periods: each bundle opens periods, each is integrated, its sample put.
+
+:class:`PeriodLoop` is a mixin of :class:`nhfleet.agents.process.Agent` (its state lives
+there). Realtime: a bundle ``t = t_k`` opens period ``k`` and sample ``k + 1`` goes out as
+one ``state`` at once (or on the agent's own clock when no bundle comes); lockstep: a
+grant opens a round, whose samples go out in one ``states``.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from nhfleet.agents.errors import StopRequested
+from nhfleet.net.lockstep import TIME_EPS
+from nhfleet.net.wire import BUNDLE_WAIT_PERIODS, States
+
+__all__ = ["PeriodLoop"]
+
+
+class PeriodLoop:
+    """The agent's main loop over periods, after the start (or a restart)."""
+
+    def _step(self) -> None:
+        t0 = time.perf_counter()
+        ok = self.core.step()
+        self.compute_s += time.perf_counter() - t0
+        self._saturated_last = not ok
+        if not ok:
+            self.singular_events += 1
+            if self.singular_events == 1:
+                self._status("running", detail=f"singular set reached, saturating: "
+                             f"{self.core.last_error}")
+        if self.running and time.time() >= self.next_status:
+            self._status("running")
+
+    def _own_clock(self, t_k: float) -> bool:
+        """Realtime: no bundle of ``t_k`` by :data:`BUNDLE_WAIT_PERIODS` periods after its
+        wall time: integrate on the agent's own clock (the emulator is gone or far
+        behind; the fleet runs on, each robot holding what it last heard)."""
+        if self.rc.clock != "realtime" or self.go is None:
+            return False
+        late = time.time() - float(self.go.t0_wall) - t_k / self.rc.time_scale
+        return late * self.rc.time_scale >= BUNDLE_WAIT_PERIODS * self.rc.period_s
+
+    def _run_periods(self, again: bytes | None = None) -> None:
+        """Sample ``k``, then on each bundle the periods it opens, until sample ``K``.
+
+        Lockstep: the samples of one grant (a round) go out in one ``states``; realtime:
+        each as a ``state`` as soon as its period is integrated (a bridge drives by them).
+        ``again``: a restarted lockstep agent's last ``states``, put again first.
+        """
+        core = self.core
+        lockstep = self.rc.clock == "lockstep"
+        if again is not None:
+            self.state_pub.put(again)
+        elif lockstep:
+            first = self._sample(final=core.k == self.K)
+            self._put_states([first.fields_map()])
+        else:
+            self.state_pub.put(self._sample(final=core.k == self.K).to_wire())
+        while core.k < self.K:
+            if self.stop.is_set() or self.stopped_by is not None:
+                raise StopRequested(self.stop.reason or str(self.stopped_by))
+            t_k = core.t
+            t0 = time.perf_counter()
+            if not self.gate.open(t_k):
+                self._wait(lambda t=t_k: self.gate.open(t) or self._own_clock(t),
+                           self.rc.start_timeout_s, f"the bundle of t = {t_k:.4f} s")
+            for item in self.mail.drain():
+                self._handle(item)
+            self.wait_s += time.perf_counter() - t0
+            self._integrate_open()
+
+    def _integrate_open(self) -> None:
+        """Integrate every period the gate (or, realtime, the agent's own clock) opens;
+        put the samples (lockstep: one ``states``)."""
+        core = self.core
+        lockstep = self.rc.clock == "lockstep"
+        batch = []
+        while core.k < self.K:
+            if not self.gate.open(core.t):
+                if not self._own_clock(core.t):
+                    break
+                self.own_clock_periods += 1
+            if not lockstep:
+                if core.t < self.gate.t - TIME_EPS:
+                    self.overruns += 1  # a period whose bundle came while it was busy
+                if self.feedback is not None:
+                    self._apply_feedback()
+            if self.pending_drops:
+                self._apply_drops(core.t)
+            # causal: a sample usable only after t_k waits, pending, for its period
+            core.advance_links(core.t)
+            self._step()
+            sample = self._sample(final=core.k == self.K)
+            if lockstep:
+                batch.append(sample.fields_map())
+            else:
+                self.state_pub.put(sample.to_wire())
+        if batch:
+            self._put_states(batch)
+
+    def _put_states(self, batch: list[dict[str, Any]]) -> None:
+        """Put one round's ``states`` (checkpointed first under "wait")."""
+        payload = States(robot=self.robot, s=batch).to_wire()
+        if self.checkpoint is not None:
+            self._save_checkpoint(payload)
+        self.state_pub.put(payload)

@@ -1,0 +1,121 @@
+"""What an agent puts about itself: its samples (every vector finite) and its status.
+
+:class:`Reporting` is a mixin of :class:`nhfleet.agents.process.Agent` (its state lives
+there).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import numpy as np
+from nhfleet.net.session import put_options
+from nhfleet.net.wire import State, Status
+
+__all__ = ["STATUS_INTERVAL_S", "MEMORY_INTERVAL_S", "Reporting"]
+
+#: Wall seconds between two status reports of a running agent.
+STATUS_INTERVAL_S = 1.0
+#: Wall seconds between two readings of the agent's memory for its status.
+MEMORY_INTERVAL_S = 10.0
+
+
+def _floats(a: Any) -> tuple[float, ...]:
+    # tolist() gives Python floats in one call (a loop of float() over numpy is ~5x slower)
+    return tuple(np.asarray(a, dtype=float).reshape(-1).tolist())
+
+
+def _all_finite(values: tuple[float, ...]) -> bool:
+    return all(map(math.isfinite, values))
+
+
+def _finite_or_zero(a: Any) -> tuple[float, ...]:
+    """The values as floats, a non-finite one replaced by 0 (never put inf/nan on the wire)."""
+    values = _floats(a)
+    return values if _all_finite(values) else tuple(
+        x if math.isfinite(x) else 0.0 for x in values)
+
+def _memory_mb() -> tuple[float, float]:
+    """This process's proportional and resident memory (PSS, RSS), MB (Linux; else -1).
+
+    PSS counts a page shared by k processes as 1/k: the memory a fleet of agents really
+    costs per agent, where RSS counts the shared interpreter and libraries in full.
+    """
+    found = {"Pss": -1.0, "Rss": -1.0}
+    try:
+        with open("/proc/self/smaps_rollup") as fh:
+            for line in fh:
+                key = line.split(":", 1)[0]
+                if key in found:
+                    found[key] = int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return found["Pss"], found["Rss"]
+
+
+class Reporting:
+    """The agent's samples and status reports."""
+
+    # ---------------------------------------------------------------- publishing
+    def _publish_state(self, final: bool) -> None:
+        """Put the current sample as one ``state`` (realtime)."""
+        self.state_pub.put(self._sample(final).to_wire())
+
+    def _sample(self, final: bool) -> State:
+        """The current sample, every vector finite."""
+        core = self.core
+        with np.errstate(all="ignore"):
+            z, q = _floats(core.z()), _floats(core.q())
+            margins = core.margins()
+            nu = core.nu()
+        held = False
+        if _all_finite(z) and _all_finite(q):
+            self._last_finite = (z, q)
+        elif self._last_finite is not None:
+            # the core never keeps a non-finite state; this is the last line of defence:
+            # a neighbour must never receive inf/nan
+            self.unpublishable += 1
+            z, q = self._last_finite
+            held = True
+        zdot = _finite_or_zero(core.zdot) if not held else (0.0,) * 5
+        msg = State(
+            robot=self.robot, seq=core.k, t=core.t, z=z, q=q, zdot=zdot,
+            u=_finite_or_zero(core.u), nu=_finite_or_zero(nu),
+            margins=_finite_or_zero(margins), margins_min=_finite_or_zero(core.margins_min),
+            saturated=bool(self._saturated_last) or held, chart=int(core.state.chart[0]),
+            stale=[int(j) for j in core.stale], last=final, tw=time.time(),
+        )
+        return msg
+
+    def _memory(self, final: bool) -> tuple[float, float]:
+        """PSS and RSS, MB, read at most every :data:`MEMORY_INTERVAL_S` (and at the end):
+        the kernel walks every mapping to answer, ~1 ms, too much for every status."""
+        now = time.time()
+        if final or now - self._memory_at >= MEMORY_INTERVAL_S:
+            self._memory_cache, self._memory_at = _memory_mb(), now
+        return self._memory_cache
+
+    def _status(self, state: str, detail: str = "") -> None:
+        core = self.core
+        pss, rss = self._memory(final=state != "running")
+        self.session.put(self.keys.status(self.robot), Status(
+            robot=self.robot, state=state, detail=detail, t=core.t, seq=core.k, extra=dict(
+            hold=self.rc.hold, clock=self.rc.clock, saturated_periods=core.saturated_periods,
+            last_error=core.last_error, malformed=self.malformed.count,
+            malformed_examples=self.malformed.examples, overruns=self.overruns,
+            nfev=core.nfev, wait_s=self.wait_s, compute_s=self.compute_s,
+            cpu_s=0.0 if self.cpu_at_go is None else time.process_time() - self.cpu_at_go,
+            periods=core.k, pss_mb=pss, rss_mb=rss,
+            budget_periods=core.budget_periods, held_periods=core.held_periods,
+            nonfinite_periods=core.nonfinite_periods + self.unpublishable,
+            stale_periods=core.stale_periods, stale=[int(j) for j in core.stale],
+            handler_errors=self.handler_errors, deferred_periods=core.deferred_periods,
+            noncausal_periods=core.noncausal_periods,
+            own_clock_periods=self.own_clock_periods,
+            lost_neighbours={str(j): t for j, t in self.lost_neighbours.items()},
+            dropped_links=sorted(self.dropped_links),
+            **self._feedback_status(),
+        )).to_wire(), **put_options())
+        self.next_status = time.time() + STATUS_INTERVAL_S
