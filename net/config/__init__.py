@@ -2,8 +2,9 @@
 
 ``scenario`` validates the fleet (robots, graph, law, delays, initial state, formation);
 ``runtime`` the ``[runtime]`` and ``[network]`` tables of a networked run and the options
-every process shares; ``fields`` is the one field reader both use. Importing it imports
-numpy and the math, never Zenoh.
+every process shares; ``security`` a secured fleet's identities and security directory;
+``fields`` is the one field reader they use. Importing it imports numpy and the math,
+never Zenoh.
 """
 
 from nhfleet.agents.errors import ConfigError
