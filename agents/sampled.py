@@ -54,9 +54,7 @@ holds its last finite state and counts it (``nonfinite_periods``), so it never p
 from __future__ import annotations
 
 import copy
-import heapq
 import math
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -68,6 +66,7 @@ from nhfleet.agents.chained import (
     singular_margins,
     u_to_nu,
 )
+from nhfleet.agents.held import HOLDS, TIME_EPS, NeighbourLink, Sample, held_value
 from nhfleet.agents.law import control_input
 from nhfleet.agents.plant import plant_rhs
 from nhfleet.agents.plant_integrator import (
@@ -90,100 +89,11 @@ __all__ = [
 
 Array = NDArray[np.float64]
 
-#: The holds an agent can apply between messages.
-HOLDS: tuple[str, str] = ("zoh", "foh")
 #: Wheel-input bound (rad/s) used in the saturated fallback when the scenario sets none.
 FALLBACK_NU_LIMIT = 50.0
-#: Tolerance on sim-time comparisons (delivery time <= t), s.
-TIME_EPS = 1e-9
 #: The counters of a :class:`SampledAgent` its snapshot carries.
 _COUNTERS = ("saturated_periods", "budget_periods", "held_periods", "nonfinite_periods",
              "stale_periods", "deferred_periods", "noncausal_periods", "last_error", "nfev")
-
-
-@dataclass(frozen=True, order=True)
-class Sample:
-    """One neighbour sample as delivered by the network.
-
-    Attributes
-    ----------
-    td : float
-        Simulated time at which it was delivered (usable from then on), s.
-    t : float
-        Simulated time it was taken at by the sender, s.
-    z : tuple of float
-        The sender's chained-form state at ``t``.
-    zdot : tuple of float
-        Its time derivative (zero for a history sample).
-    seq : int
-        The sender's sequence number (-1 for the history sample).
-    """
-
-    td: float
-    t: float
-    z: tuple[float, ...] = field(compare=False)
-    zdot: tuple[float, ...] = field(compare=False)
-    seq: int = field(default=0, compare=False)
-
-
-def held_value(sample: Sample, t: float, hold: str, horizon: float = math.inf) -> Array:
-    """A neighbour's value as the hold reconstructs it at ``t`` from one sample.
-
-    ``"zoh"``: the sample's ``z``; ``"foh"``: ``z + zdot min(t - td, horizon)``, the
-    first-order extrapolation from the delivery time ``td`` over at most ``horizon`` s,
-    then held at the value reached there. The one definition of the hold (the compiled
-    step, ``agents/_cstep.c``, evaluates the same expression).
-    """
-    z = np.asarray(sample.z, dtype=float)
-    if hold == "foh":
-        return z + np.asarray(sample.zdot, dtype=float) * min(t - sample.td, horizon)
-    return z
-
-
-class NeighbourLink:
-    """What robot ``i`` knows of one in-neighbour ``j``: pending and current samples."""
-
-    def __init__(self, sender: int, weight: float) -> None:
-        self.sender = sender
-        self.weight = float(weight)
-        self.pending: list[Sample] = []
-        self.current: Sample | None = None
-        self.received = 0
-
-    def add(self, sample: Sample) -> None:
-        """Queue a delivered sample; it becomes usable once the clock reaches ``td``."""
-        heapq.heappush(self.pending, sample)
-        self.received += 1
-
-    def advance(self, t: float | None) -> None:
-        """Make every sample delivered by ``t`` usable (all of them if ``t`` is None);
-        the current one is the newest by sample time."""
-        while self.pending and (t is None or self.pending[0].td <= t + TIME_EPS):
-            s = heapq.heappop(self.pending)
-            if self.current is None or s.t > self.current.t or (
-                s.t == self.current.t and self.current.seq < 0 <= s.seq
-            ):
-                self.current = s
-
-    def value(self, t: float, hold: str, horizon: float = math.inf) -> Array:
-        """The neighbour's value the law uses at ``t``.
-
-        ``"foh"`` extrapolates over at most ``horizon`` s past the delivery time, then
-        holds the value reached there.
-        """
-        c = self.current
-        if c is None:
-            raise RuntimeError(f"no sample of robot {self.sender} has been delivered yet")
-        return held_value(c, t, hold, horizon)
-
-    def stale(self, t: float, horizon: float) -> bool:
-        """The current sample is older than ``horizon`` at ``t`` (none at all: stale).
-
-        The constant history (``seq < 0``) is never stale: it is the exact value
-        ``z_j(s) = z_j(0)`` for every ``s <= 0``, used until the first real sample is due.
-        """
-        c = self.current
-        return c is None or (c.seq >= 0 and t - c.td > horizon + TIME_EPS)
 
 
 class SampledAgent:
