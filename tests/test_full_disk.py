@@ -40,7 +40,10 @@ def disk(tmp_path: Path):
 def test_a_disk_full_mid_run_stops_in_order_with_the_journal_intact(disk: Path) -> None:
     out = disk / "run"
     prefix, port = unique_prefix("full"), free_port()
-    cmd = fleet_command(CONFIGS / "paper-case1-eq22.toml", out, port, prefix, "--quiet")
+    # realtime: the disk must fill while the fleet runs (a lockstep Case 1 now writes its
+    # whole recording within a few seconds, before the ballast could come)
+    cmd = fleet_command(CONFIGS / "paper-case1-eq22.toml", out, port, prefix, "--quiet",
+                        "--clock", "realtime")
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             cwd=REPO)
     try:

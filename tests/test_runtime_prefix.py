@@ -25,8 +25,11 @@ def test_a_second_fleet_on_a_prefix_in_use_is_refused(tmp_path: Path) -> None:
     config = write_config(tmp_path, "paper-case1-eq22", scenario={"duration_s": 30.0})
     port, prefix = free_port(), unique_prefix("prefix")
     endpoint = f"tcp/127.0.0.1:{port}"
+    # realtime: the first fleet must outlive the two runs below (a 30 s lockstep Case 1 now
+    # ends within a few seconds); it is terminated at the end
     first = subprocess.Popen([*NHFLEET, "run", str(config), "--out", str(tmp_path / "a"),
-                              "--listen", endpoint, "--prefix", prefix, "--quiet"],
+                              "--listen", endpoint, "--prefix", prefix, "--quiet",
+                              "--clock", "realtime"],
                              cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         wait_for_port(port)
