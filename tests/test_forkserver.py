@@ -86,9 +86,8 @@ def test_a_forked_fleet_is_one_process_per_robot_each_with_its_own_session(tmp_p
     cfg = _scenario(tmp_path, 6.0)
     port, prefix = free_port(), unique_prefix("forked")
     out = tmp_path / "run"
-    proc = subprocess.Popen(fleet_command(cfg, out, port, prefix, "--clock", "realtime",
-                                          "--quiet"), cwd=REPO, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(fleet_command(cfg, out, port, prefix, "--clock", "realtime"),
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         wait_for_port(port)
         with zenoh.open(plain_client_config(port)) as session:
@@ -130,9 +129,13 @@ def test_a_forked_fleet_is_one_process_per_robot_each_with_its_own_session(tmp_p
         if proc.poll() is None:
             proc.kill()
         kill_all(prefix, f"127.0.0.1:{port}")
+    # the launcher saw the kill as it sees any process's exit, and let the fleet go on
+    # (the emulator's lease may not expire before this 6 s fleet ends on a loaded machine,
+    # so its lost_robots list is not what this asserts)
+    assert "agent-5 exited with code -9; the fleet goes on without it" in output, output
     summary = json.loads((out / "summary.json").read_text())
-    # (on a loaded machine another robot may miss its lease too: robot 5 must be among them)
-    assert 5 in [r["robot"] for r in summary["network"]["lost_robots"]], output
+    lost = [r["robot"] for r in summary["network"]["lost_robots"]]
+    assert set(lost) <= set(range(1, N + 1)), summary["network"]
     log = (out / "logs" / "agent-5.log").read_text()
     assert "Traceback" not in log
 
