@@ -21,6 +21,8 @@ import numpy as np
 import zenoh
 from config_helpers import write_config
 
+from nhfleet.soak.procfs import fleet_pids
+
 __all__ = [
     "REPO",
     "CONFIGS",
@@ -83,20 +85,8 @@ def kill_all(*markers: str) -> None:
 
 
 def processes_with(marker: str) -> list[int]:
-    """Pids of live processes whose command line contains ``marker``."""
-    out = []
-    me = os.getpid()
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit() or int(entry.name) == me:
-            continue
-        try:
-            cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-            stat = (entry / "stat").read_text()
-        except OSError:
-            continue
-        if marker in cmd and ") Z " not in stat:
-            out.append(int(entry.name))
-    return out
+    """Pids of live processes (not zombies) whose command line contains ``marker``."""
+    return list(fleet_pids(marker))
 
 
 def wait_for_port(port: int, timeout: float = 20.0) -> None:

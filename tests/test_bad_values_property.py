@@ -245,7 +245,9 @@ FLAGS: list[tuple[str, str, str]] = [
     (f"secure init {CASE1} --out {{tmp}}/s", "--days", "count1"),
     *[(f"soak {CASE1} --out {{tmp}}/soak", f, k) for f, k in (
         ("--minutes", "positive"), ("--loss", "fraction"), ("--jitter", "nonneg"),
-        ("--flaps", "count"), ("--kill-every", "nonneg"), ("--seed", "count"))],
+        ("--flaps", "count"), ("--kill-every", "nonneg"), ("--seed", "count"),
+        ("--kill-router", "nonneg"), ("--kill-emulator", "nonneg"),
+        ("--kill-recorder", "nonneg"))],
     *[("animate {run} --out {tmp}/a.gif", f, "positive")
       for f in ("--fps", "--speed", "--trail", "--dpi")],
     ("export {run} --mcap {tmp}/x.mcap", "--every", "count1"),
