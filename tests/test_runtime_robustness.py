@@ -90,6 +90,16 @@ def test_recorder_progress_survives_odd_netstats(stats):
     msgpack.packb(report)  # and it can be put on the wire
 
 
+def test_recorder_progress_goes_on_past_a_hole():
+    """A robot killed and restarted leaves samples missing for good: the progress is the
+    newest period every robot has reported, not the last one before the hole."""
+    rec, keys = _recording()
+    assert rec.progress() == pytest.approx(-0.02)  # nothing yet
+    _fill(rec, keys, skip={(2, 3), (2, 4)})
+    assert rec.progress() == pytest.approx(rec.K * 0.02)
+    assert rec.progress_report()["t"] == pytest.approx(rec.K * 0.02)
+
+
 def test_recorder_counts_a_message_it_cannot_file(monkeypatch):
     rec, keys = _recording()
 

@@ -309,10 +309,15 @@ class Recording(Journaled):
         return bool(self.received[self.K].all())
 
     def progress(self) -> float:
-        """Simulated time up to which every robot has reported, s."""
-        done = self.received.all(axis=1)
-        k = int(np.argmin(done)) if not done.all() else self.K + 1
-        return (k - 1) * self.rc.period_s
+        """Simulated time of the newest period every robot has reported, s (``-period``:
+        none yet).
+
+        The newest, not the last before the first hole: a robot killed and restarted leaves
+        a few samples missing for good, and the progress (and the spread shown with it) must
+        go on past them (a 10-minute soak's line stayed at its first kill, t = 37.7 s).
+        """
+        done = np.flatnonzero(self.received.all(axis=1))
+        return (int(done[-1]) if done.size else -1) * self.rc.period_s
 
     def gaps_so_far(self) -> int:
         """Samples missing below each robot's newest received one (gaps, not lag)."""
