@@ -53,7 +53,12 @@ from nhfleet.agents.reporting import STATUS_INTERVAL_S, Reporting, _floats
 from nhfleet.agents.sampled import Sample, SampledAgent
 from nhfleet.net.checks import MalformedLog
 from nhfleet.net.config import flags
-from nhfleet.net.config.bridge import bridge_of
+from nhfleet.net.config.bridge import (
+    FEEDBACK_LEASH_M,
+    FEEDBACK_TAU_S,
+    BridgeConfig,
+    bridge_of,
+)
 from nhfleet.net.config.runtime import RuntimeConfig, add_run_arguments, resolve_run
 from nhfleet.net.config.scenario import Scenario
 from nhfleet.net.lifecycle import StopFlag, process_main, wait_until
@@ -340,6 +345,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(<prefix>/robot/<i>/bridge/pose, a MAVLink bridge) in place of the "
                         "simulated x, y, theta (pose, the default) or x, y only (position) "
                         "at the start of each period")
+    parser.add_argument("--feedback-tau", type=flags.real(0.0, 30.0), default=None, metavar="S",
+                        help="--feedback: the measured pose draws the simulated one to it with "
+                        "this time constant, wall s (0: at once; default: the [[bridge]] "
+                        "table's feedback_tau_s, else 6 for position, 3 for pose)")
+    parser.add_argument("--feedback-leash", type=flags.positive, default=None, metavar="M",
+                        help="--feedback: the farthest the robot may run from its vehicle, "
+                        "vehicle m (default: the [[bridge]] table's feedback_leash_m, else 1 "
+                        "for position, 0.1 for pose)")
 
 
 def run(args: argparse.Namespace, scenario: Scenario | None = None) -> int:
@@ -367,8 +380,24 @@ def run(args: argparse.Namespace, scenario: Scenario | None = None) -> int:
         agent = Agent(scenario, rc, args.robot, session, stop, resume=args.resume,
                       checkpoint=checkpoint if rc.clock == "lockstep" else None)
         if feedback:
-            agent.feedback = PoseFeedback(feedback)
+            agent.feedback = PoseFeedback(feedback, *_feedback_filter(args, table, feedback))
         return agent.run()
+
+
+def _feedback_filter(args: argparse.Namespace, table: BridgeConfig | None, kind: str
+                     ) -> tuple[float, float]:
+    """``--feedback``'s time constant (wall s) and leash (simulated m): the flags, else the
+    robot's ``[[bridge]]`` table, else the feedback kind's defaults."""
+    tau = getattr(args, "feedback_tau", None)
+    if tau is None:
+        tau = table.feedback_tau_s if table is not None else None
+    leash = getattr(args, "feedback_leash", None)
+    if leash is None:
+        leash = table.feedback_leash_m if table is not None else None
+    tau = FEEDBACK_TAU_S[kind] if tau is None else tau
+    leash = FEEDBACK_LEASH_M[kind] if leash is None else leash
+    scale = table.scale_m_per_m if table is not None else 1.0
+    return float(tau), float(leash) / scale
 
 
 def main(argv: list[str] | None = None, scenario: Scenario | None = None) -> int:

@@ -78,7 +78,9 @@ class Bridge:
         self.sc, self.rc, self.opts, self.link, self.stop = scenario, rc, opts, link, stop
         self.cfg = opts.config
         self.track = TrackLaw(scenario.transform.l_r, self.cfg.scale_m_per_m, rc.time_scale,
-                              self.cfg.lookahead_s)
+                              self.cfg.lookahead_s, self.cfg.reverses)
+        #: track: the sign of the last speed commanded (reverse's hysteresis)
+        self.gear = 1
         self.driver = Driver(opts, link, self._command, self._pose)
         #: (wall time of the state, command) of the last LEAD_WINDOW_S, for lead_s
         self._history: list[tuple[float, BodyVelocity]] = []
@@ -95,7 +97,9 @@ class Bridge:
             if pose is None:  # not anchored yet: nothing to follow from
                 cmd = BodyVelocity(0.0, 0.0, 0.0)
             else:
-                cmd, _ = self.track.command(state.q, state.nu, age_s, pose)
+                cmd, _ = self.track.command(state.q, state.nu, age_s, pose, self.gear)
+                if cmd.forward != 0.0:
+                    self.gear = 1 if cmd.forward > 0.0 else -1
             return cmd, clamp(cmd, cfg.max_speed_m_s, cfg.max_yaw_rate_rad_s, False)
         body = body_velocity(state.q, state.nu, self.sc.transform.l_r)
         cmd = scaled(body, cfg.scale_m_per_m, self.rc.time_scale)

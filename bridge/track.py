@@ -19,9 +19,15 @@ heading does:
    speed covers the distance in the look-ahead time, ``v = (L / lookahead_s) max(cos b,
    c_min)`` (so a vehicle on the robot's path at its speed keeps it: a straight or circular
    path is followed with no steady error, a vehicle behind catches up), and the yaw rate is
-   ``v kappa``. Forward only: a point abeam or behind the vehicle is reached by turning
-   round at the tightest curvature, at ``c_min`` of the speed, as a car must (pure
-   pursuit's own arc through a point far behind is a circle of metres);
+   ``v kappa``. **Reverse** (``reverse``, a Rover's default): a point behind the vehicle
+   is pursued backwards, the same arc (``kappa = 2 dy / L^2`` holds behind as ahead) at a
+   negative speed; with a hysteresis of :data:`COS_SWITCH` about abeam, so the gear does not
+   chatter. A robot near its rendezvous moves back and forth (law (22) under ``omega = rho
+   sin t``: Remark 8); forward only, a car must loop round at its smallest radius for every
+   reversal, and the fleet fed its position back does not converge. Forward only
+   (``reverse = false``): a point abeam or behind is reached by turning round at the
+   tightest curvature, at ``c_min`` of the speed, as a car must (pure pursuit's own arc
+   through a point far behind is a circle of metres);
 3. the common clamp of :func:`nhfleet.bridge.frames.clamp` (curvature kept).
 
 The law is the one used for car-like and skid-steer vehicles in ArduPilot's and Autoware's
@@ -40,13 +46,16 @@ from nhfleet.bridge.frames import BodyVelocity
 from numpy.typing import ArrayLike
 
 __all__ = ["TrackLaw", "predict_position", "pursue", "LOOKAHEAD_S", "COS_MIN",
-           "TURN_CURVATURE"]
+           "COS_SWITCH", "TURN_CURVATURE"]
 
 #: Wall seconds of look-ahead: longer than the vehicle's speed lag (~0.5 s on SITL), short
 #: enough to follow the robot's turns.
 LOOKAHEAD_S = 1.0
 #: The least share of ``L / lookahead_s`` driven when the point is abeam or behind.
 COS_MIN = 0.3
+#: Reverse: the point must be this far (cosine of its bearing) ahead of or behind abeam for
+#: the vehicle to change gear (hysteresis: a point near abeam keeps the gear it has).
+COS_SWITCH = 0.2
 #: The curvature of turning round towards a point abeam or behind, 1/m (a car-like
 #: vehicle's tightest is about this: a smallest turn radius of 1 m).
 TURN_CURVATURE = 1.0
@@ -75,9 +84,15 @@ def predict_position(q: ArrayLike, nu: ArrayLike, l_r: float, horizon: float
 
 
 def pursue(dx_forward: float, dy_left: float, lookahead_s: float = LOOKAHEAD_S,
-           cos_min: float = COS_MIN, turn_curvature: float = TURN_CURVATURE) -> BodyVelocity:
+           cos_min: float = COS_MIN, turn_curvature: float = TURN_CURVATURE,
+           reverse: bool = False, gear: int = 1) -> BodyVelocity:
     """Pure pursuit on a point ``(dx_forward, dy_left)`` of the vehicle's body frame
     (vehicle metres): forward speed and yaw rate (CCW +), unclamped.
+
+    ``reverse``: a point behind (its bearing's cosine below ``-COS_SWITCH``, or within
+    ``COS_SWITCH`` of abeam while in reverse, ``gear = -1``) is pursued backwards: the
+    forward solution for the point mirrored ahead, ``(-dx, dy)``, with speed and yaw rate
+    negated (the same arc, driven backwards). The gear to keep is the sign of the speed.
 
     Ahead (``cos b > 0``): the arc through the point, ``kappa = 2 sin(b) / L``, but never
     less sharp than turning towards it at ``turn_curvature`` for a point abeam. Abeam or
@@ -89,6 +104,9 @@ def pursue(dx_forward: float, dy_left: float, lookahead_s: float = LOOKAHEAD_S,
     if not math.isfinite(d) or d < 1e-9:
         return BodyVelocity(0.0, 0.0, 0.0)
     cos_b, sin_b = dx_forward / d, dy_left / d
+    if reverse and (cos_b < -COS_SWITCH or (gear < 0 and cos_b < COS_SWITCH)):
+        ahead = pursue(-dx_forward, dy_left, lookahead_s, cos_min, turn_curvature)
+        return BodyVelocity(-ahead.forward, 0.0, -ahead.yaw_rate)
     v = d / lookahead_s * max(cos_b, cos_min)
     if cos_b > 0.0:
         kappa = 2.0 * sin_b / d
@@ -114,16 +132,22 @@ class TrackLaw:
         Simulated seconds per wall second.
     lookahead_s : float
         Wall seconds of look-ahead.
+    reverse : bool
+        Pursue a point behind backwards (:func:`pursue`).
     """
 
     l_r: float
     scale: float
     time_scale: float
     lookahead_s: float = LOOKAHEAD_S
+    reverse: bool = False
 
     def command(self, q: ArrayLike, nu: ArrayLike, state_age_s: float,
-                pose: tuple[float, float, float]) -> tuple[BodyVelocity, tuple[float, float]]:
+                pose: tuple[float, float, float], gear: int = 1
+                ) -> tuple[BodyVelocity, tuple[float, float]]:
         """The body velocity that follows the robot, and the look-ahead point (simulated).
+
+        ``gear``: the sign of the last speed sent (reverse's hysteresis; the caller keeps it).
 
         Parameters
         ----------
@@ -141,4 +165,4 @@ class TrackLaw:
         ex, ey = px - x, py - y
         fwd = (c * ex + s * ey) * self.scale
         left = (-s * ex + c * ey) * self.scale
-        return pursue(fwd, left, self.lookahead_s), (px, py)
+        return pursue(fwd, left, self.lookahead_s, reverse=self.reverse, gear=gear), (px, py)

@@ -47,8 +47,9 @@ from nhfleet.agents.errors import RunFileError
 from nhfleet.agents.law import consensus_components
 from nhfleet.net.config.scenario import Scenario
 
-__all__ = ["SCHEMA_VERSION", "RECORDING_DB", "summarize", "last_complete_row", "write_run",
-           "write_summary", "to_json", "read_trajectory", "read_summary", "RunData", "load_run"]
+__all__ = ["SCHEMA_VERSION", "RECORDING_DB", "OMEGA_PERIOD_S", "summarize", "last_complete_row",
+           "write_run", "write_summary", "to_json", "read_trajectory", "read_summary", "RunData",
+           "load_run"]
 
 Array = NDArray[np.float64]
 
@@ -85,13 +86,20 @@ def last_complete_row(z: Array, q: Array) -> int:
     return int(rows[-1])
 
 
+#: The period of ``omega = rho sin t`` (Eq. 3), s: the window of ``final_period_spread``.
+OMEGA_PERIOD_S = 2.0 * np.pi
+
+
 def summarize(
     scenario: Scenario, t: Array, z: Array, q: Array, nu: Array
 ) -> dict[str, Any]:
     """Figures of merit of a run: consensus, distance to zero, margins, actuator demand.
 
     Returns a JSON-ready mapping with ``final_spread`` and ``final_abs_max`` per ``z``
-    component at the last sample, ``consensus`` (predicted vs reached ``c1, c4, c5``),
+    component at the last sample, ``final_period_spread`` (the largest spread over the last
+    period of ``omega = rho sin t``, 2 pi s, or the whole run if shorter: z2 and z3 swing
+    with ``omega`` as they converge, so one instant's spread may fall on a crossing),
+    ``consensus`` (predicted vs reached ``c1, c4, c5``),
     ``singular_margin`` minima over the run, and ``peak_abs_nu`` per robot and component.
 
     The "final" figures are taken at the last row where every robot has a finite sample
@@ -112,6 +120,10 @@ def summarize(
         "final_spread": {f"z{c + 1}": float(np.ptp(zf[:, c])) for c in range(5)},
         "final_abs_max": {f"z{c + 1}": float(np.max(np.abs(zf[:, c]))) for c in range(5)},
     }
+    window = z[(t >= t[last] - OMEGA_PERIOD_S) & (np.arange(t.size) <= last)]
+    window = window[np.all(np.isfinite(window), axis=(1, 2))]
+    out["final_period_spread"] = {f"z{c + 1}": float(np.max(np.ptp(window[:, :, c], axis=1)))
+                                  for c in range(5)}
     predicted = scenario.law.predicted_consensus(scenario.z0)
     reached = zf[:, list(consensus_components)].mean(axis=0)
     names = [f"c{c + 1}" for c in consensus_components]

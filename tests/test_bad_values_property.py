@@ -71,7 +71,8 @@ FIELDS: dict[tuple[str, str], str] = {
     ("bridge", "ready_timeout_s"): "positive", ("bridge", "geofence_circle_m"): "circle",
     ("bridge", "geofence_polygon_m"): "matrix", ("bridge", "geofence_margin_m"): "nonneg",
     ("bridge", "geofence_lookahead_s"): "nonneg", ("bridge", "lookahead_s"): "lookahead",
-    ("bridge", "lead_s"): "nonneg",
+    ("bridge", "lead_s"): "nonneg", ("bridge", "feedback_tau_s"): "nonneg",
+    ("bridge", "feedback_leash_m"): "positive", ("bridge", "reverse"): "boolean",
 }
 
 
@@ -266,6 +267,8 @@ FLAGS: list[tuple[str, str, str]] = [
     (f"compose {CASE1} --out {{tmp}}/c.json", "--publish", "port-or-none"),
     (f"compose {CASE1} --out {{tmp}}/c.json", "--run-dir", "outdir"),
     (f"agent {CASE1} --robot 1", "--checkpoint", "outdir"),
+    (f"agent {CASE1} --robot 1", "--feedback-tau", "nonneg"),
+    (f"agent {CASE1} --robot 1", "--feedback-leash", "positive"),
     # where the output goes: a file for a directory, a directory for a file, a wrong suffix
     *[(line, "--out", "outdir") for line in (
         f"run {CASE1}", f"reference {CASE1}", "paper", "compare {run}",

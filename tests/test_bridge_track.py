@@ -105,3 +105,49 @@ def test_a_lead_cancels_a_first_order_lag() -> None:
     assert abs(v_end - led) < 0.05 * (v_end - plain)
     same = lead(BodyVelocity(1.0, 2.0, 3.0), BodyVelocity(0.0, 0.0, 0.0), 0.0, tau)
     assert (same.forward, same.left, same.yaw_rate) == (1.0, 2.0, 3.0)  # no slope: as is
+
+
+def test_reverse_pursues_a_point_behind_backwards_on_the_same_arc() -> None:
+    """``reverse``: a point behind is driven to backwards, along the arc tangent to the
+    heading through it (curvature 2 dy / L^2 behind as ahead), with a hysteresis about abeam."""
+    back = pursue(-1.0, 0.2, lookahead_s=1.0, reverse=True)
+    assert back.forward < 0.0
+    # path curvature (yaw rate over signed speed) is the arc's through (-1, 0.2)
+    assert back.yaw_rate / back.forward == pytest.approx(2 * 0.2 / (1.0 + 0.04))
+    # straight behind: straight back at L / T
+    straight = pursue(-2.0, 0.0, lookahead_s=1.0, reverse=True)
+    assert (straight.forward, straight.yaw_rate) == (-2.0, 0.0)
+    # near abeam the gear held is kept: forward stays forward, reverse stays reverse
+    near = (-0.1, 1.0)
+    assert pursue(*near, reverse=True, gear=1).forward > 0.0
+    assert pursue(*near, reverse=True, gear=-1).forward < 0.0
+    # forward only (the default) never reverses
+    assert pursue(-1.0, 0.2, lookahead_s=1.0).forward > 0.0
+
+
+def test_a_car_that_reverses_follows_a_point_that_moves_back_and_forth() -> None:
+    """A robot near its rendezvous moves back and forth; a car-like vehicle (the yaw rate
+    needs speed: curvature at most 1/m) that may reverse follows it closely, one that may not
+    loops round at every reversal and falls far behind."""
+    errors = {}
+    for reverse in (False, True):
+        law = TrackLaw(L_R, scale=1.0, time_scale=1.0, lookahead_s=1.0, reverse=reverse)
+        dt, x, y, th, gear = 0.02, 0.0, 0.0, 0.0, 1
+        err = []
+        for k in range(int(30 / dt)):
+            t = k * dt
+            rx, vx = 1.0 * math.sin(0.5 * t), 0.5 * math.cos(0.5 * t)  # along x, back and forth
+            q, nu = _state(rx, 0.0, math.pi / 2, vx, 0.0)
+            cmd, _ = law.command(q, nu, 0.0, (x, y, th), gear)
+            sent = clamp(cmd, 2.0, 1.0, False).sent
+            if sent.forward != 0.0:
+                gear = 1 if sent.forward > 0 else -1
+            rate = max(-abs(sent.forward), min(abs(sent.forward), sent.yaw_rate))  # 1/m
+            x += sent.forward * math.cos(th) * dt
+            y += sent.forward * math.sin(th) * dt
+            th += rate * dt
+            if t > 10:
+                err.append(math.hypot(x - rx, y))
+        errors[reverse] = float(np.sqrt(np.mean(np.square(err))))
+    assert errors[True] < 0.1, errors
+    assert errors[False] > 3 * errors[True], errors

@@ -12,8 +12,13 @@ robot; ``nhfleet bridge CONFIG --robot I`` reads the same table, its flags overr
     signing_key = ""                   # MAVLink 2 signing key file (32 bytes, or 64 hex)
     command = "velocity"               # or "track" (default: the profile's, see below)
     lookahead_s = 1.0                  # track: look-ahead on the robot's path, wall s
+    reverse = true                     # track: drive backwards to a point behind (Rover)
     lead_s = 0.0                       # velocity: lead for the vehicle's own lag, s
     feedback = false                   # true, "pose" or "position": measured pose -> agent
+    feedback_tau_s = 6.0               # feedback: the correction's time constant, wall s
+    feedback_leash_m = 1.0             # feedback: farthest a robot runs from its vehicle, m
+                                       # (both: per feedback kind, position 6 s 1 m, pose 3 s
+                                       # 0.1 m)
     scale_m_per_m = 1.0                # vehicle metres per simulated metre
     max_speed_m_s = 1.0                # clamp of |velocity| sent
     max_yaw_rate_rad_s = 1.0           # clamp of |yaw rate| sent
@@ -30,11 +35,17 @@ it); ``track`` makes the vehicle follow the robot's position by forward speed an
 the agent the measured ``(x, y, theta)``, ``position`` the measured ``(x, y)`` only (the
 agent keeps its modelled ``theta, beta``), ``true`` the profile's kind. Defaults per profile
 (:data:`PROFILE_DEFAULTS`): ardupilot-rover ``track`` + ``position``, px4 ``velocity`` +
-``pose``.
+``pose``. ``feedback_tau_s``: the measured pose draws the agent's to it with this time
+constant (0: at once), compared at the measurement's own time
+(:func:`nhfleet.agents.feedback.corrected`); longer than the vehicle's tracking lag, so that
+the law does not run on the lag (default per feedback kind: :data:`FEEDBACK_TAU_S`);
+``feedback_leash_m`` (vehicle metres): beyond it the error is taken at once, so a robot never
+runs farther than that from its vehicle (default per kind: :data:`FEEDBACK_LEASH_M`).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,8 +53,8 @@ import numpy as np
 from nhfleet.net.config.fields import Table, config_error
 
 __all__ = ["BRIDGE_KEYS", "BRIDGE_PROFILES", "COMMAND_MODES", "FEEDBACK_KINDS",
-           "PROFILE_DEFAULTS", "BridgeConfig", "parse_bridges", "load_bridges", "bridge_of",
-           "link_error"]
+           "FEEDBACK_TAU_S", "FEEDBACK_LEASH_M", "FEEDBACK_TAU_MAX_S", "PROFILE_DEFAULTS",
+           "REVERSES", "BridgeConfig", "parse_bridges", "load_bridges", "bridge_of", "link_error"]
 
 #: The profiles a bridge knows (``nhfleet.bridge.profiles``; repeated here: config imports no
 #: bridge).
@@ -60,11 +71,32 @@ FEEDBACK_KINDS: tuple[str, ...] = ("pose", "position")
 #: velocity, so the velocity and the whole pose close the loop.
 PROFILE_DEFAULTS: dict[str, tuple[str, str]] = {
     "ardupilot-rover": ("track", "position"), "px4": ("velocity", "pose")}
+#: Per profile, whether ``track`` drives backwards to a point behind: ArduPilot Rover
+#: reverses on a velocity + yaw-rate setpoint (type_mask 1511, the bridge's; the notes);
+#: PX4's holonomic bases take ``velocity``, and ``track`` on them forward only by default.
+REVERSES: dict[str, bool] = {"ardupilot-rover": True, "px4": False}
+#: Per feedback kind, the default ``feedback_tau_s`` (wall s) and ``feedback_leash_m``
+#: (vehicle m). ``position`` (a Rover in ``track``): the vehicle follows its robot a second
+#: or so late (its speed lag, its turns, the yaw rate it lacks at low speed); several times
+#: that, so that law (22) runs on its own model over the lag while the vehicle's position
+#: draws the robot's over seconds, and a leash of a metre, so that the robot never runs far
+#: from a vehicle that cannot keep up (Case 1's first second asks 7 m/s). Measured on the
+#: emulated Rover (tests/test_bridge_fleet.py, docs/bridge.md): at once (tau 0) the fleet
+#: does not converge (z2..z5 spread 1-3); tau 2 s 0.2; tau 4-8 s with the leash, within
+#: twice the unbridged run's. ``pose`` (a holonomic base following the velocity, led by
+#: ``lead_s``): its path stays within centimetres, but its heading lags the robot's by its
+#: yaw loop, and a heading error turns z2, z3 (Eq. 3) by it; taken at once, z1's spread is
+#: 0.07 (unbridged 0.001), with 3 s and a leash of 0.1 m 0.014, the path within 0.1 m.
+FEEDBACK_TAU_S: dict[str, float] = {"position": 6.0, "pose": 3.0}
+FEEDBACK_LEASH_M: dict[str, float] = {"position": 1.0, "pose": 0.1}
+#: The longest ``feedback_tau_s``: beyond it a vehicle's pose would hardly draw its robot.
+FEEDBACK_TAU_MAX_S = 30.0
 #: pymavlink link kinds with a HOST:PORT.
 NET_LINKS: tuple[str, ...] = ("tcp", "tcpin", "udp", "udpin", "udpout", "udpbcast")
 #: The fields of a ``[[bridge]]`` table.
 BRIDGE_KEYS: set[str] = {
-    "robot", "mavlink", "profile", "rate_hz", "arm", "signing_key", "feedback", "command",
+    "robot", "mavlink", "profile", "rate_hz", "arm", "signing_key", "feedback",
+    "feedback_tau_s", "feedback_leash_m", "command", "reverse",
     "lookahead_s", "lead_s", "scale_m_per_m", "max_speed_m_s", "max_yaw_rate_rad_s",
     "stale_after_s",
     "ready_timeout_s", "geofence_circle_m", "geofence_polygon_m", "geofence_margin_m",
@@ -84,10 +116,16 @@ class BridgeConfig:
     signing_key: str = ""
     #: "" (off), "default" (the profile's kind), "pose" or "position"
     feedback: str = ""
+    #: the feedback's time constant, wall s; None: the feedback kind's (FEEDBACK_TAU_S)
+    feedback_tau_s: float | None = None
+    #: the feedback's leash, vehicle m; None: the feedback kind's (FEEDBACK_LEASH_M)
+    feedback_leash_m: float | None = None
     #: "" (the profile's), "velocity" or "track"
     command: str = ""
     #: track: wall seconds of look-ahead on the robot's predicted path
     lookahead_s: float = 1.0
+    #: track: pursue a point behind backwards; None: the profile's (REVERSES)
+    reverse: bool | None = None
     #: velocity: a first-order lead of this many s (the vehicle's own velocity lag)
     lead_s: float = 0.0
     scale_m_per_m: float = 1.0
@@ -112,10 +150,32 @@ class BridgeConfig:
             return PROFILE_DEFAULTS[self.profile][1]
         return self.feedback
 
+    @property
+    def reverses(self) -> bool:
+        """``track``: whether the vehicle drives backwards to a point behind."""
+        return REVERSES[self.profile] if self.reverse is None else self.reverse
+
+    @property
+    def feedback_tau(self) -> float:
+        """The feedback's time constant, wall s: as given, else its kind's default."""
+        if self.feedback_tau_s is not None:
+            return self.feedback_tau_s
+        return FEEDBACK_TAU_S.get(self.feedback_kind, 0.0)
+
+    @property
+    def feedback_leash(self) -> float:
+        """The feedback's leash, vehicle m (inf: none): as given, else its kind's default."""
+        if self.feedback_leash_m is not None:
+            return self.feedback_leash_m
+        return FEEDBACK_LEASH_M.get(self.feedback_kind, math.inf)
+
     def to_json(self) -> dict[str, Any]:
         """The resolved table, as ``summary.json`` records it."""
         out = dict(self.__dict__)
         out["command"], out["feedback"] = self.command_mode, self.feedback_kind or False
+        out["feedback_tau_s"], out["reverse"] = self.feedback_tau, self.reverses
+        leash = self.feedback_leash
+        out["feedback_leash_m"] = leash if math.isfinite(leash) else None
         for k in ("geofence_circle_m", "geofence_polygon_m"):
             if out[k] is not None:
                 out[k] = np.asarray(out[k], dtype=float).tolist()
@@ -155,8 +215,14 @@ def _one(t: Table, n: int) -> BridgeConfig:
     return BridgeConfig(
         robot=robot, mavlink=mavlink, profile=prof, rate_hz=rate,
         arm=t.boolean("arm", False), signing_key=t.string("signing_key", ""),
-        feedback=_feedback(t), command=t.string("command", "", choices=COMMAND_MODES),
+        feedback=_feedback(t),
+        feedback_tau_s=(t.number("feedback_tau_s", 0.0, nonneg=True, hi=FEEDBACK_TAU_MAX_S)
+                        if "feedback_tau_s" in t else None),
+        feedback_leash_m=(t.number("feedback_leash_m", 1.0, positive=True)
+                          if "feedback_leash_m" in t else None),
+        command=t.string("command", "", choices=COMMAND_MODES),
         lookahead_s=t.number("lookahead_s", 1.0, positive=True, hi=5.0),
+        reverse=t.boolean("reverse", False) if "reverse" in t else None,
         lead_s=t.number("lead_s", 0.0, nonneg=True, hi=1.0),
         scale_m_per_m=t.number("scale_m_per_m", 1.0, positive=True),
         max_speed_m_s=t.number("max_speed_m_s", 1.0, positive=True),
