@@ -197,3 +197,8 @@ def test_a_short_soak_survives_a_robot_the_router_the_emulator_and_the_recorder(
     assert {"agent", "emulator", "recorder", "router"} <= set(kinds)
     assert kinds["router"]["processes"] == 2 and kinds["agent"]["processes"] == 9
     assert report["memory"] and all(m["flat"] for m in report["memory"])
+    # every figure is there to judge again: one series per process, in time order
+    assert len(report["series"]) == len(report["processes"])
+    for s in report["series"].values():
+        t = [p[0] for p in s["points"]]
+        assert t == sorted(t) and all(p[2] > 0 for p in s["points"])

@@ -37,6 +37,7 @@ from nhfleet.net.config import flags
 from nhfleet.soak import verdict
 from nhfleet.soak.kills import SERVICES, WARMUP_S, Kill, plan_kills, service_times
 from nhfleet.soak.procfs import kind_table, process_table
+from nhfleet.soak.report import print_report
 from nhfleet.soak.runner import Watch
 
 __all__ = ["add_arguments", "run", "soak_config", "process_table", "WARMUP_S",
@@ -148,8 +149,6 @@ def run(args: argparse.Namespace) -> int:
                    recorder_bytes_per_sample(written, rc),
                    written.n * rc.time_scale / rc.period_s)
     (out / "soak.json").write_text(json.dumps(report, indent=2) + "\n")
-    from nhfleet.soak.report import print_report
-
     print_report(report)
     print(f"wrote {out / 'soak.json'}")
     return 0 if report["verdict"]["ok"] else 1
@@ -232,5 +231,10 @@ def judge(summary: dict[str, Any], watch: Watch, code: int, minutes: float, n: i
         "memory": memory,
         "kinds": kind_table(series) if series else [],
         "processes": process_table(series),
+        # every figure taken, to judge again or plot: seconds into the soak, CPU s, RSS MB,
+        # PSS MB
+        "series": {str(s.pid): {"role": s.role, "points": [
+            [round(t, 1), round(c, 2), round(r, 2), round(p, 2)] for t, c, r, p in s.points]}
+            for s in series},
         "verdict": {"ok": not failures, "failures": failures},
     }
