@@ -65,8 +65,12 @@ class PeriodLoop:
             t_k = core.t
             t0 = time.perf_counter()
             if not self.gate.open(t_k):
+                # lockstep: however slow the fleet's slowest robot makes a round, the
+                # bundle comes while the emulator is there (1,000 robots on two cores: a
+                # round took over a minute, and robots gave up on a live fleet)
                 self._wait(lambda t=t_k: self.gate.open(t) or self._own_clock(t),
-                           self.rc.start_timeout_s, f"the bundle of t = {t_k:.4f} s")
+                           self.rc.start_timeout_s, f"the bundle of t = {t_k:.4f} s",
+                           alive=(lambda: self.emulator.alive) if lockstep else None)
             for item in self.mail.drain():
                 self._handle(item)
             self.wait_s += time.perf_counter() - t0

@@ -41,6 +41,7 @@ import argparse
 import math
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import zenoh
@@ -61,7 +62,7 @@ from nhfleet.net.config.bridge import (
 )
 from nhfleet.net.config.runtime import RuntimeConfig, add_run_arguments, resolve_run
 from nhfleet.net.config.scenario import Scenario
-from nhfleet.net.lifecycle import StopFlag, process_main, wait_until
+from nhfleet.net.lifecycle import Presence, StopFlag, process_main, wait_until
 from nhfleet.net.lockstep import TIME_EPS, Gate
 from nhfleet.net.scheduling import yield_cpu
 from nhfleet.net.session import Mail, Mailbox, open_session, state_publisher_options
@@ -145,6 +146,8 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
         self.unpublishable = 0  # samples whose state was not finite: last finite one sent
         self._last_finite: tuple[tuple[float, ...], tuple[float, ...]] | None = None
         self._saturated_last = False
+        #: whether the emulator's liveliness token is there
+        self.emulator = Presence()
         #: measured poses of a bridged vehicle (``--feedback``), None: simulated only
         self.feedback: PoseFeedback | None = None
         #: lockstep, on_robot_lost = "wait": the file this agent's state is checkpointed in
@@ -220,7 +223,8 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
             for more in self.mail.drain():
                 self._handle(more)
 
-    def _wait(self, cond, timeout: float, what: str) -> None:
+    def _wait(self, cond, timeout: float, what: str,
+              alive: Callable[[], bool] | None = None) -> None:
         def pump(dt: float) -> None:
             if self.running and time.time() >= self.next_status:
                 self._status("running", detail=f"waiting for {what}")
@@ -231,7 +235,7 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
                 f"stop from the emulator: {self.stopped_by}"
 
         wait_until(cond, timeout, what, self.stop, pump, who=f"robot {self.robot}",
-                   stopped=stopped)
+                   stopped=stopped, alive=alive)
 
     def _apply_drops(self, t_k: float) -> None:
         """Remove the links of lost neighbours whose "drop" applies from ``t_k`` on."""
@@ -272,6 +276,9 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
             self.session.declare_subscriber(ks.inbox(self.robot), self.mail),
             self.session.declare_subscriber(ks.clock(self.robot), self.mail),
             self.session.liveliness().declare_token(ks.alive(self.robot)),
+            # lockstep: a bundle is awaited as long as the emulator is there
+            self.session.liveliness().declare_subscriber(ks.emulator_alive, self.emulator,
+                                                         history=True),
             self._feedback_subscription(),
         ):
             code = self._run()
@@ -352,7 +359,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--feedback-leash", type=flags.positive, default=None, metavar="M",
                         help="--feedback: the farthest the robot may run from its vehicle, "
                         "vehicle m (default: the [[bridge]] table's feedback_leash_m, else 1 "
-                        "for position, 0.1 for pose)")
+                        "for position, 0.05 for pose)")
 
 
 def run(args: argparse.Namespace, scenario: Scenario | None = None) -> int:

@@ -26,10 +26,12 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
+import zenoh
 from nhfleet.agents.errors import ConfigError, ConnectError, StopRequested
 from nhfleet.net.config.flags import OneLineParser
 
 __all__ = [
+    "Presence",
     "PARENT_ENV",
     "DEFAULT_EXIT_GRACE_S",
     "POLL_FIRST_S",
@@ -168,11 +170,29 @@ def die_with_parent() -> bool:
     return ok
 
 
+class Presence:
+    """Whether one liveliness token is there: the callback of a liveliness subscriber
+    declared with ``history=True`` on its key (a flag set from Zenoh's thread)."""
+
+    def __init__(self) -> None:
+        self.alive = False
+
+    def __call__(self, sample: Any) -> None:
+        # SampleKind.PUT: declared (or there when subscribed); DELETE: undeclared or its
+        # process gone (2-5 ms after a kill, the link lease after a hang)
+        self.alive = sample.kind == zenoh.SampleKind.PUT
+
+
 def wait_until(cond: Callable[[], bool], timeout: float, what: str, stop: StopFlag,
                pump: Callable[[float], None], who: str = "process",
-               stopped: Callable[[], str | None] = lambda: None) -> None:
+               stopped: Callable[[], str | None] = lambda: None,
+               alive: Callable[[], bool] | None = None) -> None:
     """Call ``pump(dt)`` (handle messages, waiting up to ``dt`` s for one) until ``cond()``
     holds; ``dt`` starts at :data:`POLL_FIRST_S` and doubles up to :data:`POLL_MAX_S`.
+
+    ``alive``: whether the process that brings what is awaited is there (its liveliness
+    token); while it is, the wait does not time out (``timeout`` counts from when it was
+    last seen): a lockstep clock goes at its slowest robot's pace, however slow.
 
     Raises
     ------
@@ -192,8 +212,12 @@ def wait_until(cond: Callable[[], bool], timeout: float, what: str, stop: StopFl
         reason = stopped()
         if reason is not None:
             raise StopRequested(reason)
+        if alive is not None and alive():
+            deadline = time.time() + timeout
         if time.time() > deadline:
-            raise TimeoutError(f"{who}: timed out after {timeout:.0f} s waiting for {what}")
+            gone = "" if alive is None else " (its sender gone)"
+            raise TimeoutError(f"{who}: timed out after {timeout:.0f} s waiting for {what}"
+                               f"{gone}")
         pump(dt)
         dt = min(2.0 * dt, POLL_MAX_S)
 

@@ -170,3 +170,39 @@ def test_restart_a_killed_recorder_carries_on_from_its_journal(tmp_path) -> None
     for robot, gaps in rec["gaps"].items():
         assert len(gaps) <= 1, (robot, gaps)  # one hole: the time no recorder ran
     assert not rec["complete"] or not rec["gaps"]
+
+
+@pytest.mark.fleet
+def test_a_lockstep_fleet_waits_for_its_slowest_robot_however_long(tmp_path, monkeypatch
+                                                                   ) -> None:
+    """Lockstep goes at its slowest robot's pace: robot 3 frozen (SIGSTOP) for twice the
+    wait timeout, its link lease longer than that, holds every other robot's next bundle;
+    they wait while the emulator is there rather than give up on a live fleet (1,000
+    robots on two cores: rounds of over a minute, and 376 robots left), and when it
+    resumes the run ends complete, nobody lost."""
+    monkeypatch.setenv("NHFLEET_LEASE_MS", "30000")
+    cfg = write_config(tmp_path, "paper-case1-eq22", scenario={"duration_s": 10.0},
+                       runtime={"start_timeout_s": 3.0})
+    port, prefix = free_port(), unique_prefix("slowest")
+    out = tmp_path / "run"
+    frozen = []
+
+    def hit(_session: zenoh.Session) -> None:
+        pid = _agent_pid(prefix, 3)
+        os.kill(pid, signal.SIGSTOP)
+        frozen.append(time.time())
+        time.sleep(6.0)
+        os.kill(pid, signal.SIGCONT)
+        frozen.append(time.time())
+
+    code, output, left = hit_mid_run(fleet_command(cfg, out, port, prefix, "--clock",
+                                                   "lockstep", "--quiet"),
+                                     port, prefix, 100, hit, timeout=180)
+    assert code == 0, output
+    assert frozen[1] - frozen[0] >= 2 * 3.0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["network"]["lost_robots"] == [] and s["recording"]["complete"], s["recording"]
+    assert np.load(out / "trajectory.npz")["received"].all()
+    for i in range(1, 5):
+        assert "timed out" not in (out / "logs" / f"agent-{i}.log").read_text()
+    assert left == []

@@ -18,7 +18,7 @@ robot; ``nhfleet bridge CONFIG --robot I`` reads the same table, its flags overr
     feedback_tau_s = 6.0               # feedback: the correction's time constant, wall s
     feedback_leash_m = 1.0             # feedback: farthest a robot runs from its vehicle, m
                                        # (both: per feedback kind, position 6 s 1 m, pose 3 s
-                                       # 0.1 m)
+                                       # 0.05 m)
     scale_m_per_m = 1.0                # vehicle metres per simulated metre
     max_speed_m_s = 1.0                # clamp of |velocity| sent
     max_yaw_rate_rad_s = 1.0           # clamp of |yaw rate| sent
@@ -86,9 +86,9 @@ REVERSES: dict[str, bool] = {"ardupilot-rover": True, "px4": False}
 #: twice the unbridged run's. ``pose`` (a holonomic base following the velocity, led by
 #: ``lead_s``): its path stays within centimetres, but its heading lags the robot's by its
 #: yaw loop, and a heading error turns z2, z3 (Eq. 3) by it; taken at once, z1's spread is
-#: 0.07 (unbridged 0.001), with 3 s and a leash of 0.1 m 0.014, the path within 0.1 m.
+#: 0.07 (unbridged 0.001), with 3 s and a leash of 0.05 m 0.014, the path within 0.1 m.
 FEEDBACK_TAU_S: dict[str, float] = {"position": 6.0, "pose": 3.0}
-FEEDBACK_LEASH_M: dict[str, float] = {"position": 1.0, "pose": 0.1}
+FEEDBACK_LEASH_M: dict[str, float] = {"position": 1.0, "pose": 0.05}
 #: The longest ``feedback_tau_s``: beyond it a vehicle's pose would hardly draw its robot.
 FEEDBACK_TAU_MAX_S = 30.0
 #: pymavlink link kinds with a HOST:PORT.
