@@ -115,6 +115,9 @@ class VehicleView:
     texts: deque[tuple[float, str]] = field(default_factory=lambda: deque(maxlen=20))
     #: STATUSTEXTs received in all (a burst comes within one poll: count, never compare times)
     text_count: int = 0
+    #: the newest "PreArm: ..." line while the pre-arm checks fail (ArduPilot repeats its
+    #: first failing check every 30 s while disarmed; None once SYS_STATUS reports good)
+    prearm_text: str | None = None
     messages: int = 0
 
     def update(self, msg: Any, now: float) -> None:
@@ -136,6 +139,8 @@ class VehicleView:
             bit = mavlink.MAV_SYS_STATUS_PREARM_CHECK
             if msg.onboard_control_sensors_present & bit:
                 self.prearm_ok = bool(msg.onboard_control_sensors_health & bit)
+                if self.prearm_ok:
+                    self.prearm_text = None
         elif kind == "LOCAL_POSITION_NED":
             self.position = (float(msg.x), float(msg.y), float(msg.vx), float(msg.vy))
             self.position_tw = now
@@ -147,8 +152,11 @@ class VehicleView:
         elif kind == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode(
                 errors="replace")
-            self.texts.append((now, text.rstrip("\x00")))
+            text = text.rstrip("\x00")
+            self.texts.append((now, text))
             self.text_count += 1
+            if text.startswith("PreArm:") and self.prearm_ok is not True:
+                self.prearm_text = text
 
     def speed(self) -> float | None:
         """The planar speed of the newest LOCAL_POSITION_NED, m/s (None: none yet)."""

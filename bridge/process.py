@@ -208,8 +208,13 @@ class Bridge:
                 d.say(f"HOLD not confirmed {FINISH_BOUND_S:g} s after the stop: the "
                       "vehicle's own failsafes act (Rover: it stops 3 s after the last "
                       "setpoint)")
+        elif d.phase in ("connecting", "waiting"):
+            # the vehicle never drove: a run must not end "done" over it (a fresh SITL whose
+            # pre-arm check failed all along ended so, with 0 setpoints)
+            d.errors.append(f"the vehicle was never ready to drive: {d.detail}")
+            d.say(f"{reason}; {d.errors[-1]}")
         errors = d.errors or self.fleet.errors
-        d.set_phase("done", reason)
+        d.set_phase("done", reason if not errors else f"{reason}; {errors[-1]}")
         self._status("error" if errors else "done", time.time())
         self.link.flush()
         return 1 if errors else 0

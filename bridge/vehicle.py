@@ -202,8 +202,12 @@ class Driver:
                 if f & EKF_CONST_POS_MODE:
                     missing.append("the EKF out of constant-position mode (flag 0x80 set)")
         if v.prearm_ok is not True:
-            missing.append("the pre-arm checks to pass (SYS_STATUS pre-arm bit)"
-                           if v.prearm_ok is False else "a SYS_STATUS with the pre-arm bit")
+            # what fails, in the vehicle's words: a check that never passes (an
+            # uncalibrated accelerometer, say) is then plain from the bridge's log and status
+            says = f'; the vehicle says "{v.prearm_text}"' if v.prearm_text else ""
+            missing.append(f"the pre-arm checks to pass (SYS_STATUS pre-arm bit{says})"
+                           if v.prearm_ok is False else
+                           f"a SYS_STATUS with the pre-arm bit{says}")
         if v.position_tw is None:
             missing.append("LOCAL_POSITION_NED")
         if v.attitude_tw is None:

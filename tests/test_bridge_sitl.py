@@ -17,6 +17,12 @@ The second test runs two SITL instances (``-I0``, ``-I1``: TCP 5760 and 5770) an
 on 5760 and 5770 boots them and waits for their EKF), ``command = "track"`` and
 ``feedback = "position"``: both vehicles driven to the end and stopped, each measured path
 within 0.3 m RMS of its robot's.
+
+Each SITL gets :data:`VEHICLE_PARAMS` as its defaults (calibrated accelerometers, the
+throttle tuned to its motor): without them it never arms, or overshoots and rolls back.
+Run (about 3 minutes for both; the figures print with ``-s``)::
+
+    NHFLEET_ARDUROVER=/path/to/ardurover pytest -q -s -m sitl tests/test_bridge_sitl.py
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -38,6 +45,52 @@ pytestmark = [pytest.mark.sitl, pytest.mark.fleet]
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = os.environ.get("NHFLEET_ARDUROVER", "")
+#: What a vehicle set up for the field holds, given to SITL as its defaults (the bridge
+#: itself never touches parameters):
+#:
+#: * calibrated accelerometers: a fresh SITL's offsets are zero, which ArduPilot takes for
+#:   "never calibrated": its pre-arm check says "PreArm: 3D Accel calibration needed" every
+#:   30 s and it never arms (seen on the real SITL; any non-zero offset and scale pass);
+#: * its throttle tuned to its motor: the SITL rover reaches 20 m/s at full throttle, so
+#:   5 m/s takes ~25-30 % (CRUISE_SPEED 5, CRUISE_THROTTLE 30, with ATC_SPEED_P 0.1 and
+#:   ATC_STR_RAT_FF 0.75: the values ArduPilot's own autotest runs its SITL rover with).
+#:   The firmware's defaults (2 m/s at 50 %) feed forward 5x the throttle this motor
+#:   needs: measured, it overshot a 1 m/s command to 1.56 m/s and after a stop rolled back
+#:   at 0.2 m/s for seconds (HOLD only at the 3 s bound).
+VEHICLE_PARAMS = {
+    **{f"INS_ACC{n}{kind}_{axis}": value for n in ("", "2")
+       for kind, value in (("OFFS", 0.001), ("SCAL", 1.001)) for axis in "XYZ"},
+    "CRUISE_SPEED": 5.0, "CRUISE_THROTTLE": 30.0, "ATC_SPEED_P": 0.1,
+    "ATC_STR_RAT_FF": 0.75}
+
+
+def _start_sitl(binary: str, instance: int, work: Path, east_deg: float = 149.165230
+                ) -> subprocess.Popen:
+    """SITL ``-I instance`` (TCP 5760 + 10 instance, 5762 + 10 instance) in ``work``, set
+    up as :data:`VEHICLE_PARAMS` says, its eeprom fresh."""
+    work.mkdir(parents=True, exist_ok=True)
+    defaults = work / "vehicle.parm"
+    defaults.write_text("".join(f"{k} {v:g}\n" for k, v in VEHICLE_PARAMS.items()))
+    return subprocess.Popen([binary, "--model", "rover", "--speedup", "1", f"-I{instance}",
+                             "--defaults", str(defaults), "--home",
+                             f"-35.363261,{east_deg:.6f},584,353"], cwd=work,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def _connect(port: int, source_system: int, timeout: float = 60.0) -> Any:
+    """A pymavlink TCP connection to ``port``, retried until SITL listens there (it opens
+    5762 only once its first client came on 5760)."""
+    from pymavlink import mavutil
+
+    t0 = time.time()
+    while True:
+        try:
+            return mavutil.mavlink_connection(f"tcp:127.0.0.1:{port}",
+                                              source_system=source_system)
+        except OSError:
+            if time.time() - t0 > timeout:
+                raise
+            time.sleep(0.5)
 
 
 def test_bridge_drives_a_real_ardurover_sitl() -> None:
@@ -52,6 +105,8 @@ def test_bridge_drives_a_real_ardurover_sitl() -> None:
                           capture_output=True, text=True, timeout=400, cwd=REPO)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
     r = json.loads(proc.stdout.strip().splitlines()[-1])
+    print("real SITL, the braking stop:", json.dumps(  # the figures, with -s
+        {k: v for k, v in r.items() if k not in ("texts", "bridge_log_tail")}))
     assert r["guided"] and r["armed"], r
     assert r["max_speed_m_s"] > 0.8, r
     assert r["zero_after_stale_s"] is not None and r["zero_after_stale_s"] < 0.5, r
@@ -74,9 +129,7 @@ def _inner(binary: str) -> dict:
 
     subprocess.run(["ip", "link", "set", "lo", "up"], check=False)
     work = Path(tempfile.mkdtemp(prefix="sitl-"))
-    sitl = subprocess.Popen([binary, "--model", "rover", "--speedup", "1", "-I0",
-                             "--home", "-35.363261,149.165230,584,353"], cwd=work,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    sitl = _start_sitl(binary, 0, work)
     prefix, zport = "nhtest/sitl", 7460
     keys = Keys(prefix)
     session = zenoh.open(zenoh_config("router", listen=[f"tcp/127.0.0.1:{zport}"]))
@@ -90,11 +143,14 @@ def _inner(binary: str) -> dict:
     nu = (0.3 / math.sin(2 * a), 0.0, 0.0)
 
     def states() -> None:
-        seq = 0
+        # the state's own time is the wall clock's (the bridge judges freshness by it: a
+        # t of seq x 0.02 s falls behind a loaded machine's sleeps and goes stale)
+        seq, start = 0, time.time()
         while not quit_.is_set():
             if publishing.is_set():
                 session.put(keys.state(1), State(
-                    robot=1, seq=seq, t=seq * 0.02, z=(0.0,) * 5, q=q, zdot=(0.0,) * 5,
+                    robot=1, seq=seq, t=time.time() - start, z=(0.0,) * 5, q=q,
+                    zdot=(0.0,) * 5,
                     u=(0.0,) * 3, nu=nu, tw=time.time()).to_wire())
                 last_put[0] = time.time()
                 seq += 1
@@ -110,7 +166,7 @@ def _inner(binary: str) -> dict:
                                "1.5", "--ready-timeout",
                                "180", "--tlog", str(work / "bridge.tlog")], cwd=REPO,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    watch = mavutil.mavlink_connection("tcp:127.0.0.1:5762", source_system=250)
+    watch = _connect(5762, 250)
     t0 = time.time()
     out = {"guided": False, "armed": False, "max_speed_m_s": 0.0,
            "speed_5s_after_stop_m_s": None, "texts": [], "arm_before_ready": 0}
@@ -198,6 +254,11 @@ def test_two_sitl_rovers_track_case1_with_position_feedback() -> None:
                           capture_output=True, text=True, timeout=900, cwd=REPO)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
     r = json.loads(proc.stdout.strip().splitlines()[-1])
+    print("real SITL, two vehicles: ready after", r["ready_after_s"], "s")  # with -s
+    for i, b in sorted(r["bridges"].items()):
+        print(f"  bridge {i}: {b.get('state')}, {b.get('stream', {}).get('setpoints')} "
+              f"setpoints, clamped {b.get('stream', {}).get('clamped_fraction')}, stop "
+              f"{b.get('stop')}, path {b.get('measured_vs_simulated')}")
     assert r["returncode"] == 0, r
     for i in ("1", "2"):
         b = r["bridges"][i]
@@ -212,11 +273,8 @@ def _wait_using_gps(ports: list[int], timeout: float) -> tuple[list[float | None
     until it says "EKF3 IMU0 is using GPS"; then 5 s more (pre-arm settles). Returns the
     seconds each took (None: not within ``timeout``) and the watchers' connections, to be
     kept open while the bridges drive on the second ports."""
-    from pymavlink import mavutil
-
     t0 = time.time()
-    conns = [mavutil.mavlink_connection(f"tcp:127.0.0.1:{p}", source_system=240 + k)
-             for k, p in enumerate(ports)]
+    conns = [_connect(p, 240 + k) for k, p in enumerate(ports)]
     ready: list[float | None] = [None] * len(ports)
     while None in ready and time.time() - t0 < timeout:
         for k, c in enumerate(conns):
@@ -237,13 +295,9 @@ def _inner_fleet(binary: str) -> dict:
 
     subprocess.run(["ip", "link", "set", "lo", "up"], check=False)
     work = Path(tempfile.mkdtemp(prefix="sitl-fleet-"))
-    sitls = []
-    for k in range(2):  # SITL -I k serves 5760 + 10 k (the bridge) and 5762 + 10 k
-        (work / f"i{k}").mkdir()
-        sitls.append(subprocess.Popen(
-            [binary, "--model", "rover", "--speedup", "1", f"-I{k}", "--home",
-             f"-35.363261,{149.165230 + 0.0005 * k:.6f},584,353"], cwd=work / f"i{k}",
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+    # SITL -I k serves 5760 + 10 k (the watcher) and 5762 + 10 k (the bridge)
+    sitls = [_start_sitl(binary, k, work / f"i{k}", 149.165230 + 0.0005 * k)
+             for k in range(2)]
     # the fleet starts once both vehicles say their EKF uses GPS (~42 s on SITL), so that
     # they drive the robots' whole approach, not only the converged end
     ready, watchers = _wait_using_gps([5760 + 10 * k for k in range(2)], timeout=240.0)

@@ -15,6 +15,10 @@ a real ArduRover SITL, and the emulator does:
   LOCAL_POSITION_NED flows from boot already (it does not prove the origin);
 * arming (``MAV_CMD_COMPONENT_ARM_DISARM``) refused before that: COMMAND_ACK result 4 and a
   STATUSTEXT; GUIDED (15) and HOLD (4) via ``MAV_CMD_DO_SET_MODE``;
+* ``prearm_failure``: a pre-arm check that never passes, as a fresh SITL's uncalibrated
+  accelerometers ("3D Accel calibration needed"): the EKF comes good, SYS_STATUS pre-arm
+  stays bad, "PreArm: <check>" every ``prearm_every_s`` (ArduPilot: 30 s) and on every
+  refused arm request;
 * ``SET_POSITION_TARGET_LOCAL_NED`` dropped silently outside GUIDED or without an origin;
   with acceleration not masked: STATUSTEXT "Ignoring ...; set ACC_IGNORE in mask";
   frames 1, 7, 8, 9 only; speed ``|(vx, vy)|`` (sign of vx in a body frame, capped at
@@ -156,6 +160,11 @@ class Vehicle(threading.Thread):
         Initial pose (NED, rad / m).
     speed_max : float
         The vehicle's own speed cap (Rover WP_SPEED), m/s.
+    prearm_failure : str, optional
+        A pre-arm check that fails for good (the vehicle never arms), e.g. "3D Accel
+        calibration needed".
+    prearm_every_s : float
+        How often a failing pre-arm check is said (ArduPilot: every 30 s while disarmed).
     """
 
     def __init__(self, port: int, kind: str = ROVER, *, ekf_delay_s: float = 1.0,
@@ -163,7 +172,8 @@ class Vehicle(threading.Thread):
                  rogue_every_s: float | None = None, yaw0: float = 0.0, north0: float = 0.0,
                  east0: float = 0.0, speed_max: float = 2.0, dt: float = 0.02,
                  offboard_loss_s: float = 1.0, refuse_arming: int = 0,
-                 host: str = "127.0.0.1") -> None:
+                 host: str = "127.0.0.1", prearm_failure: str | None = None,
+                 prearm_every_s: float = 30.0) -> None:
         super().__init__(daemon=True, name=f"vehicle-{kind}-{port}")
         self.kind = kind
         self.port = port
@@ -177,6 +187,7 @@ class Vehicle(threading.Thread):
         self.speed_max, self.dt = speed_max, dt
         self.offboard_loss_s = offboard_loss_s
         self.refuse_arming = refuse_arming  # ready, yet refuse this many arm requests
+        self.prearm_failure, self.prearm_every_s = prearm_failure, prearm_every_s
         self.north, self.east, self.yaw = north0, east0, yaw0
         self.speed = 0.0  # rover: signed forward speed
         self.accel = 0.0
@@ -227,9 +238,14 @@ class Vehicle(threading.Thread):
         self.stop()
 
     @property
+    def ekf_good(self) -> bool:
+        """The EKF uses GPS (EKF_STATUS_REPORT good)."""
+        return time.time() - self.t0 >= self.ekf_delay_s
+
+    @property
     def ready(self) -> bool:
         """EKF good and pre-arm passed."""
-        return time.time() - self.t0 >= self.ekf_delay_s
+        return self.ekf_good and self.prearm_failure is None
 
     @property
     def origin(self) -> bool:
@@ -237,7 +253,7 @@ class Vehicle(threading.Thread):
         return time.time() - self.t0 >= 0.5 * self.ekf_delay_s
 
     def run(self) -> None:
-        nxt = {"hb": 0.0, "sys": 0.0, 32: 0.0, 30: 0.0, "rogue": 0.0}
+        nxt = {"hb": 0.0, "sys": 0.0, 32: 0.0, 30: 0.0, "rogue": 0.0, "prearm": 0.0}
         said_origin = said_gps = False
         next_step = time.time()
         try:
@@ -264,7 +280,10 @@ class Vehicle(threading.Thread):
                 if self.kind == ROVER and self.origin and not said_origin:
                     said_origin = True
                     self._text("EKF3 IMU0 origin set", 6)
-                if self.ready and not said_gps:
+                if self.prearm_failure and now >= nxt["prearm"] and self.booted:
+                    nxt["prearm"] = now + self.prearm_every_s
+                    self._text(f"PreArm: {self.prearm_failure}", 2)
+                if self.ekf_good and not said_gps:
                     said_gps = True  # a burst: three lines within one poll, as on SITL
                     self._text("EKF3 IMU0 is using GPS", 6)
                     self._text("EKF3 IMU1 is using GPS", 6)
@@ -334,7 +353,8 @@ class Vehicle(threading.Thread):
         self.conn.mav.sys_status_send(prearm, prearm, health, 0, 12000, -1, -1, 0, 0, 0, 0, 0,
                                       0)
         if self.kind == ROVER:
-            flags = (0x01 | 0x02 | 0x04 | 0x08 | 0x10 | 0x20) if self.ready else (0x01 | 0x80)
+            flags = (0x01 | 0x02 | 0x04 | 0x08 | 0x10 | 0x20) if self.ekf_good else \
+                (0x01 | 0x80)
             self.conn.mav.ekf_status_report_send(flags, 0.1, 0.1, 0.1, 0.1, 0.1)
 
     def _telemetry(self, mid: int, now: float) -> None:
@@ -406,6 +426,9 @@ class Vehicle(threading.Thread):
                     self._text("PreArm: Compass not healthy", 3)
                 elif self.ready:
                     self.armed, result = True, mavlink.MAV_RESULT_ACCEPTED
+                elif self.prearm_failure is not None:
+                    result = mavlink.MAV_RESULT_FAILED
+                    self._text(f"PreArm: {self.prearm_failure}", 3)
                 else:
                     result = mavlink.MAV_RESULT_FAILED
                     self._text("PreArm: AHRS: not using configured AHRS type", 3)
