@@ -27,6 +27,7 @@ Run (about 3 minutes for both; the figures print with ``-s``)::
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -125,7 +126,6 @@ def _inner(binary: str) -> dict:
     import zenoh
     from nhfleet.net.session import zenoh_config
     from nhfleet.net.wire import Keys, State
-    from pymavlink import mavutil
 
     subprocess.run(["ip", "link", "set", "lo", "up"], check=False)
     work = Path(tempfile.mkdtemp(prefix="sitl-"))
@@ -203,12 +203,23 @@ def _inner(binary: str) -> dict:
     sitl.terminate()
     sitl.wait(10)
     session.close()
-    # precise figures from the bridge's .tlog (the watcher sees heartbeats at 1 Hz only):
-    # the first zero setpoint after the states stopped, the speed the vehicle reported
-    # (LOCAL_POSITION_NED at 20 Hz), the HOLD request
-    tlog = mavutil.mavlink_connection(str(work / "bridge.tlog"))
+    out.update(_stop_figures(work / "bridge.tlog", stop_at))
+    out["bridge_log_tail"] = log[-2000:]
+    return out
+
+
+def _stop_figures(path: Path, stop_at: float | None) -> dict[str, Any]:
+    """The stop's figures from the bridge's .tlog (the watcher sees heartbeats at 1 Hz
+    only): the final stop's first zero setpoint, the speeds the vehicle reported
+    (LOCAL_POSITION_NED at 20 Hz) from then on, the HOLD request; ``stop_at`` is when the
+    states stopped (wall s)."""
+    from pymavlink import mavutil
+
+    out: dict[str, Any] = {}
+    tlog = mavutil.mavlink_connection(str(path))
     refused = 0
-    zero_at = hold_at = None
+    holds: list[float] = []
+    setpoints: list[tuple[float, float]] = []  # (time, vx)
     speeds: list[tuple[float, float]] = []
     while True:
         m = tlog.recv_match(type=["COMMAND_LONG", "COMMAND_ACK", "LOCAL_POSITION_NED",
@@ -221,17 +232,27 @@ def _inner(binary: str) -> dict:
             refused += 1
         elif kind == "LOCAL_POSITION_NED":
             speeds.append((ts, math.hypot(m.vx, m.vy)))
-        elif stop_at is not None and ts > stop_at:
-            if kind == "SET_POSITION_TARGET_LOCAL_NED" and zero_at is None and m.vx == 0.0:
-                zero_at = ts
-            elif kind == "COMMAND_LONG" and m.command == 176 and m.param2 == 4.0 and \
-                    hold_at is None:
-                hold_at = ts
+        elif kind == "SET_POSITION_TARGET_LOCAL_NED":
+            setpoints.append((ts, float(m.vx)))
+        elif kind == "COMMAND_LONG" and m.command == 176 and m.param2 == 4.0:
+            holds.append(ts)
+    # the stop is the final run of zero setpoints: a loaded machine can starve this
+    # script's state thread for > 0.2 s while driving, which the watchdog rightly takes for
+    # stale commands (a zero, then driving again on the next fresh state): those are
+    # counted, not measured
+    last_drive = max((t for t, vx in setpoints if vx != 0.0), default=None)
+    zero_at = next((t for t, vx in setpoints if vx == 0.0 and last_drive is not None and
+                    t > last_drive), None)
+    hold_at = next((t for t in holds if zero_at is not None and t >= zero_at), None)
+    out["stale_stops_while_driving"] = sum(
+        1 for (_t0, a), (t1, b) in itertools.pairwise(setpoints)
+        if a == 0.0 and b != 0.0 and last_drive is not None and t1 <= last_drive)
 
     def speed_at(tw: float | None) -> float | None:
         return next((v for t, v in speeds if t >= tw), None) if tw is not None else None
 
-    out["zero_after_stale_s"] = None if zero_at is None else zero_at - stop_at
+    out["zero_after_stale_s"] = None if zero_at is None or stop_at is None else \
+        zero_at - stop_at
     out["speed_at_stop_m_s"] = speed_at(zero_at)
     below = next((t for t, v in speeds if zero_at is not None and t >= zero_at and v < 0.1),
                  None)
@@ -239,7 +260,6 @@ def _inner(binary: str) -> dict:
     out["hold_asked_after_s"] = None if hold_at is None or zero_at is None else hold_at - zero_at
     out["speed_at_hold_m_s"] = speed_at(hold_at)
     out["arm_before_ready"] = refused
-    out["bridge_log_tail"] = log[-2000:]
     return out
 
 
