@@ -60,6 +60,12 @@ class StopRecord:
         HOLD was asked because :data:`BRAKE_BOUND_S` passed, not because it stood still.
     hold_asked_after_s, hold_confirmed_after_s : float or None
         When HOLD was asked, and shown by a HEARTBEAT, s after ``at``.
+    speed_at_hold_m_s : float or None
+        The measured speed when HOLD was asked (None: no fresh telemetry): at the bound,
+        how far from standing the vehicle was. A Rover's speed controller takes it for
+        stopped below ``ATC_STOP_SPEED`` (0.1 m/s) and zeroes the throttle, as HOLD does:
+        a stop begun slowly then coasts the last 0.05 m/s (real SITL: 0.35 m/s in
+        reverse, 0.051 m/s at the 3 s bound).
     zero_setpoints : int
         Zero setpoints sent for this stop.
     """
@@ -73,6 +79,7 @@ class StopRecord:
     bound_reached: bool = False
     hold_asked_after_s: float | None = None
     hold_confirmed_after_s: float | None = None
+    speed_at_hold_m_s: float | None = None
     zero_setpoints: int = 0
 
     def to_json(self) -> dict[str, object]:
@@ -130,6 +137,9 @@ def brake_step(stop: StopRecord, now: float, speed: float | None, speed_tw: floa
         if changed:
             stop.phase = "holding"
             stop.hold_asked_after_s = now - stop.at
+            fresh = (speed is not None and speed_tw is not None and math.isfinite(speed)
+                     and now - speed_tw <= SPEED_FRESH_S)
+            stop.speed_at_hold_m_s = float(speed) if fresh else None  # type: ignore[arg-type]
             ask = True
     elif stop.phase == "holding":
         if in_hold:

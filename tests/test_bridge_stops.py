@@ -113,3 +113,21 @@ def test_a_stop_from_full_speed_brakes_then_holds(fleet: FakeFleet, tmp_path, ca
     assert stop["speed_at_start_m_s"] > 0.9, stop
     if cause in ("end", "sigint"):
         assert proc.returncode == 0 and fleet.statuses[-1]["state"] == "done", out
+
+
+def test_hold_at_the_bound_says_how_fast_the_vehicle_still_was() -> None:
+    """A stop begun slowly on the real SITL (0.35 m/s in reverse) coasted below Rover's own
+    stop speed and was at 0.051 m/s at the 3 s bound: the record says so (pure)."""
+    from nhfleet.bridge.stopping import BRAKE_BOUND_S, StopRecord, brake_step
+
+    stop, t = StopRecord(cause="end", reason="end of the run", at=100.0), 100.0
+    while stop.phase == "braking":
+        t += 0.05
+        speed = max(0.051, 0.1 - 0.02 * (t - 100.0))  # coasting, never quite standing
+        act = brake_step(stop, t, speed, t - 0.01, False, True, False)
+    assert act.ask_hold and stop.bound_reached and stop.standstill_after_s is None, stop
+    assert stop.hold_asked_after_s >= BRAKE_BOUND_S and stop.speed_at_hold_m_s == 0.051, stop
+    quick = StopRecord(cause="stale", reason="stale", at=0.0)
+    brake_step(quick, 1.8, 0.04, 1.79, False, True, False)
+    assert quick.standstill_after_s == 1.8 and quick.speed_at_hold_m_s == 0.04, quick
+    assert not quick.bound_reached and "speed_at_hold_m_s" in quick.to_json()
