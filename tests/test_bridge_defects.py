@@ -8,7 +8,12 @@ Rover of tests/vehicles.py (written to the same facts) or the command line.
 6. after a stall the bridge drove late (catch-up) states;
 7. ``nhfleet bridge`` defaulted to lockstep and then refused it;
 8. serial links could not work (pyserial missing), a dead bridge left the run "complete"
-   with ``bridges: null``, and a bad link string passed ``nhfleet check``.
+   with ``bridges: null``, and a bad link string passed ``nhfleet check``;
+
+and what the real SITL showed later: a fresh SITL's accelerometers are uncalibrated, its
+pre-arm check fails for good ("PreArm: 3D Accel calibration needed" every 30 s) and it never
+arms; the bridge waited, as it must, but said only "waiting for the pre-arm checks to pass",
+and when the run ended its final status said ``done`` (0 setpoints, not failed).
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import pytest
 import tomli_w
 from bridge_helpers import CONFIG, FakeFleet, command_for, finish, start_bridge, wait_for
 from config_helpers import load_toml
+from nhfleet.net.wire import Stop
 from runtime_helpers import NHFLEET, REPO, fleet_command, free_port, kill_all, unique_prefix
 from vehicles import GUIDED, HOLD, ROVER, Vehicle
 
@@ -200,3 +206,34 @@ def test_the_summary_holds_the_final_stop_and_a_dead_bridge_is_failed(tmp_path) 
     log2 = (out / "logs" / "bridge-2.log").read_text()
     assert "ttyNHTEST0" in log2 and "No module named" not in log2 and "Traceback" not in log2
     assert b2["state"] == "failed" and b2["failed"] is True, b2
+
+
+# ------------------------------------------------------------------ the real SITL: pre-arm
+CHECK = "3D Accel calibration needed"
+
+
+@pytest.mark.fleet
+def test_a_vehicle_that_never_passes_pre_arm_is_named_and_fails_the_bridge(fleet, tmp_path
+                                                                          ) -> None:
+    with Vehicle(free_port(), ROVER, ekf_delay_s=0.5, prearm_failure=CHECK,
+                 prearm_every_s=1.0) as v:
+        fleet.command(*command_for(0.5, 0.2))
+        proc = start_bridge(fleet, v, tmp_path, "--arm")
+        try:
+            # the waiting status names the failing check in the vehicle's words
+            wait_for(lambda: any(CHECK in (s.get("detail") or "") for s in fleet.statuses),
+                     20, "a waiting status naming the failing check", proc)
+            waiting = next(s for s in fleet.statuses if CHECK in (s.get("detail") or ""))
+            assert waiting["state"] == "waiting", waiting
+            assert any(CHECK in w for w in waiting["waiting_for"]), waiting
+            fleet.session.put(fleet.keys.control_stop, Stop(reason="end of run").to_wire())
+            proc.wait(20)
+        finally:
+            out = finish(proc)
+    assert not v.armed and not v.accepted() and not [c for c in v.commands if c.command == 400], out
+    final = fleet.statuses[-1]
+    assert final["state"] == "error", (final, out)
+    assert "never ready" in final["detail"] and CHECK in final["detail"], final["detail"]
+    assert any("never ready" in e for e in final["errors"]), final
+    assert proc.returncode == 1, out
+    assert f'the vehicle says "PreArm: {CHECK}"' in out and "Traceback" not in out, out
