@@ -62,7 +62,7 @@ from nhfleet.net.config.bridge import (
 )
 from nhfleet.net.config.runtime import RuntimeConfig, add_run_arguments, resolve_run
 from nhfleet.net.config.scenario import Scenario
-from nhfleet.net.lifecycle import Presence, StopFlag, process_main, wait_until
+from nhfleet.net.lifecycle import StopFlag, process_main, token_alive, wait_until
 from nhfleet.net.lockstep import TIME_EPS, Gate
 from nhfleet.net.scheduling import yield_cpu
 from nhfleet.net.session import Mail, Mailbox, open_session, state_publisher_options
@@ -146,8 +146,6 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
         self.unpublishable = 0  # samples whose state was not finite: last finite one sent
         self._last_finite: tuple[tuple[float, ...], tuple[float, ...]] | None = None
         self._saturated_last = False
-        #: whether the emulator's liveliness token is there
-        self.emulator = Presence()
         #: measured poses of a bridged vehicle (``--feedback``), None: simulated only
         self.feedback: PoseFeedback | None = None
         #: lockstep, on_robot_lost = "wait": the file this agent's state is checkpointed in
@@ -237,6 +235,10 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
         wait_until(cond, timeout, what, self.stop, pump, who=f"robot {self.robot}",
                    stopped=stopped, alive=alive)
 
+    def _emulator_alive(self) -> bool:
+        """Whether the emulator's liveliness token is there (asked when a wait runs out)."""
+        return token_alive(self.session, self.keys.emulator_alive)
+
     def _apply_drops(self, t_k: float) -> None:
         """Remove the links of lost neighbours whose "drop" applies from ``t_k`` on."""
         for j, t_from in list(self.pending_drops.items()):
@@ -276,9 +278,6 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
             self.session.declare_subscriber(ks.inbox(self.robot), self.mail),
             self.session.declare_subscriber(ks.clock(self.robot), self.mail),
             self.session.liveliness().declare_token(ks.alive(self.robot)),
-            # lockstep: a bundle is awaited as long as the emulator is there
-            self.session.liveliness().declare_subscriber(ks.emulator_alive, self.emulator,
-                                                         history=True),
             self._feedback_subscription(),
         ):
             code = self._run()

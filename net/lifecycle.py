@@ -31,7 +31,7 @@ from nhfleet.agents.errors import ConfigError, ConnectError, StopRequested
 from nhfleet.net.config.flags import OneLineParser
 
 __all__ = [
-    "Presence",
+    "token_alive",
     "PARENT_ENV",
     "DEFAULT_EXIT_GRACE_S",
     "POLL_FIRST_S",
@@ -170,17 +170,17 @@ def die_with_parent() -> bool:
     return ok
 
 
-class Presence:
-    """Whether one liveliness token is there: the callback of a liveliness subscriber
-    declared with ``history=True`` on its key (a flag set from Zenoh's thread)."""
+def token_alive(session: zenoh.Session, key: str, timeout: float = 2.0) -> bool:
+    """Whether a liveliness token ``key`` is there now (one liveliness query).
 
-    def __init__(self) -> None:
-        self.alive = False
-
-    def __call__(self, sample: Any) -> None:
-        # SampleKind.PUT: declared (or there when subscribed); DELETE: undeclared or its
-        # process gone (2-5 ms after a kill, the link lease after a hang)
-        self.alive = sample.kind == zenoh.SampleKind.PUT
+    Asked only when a wait runs out, never per message: a liveliness subscriber in each of
+    a thousand agents made the router's start-up take over a minute (its interest
+    declarations went to every client), where a query costs nothing until it is needed.
+    """
+    try:
+        return any(r.ok is not None for r in session.liveliness().get(key, timeout=timeout))
+    except zenoh.ZError:
+        return False
 
 
 def wait_until(cond: Callable[[], bool], timeout: float, what: str, stop: StopFlag,
@@ -191,8 +191,8 @@ def wait_until(cond: Callable[[], bool], timeout: float, what: str, stop: StopFl
     holds; ``dt`` starts at :data:`POLL_FIRST_S` and doubles up to :data:`POLL_MAX_S`.
 
     ``alive``: whether the process that brings what is awaited is there (its liveliness
-    token); while it is, the wait does not time out (``timeout`` counts from when it was
-    last seen): a lockstep clock goes at its slowest robot's pace, however slow.
+    token, :func:`token_alive`), asked each time ``timeout`` runs out; while it is, the
+    wait goes on: a lockstep clock goes at its slowest robot's pace, however slow.
 
     Raises
     ------
@@ -212,7 +212,7 @@ def wait_until(cond: Callable[[], bool], timeout: float, what: str, stop: StopFl
         reason = stopped()
         if reason is not None:
             raise StopRequested(reason)
-        if alive is not None and alive():
+        if time.time() > deadline and alive is not None and alive():
             deadline = time.time() + timeout
         if time.time() > deadline:
             gone = "" if alive is None else " (its sender gone)"

@@ -1,4 +1,5 @@
-"""net.lifecycle.wait_until with a sender's presence: no timeout while it is there."""
+"""net.lifecycle.wait_until with a sender's presence: no timeout while it is there
+(asked each time the timeout runs out)."""
 
 from __future__ import annotations
 
@@ -19,8 +20,8 @@ def test_a_wait_does_not_time_out_while_its_sender_is_there() -> None:
 
     with pytest.raises(TimeoutError, match="its sender gone"):
         wait_until(lambda: False, 0.1, "x", StopFlag(), pump, alive=lambda: present["alive"])
-    # the timeout counted from when the sender was last seen, not from the start
-    assert time.time() - t0 >= 0.35
+    # the wait went on while the sender was there (asked each time the timeout ran out)
+    assert time.time() - t0 >= 0.3
 
 
 def test_without_a_presence_the_timeout_counts_from_the_start() -> None:
