@@ -59,7 +59,7 @@ from nhfleet.net.emulator_stats import LinkStatistics, LinkStats
 from nhfleet.net.estop import EstopHolder, EstopLatch
 from nhfleet.net.lifecycle import StopFlag, process_main, wait_until
 from nhfleet.net.lockstep import TIME_EPS, GrantLedger, LinkModel, links_of
-from nhfleet.net.scheduling import claim_cpu
+from nhfleet.net.scheduling import claim_cpu, settle_gc
 from nhfleet.net.session import Mail, Mailbox, open_session, state_publisher_options
 from nhfleet.net.wire import (
     BUNDLE_WAIT_PERIODS,
@@ -489,6 +489,7 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
             if realtime:
                 self._realtime_loop()
             else:
+                settle_gc()
                 self._lockstep_loop()
             complete = len(self.finished) == self.n
             if not complete and not self.lost and not self.waited_out:

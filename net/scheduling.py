@@ -6,11 +6,34 @@ latency; these calls order the processes so that deliveries go out on time.
 
 from __future__ import annotations
 
+import gc
 import os
 import sys
 
 __all__ = ["yield_cpu", "yield_cpu_recoverably", "can_leave_idle", "catch_up_cpu", "claim_cpu",
-           "SHORT_SLICE_NS"]
+           "SHORT_SLICE_NS", "GC_YOUNG_THRESHOLD", "settle_gc"]
+
+#: Allocations between two young collections of a process that calls :func:`settle_gc`
+#: (Python's default is 700).
+GC_YOUNG_THRESHOLD = 50_000
+
+
+def settle_gc() -> None:
+    """Collect once, freeze what survives, and collect the young generation seldom.
+
+    A process that carries a fleet's messages (the emulator, the recorder) allocates a
+    few dicts and lists per sample and keeps many alive (pending deliveries, statistics):
+    with the default thresholds the collector ran every 700 allocations and walked them,
+    17.6 % of the lockstep emulator's busy samples at N = 100 (``py-spy record
+    --native``). When the collector runs changes no result (those objects hold almost no
+    reference cycles; the few there are live a little longer), and the frozen start-up
+    objects (modules, the scenario, the links) are never walked again. Lockstep only: a
+    young collection of 50,000 objects is a pause a realtime delivery would feel.
+    """
+    gc.collect()
+    gc.freeze()
+    _g0, g1, g2 = gc.get_threshold()
+    gc.set_threshold(GC_YOUNG_THRESHOLD, g1, g2)
 
 
 def yield_cpu() -> None:
