@@ -43,8 +43,12 @@ class Reservoir:
     def append(self, x: float) -> None:
         self.count += 1
         self.total += x
-        self.low = min(self.low, x)
-        self.high = max(self.high, x)
+        # comparisons, not min()/max(): the same values, without two calls per delivery
+        # (a lockstep round at N = 100 appends ~20,000 values)
+        if x < self.low:
+            self.low = x
+        if x > self.high:
+            self.high = x
         if len(self.values) < self.CAP:
             self.values.append(x)
         else:
