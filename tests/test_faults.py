@@ -172,6 +172,11 @@ def test_restart_a_killed_recorder_carries_on_from_its_journal(tmp_path) -> None
     assert not rec["complete"] or not rec["gaps"]
 
 
+#: The wait timeout of the slowest-robot test: long enough for a loaded machine's start-up
+#: (the same timeout bounds each wait of the start), its freeze twice as long.
+WAIT_S = 6.0
+
+
 @pytest.mark.fleet
 def test_a_lockstep_fleet_waits_for_its_slowest_robot_however_long(tmp_path, monkeypatch
                                                                    ) -> None:
@@ -182,7 +187,7 @@ def test_a_lockstep_fleet_waits_for_its_slowest_robot_however_long(tmp_path, mon
     resumes the run ends complete, nobody lost."""
     monkeypatch.setenv("NHFLEET_LEASE_MS", "30000")
     cfg = write_config(tmp_path, "paper-case1-eq22", scenario={"duration_s": 10.0},
-                       runtime={"start_timeout_s": 3.0})
+                       runtime={"start_timeout_s": WAIT_S})
     port, prefix = free_port(), unique_prefix("slowest")
     out = tmp_path / "run"
     frozen = []
@@ -191,7 +196,7 @@ def test_a_lockstep_fleet_waits_for_its_slowest_robot_however_long(tmp_path, mon
         pid = _agent_pid(prefix, 3)
         os.kill(pid, signal.SIGSTOP)
         frozen.append(time.time())
-        time.sleep(6.0)
+        time.sleep(2.2 * WAIT_S)
         os.kill(pid, signal.SIGCONT)
         frozen.append(time.time())
 
@@ -199,7 +204,7 @@ def test_a_lockstep_fleet_waits_for_its_slowest_robot_however_long(tmp_path, mon
                                                    "lockstep", "--quiet"),
                                      port, prefix, 100, hit, timeout=180)
     assert code == 0, output
-    assert frozen[1] - frozen[0] >= 2 * 3.0
+    assert frozen[1] - frozen[0] >= 2 * WAIT_S
     s = json.loads((out / "summary.json").read_text())
     assert s["network"]["lost_robots"] == [] and s["recording"]["complete"], s["recording"]
     assert np.load(out / "trajectory.npz")["received"].all()
