@@ -341,3 +341,34 @@ def test_an_overloaded_realtime_fleet_is_reported(tmp_path):
     rec = read_summary(out)["recording"]
     assert rec["late_periods"] > 0 and rec["max_publish_lag_s"] > 0.02 / 20
     assert f"{rec['late_periods']} of" in proc.stderr and "--time-scale 20" in proc.stderr
+
+
+def test_an_emulator_restart_keeps_the_earlier_processs_counts_in_the_summary():
+    """A restarted emulator counts from zero: the recorder keeps the last statistics of the
+    one that died and the summary adds them (totals, robots' rejoins, lost robots)."""
+    rec, keys = _recording()
+
+    def stats(wall: float, resumed: bool, sent: int, restarts: list, lost: list) -> bytes:
+        return msgpack.packb({"v": 2, "kind": "netstats", "final": False, "wall_s": wall,
+                              "t": wall, "emulator_resumed": resumed,
+                              "totals": {"sent": sent, "delivered": sent},
+                              "restarts": restarts, "lost_robots": lost})
+
+    first = [{"robot": 2, "seq": 10, "t_s": 0.2, "wall": 1.0}]
+    rec.handle(keys, keys.emulator_stats, stats(5.0, False, 100, first, []))
+    rec.handle(keys, keys.emulator_stats, stats(9.0, False, 180, first, []))
+    lost = [{"robot": 4, "t_last_sample_s": 0.1}]
+    # the emulator killed at 9 s and restarted: its own clock and counts from zero
+    again = [{"robot": 3, "seq": 20, "t_s": 0.4, "wall": 2.0}]
+    rec.handle(keys, keys.emulator_stats, stats(1.0, True, 30, again, lost))
+    net = rec.all_netstats()
+    assert net["totals"] == {"sent": 210, "delivered": 210}
+    assert [r["robot"] for r in net["restarts"]] == [2, 3]
+    assert [r["robot"] for r in net["lost_robots"]] == [4]
+    assert net["emulator_processes"] == [{"wall_s": 9.0, "t": 9.0, "restarts": 1,
+                                          "totals": {"sent": 180, "delivered": 180}}]
+    assert [r["robot"] for r in rec.lost_robots()] == [4]
+    # one emulator throughout: its statistics as they came
+    plain, _ = _recording()
+    plain.handle(keys, keys.emulator_stats, stats(5.0, False, 100, first, []))
+    assert plain.all_netstats() == plain.netstats

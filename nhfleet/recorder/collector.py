@@ -39,7 +39,8 @@ from nhfleet.net.wire import (
 from nhfleet.recorder.journal import Journal, Journaled
 from nhfleet.runfiles import SCHEMA_VERSION, last_complete_row, write_run, write_summary
 
-__all__ = ["Recording", "count_of", "publish_lag", "gap_ranges", "OUTAGE_MARGIN_S"]
+__all__ = ["Recording", "count_of", "publish_lag", "gap_ranges", "merged_netstats",
+           "OUTAGE_MARGIN_S"]
 
 #: Wall seconds before and after an outage of the recorder's router link within which a
 #: missing sample counts as lost to it (the other processes' links go down with the router at
@@ -140,6 +141,9 @@ class Recording(Journaled):
         self.out_of_range = 0
         self.bad = MalformedLog()
         self.netstats: dict[str, Any] | None = None
+        #: the last statistics of each earlier emulator process (one that died and was
+        #: restarted: the new one counts from zero)
+        self.netstats_before: list[dict[str, Any]] = []
         self.agent_status: dict[str, Any] = {}
         self.emulator_status: dict[str, Any] | None = None
         self.inits = 0
@@ -220,6 +224,9 @@ class Recording(Journaled):
             if isinstance(msg, WireError):
                 self.bad(f"{key}: {msg}")
             elif msg["final"] or self.netstats is None or not self.netstats.get("final"):
+                if _new_emulator(self.netstats, msg):
+                    assert self.netstats is not None
+                    self.netstats_before.append(self.netstats)
                 self.netstats = msg
             return
         if key == keys.emulator_status:
@@ -284,6 +291,10 @@ class Recording(Journaled):
                               self.q[k, i].tobytes(), self.u[k, i].tobytes(),
                               self.nu[k, i].tobytes(), tw, int(saturated)))
 
+    def all_netstats(self) -> dict[str, Any] | None:
+        """The emulator's statistics over the whole run (:func:`merged_netstats`)."""
+        return merged_netstats(self.netstats_before, self.netstats)
+
     def agents_done(self) -> bool:
         """Every robot has sent a final status (done, stopped or error)."""
         return all(self.agent_status.get(str(i), {}).get("state") in ("done", "stopped", "error")
@@ -291,7 +302,7 @@ class Recording(Journaled):
 
     def lost_robots(self) -> list[dict[str, Any]]:
         """The emulator's record of the robots it declared lost (its final statistics)."""
-        lost = (self.netstats or {}).get("lost_robots")
+        lost = (self.all_netstats() or {}).get("lost_robots")
         if not isinstance(lost, list):
             return []
         return [r for r in lost if isinstance(r, dict) and isinstance(r.get("robot"), int)
@@ -436,7 +447,7 @@ class Recording(Journaled):
             # The recorder knows where it connected, not where a router listens.
             "runtime": {k: v for k, v in self.rc.to_json().items() if k != "listen"},
             "recording": recording,
-            "network": self.netstats,
+            "network": merged_netstats(self.netstats_before, self.netstats),
             "agents": self.agent_status,
             "emulator_status": self.emulator_status,
         }
@@ -464,3 +475,41 @@ class Recording(Journaled):
                    "summary_error": f"figures of merit not computed: {error}", **extra}
         write_summary(out, summary)
         return summary
+
+
+def _new_emulator(before: dict[str, Any] | None, msg: dict[str, Any]) -> bool:
+    """Whether ``msg`` comes from another emulator process than ``before`` did: a restarted
+    one counts its wall time from its own start, and says it resumed."""
+    if before is None:
+        return False
+    w0, w1 = before.get("wall_s"), msg.get("wall_s")
+    return (bool(msg.get("emulator_resumed")) and isinstance(w0, int | float)
+            and isinstance(w1, int | float) and w1 < w0)
+
+
+def merged_netstats(before: list[dict[str, Any]], now: dict[str, Any] | None
+                    ) -> dict[str, Any] | None:
+    """The emulator's statistics over the whole run: ``now`` (its last process's), with the
+    counts of the earlier processes (an emulator killed and restarted starts from zero)
+    added to its ``totals``, their ``restarts`` (robots' rejoins) and ``lost_robots`` put
+    before its own, and each earlier process's last figures in ``emulator_processes``.
+    The per-link figures (``links``) stay the last process's."""
+    if now is None or not before:
+        return now
+    out = dict(now)
+    totals = dict(now.get("totals") or {})
+    for b in before:
+        for k, v in (b.get("totals") or {}).items():
+            if isinstance(v, int) and not isinstance(v, bool):
+                totals[k] = int(totals.get(k, 0) or 0) + v
+    out["totals"] = totals
+    out["restarts"] = [r for b in before for r in b.get("restarts") or []] + \
+        list(now.get("restarts") or [])
+    seen = {r.get("robot") for r in now.get("lost_robots") or [] if isinstance(r, dict)}
+    earlier = [r for b in before for r in b.get("lost_robots") or []
+               if isinstance(r, dict) and r.get("robot") not in seen]
+    out["lost_robots"] = earlier + list(now.get("lost_robots") or [])
+    out["emulator_processes"] = [
+        {"wall_s": b.get("wall_s"), "t": b.get("t"), "totals": b.get("totals"),
+         "restarts": len(b.get("restarts") or [])} for b in before]
+    return out
