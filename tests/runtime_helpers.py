@@ -185,6 +185,24 @@ def hit_mid_run(cmd: list[str], port: int, prefix: str, after_samples: int,
     return proc.returncode, output, left
 
 
+def agent_pid(prefix: str, robot: int, timeout: float = 10.0) -> int:
+    """Robot ``robot``'s agent process under ``prefix`` (its command line, or its title
+    once forked: ``nhfleet agent <i> <prefix>``), looked for over ``timeout`` s (a forked
+    child takes its title a moment after it starts)."""
+    deadline = time.time() + timeout
+    while True:
+        for pid in processes_with(prefix):
+            try:
+                cmd = open(f"/proc/{pid}/cmdline").read().replace("\0", " ")
+            except OSError:
+                continue
+            if f"--robot {robot} " in cmd + " " or f"agent {robot} " in cmd:
+                return pid
+        if time.time() > deadline:
+            raise LookupError(f"no agent {robot} running under {prefix}")
+        time.sleep(0.05)
+
+
 def role_pid(prefix: str, role: str) -> int:
     """A fleet process by its title, ``nhfleet <role> ...`` (the router's names its
     ``--exit-after-fleet`` prefix)."""

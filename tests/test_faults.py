@@ -18,26 +18,14 @@ import zenoh
 from nhfleet.net.config.faults import load_faults
 from nhfleet.net.config.scenario import load_scenario
 from runtime_helpers import (
+    agent_pid,
     fleet_command,
     free_port,
     hit_mid_run,
-    processes_with,
     role_pid,
     unique_prefix,
     write_config,
 )
-
-
-def _agent_pid(prefix: str, robot: int) -> int:
-    for pid in processes_with(prefix):
-        try:
-            cmd = open(f"/proc/{pid}/cmdline").read().replace("\0", " ")
-        except OSError:
-            continue
-        # the command line, or the process title (nhfleet agent <i> <prefix>) that replaces it
-        if f"--robot {robot} " in cmd + " " or f"agent {robot} " in cmd:
-            return pid
-    raise LookupError(f"no agent {robot} running under {prefix}")
 
 
 def _run_and_hit(tmp_path, policy: str, clock: str, duration: float, sig: int,
@@ -52,7 +40,7 @@ def _run_and_hit(tmp_path, policy: str, clock: str, duration: float, sig: int,
     hit_at = [0.0]
 
     def hit(_session: zenoh.Session) -> None:
-        pid = _agent_pid(prefix, 3) if target == "agent" else role_pid(prefix, target)
+        pid = agent_pid(prefix, 3) if target == "agent" else role_pid(prefix, target)
         hit_at[0] = time.time()
         os.kill(pid, sig)
 
@@ -193,7 +181,7 @@ def test_a_lockstep_fleet_waits_for_its_slowest_robot_however_long(tmp_path, mon
     frozen = []
 
     def hit(_session: zenoh.Session) -> None:
-        pid = _agent_pid(prefix, 3)
+        pid = agent_pid(prefix, 3)
         os.kill(pid, signal.SIGSTOP)
         frozen.append(time.time())
         time.sleep(2.2 * WAIT_S)

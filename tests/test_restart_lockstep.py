@@ -12,13 +12,13 @@ import os
 import signal
 import subprocess
 import threading
-import time
 
 import numpy as np
 import pytest
 import zenoh
 from runtime_helpers import (
     REPO,
+    agent_pid,
     fleet_command,
     free_port,
     kill_all,
@@ -33,23 +33,6 @@ from runtime_helpers import (
 pytestmark = pytest.mark.fleet
 
 ARRAYS = ("t", "z", "q", "u", "nu", "received")
-
-
-def _agent_pid(prefix: str, robot: int) -> int:
-    """The agent's process (its command line, or its title once forked), looked for over
-    a few seconds (a forked child takes its title a moment after it starts)."""
-    deadline = time.time() + 10.0
-    while True:
-        for pid in processes_with(prefix):
-            try:
-                cmd = open(f"/proc/{pid}/cmdline").read().replace("\0", " ")
-            except OSError:
-                continue
-            if f"--robot {robot} " in cmd + " " or f"agent {robot} " in cmd:
-                return pid
-        if time.time() > deadline:
-            raise LookupError(f"no agent {robot} running under {prefix}")
-        time.sleep(0.05)
 
 
 def _killed_run(cfg, out, robot: int, after: tuple[int, ...]
@@ -67,7 +50,7 @@ def _killed_run(cfg, out, robot: int, after: tuple[int, ...]
             def count(_sample: zenoh.Sample) -> None:
                 seen[0] += 1
                 if seen[0] in after:  # at once: the fleet is not waiting for the test
-                    os.kill(_agent_pid(prefix, robot), signal.SIGKILL)
+                    os.kill(agent_pid(prefix, robot), signal.SIGKILL)
                     if seen[0] == after[-1]:
                         killed.set()
 
@@ -126,7 +109,7 @@ def test_wait_without_restart_stops_in_order(tmp_path) -> None:
             def count(_sample: zenoh.Sample) -> None:
                 seen[0] += 1
                 if seen[0] == 20:
-                    os.kill(_agent_pid(prefix, 3), signal.SIGKILL)
+                    os.kill(agent_pid(prefix, 3), signal.SIGKILL)
                     killed.set()
 
             with session.declare_subscriber(f"{prefix}/robot/3/state", count):
