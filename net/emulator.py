@@ -69,6 +69,7 @@ from nhfleet.net.wire import (
     Init,
     Keys,
     Lost,
+    Record,
     Resume,
     Start,
     State,
@@ -84,6 +85,9 @@ __all__ = ["LinkStats", "LinkModel", "Emulator", "add_arguments", "run", "main"]
 #: Wall seconds of each robot's states the emulator keeps for a restarted recorder (realtime;
 #: the recorder is restarted within a second or two of its death).
 RECENT_S = 10.0
+#: Lockstep: the longest a heard state payload waits before the emulator relays it to the
+#: recorder (in a ``record``), wall s.
+RECORD_EVERY_S = 0.05
 #: At most this many state payloads kept in all (a large fleet keeps fewer seconds each).
 RECENT_TOTAL = 200_000
 #: A pending delivery: (td, tie, sender, configured-delay error, the delivery's map).
@@ -128,6 +132,16 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         self.next_tick = 0
         self.clock_pub = {i: session.declare_publisher(self.keys.clock(i), **opts)
                           for i in range(1, self.n + 1)}
+        #: lockstep: the payloads heard on the robots' state keys since the last ``record``
+        #: (robot, payload), relayed to the recorder in one message (:meth:`_flush_record`)
+        #: instead of the router copying each robot's to it too: a Zenoh delivery costs
+        #: ~0.1 ms of CPU here whatever it carries
+        self.to_record: list[tuple[int, bytes]] | None = None
+        self.record_pub: zenoh.Publisher | None = None
+        self.recorded_at = 0.0
+        if rc.clock == "lockstep":
+            self.to_record = []
+            self.record_pub = session.declare_publisher(self.keys.emulator_record, **opts)
         self.malformed = MalformedLog()
         self.sequence_gaps: dict[int, int] = {}
         self.last_seq = {i: -1 for i in range(1, self.n + 1)}
@@ -209,6 +223,8 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         if parsed is None or parsed[1] != "state" or parsed[2] is not None:
             return
         robot = parsed[0]
+        if self.to_record is not None:  # as heard: the recorder checks it as it would
+            self.to_record.append((robot, bytes(mail.payload)))
         # parse_samples refuses a non-finite vector: inf/nan is never forwarded to a law.
         samples = parse_samples(mail.payload, robot, self.n)
         if isinstance(samples, WireError):
@@ -326,6 +342,19 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         if tick and self.rc.clock == "lockstep":
             self.last_grant[i] = payload
         self.inbox_pub[i].put(payload)
+
+    def _flush_record(self, now: float | None = None) -> None:
+        """Lockstep: put what :attr:`to_record` holds as one ``record``; with ``now``, only
+        once :data:`RECORD_EVERY_S` has passed since the last (small fleets' rounds take
+        a few ms each: several go in one)."""
+        if not self.to_record or self.record_pub is None:
+            return
+        if now is not None and now - self.recorded_at < RECORD_EVERY_S:
+            return
+        robots, payloads = zip(*self.to_record, strict=True)
+        self.to_record = []
+        self.record_pub.put(Record(robots=list(robots), p=list(payloads)).to_wire())
+        self.recorded_at = time.time() if now is None else now
 
     def _on_init(self, msg: Init) -> None:
         j = msg.robot

@@ -51,6 +51,7 @@ class LockstepRounds:
             if self.gone:
                 self._declare_lost()
             self._update_grant()
+            self._flush_record(time.time())
             if time.time() >= next_stats:
                 self._publish_stats(final=False)
                 next_stats = time.time() + self.rc.network.stats_interval_s

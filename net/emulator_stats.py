@@ -139,6 +139,7 @@ class LinkStatistics:
         }
 
     def _publish_stats(self, final: bool) -> None:
+        self._flush_record()  # lockstep: the samples first, then the statistics of them
         stats = self.stats(final)
         msg = NetStats(final=final, totals=stats.pop("totals"), links=stats.pop("links"),
                        extra={k: v for k, v in stats.items() if k != "final"})

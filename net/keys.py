@@ -96,6 +96,12 @@ class Keys:
         return f"{self.prefix}/emulator/states/{robot}"
 
     @property
+    def emulator_record(self) -> str:
+        """Lockstep: the state payloads the emulator heard, relayed to the recorder in one
+        ``record`` message for many (the recorder hears no robot's state key then)."""
+        return f"{self.prefix}/emulator/record"
+
+    @property
     def recorder_status(self) -> str:
         return f"{self.prefix}/recorder/status"
 

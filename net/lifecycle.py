@@ -170,17 +170,31 @@ def die_with_parent() -> bool:
     return ok
 
 
+#: A liveliness query that took this fraction of its timeout or more went unanswered.
+UNANSWERED_FRACTION = 0.9
+
+
 def token_alive(session: zenoh.Session, key: str, timeout: float = 2.0) -> bool:
     """Whether a liveliness token ``key`` is there now (one liveliness query).
 
     Asked only when a wait runs out, never per message: a liveliness subscriber in each of
     a thousand agents made the router's start-up take over a minute (its interest
     declarations went to every client), where a query costs nothing until it is needed.
+
+    Only an answer says the token is gone: the router's final reply came, without it. A
+    query that runs out of time unanswered (a router busy with a thousand sessions on two
+    cores: every robot of a live 1,000-robot fleet gave up on its emulator so) says
+    nothing, and counts as there; a dead process's token is gone from a live router at
+    once, and the router's own death ends the session.
     """
+    start = time.monotonic()
     try:
-        return any(r.ok is not None for r in session.liveliness().get(key, timeout=timeout))
+        replies = list(session.liveliness().get(key, timeout=timeout))
     except zenoh.ZError:
         return False
+    if any(r.ok is not None for r in replies):
+        return True
+    return time.monotonic() - start >= UNANSWERED_FRACTION * timeout
 
 
 def wait_until(cond: Callable[[], bool], timeout: float, what: str, stop: StopFlag,
@@ -319,6 +333,10 @@ def process_main(
             set_process_title(make(args))
         except Exception as exc:  # cosmetic: say so, run anyway
             print(f"{prog}: process title not set: {exc}", file=sys.stderr, flush=True)
+    if os.environ.get("RUST_LOG"):
+        # Zenoh's own log (leases, links, refused declarations) on this process's stderr,
+        # i.e. in its logs/<role>.log: RUST_LOG=zenoh=warn nhfleet run ...
+        zenoh.try_init_log_from_env()
     try:
         return run(args)
     except ConfigError as exc:

@@ -26,6 +26,7 @@ __all__ = [
     "DeliveryPacker",
     "Bundle",
     "States",
+    "Record",
     "BUNDLE_MARGIN_S",
     "BUNDLE_WAIT_PERIODS",
     "Start",
@@ -237,6 +238,18 @@ class States(Message):
 
 
 @dataclass(frozen=True)
+class Record(Message):
+    """Lockstep: every payload the emulator heard on the robots' state keys since its last
+    ``record``, as it came, each with the robot of its key: what the recorder files (it
+    checks each payload as if heard on that key), one message for a round or more instead
+    of one per robot."""
+
+    KIND: ClassVar[str] = "record"
+    robots: list[int] = _f("ints", "the robot of each payload's key")
+    p: list[bytes] = _f("list", "the payloads (msgpack bin), as put on robot/<i>/state")
+
+
+@dataclass(frozen=True)
 class Start(Message):
     """Publish your ``init`` now."""
 
@@ -348,8 +361,8 @@ class Estop(Message):
 
 #: Every message class by kind.
 MESSAGES: dict[str, type[Message]] = {
-    cls.KIND: cls for cls in (Init, State, States, Bundle, Start, Go, Stop, Lost, Resume,
-                              Status, NetStats, Pose, Estop)
+    cls.KIND: cls for cls in (Init, State, States, Bundle, Record, Start, Go, Stop, Lost,
+                              Resume, Status, NetStats, Pose, Estop)
 }
 #: Kinds that are elements of another kind's list, never a payload of their own.
 ITEMS: dict[str, type[Message]] = {"delivery": Delivery}

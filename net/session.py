@@ -51,6 +51,10 @@ __all__ = [
     "LEASE_ENV",
     "LARGE_FLEET_N",
     "fleet_lease_ms",
+    "wait_before_close_us",
+    "LEASE_MS_PER_ROBOT",
+    "MAX_FLEET_LEASE_MS",
+    "BLOCKED_QUEUE_LEASES",
     "zenoh_config",
     "check_config_file",
     "open_session",
@@ -85,6 +89,15 @@ LEASE_ENV = "NHFLEET_LEASE_MS"
 #: none; with 10 s, every init sample was in).
 LARGE_FLEET_N = 200
 LARGE_FLEET_LEASE_MS = 10_000
+#: ... and above that, this much per robot, up to :data:`MAX_FLEET_LEASE_MS`: with 1,000
+#: agents on 2 cores a live agent's keep-alives waited over 10 s for its one Zenoh thread
+#: (which waits for the interpreter lock, which waits for a core), the router dropped a
+#: few hundred of them at once and refused their reconnection while the old link lingered.
+LEASE_MS_PER_ROBOT = 60
+MAX_FLEET_LEASE_MS = 60_000
+#: How many leases a session waits on a full transmit queue before Zenoh closes the link
+#: (:func:`wait_before_close_us`).
+BLOCKED_QUEUE_LEASES = 6
 #: How long a fleet process keeps trying to open its session, wall s: as long as fleet
 #: processes wait for each other at start (``[runtime] start_timeout_s``' default).
 CONNECT_RETRY_S = 60.0
@@ -192,7 +205,20 @@ def zenoh_config(
         conf.insert_json5("transport/link/tx/lease", json.dumps(int(lease_ms)))
         # keep-alives 4 per lease (Zenoh's ratio): a busy but live process is never dropped
         conf.insert_json5("transport/link/tx/keep_alive", "4")
+        # nor for a full transmit queue: Zenoh closes a link whose queue stays full for
+        # block/wait_before_close (5 s by default), and 1,000 agents on 2 cores starve the
+        # router that long (every robot was declared lost at once: "Unable to push non
+        # droppable network message ... Closing transport!"); a hung peer is still noticed
+        # by the lease, so waiting longer only spares a busy one
+        conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
+                          json.dumps(wait_before_close_us(int(lease_ms))))
     return conf
+
+
+def wait_before_close_us(lease_ms: int) -> int:
+    """Zenoh's ``block/wait_before_close`` for a link of lease ``lease_ms``, microseconds:
+    :data:`BLOCKED_QUEUE_LEASES` leases, and never less than Zenoh's default (5 s)."""
+    return max(5_000_000, BLOCKED_QUEUE_LEASES * int(lease_ms) * 1000)
 
 
 def _env_lease() -> int:
@@ -203,11 +229,14 @@ def _env_lease() -> int:
 
 def fleet_lease_ms(robots: int) -> int:
     """The link lease of a fleet of ``robots``: :data:`LEASE_MS`, or for fleets above
-    :data:`LARGE_FLEET_N` robots :data:`LARGE_FLEET_LEASE_MS`; a ``$NHFLEET_LEASE_MS`` of
-    the user's own wins."""
+    :data:`LARGE_FLEET_N` robots :data:`LEASE_MS_PER_ROBOT` per robot, from
+    :data:`LARGE_FLEET_LEASE_MS` up to :data:`MAX_FLEET_LEASE_MS`; a ``$NHFLEET_LEASE_MS``
+    of the user's own wins."""
     if os.environ.get(LEASE_ENV, "").isdigit():
         return _env_lease()
-    return LARGE_FLEET_LEASE_MS if robots > LARGE_FLEET_N else LEASE_MS
+    if robots <= LARGE_FLEET_N:
+        return LEASE_MS
+    return min(max(LARGE_FLEET_LEASE_MS, LEASE_MS_PER_ROBOT * robots), MAX_FLEET_LEASE_MS)
 
 
 def relocate_security_files(conf: zenoh.Config, config_file: str | Path) -> int:

@@ -61,6 +61,7 @@ from nhfleet.net.messages import (
     Message,
     NetStats,
     Pose,
+    Record,
     Resume,
     Start,
     State,
@@ -82,6 +83,7 @@ __all__ = [
     "DeliveryPacker",
     "Bundle",
     "States",
+    "Record",
     "BUNDLE_MARGIN_S",
     "BUNDLE_WAIT_PERIODS",
     "Start",
@@ -102,6 +104,7 @@ __all__ = [
     "parse_state",
     "parse_samples",
     "parse_bundle",
+    "parse_record",
     "decode_kind",
     "validate_prefix",
     "parse_robot_key",
@@ -188,6 +191,24 @@ def parse_samples(payload: bytes | bytearray | memoryview, robot: int, n: int
             return WireError(f"states elements not consecutive: seq {out[n_ - 1].seq} "
                              f"then {st.seq}")
     return out
+
+
+def parse_record(payload: bytes | bytearray | memoryview, n: int
+                 ) -> list[tuple[int, bytes]] | WireError:
+    """A ``record`` (lockstep, from the emulator): ``(robot, payload)`` pairs in the order
+    heard, each robot one of 1..``n`` and each payload bytes, unchecked (the recorder
+    checks each as heard on that robot's state key); never raises."""
+    msg = decode(payload, ("record",))
+    if isinstance(msg, WireError):
+        return msg
+    robots, payloads = msg["robots"], msg["p"]
+    if len(robots) != len(payloads):
+        return WireError(f"record with {len(robots)} robots for {len(payloads)} payloads")
+    for robot, item in zip(robots, payloads, strict=True):
+        if not 1 <= robot <= n or not isinstance(item, bytes):
+            return WireError(f"record element of robot {robot!r:.20} (1..{n}) is not a "
+                             "payload (msgpack bin)")
+    return list(zip(robots, payloads, strict=True))
 
 
 def parse_bundle(payload: bytes | bytearray | memoryview, robot: int

@@ -243,10 +243,14 @@ def test_a_large_fleet_gets_a_lease_its_processes_keep_on_two_cores(monkeypatch)
 
     monkeypatch.delenv(LEASE_ENV, raising=False)
     assert fleet_lease_ms(4) == fleet_lease_ms(LARGE_FLEET_N) == LEASE_MS
-    assert fleet_lease_ms(1000) == 10_000
+    assert fleet_lease_ms(LARGE_FLEET_N + 1) == 12_060
+    assert fleet_lease_ms(1000) == 60_000 == fleet_lease_ms(5000)
     conf = zenoh_config("client", ["tcp/127.0.0.1:7447"])
     assert json.loads(conf.get_json("transport/link/tx/lease")) == LEASE_MS
     monkeypatch.setenv(LEASE_ENV, "7000")  # what the launcher hands its children
     assert fleet_lease_ms(4) == 7000
     conf = zenoh_config("client", ["tcp/127.0.0.1:7447"])
     assert json.loads(conf.get_json("transport/link/tx/lease")) == 7000
+    # a full queue closes the link only after 6 leases (never before Zenoh's 5 s)
+    key = "transport/link/tx/queue/congestion_control/block/wait_before_close"
+    assert json.loads(conf.get_json(key)) == 42_000_000

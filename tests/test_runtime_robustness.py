@@ -111,6 +111,34 @@ def test_recorder_counts_a_message_it_cannot_file(monkeypatch):
     assert rec.malformed == 1 and "could not be filed" in rec.malformed_examples[0]
 
 
+def test_recorder_files_a_record_as_the_payloads_it_relays():
+    """Lockstep: the emulator relays what it heard on the state keys in one ``record``; the
+    recorder files each payload as if heard on that robot's key (a bad one is malformed,
+    the others filed)."""
+    rec, keys = _recording(clock="lockstep")
+    relayed = encode("record", robots=[1, 2, 2], p=[_state(1, 0), _state(2, 0), b"junk"])
+    rec.handle(keys, keys.emulator_record, relayed)
+    assert rec.received[0, 0] and rec.received[0, 1] and rec.messages == 2
+    assert rec.malformed == 1 and "robot/2/state" in rec.malformed_examples[0]
+    # a robot's payload on another robot's key is refused as it would be on that key
+    rec.handle(keys, keys.emulator_record, encode("record", robots=[3], p=[_state(1, 1)]))
+    assert not rec.received[1, 0] and rec.malformed == 2
+
+
+@pytest.mark.parametrize("fields", [
+    {"robots": [1, 2], "p": [b"x"]},          # one robot too many
+    {"robots": [0], "p": [b"x"]},             # no robot 0
+    {"robots": [5], "p": [b"x"]},             # 4 robots
+    {"robots": [1], "p": ["not bytes"]},
+    {"robots": "1", "p": [b"x"]},
+])
+def test_a_malformed_record_is_refused_whole(fields):
+    rec, keys = _recording(clock="lockstep")
+    rec.handle(keys, keys.emulator_record, msgpack.packb({"v": 2, "kind": "record", **fields},
+                                                         use_bin_type=True))
+    assert rec.malformed == 1 and rec.messages == 0
+
+
 def test_recorder_records_saturated_only_for_a_real_true():
     rec, keys = _recording()
     rec.handle(keys, keys.state(1), _state(1, 0, saturated="no"))

@@ -33,6 +33,7 @@ from nhfleet.net.wire import (
     WireError,
     decode,
     parse,
+    parse_record,
     parse_robot_key,
     parse_samples,
 )
@@ -228,6 +229,14 @@ class Recording(Journaled):
                     assert self.netstats is not None
                     self.netstats_before.append(self.netstats)
                 self.netstats = msg
+            return
+        if key == keys.emulator_record:
+            relayed = parse_record(payload, self.n)
+            if isinstance(relayed, WireError):
+                self.bad(f"{key}: {relayed}")
+                return
+            for robot, heard in relayed:  # as if heard on the robot's own key
+                self.handle(keys, keys.state(robot), heard)
             return
         if key == keys.emulator_status:
             msg = decode(payload, ("status",))

@@ -75,7 +75,11 @@ def record(scenario: Scenario, rc: RuntimeConfig, out_dir: str | Path, session: 
         print(f"recorder: cannot write {db_path}: {exc}", file=sys.stderr, flush=True)
         return 1
     mail = Mailbox()
-    watched = (keys.all_states, keys.all_status, keys.emulator_stats, keys.emulator_status,
+    # lockstep: the robots' states come relayed by the emulator, many in one ``record``
+    # (the router copies none of them to the recorder); realtime: from the robots, so that
+    # the recording goes on while the emulator is gone
+    states = keys.emulator_record if rc.clock == "lockstep" else keys.all_states
+    watched = (states, keys.all_status, keys.emulator_stats, keys.emulator_status,
                keys.control_stop, keys.clock(1),  # every go carries the same t0_wall
                keys.all_bridges)
     with contextlib.ExitStack() as declared:
@@ -83,7 +87,7 @@ def record(scenario: Scenario, rc: RuntimeConfig, out_dir: str | Path, session: 
         for k in watched:
             # the states (N per period) are taken at each look at the mailbox, without a
             # thread woken for each; the control and status keys wake it
-            declared.enter_context(mail.subscribe(session, k, pull=k == keys.all_states))
+            declared.enter_context(mail.subscribe(session, k, pull=k == states))
         declared.enter_context(session.liveliness().declare_token(keys.recorder_alive))
         # the recorder, always there while a fleet runs, holds the emergency stop's latch
         # too: a restarted emulator (or bridge) asks the holders, the recorder among them
