@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -23,7 +24,7 @@ from nhfleet.bridge.vehicle import FleetInput
 from nhfleet.net.checks import MalformedLog
 from nhfleet.net.config.runtime import RuntimeConfig
 from nhfleet.net.estop import ask_estop
-from nhfleet.net.session import Mailbox, put_options
+from nhfleet.net.session import Mail, Mailbox, put_options
 from nhfleet.net.wire import (
     Estop,
     Go,
@@ -37,7 +38,10 @@ from nhfleet.net.wire import (
     parse_state,
 )
 
-__all__ = ["FleetClock", "FleetSide"]
+__all__ = ["FleetClock", "FleetSide", "GO_QUERY_S"]
+
+#: How long a starting bridge waits for the emulator's answer with the fleet's ``go``, s.
+GO_QUERY_S = 1.0
 
 
 class FleetClock:
@@ -97,6 +101,7 @@ class FleetSide:
             self.session.liveliness().declare_token(ks.bridge_alive(r)),
         ):
             self._ask_estop()
+            self._ask_go()
             yield
 
     # ---------------------------------------------------------------- input
@@ -138,9 +143,25 @@ class FleetSide:
             elif isinstance(msg, Go):
                 self._take_go(msg)
 
+    def _ask_go(self) -> None:
+        """Ask the emulator for the fleet's ``go`` (a query on the robot's clock key),
+        queued as if heard: a bridge started after the go (``nhfleet run`` starts the
+        bridges beside the fleet) would otherwise only estimate the clock, and never check
+        the fleet's clock kind and time scale. No answer: the go is still to come (it is
+        heard then: the subscription was declared before this query went out)."""
+        try:
+            for reply in self.session.get(self.keys.clock(self.robot), timeout=GO_QUERY_S):
+                if reply.ok is not None:
+                    self.mail.put(Mail(self.keys.clock(self.robot),
+                                       reply.ok.payload.to_bytes(), time.time()))
+        except zenoh.ZError as exc:
+            self.say(f"could not ask the fleet for its go: {exc}; estimating its clock")
+
     def _take_go(self, msg: Go) -> None:
         """The fleet's clock: its ``t0_wall``; a lockstep fleet or another time scale is
         refused (every velocity would be off by the ratio)."""
+        if self.clock.t0_wall == float(msg.t0_wall):
+            return  # the same go, heard and answered
         self.clock.t0_wall = float(msg.t0_wall)
         why = None
         if msg.clock != "realtime":

@@ -176,6 +176,9 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         self.waited_out = False
         self.alive: set[str] = set()
         self.t0_wall = 0.0
+        #: the ``go`` went out (or a restarted emulator knows the fleet's t0_wall): a query
+        #: on a robot's clock key is answered with it from then on (:meth:`_answer_go`)
+        self.go_given = False
         self._tie = itertools.count()
         self.started_wall = time.time()
         self.messages_in = 0
@@ -263,8 +266,7 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         last = self.last_state.get(j)
         if self.rc.clock != "realtime" or last is None or self.t0_wall == 0.0:
             return
-        self._clock(j, Go(robot=j, clock=self.rc.clock, t0_wall=self.t0_wall,
-                          time_scale=self.rc.time_scale, steps=self.K, period=self.h))
+        self._clock(j, self._go(j))
         self._clock(j, Resume(robot=j, seq=last.seq, t=last.t, q=last.q, z=last.z))
         # what it heard last of each neighbour, again (the newer ones are still pending)
         items = [item for (i, _sender), item in self.last_put.items() if i == j]
@@ -389,6 +391,7 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
                 wait = BUNDLE_WAIT_PERIODS * self.h
                 est = msg.tw - (t - self.h + wait) / self.rc.time_scale
                 self.t0_wall = est if self.t0_wall == 0.0 else min(self.t0_wall, est)
+                self.go_given = True  # as estimated: the old emulator's go is gone
         if seq <= self.last_seq[j]:
             if j in self.waited:
                 return  # a restarted robot's last round again: the emulator has it
@@ -437,6 +440,24 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         except Exception as exc:  # a recorder that went away meanwhile: no reason to fail
             self.malformed(f"{self.keys.emulator_states()}: answering failed: {exc}")
 
+    def _go(self, i: int) -> Go:
+        """Robot ``i``'s ``go``: the fleet's clock."""
+        return Go(robot=i, clock=self.rc.clock, t0_wall=self.t0_wall,
+                  time_scale=self.rc.time_scale, steps=self.K, period=self.h)
+
+    def _answer_go(self, query: zenoh.Query) -> None:
+        """Answer a query on ``robot/<i>/clock`` with robot i's ``go``, once given: a bridge
+        started after it (``nhfleet run`` starts them beside the fleet) learns the fleet's
+        clock and time scale instead of estimating them from the states."""
+        try:
+            parsed = parse_robot_key(self.rc.prefix, str(query.key_expr))
+            if parsed is None or parsed[1] != "clock" or parsed[2] is not None \
+                    or not 1 <= parsed[0] <= self.n or not self.go_given:
+                return
+            query.reply(self.keys.clock(parsed[0]), self._go(parsed[0]).to_wire())
+        except Exception as exc:  # an asker that went away meanwhile: no reason to fail
+            self.malformed(f"{self.keys.all_clocks}: answering failed: {exc}")
+
     # ---------------------------------------------------------------- main loop
     def run(self) -> int:
         """Start the fleet, carry its messages until the last sample or a stop, then stop it."""
@@ -452,6 +473,7 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
             # learns of it even when no other bridge ran to hold it
             EstopHolder(self.session, ks, self._estop_changed),
             self.session.declare_queryable(ks.emulator_states(), self._answer_states),
+            self.session.declare_queryable(ks.all_clocks, self._answer_go),
         ):
             code = self._run()
             time.sleep(0.2)  # let the last puts leave before the session closes
@@ -512,8 +534,8 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
                 sys.setswitchinterval(2e-4)  # Zenoh callbacks hand over the GIL quickly
                 self.scheduling = claim_cpu()
             for i in robots:
-                self._clock(i, Go(robot=i, clock=self.rc.clock, t0_wall=self.t0_wall,
-                                  time_scale=self.rc.time_scale, steps=self.K, period=self.h))
+                self._clock(i, self._go(i))
+            self.go_given = True
             self._status("running")
             if realtime:
                 self._realtime_loop()

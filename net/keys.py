@@ -70,6 +70,12 @@ class Keys:
         return f"{self.prefix}/robot/*/state"
 
     @property
+    def all_clocks(self) -> str:
+        """Every robot's clock key: the emulator answers a query on ``robot/<i>/clock`` with
+        robot i's ``go`` once given (a bridge or tool joining a running fleet)."""
+        return f"{self.prefix}/robot/*/clock"
+
+    @property
     def all_status(self) -> str:
         return f"{self.prefix}/robot/*/status"
 

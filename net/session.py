@@ -210,14 +210,18 @@ def zenoh_config(
         # router that long (every robot was declared lost at once: "Unable to push non
         # droppable network message ... Closing transport!"); a hung peer is still noticed
         # by the lease, so waiting longer only spares a busy one
-        conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
-                          json.dumps(wait_before_close_us(int(lease_ms))))
+        if lease_ms > LEASE_MS:
+            conf.insert_json5(
+                "transport/link/tx/queue/congestion_control/block/wait_before_close",
+                json.dumps(wait_before_close_us(int(lease_ms))))
     return conf
 
 
 def wait_before_close_us(lease_ms: int) -> int:
     """Zenoh's ``block/wait_before_close`` for a link of lease ``lease_ms``, microseconds:
-    :data:`BLOCKED_QUEUE_LEASES` leases, and never less than Zenoh's default (5 s)."""
+    :data:`BLOCKED_QUEUE_LEASES` leases, and never less than Zenoh's default (5 s). Set
+    only with a lease longer than :data:`LEASE_MS` (large fleets): a small fleet keeps
+    Zenoh's default."""
     return max(5_000_000, BLOCKED_QUEUE_LEASES * int(lease_ms) * 1000)
 
 

@@ -158,6 +158,9 @@ def access_control(prefix: str, robots: int) -> dict[str, Any]:
         policy(me, [
             rule(f"{me}-put", ["put"], "ingress", [f"{r}/bridge/status", f"{r}/bridge/pose"]),
             rule(f"{me}-subscribe", ["declare_subscriber"], "ingress", heard_by_bridge),
+            # a bridge started after the go asks the emulator for it on its clock key
+            rule(f"{me}-go-ask", ["query"], "ingress", [f"{r}/clock"]),
+            rule(f"{me}-go-answer", ["reply", "declare_queryable"], "egress", [f"{r}/clock"]),
             rule(f"{me}-receive", ["put"], "egress", heard_by_bridge),
             rule(f"{me}-alive", ["liveliness_token"], "ingress", [f"{r}/bridge/alive"]),
             *latch,
@@ -176,6 +179,8 @@ def access_control(prefix: str, robots: int) -> dict[str, Any]:
         rule("emulator-watch-receive", ["liveliness_token"], "egress", watched),
         rule("emulator-states", ["declare_queryable", "reply"], "ingress", states),
         rule("emulator-states-asked", ["query"], "egress", states),
+        rule("emulator-go", ["declare_queryable", "reply"], "ingress", [f"{p}/robot/*/clock"]),
+        rule("emulator-go-asked", ["query"], "egress", [f"{p}/robot/*/clock"]),
     ])
     policy("recorder", [
         rule("recorder-put", ["put"], "ingress", [f"{p}/recorder/*"]),

@@ -132,6 +132,8 @@ def test_case1_with_every_robot_on_a_vehicle_follows_the_robots(runs) -> None:
         assert b["feedback"]["kind"] == fields["feedback"], b["feedback"]
         assert b["stream"]["setpoints"] > 100, b["stream"]
         assert b["stop"]["phase"] == "held", b["stop"]
+        # started beside the fleet, each bridge asked the emulator for the go it missed
+        assert b["fleet"]["t0_wall"] is not None, b["fleet"]
         agent = s["agents"][str(i)]["feedback"]
         assert agent["kind"] == fields["feedback"] and agent["applied"] > 50, agent
         assert rms[i] <= PATH_RMS_MAX_M, rms

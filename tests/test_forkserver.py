@@ -251,6 +251,10 @@ def test_a_large_fleet_gets_a_lease_its_processes_keep_on_two_cores(monkeypatch)
     assert fleet_lease_ms(4) == 7000
     conf = zenoh_config("client", ["tcp/127.0.0.1:7447"])
     assert json.loads(conf.get_json("transport/link/tx/lease")) == 7000
-    # a full queue closes the link only after 6 leases (never before Zenoh's 5 s)
+    # a full queue closes the link only after 6 leases (never before Zenoh's 5 s); with
+    # the small fleets' lease, Zenoh's default
     key = "transport/link/tx/queue/congestion_control/block/wait_before_close"
     assert json.loads(conf.get_json(key)) == 42_000_000
+    monkeypatch.setenv(LEASE_ENV, str(LEASE_MS))
+    conf = zenoh_config("client", ["tcp/127.0.0.1:7447"])
+    assert json.loads(conf.get_json(key)) == 5_000_000

@@ -416,6 +416,16 @@ def test_a_bridge_hears_only_its_robot_and_puts_only_its_own_keys(
         alive = sorted(str(r.ok.key_expr) for r in
                        operator.liveliness().get(f"{p}/**", timeout=2.0) if r.ok is not None)
         assert alive == [f"{p}/robot/1/bridge/alive"]
+        # a bridge started after the go asks the emulator for it on its own clock key only
+        with zenoh.open(_identity(d, "emulator", router)) as emulator:
+            go = emulator.declare_queryable(
+                f"{p}/robot/*/clock", lambda q: q.reply(str(q.key_expr), b"go"))
+            time.sleep(SETTLE_S)
+            got = [r.ok.payload.to_bytes() for r in bridge1.get(f"{p}/robot/1/clock",
+                                                                 timeout=2.0) if r.ok]
+            assert got == [b"go"], got
+            assert not [r for r in bridge1.get(f"{p}/robot/2/clock", timeout=1.0) if r.ok]
+            go.undeclare()
         for x in (*subs, token, stolen, queryable):
             x.undeclare()
 
