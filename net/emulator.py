@@ -281,8 +281,7 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         last grant again (taken already if it died after it: then it ignores it). Nothing
         else: the clock waited for it, so no delivery of the run was missed."""
         self.waited.add(j)
-        self._clock(j, Go(robot=j, clock=self.rc.clock, t0_wall=self.t0_wall,
-                          time_scale=self.rc.time_scale, steps=self.K, period=self.h))
+        self._clock(j, self._go(j))
         if j in self.last_grant:
             self.inbox_pub[j].put(self.last_grant[j])
         t = self.latest_t[j] if math.isfinite(self.latest_t[j]) else None
