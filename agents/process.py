@@ -65,7 +65,7 @@ from nhfleet.net.config.scenario import Scenario
 from nhfleet.net.lifecycle import StopFlag, process_main, token_alive, wait_until
 from nhfleet.net.lockstep import TIME_EPS, Gate
 from nhfleet.net.scheduling import yield_cpu
-from nhfleet.net.session import Mail, Mailbox, open_session, state_publisher_options
+from nhfleet.net.session import Mail, Mailbox, open_session, put_options, state_publisher_options
 from nhfleet.net.wire import (
     Go,
     Init,
@@ -126,6 +126,11 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
         self.singular_events = 0
         self.state_pub = session.declare_publisher(self.keys.state(robot),
                                                    **state_publisher_options())
+        # a declared publisher, not session.put: a router caches the route of a declared
+        # key, and scans its whole key tree for every put on an undeclared one (1,000
+        # robots: a status a second from each kept both of the router's receive threads
+        # busy, and the fleet's bundles waited behind them)
+        self.status_pub = session.declare_publisher(self.keys.status(robot), **put_options())
         self.wait_s = 0.0
         self.compute_s = 0.0
         self.cpu_at_go: float | None = None  # process CPU time when the periods began

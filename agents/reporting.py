@@ -11,7 +11,6 @@ import time
 from typing import Any
 
 import numpy as np
-from nhfleet.net.session import put_options
 from nhfleet.net.wire import State, Status
 
 __all__ = ["STATUS_INTERVAL_S", "MEMORY_INTERVAL_S", "Reporting"]
@@ -100,7 +99,7 @@ class Reporting:
     def _status(self, state: str, detail: str = "") -> None:
         core = self.core
         pss, rss = self._memory(final=state != "running")
-        self.session.put(self.keys.status(self.robot), Status(
+        self.status_pub.put(Status(
             robot=self.robot, state=state, detail=detail, t=core.t, seq=core.k, extra=dict(
             hold=self.rc.hold, clock=self.rc.clock, saturated_periods=core.saturated_periods,
             last_error=core.last_error, malformed=self.malformed.count,
@@ -117,5 +116,5 @@ class Reporting:
             lost_neighbours={str(j): t for j, t in self.lost_neighbours.items()},
             dropped_links=sorted(self.dropped_links),
             **self._feedback_status(),
-        )).to_wire(), **put_options())
+        )).to_wire())
         self.next_status = time.time() + STATUS_INTERVAL_S
