@@ -31,8 +31,9 @@ non-finite state is never published (the last finite one is held and flagged); n
 these stops the agent. A ``go`` whose ``clock``, ``period``, ``steps`` or ``time_scale``
 differ from the agent's own configuration (a hand-run fleet started with different
 options) is refused: status ``error`` naming the field and both values, exit code 1.
-The agent reports its status every :data:`STATUS_INTERVAL_S` wall seconds while it runs,
-so a crashed agent's last counters are known.
+The agent reports its status every :data:`STATUS_INTERVAL_S` wall seconds while it runs
+(longer in a fleet above 100 robots: :func:`~.reporting.status_interval_s`), so a crashed
+agent's last counters are known.
 """
 
 from __future__ import annotations

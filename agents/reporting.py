@@ -13,10 +13,23 @@ from typing import Any
 import numpy as np
 from nhfleet.net.wire import State, Status
 
-__all__ = ["STATUS_INTERVAL_S", "MEMORY_INTERVAL_S", "Reporting"]
+__all__ = ["STATUS_INTERVAL_S", "STATUS_FLEET_RATE_HZ", "MEMORY_INTERVAL_S", "Reporting",
+           "status_interval_s"]
 
-#: Wall seconds between two status reports of a running agent.
+#: Wall seconds between two status reports of a running agent (in a fleet of up to
+#: :data:`STATUS_FLEET_RATE_HZ` robots; see :func:`status_interval_s`).
 STATUS_INTERVAL_S = 1.0
+#: The statuses a second of a whole fleet, at most: each costs the recorder ~0.3 ms of CPU
+#: and the agent ~0.1 ms (1,000 robots at one a second each kept a third of a core
+#: busy in the recorder alone).
+STATUS_FLEET_RATE_HZ = 100.0
+
+
+def status_interval_s(n: int) -> float:
+    """Wall seconds between two status reports of each agent of an ``n``-robot fleet:
+    :data:`STATUS_INTERVAL_S`, longer above :data:`STATUS_FLEET_RATE_HZ` robots (10 s at
+    1,000) so that the fleet's statuses stay at that rate."""
+    return max(STATUS_INTERVAL_S, n / STATUS_FLEET_RATE_HZ)
 #: Wall seconds between two readings of the agent's memory for its status.
 MEMORY_INTERVAL_S = 10.0
 
@@ -117,4 +130,4 @@ class Reporting:
             dropped_links=sorted(self.dropped_links),
             **self._feedback_status(),
         )).to_wire())
-        self.next_status = time.time() + STATUS_INTERVAL_S
+        self.next_status = time.time() + status_interval_s(self.sc.n)
