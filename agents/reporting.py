@@ -13,6 +13,8 @@ from typing import Any
 import numpy as np
 from nhfleet.net.wire import State, Status
 
+Vec = tuple[float, ...]
+
 __all__ = ["STATUS_INTERVAL_S", "STATUS_FLEET_RATE_HZ", "MEMORY_INTERVAL_S", "Reporting",
            "status_interval_s"]
 
@@ -30,6 +32,8 @@ def status_interval_s(n: int) -> float:
     :data:`STATUS_INTERVAL_S`, longer above :data:`STATUS_FLEET_RATE_HZ` robots (10 s at
     1,000) so that the fleet's statuses stay at that rate."""
     return max(STATUS_INTERVAL_S, n / STATUS_FLEET_RATE_HZ)
+#: Floats of a sample's vectors: z, q, zdot (5 each), u, nu (3 each), both margins (2 each).
+_SAMPLE_VALUES = 25
 #: Wall seconds between two readings of the agent's memory for its status.
 MEMORY_INTERVAL_S = 10.0
 
@@ -79,9 +83,25 @@ class Reporting:
         """The current sample, every vector finite."""
         core = self.core
         with np.errstate(all="ignore"):
-            z, q = _floats(core.z()), _floats(core.q())
+            z_a, q_a = core.z(), core.q()
             margins = core.margins()
             nu = core.nu()
+        # every vector's floats in one list, checked at once: the usual case (1-D float
+        # arrays, each value finite) in ~4 us where one conversion and check per vector
+        # took ~30 (a lockstep round builds a sample per period); the same floats either
+        # way, and anything else takes the vector-by-vector path below
+        try:
+            flat = (z_a.tolist() + q_a.tolist() + core.zdot.tolist() + core.u.tolist()
+                    + nu.tolist() + [*map(float, margins), *map(float, core.margins_min)])
+            fast = len(flat) == _SAMPLE_VALUES and _all_finite(flat)
+        except (AttributeError, TypeError):
+            fast = False
+        if fast:
+            self._last_finite = (tuple(flat[0:5]), tuple(flat[5:10]))
+            return self._state_msg(final, *self._last_finite, tuple(flat[10:15]),
+                                   tuple(flat[15:18]), tuple(flat[18:21]),
+                                   tuple(flat[21:23]), tuple(flat[23:25]), held=False)
+        z, q = _floats(z_a), _floats(q_a)
         held = False
         if _all_finite(z) and _all_finite(q):
             self._last_finite = (z, q)
@@ -92,14 +112,19 @@ class Reporting:
             z, q = self._last_finite
             held = True
         zdot = _finite_or_zero(core.zdot) if not held else (0.0,) * 5
-        msg = State(
-            robot=self.robot, seq=core.k, t=core.t, z=z, q=q, zdot=zdot,
-            u=_finite_or_zero(core.u), nu=_finite_or_zero(nu),
-            margins=_finite_or_zero(margins), margins_min=_finite_or_zero(core.margins_min),
+        return self._state_msg(final, z, q, zdot, _finite_or_zero(core.u),
+                               _finite_or_zero(nu), _finite_or_zero(margins),
+                               _finite_or_zero(core.margins_min), held=held)
+
+    def _state_msg(self, final: bool, z: Vec, q: Vec, zdot: Vec, u: Vec, nu: Vec,
+                   margins: Vec, margins_min: Vec, *, held: bool) -> State:
+        core = self.core
+        return State.made(
+            robot=self.robot, seq=core.k, t=core.t, z=z, q=q, zdot=zdot, u=u, nu=nu,
+            margins=margins, margins_min=margins_min,
             saturated=bool(self._saturated_last) or held, chart=int(core.state.chart[0]),
             stale=[int(j) for j in core.stale], last=final, tw=time.time(),
         )
-        return msg
 
     def _memory(self, final: bool) -> tuple[float, float]:
         """PSS and RSS, MB, read at most every :data:`MEMORY_INTERVAL_S` (and at the end):

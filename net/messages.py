@@ -113,6 +113,28 @@ class Message:
         return obj
 
     @classmethod
+    def made(cls: type[M], **fields: Any) -> M:
+        """An instance of fields this process built itself, of their types by construction.
+
+        The same instance as ``cls(**fields)``, filled at once: the frozen dataclass's
+        ``__init__`` sets each field through ``object.__setattr__`` (~13 us for a
+        :class:`State`, as much as the rest of building a sample; a lockstep round builds
+        one per period). A name that is not a field is refused as ``__init__`` would.
+        """
+        unknown = fields.keys() - _NAMES[cls.KIND]
+        if unknown:
+            raise TypeError(f"{cls.__name__} has no field {sorted(unknown)[0]!r}")
+        missing = _MUST[cls.KIND] - fields.keys()
+        if missing:
+            raise TypeError(f"{cls.__name__} needs {sorted(missing)[0]!r}")
+        obj = object.__new__(cls)
+        attrs = obj.__dict__
+        attrs.update(_UNSET[cls.KIND])
+        attrs.update(fields)
+        attrs["extra"] = {}
+        return obj
+
+    @classmethod
     def from_wire(cls: type[M], payload: bytes | bytearray | memoryview) -> M | WireError:
         """Decode a payload of this kind; a :class:`WireError` (returned, never raised)."""
         msg = decode(payload, (cls.KIND,))
@@ -391,6 +413,10 @@ _FIELDS, _DOCS = _schema()
 _BUILD = {k: [(n, w, isinstance(spec, int)) for n, w, spec, _r in rows]
           for k, rows in _FIELDS.items()}
 _KNOWN = {k: {"v", "kind", *(w for _n, w, _s, _r in rows)} for k, rows in _FIELDS.items()}
+#: Per kind, for :meth:`Message.made`: the attributes, the required ones, each unset (None).
+_NAMES = {k: frozenset(n for n, _w, _s, _r in rows) for k, rows in _FIELDS.items()}
+_MUST = {k: frozenset(n for n, _w, _s, req in rows if req) for k, rows in _FIELDS.items()}
+_UNSET = {k: dict.fromkeys(_NAMES[k]) for k in _FIELDS}
 #: Fields each kind must carry, with their type (derived from the dataclasses).
 _REQUIRED: dict[str, dict[str, Any]] = {
     k: {w: spec for _n, w, spec, req in rows if req} for k, rows in _FIELDS.items()}

@@ -126,3 +126,18 @@ def test_the_packer_gives_the_map_of_the_typed_delivery() -> None:
         typed = Delivery(sender=3, seq=17, t=0.34, td=td, z=z, zdot=zd, hist=False, q=q,
                          tw=1.7e9)
         assert packer.item(td) == typed.fields_map()
+
+
+def test_made_equals_the_constructor_and_refuses_what_it_would() -> None:
+    from nhfleet.net.wire import State
+
+    fields = dict(robot=3, seq=7, t=0.14, z=(0.1,) * 5, q=(0.2,) * 5, zdot=(0.0,) * 5,
+                  u=(1.0, 2.0, 3.0), nu=(0.5,) * 3, margins=(0.9, 0.8), last=False)
+    made, built = State.made(**fields), State(**fields)
+    assert made == built
+    assert made.fields_map() == built.fields_map() and made.to_wire() == built.to_wire()
+    assert made.stale is None and made.extra == {}
+    with pytest.raises(TypeError, match="no field 'zz'"):
+        State.made(**fields, zz=1)
+    with pytest.raises(TypeError, match="needs 'robot'"):
+        State.made(**{k: v for k, v in fields.items() if k != "robot"})
