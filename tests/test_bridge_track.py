@@ -64,21 +64,22 @@ def test_a_unicycle_follows_a_robot_that_moves_sideways_too(lateral: float) -> N
 
 def _state(x: float, y: float, theta: float, vx: float, vy: float
            ) -> tuple[tuple[float, ...], tuple[float, float, float]]:
-    """A plant state at (x, y, theta) whose velocity under Eq. (2) is (vx, vy): the body
-    velocity (forward f, left g) from betas with nu1 = 1: f = -2 l s1 s2, g = l sin(b1+b2)."""
+    """A plant state at (x, y, theta) whose velocity under Eq. (2) is (vx, vy), in closed
+    form: with nu1 = n and beta2 = pi/2 the body velocity (forward f, left g) is
+    f = -2 l n sin(beta1), g = l n cos(beta1), so beta1 = atan2(-f / 2l, g / l) and
+    n = hypot(f / 2l, g / l). (Only the velocity matters to the tracker: it predicts along
+    it. A least-squares fit that also asked for no yaw rate had no root where the robot
+    moves sideways and spent its whole evaluation budget at every call: ~0.2 s each.)"""
     c, s = math.cos(theta), math.sin(theta)
     f, g = c * vx + s * vy, -s * vx + c * vy
-    # solve for beta1, beta2 with nu1 chosen: take b1 = b2 + pi - d (small d gives speed)
-    from scipy.optimize import least_squares
+    a, b = -f / (2.0 * L_R), g / L_R
+    q, nu = (x, y, theta, math.atan2(a, b), math.pi / 2), (math.hypot(a, b), 0.0, 0.0)
+    # the model's own velocity, not the algebra above: the helper checks itself
+    from nhfleet.agents.plant import plant_rhs
 
-    def res(p: np.ndarray) -> np.ndarray:
-        b1, b2, n1 = p
-        return np.array([-2 * L_R * n1 * math.sin(b1) * math.sin(b2) - f,
-                         L_R * n1 * math.sin(b1 + b2) - g, n1 * math.sin(b2 - b1)])
-
-    sol = least_squares(res, np.array([1.2, 1.9, -1.0]))
-    b1, b2, n1 = sol.x
-    return (x, y, theta, b1, b2), (n1, 0.0, 0.0)
+    dq = plant_rhs(np.array(q), np.array(nu), L_R)
+    assert (dq[0], dq[1]) == pytest.approx((vx, vy), abs=1e-12)
+    return q, nu
 
 
 def test_a_lead_cancels_a_first_order_lag() -> None:
