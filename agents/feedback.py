@@ -25,6 +25,7 @@ faster than the outer (the robot drawn to the vehicle).
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import math
 import time
@@ -76,7 +77,7 @@ def corrected(history: deque[tuple[float, float, float, float]], t_m: float,
     elif t_m >= ts[-1]:
         ref = history[-1][1:]
     else:
-        j = next(i for i, t in enumerate(ts) if t >= t_m)
+        j = bisect.bisect_left(ts, t_m)  # the first at or after t_m (ts ascending)
         (ta, *a), (tb, *b) = history[j - 1], history[j]
         w = (t_m - ta) / (tb - ta) if tb > ta else 1.0
         ref = tuple(pa + w * (pb - pa) for pa, pb in zip(a, b, strict=True))
