@@ -55,12 +55,7 @@ from nhfleet.agents.reporting import STATUS_INTERVAL_S, Reporting, _floats
 from nhfleet.agents.sampled import Sample, SampledAgent
 from nhfleet.net.checks import MalformedLog
 from nhfleet.net.config import flags
-from nhfleet.net.config.bridge import (
-    FEEDBACK_LEASH_M,
-    FEEDBACK_TAU_S,
-    BridgeConfig,
-    bridge_of,
-)
+from nhfleet.net.config.bridge import BridgeConfig, bridge_of, feedback_filter
 from nhfleet.net.config.runtime import RuntimeConfig, add_run_arguments, resolve_run
 from nhfleet.net.config.scenario import Scenario
 from nhfleet.net.lifecycle import StopFlag, process_main, token_alive, wait_until
@@ -406,8 +401,7 @@ def _feedback_filter(args: argparse.Namespace, table: BridgeConfig | None, kind:
     leash = getattr(args, "feedback_leash", None)
     if leash is None:
         leash = table.feedback_leash_m if table is not None else None
-    tau = FEEDBACK_TAU_S[kind] if tau is None else tau
-    leash = FEEDBACK_LEASH_M[kind] if leash is None else leash
+    tau, leash = feedback_filter(kind, tau, leash)
     scale = table.scale_m_per_m if table is not None else 1.0
     return float(tau), float(leash) / scale
 

@@ -53,7 +53,8 @@ import numpy as np
 from nhfleet.net.config.fields import Table, config_error
 
 __all__ = ["BRIDGE_KEYS", "BRIDGE_PROFILES", "COMMAND_MODES", "FEEDBACK_KINDS",
-           "FEEDBACK_TAU_S", "FEEDBACK_LEASH_M", "FEEDBACK_TAU_MAX_S", "PROFILE_DEFAULTS",
+           "FEEDBACK_TAU_S", "FEEDBACK_LEASH_M", "feedback_filter", "FEEDBACK_TAU_MAX_S",
+           "PROFILE_DEFAULTS",
            "REVERSES", "BridgeConfig", "parse_bridges", "load_bridges", "bridge_of", "link_error"]
 
 #: The profiles a bridge knows (``nhfleet.bridge.profiles``; repeated here: config imports no
@@ -89,6 +90,18 @@ REVERSES: dict[str, bool] = {"ardupilot-rover": True, "px4": False}
 #: 0.07 (unbridged 0.001), with 3 s and a leash of 0.05 m 0.014, the path within 0.1 m.
 FEEDBACK_TAU_S: dict[str, float] = {"position": 6.0, "pose": 3.0}
 FEEDBACK_LEASH_M: dict[str, float] = {"position": 1.0, "pose": 0.05}
+
+
+def feedback_filter(kind: str, tau_s: float | None, leash_m: float | None
+                    ) -> tuple[float, float]:
+    """A feedback's time constant (wall s) and leash (vehicle m): each as given, else the
+    feedback ``kind``'s default (:data:`FEEDBACK_TAU_S`, :data:`FEEDBACK_LEASH_M`; none:
+    0 s and no leash)."""
+    tau = FEEDBACK_TAU_S.get(kind, 0.0) if tau_s is None else tau_s
+    leash = FEEDBACK_LEASH_M.get(kind, math.inf) if leash_m is None else leash_m
+    return tau, leash
+
+
 #: The longest ``feedback_tau_s``: beyond it a vehicle's pose would hardly draw its robot.
 FEEDBACK_TAU_MAX_S = 30.0
 #: pymavlink link kinds with a HOST:PORT.
@@ -158,16 +171,12 @@ class BridgeConfig:
     @property
     def feedback_tau(self) -> float:
         """The feedback's time constant, wall s: as given, else its kind's default."""
-        if self.feedback_tau_s is not None:
-            return self.feedback_tau_s
-        return FEEDBACK_TAU_S.get(self.feedback_kind, 0.0)
+        return feedback_filter(self.feedback_kind, self.feedback_tau_s, None)[0]
 
     @property
     def feedback_leash(self) -> float:
         """The feedback's leash, vehicle m (inf: none): as given, else its kind's default."""
-        if self.feedback_leash_m is not None:
-            return self.feedback_leash_m
-        return FEEDBACK_LEASH_M.get(self.feedback_kind, math.inf)
+        return feedback_filter(self.feedback_kind, None, self.feedback_leash_m)[1]
 
     def to_json(self) -> dict[str, Any]:
         """The resolved table, as ``summary.json`` records it."""
