@@ -146,4 +146,28 @@ def _compare(rows: list[tuple[float, float, float, float]], t: np.ndarray, q: np
     return {"poses": len(m), "t_first_s": float(m[0, 0]), "t_last_s": float(m[-1, 0]),
             "position_rms_m": float(np.sqrt(np.mean(d * d))), "position_max_m": float(d.max()),
             "position_final_m": float(d[-1]), "heading_rms_rad": float(np.sqrt(np.mean(
-                dth * dth))), "heading_max_rad": float(dth.max())}
+                dth * dth))), "heading_max_rad": float(dth.max()),
+            **_course(m, t[ok], q[ok])}
+
+
+#: Robot speeds below this (simulated m/s) give no course to compare a heading with.
+COURSE_MIN_SPEED = 0.05
+
+
+def _course(m: np.ndarray, t: np.ndarray, q: np.ndarray) -> dict[str, Any]:
+    """The vehicle's heading against the robot's course (the direction of its recorded
+    path), modulo pi: what ``track`` steers by, where ``heading_rms_rad`` compares with the
+    robot's own ``theta``, which a robot moving sideways does not point along. A vehicle
+    reversing along the path counts as on course. Only where the robot moves at
+    :data:`COURSE_MIN_SPEED` or more; ``None`` where it never does."""
+    if t.size < 2:
+        return {"course_rms_rad": None, "course_max_rad": None, "course_poses": 0}
+    vx = np.interp(m[:, 0], t, np.gradient(q[:, 0], t))
+    vy = np.interp(m[:, 0], t, np.gradient(q[:, 1], t))
+    moving = np.hypot(vx, vy) >= COURSE_MIN_SPEED
+    if not moving.any():
+        return {"course_rms_rad": None, "course_max_rad": None, "course_poses": 0}
+    off = np.abs((m[moving, 3] - np.arctan2(vy[moving], vx[moving]) + math.pi / 2)
+                 % math.pi - math.pi / 2)
+    return {"course_rms_rad": float(np.sqrt(np.mean(off * off))),
+            "course_max_rad": float(off.max()), "course_poses": int(moving.sum())}

@@ -51,8 +51,9 @@ def vehicle_tables(summary: Mapping[str, Any]) -> list[str]:
     if not isinstance(bridges, Mapping) or not bridges:
         return []
     head = ("| robot | state | command | feedback | path RMS m | path max m | final m | "
-            "clamped | lateral not followed m | setpoints | stop | standstill s | HOLD s |")
-    rows = [head, "|" + "---|" * 13]
+            "course RMS rad | clamped | lateral not followed m | setpoints | stop | "
+            "standstill s | HOLD s |")
+    rows = [head, "|" + "---|" * 14]
     for key in sorted(bridges, key=lambda k: int(k) if str(k).isdigit() else 0):
         b = bridges[key] if isinstance(bridges[key], Mapping) else {}
         cmp = b.get("measured_vs_simulated") or {}
@@ -64,14 +65,15 @@ def vehicle_tables(summary: Mapping[str, Any]) -> list[str]:
             str(key), _f(b.get("state")), _f(b.get("command")),
             _f(fb.get("kind") if fb.get("enabled") else "off"),
             _f(cmp.get("position_rms_m")), _f(cmp.get("position_max_m")),
-            _f(cmp.get("position_final_m")),
+            _f(cmp.get("position_final_m")), _f(cmp.get("course_rms_rad")),
             "-" if frac is None else f"{100 * frac:.0f} %",
             _f(st.get("lateral_unfollowed_m")), _f(st.get("setpoints")),
             _f(stop.get("cause")), _f(stop.get("standstill_after_s")),
             _f(stop.get("hold_confirmed_after_s"))]) + " |")
     failed = [k for k, b in bridges.items() if isinstance(b, Mapping) and b.get("failed")]
     parts = ["## Vehicles", "Path: the vehicle's measured position against its robot's "
-             "recorded one at the same simulated time (simulated metres). Clamped: the "
+             "recorded one at the same simulated time (simulated metres). Course: the vehicle's "
+             "heading against the direction of its robot's path, modulo pi. Clamped: the "
              "share of the stream time the limits cut the command. Stop: the bridge's last "
              "(time to standstill and to HOLD confirmed).", "\n".join(rows)]
     if failed:
