@@ -13,8 +13,6 @@ from typing import Any
 import numpy as np
 from nhfleet.net.wire import State, Status
 
-Vec = tuple[float, ...]
-
 __all__ = ["STATUS_INTERVAL_S", "STATUS_FLEET_RATE_HZ", "MEMORY_INTERVAL_S", "Reporting",
            "status_interval_s"]
 
@@ -25,6 +23,12 @@ STATUS_INTERVAL_S = 1.0
 #: and the agent ~0.1 ms (1,000 robots at one a second each kept a third of a core
 #: busy in the recorder alone).
 STATUS_FLEET_RATE_HZ = 100.0
+#: Wall seconds between two readings of the agent's memory for its status.
+MEMORY_INTERVAL_S = 10.0
+#: Floats of a sample's vectors: z, q, zdot (5 each), u, nu (3 each), both margins (2 each).
+_SAMPLE_VALUES = 25
+
+Vec = tuple[float, ...]
 
 
 def status_interval_s(n: int) -> float:
@@ -32,10 +36,6 @@ def status_interval_s(n: int) -> float:
     :data:`STATUS_INTERVAL_S`, longer above :data:`STATUS_FLEET_RATE_HZ` robots (10 s at
     1,000) so that the fleet's statuses stay at that rate."""
     return max(STATUS_INTERVAL_S, n / STATUS_FLEET_RATE_HZ)
-#: Floats of a sample's vectors: z, q, zdot (5 each), u, nu (3 each), both margins (2 each).
-_SAMPLE_VALUES = 25
-#: Wall seconds between two readings of the agent's memory for its status.
-MEMORY_INTERVAL_S = 10.0
 
 
 def _floats(a: Any) -> tuple[float, ...]:
