@@ -11,10 +11,12 @@ later, once that import is over, and the command ends as on any Ctrl-C (exit 130
 
 from __future__ import annotations
 
+# only what Python has loaded already (os, types) or loads in a millisecond (signal): until
+# the handler is installed, a Ctrl-C is Python's own (threading and typing took ~10 ms here,
+# and a Ctrl-C 50 ms after the start fell in them)
 import os
 import signal
-import threading
-from typing import Any
+from types import FrameType
 
 __all__ = ["quiet_imports", "finish", "RETRY_S"]
 
@@ -26,7 +28,7 @@ RETRY_S = 0.02
 _state = {"pending": False, "finished": False}
 
 
-def _importing(frame: Any) -> bool:
+def _importing(frame: FrameType | None) -> bool:
     """Whether ``frame`` runs inside an import (module code run by importlib)."""
     while frame is not None:
         if frame.f_code.co_filename.startswith("<frozen importlib"):
@@ -40,10 +42,15 @@ def _deliver() -> None:
         os.kill(os.getpid(), signal.SIGINT)
 
 
-def _interrupt(signum: int, frame: Any) -> None:
+def _interrupt(signum: int, frame: FrameType | None) -> None:
     if _importing(frame):
+        try:
+            import threading
+
+            timer = threading.Timer(RETRY_S, _deliver)
+        except Exception:
+            raise KeyboardInterrupt from None
         _state["pending"] = True
-        timer = threading.Timer(RETRY_S, _deliver)
         timer.daemon = True  # never waited for at exit
         timer.start()
         return
@@ -61,6 +68,8 @@ def finish() -> bool:
 def quiet_imports() -> None:
     """Install the handler (main thread only; elsewhere signals are not ours to set)."""
     _state.update(pending=False, finished=False)
-    if threading.current_thread() is threading.main_thread() and \
-            signal.getsignal(signal.SIGINT) is signal.default_int_handler:
-        signal.signal(signal.SIGINT, _interrupt)
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        try:
+            signal.signal(signal.SIGINT, _interrupt)
+        except ValueError:  # not the main thread
+            pass

@@ -47,13 +47,29 @@ def _interrupted(argv: list[str], *, when_mapped: str | None = None,
     return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
 
 
+#: The frames of a Ctrl-C before the handler is in place: ``python -m nhfleet``'s first
+#: statement loading the module that installs it (nothing of a command has run yet).
+_BEFORE_HANDLER = ('nhfleet/__main__.py", line 5,', 'nhfleet/interrupt.py"')
+
+
 def _python_starting(stderr: str) -> bool:
-    """A traceback of Python's own start (site, runpy), before any code of a package ran:
-    a Ctrl-C there is the interpreter's to report, not nhfleet's."""
+    """A traceback of Python's own start (site, runpy), before any code of a package ran,
+    or of the handler's own module still loading: a Ctrl-C there is the interpreter's to
+    report, not nhfleet's."""
     if "init_import_site" in stderr:  # site.py and the .pth files it runs
         return True
     frames = [line for line in stderr.splitlines() if line.strip().startswith("File ")]
-    return bool(frames) and all('"<frozen ' in f for f in frames)
+    return bool(frames) and all('"<frozen ' in f or any(b in f for b in _BEFORE_HANDLER)
+                                for f in frames)
+
+
+def test_the_handler_is_the_first_thing_python_m_nhfleet_loads() -> None:
+    """What :data:`_BEFORE_HANDLER` forgives is only that first line."""
+    main = (Path(__file__).resolve().parents[1] / "nhfleet" / "__main__.py").read_text()
+    code = [line for line in main.splitlines()
+            if line.strip() and not line.startswith(("#", '"""'))]
+    assert code[:2] == ["from nhfleet.interrupt import quiet_imports", "quiet_imports()"]
+    assert main.splitlines()[4] == code[0]  # line 5
 
 
 def _quiet(res: subprocess.CompletedProcess[str], *, startup_ok: bool = False) -> None:
