@@ -159,9 +159,8 @@ def _course(m: np.ndarray, t: np.ndarray, q: np.ndarray) -> dict[str, Any]:
     path), modulo pi: what ``track`` steers by, where ``heading_rms_rad`` compares with the
     robot's own ``theta``, which a robot moving sideways does not point along. A vehicle
     reversing along the path counts as on course. Only where the robot moves at
-    :data:`COURSE_MIN_SPEED` or more; ``None`` where it never does."""
-    if t.size < 2:
-        return {"course_rms_rad": None, "course_max_rad": None, "course_poses": 0}
+    :data:`COURSE_MIN_SPEED` or more; ``None`` where it never does. ``t``, ``q``: the
+    recorded samples (at least two, as :func:`_compare` ensures)."""
     vx = np.interp(m[:, 0], t, np.gradient(q[:, 0], t))
     vy = np.interp(m[:, 0], t, np.gradient(q[:, 1], t))
     moving = np.hypot(vx, vy) >= COURSE_MIN_SPEED
