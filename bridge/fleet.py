@@ -84,8 +84,11 @@ class FleetSide:
         self.late_states = 0  # states already stale when they arrived (never driven)
         self.end_reason: str | None = None
         self.errors: list[str] = []
-        self._pose_pub: zenoh.Publisher | None = None
-        self._status_pub: zenoh.Publisher | None = None
+        # declared, not session.put: the router caches a declared key's route (see the
+        # agent's status publisher); undeclared with the session
+        self._pose_pub = session.declare_publisher(self.keys.bridge_pose(robot), **put_options())
+        self._status_pub = session.declare_publisher(self.keys.bridge_status(robot),
+                                                     **put_options())
 
     @contextlib.contextmanager
     def joined(self) -> Iterator[None]:
@@ -101,18 +104,10 @@ class FleetSide:
             # one started (or restarted) later obeys an emergency stop still engaged
             self.session.declare_queryable(ks.control_estop, self._answer_estop),
             self.session.liveliness().declare_token(ks.bridge_alive(r)),
-            # declared, not session.put: the router caches a declared key's route (see
-            # the agent's status publisher)
-            self.session.declare_publisher(ks.bridge_pose(r), **put_options()) as pose_pub,
-            self.session.declare_publisher(ks.bridge_status(r), **put_options()) as status_pub,
         ):
-            self._pose_pub, self._status_pub = pose_pub, status_pub
             self._ask_estop()
             self._ask_go()
-            try:
-                yield
-            finally:
-                self._pose_pub = self._status_pub = None
+            yield
 
     # ---------------------------------------------------------------- input
     def pump(self, now: float) -> None:
@@ -219,23 +214,16 @@ class FleetSide:
     def put_pose(self, now: float, pose: tuple[float, float, float],
                  ned: tuple[float, float, float], feedback: bool) -> None:
         """The measured pose in the simulation's frame (``bridge/pose``)."""
-        self._pub(self._pose_pub, self.keys.bridge_pose(self.robot), Pose(
+        self._pose_pub.put(Pose(
             robot=self.robot, tw=now, pose=pose, ned=ned, t=self.clock.sim_of(now),
             feedback=feedback).to_wire())
 
     def put_status(self, state: str, detail: str, extra: dict[str, Any]) -> None:
         """The bridge's status (``bridge/status``)."""
         t = None if self.state is None else float(self.state.t)
-        self._pub(self._status_pub, self.keys.bridge_status(self.robot), Status(
+        self._status_pub.put(Status(
             state=state, detail=detail, robot=self.robot, t=t,
             seq=None if self.state is None else self.state_seq, extra=extra).to_wire())
-
-    def _pub(self, pub: zenoh.Publisher | None, key: str, payload: bytes) -> None:
-        # outside :meth:`joined` (a last status after it) the one-off put still goes out
-        if pub is not None:
-            pub.put(payload)
-        else:
-            self.session.put(key, payload, **put_options())
 
     def status_extra(self) -> dict[str, Any]:
         """The fleet side's figures of the status."""
