@@ -35,7 +35,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -254,6 +254,8 @@ class StepOutcome:
         input (published as zero) was not finite.
     switches : int
         Chart switches inside the period.
+    flat : list of float
+        The sample's 25 floats at ``t1`` in the wire's order.
     """
 
     state: PlantState | None
@@ -271,6 +273,9 @@ class StepOutcome:
     nonfinite_state: bool
     nonfinite_input: bool
     switches: int
+    #: the floats of a sample at ``t1`` in the wire's order (z, q, zdot, u, nu, margins,
+    #: margins_min): what :mod:`nhfleet.agents.reporting` puts, without one numpy call each
+    flat: list[float] = field(default_factory=list)
 
 
 class CompiledStep:
@@ -319,24 +324,26 @@ class CompiledStep:
             k = np.ascontiguousarray(k, dtype=float)
         self._mod.step(self.params, x, bool(state.chart[0]), k, t0, t1, neighbours, self.out)
         o = self.out.copy()  # the outcome's own buffer: the views below stay valid
-        status = int(o[O_STATUS])
+        v = o.tolist()  # every scalar as a Python float in one call
+        status = int(v[O_STATUS])
         error = ""
         if status != ST_OK:
-            error = _failure(status, o[O_T_FAIL], t1, self.budget, self.robot)
-            if o[O_HELD]:
-                reason = _saturated_failure(int(o[O_SAT_STATUS]), o[O_SAT_T_FAIL], self.budget)
+            error = _failure(status, v[O_T_FAIL], t1, self.budget, self.robot)
+            if v[O_HELD]:
+                reason = _saturated_failure(int(v[O_SAT_STATUS]), v[O_SAT_T_FAIL], self.budget)
                 error += f"; saturated step failed too ({reason}): state held"
-        nonfinite_state = bool(o[O_NONFINITE_STATE])
+        nonfinite_state = bool(v[O_NONFINITE_STATE])
         new = None
         if not nonfinite_state:
-            new = PlantState(o[O_X:O_X + 5].reshape(1, 5), np.array([o[O_CHART] != 0]),
-                             o[O_K:O_K + 2].reshape(1, 2))
-        m = o[O_MARGINS:O_MMIN + 2].tolist()
+            new = PlantState.of(o[O_X:O_X + 5].reshape(1, 5), np.array([v[O_CHART] != 0]),
+                                o[O_K:O_K + 2].reshape(1, 2))
         return StepOutcome(
             new, o[O_Z:O_Z + 5], o[O_Q:O_Q + 5], o[O_U:O_U + 3], o[O_ZDOT:O_ZDOT + 5],
-            o[O_NU:O_NU + 3], (m[0], m[1]), (m[2], m[3]), int(o[O_NFEV]), error,
-            status == ST_BUDGET, bool(o[O_HELD]), nonfinite_state, bool(o[O_NONFINITE_INPUT]),
-            int(o[O_SWITCHES]))
+            o[O_NU:O_NU + 3], (v[O_MARGINS], v[O_MARGINS + 1]), (v[O_MMIN], v[O_MMIN + 1]),
+            int(v[O_NFEV]), error, status == ST_BUDGET, bool(v[O_HELD]), nonfinite_state,
+            bool(v[O_NONFINITE_INPUT]), int(v[O_SWITCHES]),
+            # a sample's vectors in wire order: z, q, zdot, u, nu, margins, margins_min
+            v[O_Z:O_U] + v[O_ZDOT:O_NU] + v[O_U:O_ZDOT] + v[O_NU:O_MMIN + 2])
 
 
 def _as_state(state: PlantState | ArrayLike) -> PlantState:

@@ -12,6 +12,7 @@ import time
 from typing import Any
 
 from nhfleet.agents.errors import StopRequested
+from nhfleet.net.lifecycle import POLL_FIRST_S
 from nhfleet.net.lockstep import TIME_EPS
 from nhfleet.net.wire import BUNDLE_WAIT_PERIODS, States
 
@@ -64,6 +65,10 @@ class PeriodLoop:
                 raise StopRequested(self.stop.reason or str(self.stopped_by))
             t_k = core.t
             t0 = time.perf_counter()
+            if not self.gate.open(t_k) and not self._own_clock(t_k):
+                # the first pump of the wait below, without its set-up (a bundle comes
+                # every period, and the loop's top has just looked at the stop)
+                self._pump(POLL_FIRST_S)
             if not self.gate.open(t_k):
                 # lockstep: however slow the fleet's slowest robot makes a round, the
                 # bundle comes while the emulator is there (1,000 robots on two cores: a

@@ -102,6 +102,15 @@ class PlantState:
     def from_q(cls, q: Array) -> PlantState:
         return cls(np.array(q, dtype=float))
 
+    @classmethod
+    def of(cls, x: Array, chart: NDArray[np.bool_], k: Array) -> PlantState:
+        """A state of arrays already of their shapes and types, taken as they are (no
+        copy, no check): ``x`` float (N, 5), ``chart`` bool (N,), ``k`` float (N, 2). The
+        compiled step builds one per period; the checked constructor costs it ~4 us."""
+        obj = object.__new__(cls)
+        obj.x, obj.chart, obj.k = x, chart, k
+        return obj
+
     def copy(self) -> PlantState:
         return PlantState(self.x.copy(), self.chart.copy(), self.k.copy())
 

@@ -71,8 +71,8 @@ from nhfleet.net.wire import (
     Start,
     Stop,
     WireError,
+    decode_bundle,
     parse,
-    parse_bundle,
     parse_robot_key,
 )
 
@@ -171,30 +171,32 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
             return
         _, what, sub = parsed
         if what == "inbox" and sub is None:
-            got = parse_bundle(payload, self.robot)
-            if isinstance(got, WireError):
-                self.malformed(f"{key}: {got}")
+            # the checked map, not typed messages: a bundle comes every period
+            bundle = decode_bundle(payload, self.robot)
+            if isinstance(bundle, WireError):
+                self.malformed(f"{key}: {bundle}")
                 return
-            bundle, deliveries = got
-            if bundle.tick and self.resume and self.rc.clock == "lockstep" \
-                    and bundle.t <= self.gate.t + TIME_EPS:
+            tick, deliveries = bundle["tick"], bundle["d"]
+            if tick and self.resume and self.rc.clock == "lockstep" \
+                    and bundle["t"] <= self.gate.t + TIME_EPS:
                 return  # the emulator's last grant again, taken before the checkpoint
             # checked whole before any of it is taken: a half-applied bundle (its grant
             # above all) would let the agent integrate without what it should have brought
             links = self.core.links
-            foreign = [d.sender for d in deliveries
-                       if d.sender not in links and d.sender not in self.dropped_links]
+            foreign = [d["robot"] for d in deliveries
+                       if d["robot"] not in links and d["robot"] not in self.dropped_links]
             if foreign:
                 self.foreign_links += 1
                 self.malformed(f"{key}: bundle with deliveries of robots {foreign[:4]}, not "
                                "in-neighbours (a_ij = 0): dropped whole")
                 return
             for d in deliveries:
-                if d.sender in links:
-                    links[d.sender].add(Sample(float(d.td), float(d.t), d.z, d.zdot,
-                                               int(d.seq)))
-            if bundle.tick:
-                self.gate.grant(float(bundle.t))
+                link = links.get(d["robot"])
+                if link is not None:
+                    link.add(Sample(float(d["td"]), float(d["t"]), tuple(d["z"]),
+                                    tuple(d["zdot"]), int(d["seq"])))
+            if tick:
+                self.gate.grant(float(bundle["t"]))
         elif what == "clock":
             msg = parse(payload, _CLOCK_KINDS)
             if isinstance(msg, WireError) or msg.robot not in (None, self.robot):

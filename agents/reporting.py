@@ -82,21 +82,26 @@ class Reporting:
     def _sample(self, final: bool) -> State:
         """The current sample, every vector finite."""
         core = self.core
-        with np.errstate(all="ignore"):
-            z_a, q_a = core.z(), core.q()
-            margins = core.margins()
-            nu = core.nu()
-        # every vector's floats in one list, checked at once: the usual case (1-D float
-        # arrays, each value finite) in ~4 us where one conversion and check per vector
-        # took ~30 (a lockstep round builds a sample per period); the same floats either
-        # way, and anything else takes the vector-by-vector path below
-        try:
-            flat = (z_a.tolist() + q_a.tolist() + core.zdot.tolist() + core.u.tolist()
-                    + nu.tolist() + [*map(float, margins), *map(float, core.margins_min)])
-            fast = len(flat) == _SAMPLE_VALUES and _all_finite(flat)
-        except (AttributeError, TypeError):
-            fast = False
+        # every vector's floats in one list, checked at once: the usual case (each value
+        # finite) in ~4 us where one conversion and check per vector took ~30 (a lockstep
+        # round builds a sample per period); the same floats either way, and anything else
+        # takes the vector-by-vector path below. After a compiled period the list is its
+        # output already (no numpy call at all)
+        flat = core.sample_values()
+        fast = flat is not None and len(flat) == _SAMPLE_VALUES and _all_finite(flat)
+        if not fast:
+            with np.errstate(all="ignore"):
+                z_a, q_a = core.z(), core.q()
+                margins = core.margins()
+                nu = core.nu()
+            try:
+                flat = (z_a.tolist() + q_a.tolist() + core.zdot.tolist() + core.u.tolist()
+                        + nu.tolist() + [*map(float, margins), *map(float, core.margins_min)])
+                fast = len(flat) == _SAMPLE_VALUES and _all_finite(flat)
+            except (AttributeError, TypeError):
+                fast = False
         if fast:
+            assert flat is not None
             self._last_finite = (tuple(flat[0:5]), tuple(flat[5:10]))
             return self._state_msg(final, *self._last_finite, tuple(flat[10:15]),
                                    tuple(flat[15:18]), tuple(flat[18:21]),

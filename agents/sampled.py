@@ -218,6 +218,18 @@ class SampledAgent:
             return c[3]
         return None
 
+    def sample_values(self) -> list[float] | None:
+        """The floats of the sample at ``t_k`` in the wire's order (``z``, ``q``, ``zdot``,
+        ``u``, ``nu``, margins, smallest margins) as the compiled period left them, or
+        None when they are not all its own (the Python step, or a state set since)."""
+        c = self._cached
+        if c is None or c[0] is not self.state or c[1] != self.k or c[2] is not self.u:
+            return None
+        out = c[3]
+        if self.zdot is not out.zdot or self.margins_min is not out.margins_min:
+            return None
+        return out.flat or None
+
     def z(self) -> Array:
         """Chained-form state (5,) at ``t_k``: Eq. (3), or (34) with a formation offset."""
         out = self._outcome()

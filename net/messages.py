@@ -15,6 +15,12 @@ from typing import Any, ClassVar, TypeVar
 import msgpack
 from nhfleet.agents.errors import WireError
 from nhfleet.net.checks import is_int, is_real
+from nhfleet.net.schema_compiled import (
+    compile_accepts,
+    compile_builder,
+    compile_fields_map,
+    compile_maker,
+)
 
 __all__ = [
     "WIRE_VERSION",
@@ -85,12 +91,7 @@ class Message:
     def fields_map(self) -> dict[str, Any]:
         """The fields alone, without ``v`` and ``kind``: an element of a ``bundle``'s ``d``
         or of a ``states``' ``s``."""
-        out: dict[str, Any] = dict(self.extra)
-        for name, wire_name, _spec, _req in _FIELDS[self.KIND]:
-            value = getattr(self, name)
-            if value is not None:
-                out[wire_name] = value
-        return out
+        return _FIELDS_MAP[self.KIND](self)
 
     def to_wire(self) -> bytes:
         """The payload bytes (floats stay IEEE doubles)."""
@@ -99,6 +100,12 @@ class Message:
     @classmethod
     def from_map(cls: type[M], msg: dict[str, Any]) -> M:
         """Build from a map that :func:`decode` has checked (it is not checked again)."""
+        # the fields are checked already: the kind's generated builder fills the frozen
+        # instance without re-running __init__ (a delivery is built ~20,000 times a
+        # second in a large fleet); a class outside the schema's table takes the loop
+        build = _BUILDERS.get(cls)
+        if build is not None:
+            return build(msg)
         attrs: dict[str, Any] = {}
         get = msg.get
         for name, wire_name, is_vector in _BUILD[cls.KIND]:
@@ -106,8 +113,6 @@ class Message:
             attrs[name] = tuple(value) if is_vector and value is not None else value
         known = _KNOWN[cls.KIND]
         attrs["extra"] = {k: v for k, v in msg.items() if k not in known}
-        # the fields are checked already: fill the frozen instance without re-running
-        # __init__ (a delivery is built ~20,000 times a second in a large fleet)
         obj = object.__new__(cls)
         obj.__dict__.update(attrs)
         return obj
@@ -116,23 +121,27 @@ class Message:
     def made(cls: type[M], **fields: Any) -> M:
         """An instance of fields this process built itself, of their types by construction.
 
-        The same instance as ``cls(**fields)``, filled at once: the frozen dataclass's
-        ``__init__`` sets each field through ``object.__setattr__`` (~13 us for a
-        :class:`State`, as much as the rest of building a sample; a lockstep round builds
-        one per period). A name that is not a field is refused as ``__init__`` would.
+        The same instance as ``cls(**fields)``, filled at once by the kind's generated
+        maker: the frozen dataclass's ``__init__`` sets each field through
+        ``object.__setattr__`` (~13 us for a :class:`State`, as much as the rest of
+        building a sample; a lockstep round builds one per period). A name that is not a
+        field, or a required one missing, is refused as ``__init__`` would.
         """
-        unknown = fields.keys() - _NAMES[cls.KIND]
-        if unknown:
-            raise TypeError(f"{cls.__name__} has no field {sorted(unknown)[0]!r}")
-        missing = _MUST[cls.KIND] - fields.keys()
-        if missing:
-            raise TypeError(f"{cls.__name__} needs {sorted(missing)[0]!r}")
-        obj = object.__new__(cls)
-        attrs = obj.__dict__
-        attrs.update(_UNSET[cls.KIND])
-        attrs.update(fields)
-        attrs["extra"] = {}
-        return obj
+        maker = _MAKERS.get(cls)
+        if maker is None:
+            return cls(**fields)
+        try:
+            return maker(**fields)
+        except TypeError:  # say which field, in the schema's words
+            names = {n for n, _w, _s, _r in _FIELDS[cls.KIND]}
+            unknown = sorted(fields.keys() - names)
+            if unknown:
+                raise TypeError(f"{cls.__name__} has no field {unknown[0]!r}") from None
+            missing = sorted(n for n, _w, _s, req in _FIELDS[cls.KIND]
+                             if req and n not in fields)
+            if missing:
+                raise TypeError(f"{cls.__name__} needs {missing[0]!r}") from None
+            raise
 
     @classmethod
     def from_wire(cls: type[M], payload: bytes | bytearray | memoryview) -> M | WireError:
@@ -413,10 +422,14 @@ _FIELDS, _DOCS = _schema()
 _BUILD = {k: [(n, w, isinstance(spec, int)) for n, w, spec, _r in rows]
           for k, rows in _FIELDS.items()}
 _KNOWN = {k: {"v", "kind", *(w for _n, w, _s, _r in rows)} for k, rows in _FIELDS.items()}
-#: Per kind, for :meth:`Message.made`: the attributes, the required ones, each unset (None).
-_NAMES = {k: frozenset(n for n, _w, _s, _r in rows) for k, rows in _FIELDS.items()}
-_MUST = {k: frozenset(n for n, _w, _s, req in rows if req) for k, rows in _FIELDS.items()}
-_UNSET = {k: dict.fromkeys(_NAMES[k]) for k in _FIELDS}
+#: Per class of the table, its generated :meth:`Message.from_map`; per kind, the generated
+#: test that a map certainly passes :func:`_check` (see :mod:`.schema_compiled`).
+_BUILDERS = {cls: compile_builder(cls, _FIELDS[k], frozenset(_KNOWN[k]))
+             for k, cls in {**MESSAGES, **ITEMS}.items()}
+#: Per class, its generated :meth:`Message.made`; per kind, :meth:`Message.fields_map`.
+_MAKERS = {cls: compile_maker(cls, _FIELDS[k]) for k, cls in {**MESSAGES, **ITEMS}.items()}
+_FIELDS_MAP = {k: compile_fields_map(rows) for k, rows in _FIELDS.items()}
+_ACCEPTS = {k: compile_accepts(rows) for k, rows in _FIELDS.items()}
 #: Fields each kind must carry, with their type (derived from the dataclasses).
 _REQUIRED: dict[str, dict[str, Any]] = {
     k: {w: spec for _n, w, spec, req in rows if req} for k, rows in _FIELDS.items()}
@@ -478,6 +491,21 @@ def _check(kind: str, msg: dict[str, Any]) -> None:
             raise WireError(f"{kind} message without field {name!r}")
 
 
+def _accepts(kind: str, msg: dict[str, Any]) -> bool:
+    """The generated tests of the kind and of its nested elements all pass (true: valid)."""
+    if not _ACCEPTS[kind](msg):
+        return False
+    nested = _NESTED.get(kind)
+    if nested is None:
+        return True
+    name, item_kind = nested
+    accepts = _ACCEPTS[item_kind]
+    for item in msg[name]:
+        if type(item) is not dict or not accepts(item):
+            return False
+    return True
+
+
 def decode(payload: bytes | bytearray | memoryview, kinds: tuple[str, ...] | None = None
            ) -> dict[str, Any] | WireError:
     """Unpack and check a payload; return the map, or the :class:`WireError` (never raise).
@@ -517,7 +545,9 @@ def _decode(payload: bytes | bytearray | memoryview, kinds: tuple[str, ...] | No
         return WireError(f"unknown kind {kind!r:.40}")
     if kinds is not None and kind not in kinds:
         return WireError(f"unexpected kind {kind!r} here (expected one of {kinds})")
-    try:
+    if _accepts(kind, msg):
+        return msg
+    try:  # not certainly valid: the field-by-field check decides, and words the error
         _check(kind, msg)
         nested = _NESTED.get(kind)
         if nested is not None:

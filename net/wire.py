@@ -104,6 +104,7 @@ __all__ = [
     "parse_state",
     "parse_samples",
     "parse_bundle",
+    "decode_bundle",
     "parse_record",
     "decode_kind",
     "validate_prefix",
@@ -211,14 +212,25 @@ def parse_record(payload: bytes | bytearray | memoryview, n: int
     return list(zip(robots, payloads, strict=True))
 
 
-def parse_bundle(payload: bytes | bytearray | memoryview, robot: int
-                 ) -> tuple[Bundle, list[Delivery]] | WireError:
-    """A ``bundle`` for robot ``robot`` and its deliveries, typed (never raises)."""
+def decode_bundle(payload: bytes | bytearray | memoryview, robot: int
+                  ) -> dict[str, Any] | WireError:
+    """A ``bundle`` for robot ``robot`` as its checked map, each delivery a map of the
+    fields of ``delivery`` (never raises): what an agent reads once a period, without
+    building the typed messages of :func:`parse_bundle`."""
     msg = decode(payload, ("bundle",))
     if isinstance(msg, WireError):
         return msg
     if msg["robot"] != robot:
         return WireError(f"bundle for robot {msg['robot']} on robot {robot}'s inbox")
+    return msg
+
+
+def parse_bundle(payload: bytes | bytearray | memoryview, robot: int
+                 ) -> tuple[Bundle, list[Delivery]] | WireError:
+    """A ``bundle`` for robot ``robot`` and its deliveries, typed (never raises)."""
+    msg = decode_bundle(payload, robot)
+    if isinstance(msg, WireError):
+        return msg
     return Bundle.from_map(msg), [Delivery.from_map(item) for item in msg["d"]]
 
 
