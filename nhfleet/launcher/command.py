@@ -146,6 +146,7 @@ def run(args: argparse.Namespace) -> int:
     wall0 = time.time()
 
     def start_and_watch() -> int:
+        fleet.preload_agents(plan.processes)
         _start_router(fleet, plan, 15.0)
         refuse_prefix_in_use(rc.prefix, plan.connect, rc.zenoh_config)
         say(f"nhfleet run: {scenario.name}, {scenario.n} robots, {rc.clock} clock, "
@@ -250,6 +251,7 @@ def run_split(args: argparse.Namespace) -> int:
                      for r in ("router", "emulator", "recorder", "agents") if r in roles)
 
     def start_and_watch() -> int:
+        fleet.preload_agents(plan.processes)
         # the other sites start at their own pace: wait for the router as long as for peers
         _start_router(fleet, plan, rc.start_timeout_s)
         say(f"nhfleet run: {scenario.name}, part of a fleet of {scenario.n} robots "

@@ -143,26 +143,53 @@ class Fleet:
         self.children[name] = child
         return child
 
-    def _fork(self, argv: list[str], log: IO[bytes]) -> ForkedProcess | None:
-        """An agent's ``-m <module> COMMON --robot I ...`` forked by the fleet's fork server
-        (started with COMMON at the first agent); None if it cannot be (a command line of
-        another form, or a server that did not come up: see ``logs/forkserver.log``)."""
+    @staticmethod
+    def _agent_argv(argv: list[str]) -> tuple[list[str], list[str]] | None:
+        """An agent's ``-m <module> COMMON --robot I ...`` as (COMMON, ``--robot I ...``);
+        None for a command line of another form."""
         module = FLEET["agent"].module
         if argv[:2] != ["-m", module] or "--robot" not in argv:
             return None
         cut = argv.index("--robot")
-        common, own = argv[2:cut], argv[cut:]
+        return argv[2:cut], argv[cut:]
+
+    def _server(self, common: list[str]) -> ForkServer:
+        """The fleet's fork server, started with ``common`` if it is not yet."""
         if self.forkserver is None:
             slog = open(self.logs / "forkserver.log", "wb")  # closed in stop_all
             self.forkserver = ForkServer(common, slog, self._env())
             self.children["forkserver"] = Child("forkserver", self.forkserver.proc, slog)
-            if not self.forkserver.wait_ready():
-                raise RuntimeError("the agents' fork server did not start (code "
-                                   f"{self.forkserver.proc.poll()}); see {slog.name}")
-        if common != self.forkserver.common:
+        return self.forkserver
+
+    def preload_agents(self, specs: Sequence[ProcessSpec]) -> None:
+        """Start the agents' fork server now, without waiting for it: it loads the
+        interpreter, numpy, Zenoh and the scenario (~1 s) while the router comes up (it
+        opens no session itself)."""
+        if not self.fork_agents:
+            return
+        for spec in specs:
+            split = self._agent_argv(list(spec.argv)) if spec.role == "agent" else None
+            if split is not None:
+                self._server(split[0])
+                return
+
+    def _fork(self, argv: list[str], log: IO[bytes]) -> ForkedProcess | None:
+        """An agent's ``-m <module> COMMON --robot I ...`` forked by the fleet's fork server
+        (started with COMMON at the first agent, or by :meth:`preload_agents`); None if it
+        cannot be (a command line of another form, or a server of other options)."""
+        split = self._agent_argv(argv)
+        if split is None:
+            return None
+        common, own = split
+        server = self._server(common)
+        if not server.wait_ready():
+            log_name = self.logs / "forkserver.log"
+            raise RuntimeError("the agents' fork server did not start (code "
+                               f"{server.proc.poll()}); see {log_name}")
+        if common != server.common:
             return None
         log.flush()
-        return self.forkserver.spawn(own, log.name)
+        return server.spawn(own, log.name)
 
     def start_all(self, specs: Sequence[ProcessSpec]) -> None:
         """Start each process of ``specs``, in order."""
