@@ -61,7 +61,14 @@ from nhfleet.net.config.scenario import Scenario
 from nhfleet.net.lifecycle import StopFlag, process_main, token_alive, wait_until
 from nhfleet.net.lockstep import TIME_EPS, Gate
 from nhfleet.net.scheduling import yield_cpu
-from nhfleet.net.session import Mail, Mailbox, open_session, put_options, state_publisher_options
+from nhfleet.net.session import (
+    Mail,
+    Mailbox,
+    declare_state_publisher,
+    open_session,
+    put_options,
+    state_cache,
+)
 from nhfleet.net.wire import (
     Go,
     Init,
@@ -120,8 +127,10 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
         #: realtime periods integrated without their bundle (see :meth:`_own_clock`)
         self.own_clock_periods = 0
         self.singular_events = 0
-        self.state_pub = session.declare_publisher(self.keys.state(robot),
-                                                   **state_publisher_options())
+        # realtime: a cache of this robot's last states, asked again by a recorder that
+        # missed them (its restart, or the router's)
+        self.state_pub = declare_state_publisher(session, self.keys.state(robot),
+                                                 state_cache(rc))
         # a declared publisher, not session.put: a router caches the route of a declared
         # key, and scans its whole key tree for every put on an undeclared one (1,000
         # robots: a status a second from each kept both of the router's receive threads
@@ -382,7 +391,8 @@ def run(args: argparse.Namespace, scenario: Scenario | None = None) -> int:
     if feedback and rc.clock != "realtime":
         raise ConfigError("--feedback needs --clock realtime: a measured pose belongs to the "
                           "wall clock")
-    with open_session(rc.connect, rc.zenoh_config) as session:
+    with open_session(rc.connect, rc.zenoh_config,
+                      timestamping=state_cache(rc) > 0) as session:
         checkpoint = getattr(args, "checkpoint", None)
         if checkpoint is not None and rc.clock == "lockstep":
             Path(checkpoint).mkdir(parents=True, exist_ok=True)

@@ -27,6 +27,7 @@ import collections
 import contextlib
 import functools
 import json
+import math
 import os
 import queue
 import random
@@ -156,6 +157,7 @@ def zenoh_config(
     config_file: str | None = None,
     multicast: bool = False,
     lease_ms: int | None = -1,
+    timestamping: bool = False,
 ) -> zenoh.Config:
     """A Zenoh configuration.
 
@@ -179,6 +181,9 @@ def zenoh_config(
         (SIGSTOP) process go unnoticed for 10 s; :data:`LEASE_MS` notices it within ~2 s.
         ``None`` keeps the configuration file's (or Zenoh's) value; the default (-1) is
         ``$NHFLEET_LEASE_MS`` if set (:data:`LEASE_ENV`), else :data:`LEASE_MS`.
+    timestamping : bool
+        Stamp every put with the session's hybrid logical clock: what a publisher that
+        keeps a cache of its samples needs (:func:`declare_state_publisher`).
     """
     if mode not in ("client", "peer", "router"):
         raise ValueError(f"zenoh mode must be client, peer or router, got {mode!r}")
@@ -199,6 +204,8 @@ def zenoh_config(
         # a fraction of a second of its return; the session declares again its subscribers,
         # queryables and liveliness tokens by itself
         conf.insert_json5("connect/retry", json.dumps(RECONNECT_RETRY))
+    if timestamping:
+        conf.insert_json5("timestamping/enabled", "true")
     if lease_ms is not None and lease_ms < 0:
         lease_ms = _env_lease()
     if lease_ms is not None:
@@ -291,6 +298,46 @@ def state_publisher_options() -> dict[str, Any]:
     }
 
 
+#: Wall seconds of its own states a realtime agent keeps for a recorder that missed them
+#: (a router restarted by ``nhfleet run --restart`` is back, and the recorder linked again,
+#: within about a second).
+STATE_CACHE_S = 2.0
+#: At most this many samples per robot in that cache, ~45 KB: the cache answers a query
+#: all at once, and on a fleet client's one Zenoh thread (ONE_THREAD_RUNTIME) a reply that
+#: finds the transmit queue full waits for that same thread to drain it, holding the
+#: cache's lock, and the agent's next put waits on the lock for good (seen with 500
+#: samples: every agent stopped after a router restart). The queue holds 2 batches of
+#: 64 KB at the states' priority (Zenoh's default)
+STATE_CACHE_MAX = 100
+
+
+def state_cache(rc: Any) -> int:
+    """How many of its samples a robot's state publisher keeps (0: none, lockstep)."""
+    if rc.clock != "realtime":
+        return 0  # the emulator relays a lockstep fleet's states; no router restart there
+    return max(1, min(STATE_CACHE_MAX, math.ceil(STATE_CACHE_S * rc.time_scale / rc.period_s)))
+
+
+def declare_state_publisher(session: zenoh.Session, key: str, cache: int = 0) -> Any:
+    """A robot's state publisher (:func:`state_publisher_options`); with ``cache > 0``, a
+    Zenoh advanced publisher that keeps its last ``cache`` samples for a subscriber that
+    missed them (the session must be opened with ``timestamping``).
+
+    A realtime recorder subscribes with the matching history (:meth:`Mailbox.subscribe`):
+    when the router dies and comes back, or the recorder itself is restarted, it asks each
+    robot's cache for what it did not hear meanwhile, and Zenoh delivers those samples in
+    order, each once. The payloads are the same; Zenoh adds its own keys under the state
+    key (``.../state/@adv/...``: a liveliness token and the cache's queryable).
+    """
+    if cache <= 0:
+        return session.declare_publisher(key, **state_publisher_options())
+    import zenoh.ext as zext  # only where a cache is kept: realtime agents
+
+    return zext.declare_advanced_publisher(
+        session, key, cache=zext.CacheConfig(min(int(cache), STATE_CACHE_MAX)),
+        publisher_detection=True, **state_publisher_options())
+
+
 def put_options() -> dict[str, Any]:
     """Options of a one-off ``session.put`` of a control or status message: blocking."""
     return {"congestion_control": zenoh.CongestionControl.BLOCK}
@@ -298,7 +345,7 @@ def put_options() -> dict[str, Any]:
 
 def open_session(connect: Sequence[str], config_file: str | None = None, *,
                  retry_s: float = CONNECT_RETRY_S, one_thread: bool = True,
-                 who: str | None = None) -> zenoh.Session:
+                 who: str | None = None, timestamping: bool = False) -> zenoh.Session:
     """A client session of the fleet's router (use it in a ``with`` block), retried.
 
     A router busy accepting the other processes of a large fleet (it closes a link at once
@@ -327,6 +374,8 @@ def open_session(connect: Sequence[str], config_file: str | None = None, *,
     who : str, optional
         The process named at the head of the messages (default: none; the caller's own
         error handling names it, as :func:`nhfleet.net.lifecycle.process_main` does).
+    timestamping : bool
+        As :func:`zenoh_config`'s (a realtime agent's state cache needs it).
 
     Raises
     ------
@@ -338,7 +387,8 @@ def open_session(connect: Sequence[str], config_file: str | None = None, *,
     """
     name = f"{who}: " if who else ""
     where = ", ".join(connect) or "the configured endpoints"
-    conf_of = functools.partial(zenoh_config, "client", connect, config_file=config_file)
+    conf_of = functools.partial(zenoh_config, "client", connect, config_file=config_file,
+                                timestamping=timestamping)
     t0 = time.monotonic()
     pause = RETRY_FIRST_S
     attempts = 0
@@ -523,16 +573,32 @@ class Mailbox:
         #: items taken from the pulled channels (and called-back ones behind them), in order
         self._ready: collections.deque[Mail] = collections.deque()
 
-    def subscribe(self, session: zenoh.Session, key: str, *, pull: bool = False) -> Any:
+    def subscribe(self, session: zenoh.Session, key: str, *, pull: bool = False,
+                  history: int = 0) -> Any:
         """Declare a subscriber on ``key`` feeding this mailbox; undeclare it (or use it in
         a ``with`` block) when done.
 
         ``pull``: its samples wait in a Zenoh channel until the owner's next :meth:`get` or
         :meth:`drain` (their :attr:`Mail.arrival` is then the time they were taken).
+        ``history > 0``: a Zenoh advanced subscriber that asks each publisher's cache
+        (:func:`declare_state_publisher`) for up to that many samples it did not hear:
+        those of a publisher already there when it starts, and those put while the two were
+        cut apart (a router's death, this process's restart).
         """
-        if not pull:
+        handler = zenoh.handlers.FifoChannel(PULL_CAPACITY) if pull else self
+        if history > 0:
+            import zenoh.ext as zext
+
+            sub = zext.declare_advanced_subscriber(
+                session, key, handler,
+                history=zext.HistoryConfig(detect_late_publishers=True,
+                                           max_samples=int(history)))
+        elif not pull:
             return session.declare_subscriber(key, self)
-        sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(PULL_CAPACITY))
+        else:
+            sub = session.declare_subscriber(key, handler)
+        if not pull:
+            return sub
         self._pulls.append(sub)
         return sub
 

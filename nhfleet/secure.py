@@ -84,7 +84,10 @@ def access_control(prefix: str, robots: int) -> dict[str, Any]:
 
     * ``robot-<i>``: put ``P/robot/<i>/state`` and ``/status``; subscribe to and receive
       ``P/robot/<i>/inbox`` (its bundles), ``/clock`` and its vehicle's ``/bridge/pose``
-      (the agent's ``--feedback``); hold the liveliness token ``P/robot/<i>/alive``.
+      (the agent's ``--feedback``); hold the liveliness token ``P/robot/<i>/alive``; keep
+      the cache of its recent states that Zenoh's advanced publisher declares under
+      ``P/robot/<i>/state/@adv/**`` (its token, its queryable; the replies, each on
+      ``P/robot/<i>/state``).
     * ``bridge-<i>``: put ``P/robot/<i>/bridge/status`` and ``/bridge/pose``; subscribe to
       and receive ``P/robot/<i>/state``, ``/clock``, ``P/control/stop`` and
       ``P/control/estop``; hold ``P/robot/<i>/bridge/alive``; ask the fleet (the emulator,
@@ -98,7 +101,8 @@ def access_control(prefix: str, robots: int) -> dict[str, Any]:
       (``P/emulator/states/*``: queryable and reply).
     * ``recorder``: put ``P/recorder/*``; subscribe to and receive ``P/**``; hold
       ``P/recorder/alive``; ask and answer for the estop latch, as the bridges do; ask
-      the emulator for the states it missed while restarting (query ``P/emulator/states/*``).
+      the emulator for the states it missed while restarting (query ``P/emulator/states/*``),
+      and the robots' caches (watch and query ``P/robot/*/state/@adv/**``).
     * ``launcher``, ``operator``: subscribe to and receive ``P/**``; put ``P/control/stop``
       (the operator also ``P/control/estop``, and may query it: who holds the latch); query
       and watch the liveliness tokens of ``P/**`` (the launcher asks before a run whether a
@@ -109,7 +113,8 @@ def access_control(prefix: str, robots: int) -> dict[str, Any]:
 
     Nothing else, in particular nothing outside ``P``, and no query or queryable but the
     bridges', the emulator's, the recorder's and the operator's (a query only) on
-    ``P/control/estop``, and the emulator's recent states for the recorder.
+    ``P/control/estop``, the emulator's recent states and the robots' state caches for
+    the recorder.
 
     Parameters
     ----------
@@ -152,6 +157,11 @@ def access_control(prefix: str, robots: int) -> dict[str, Any]:
             rule(f"{me}-subscribe", ["declare_subscriber"], "ingress", heard_by_agent),
             rule(f"{me}-receive", ["put"], "egress", heard_by_agent),
             rule(f"{me}-alive", ["liveliness_token"], "ingress", [f"{r}/alive"]),
+            # its realtime state cache (nhfleet.net.session.declare_state_publisher)
+            rule(f"{me}-cache", ["liveliness_token", "declare_queryable", "reply"], "ingress",
+                 [f"{r}/state/@adv/**"]),
+            rule(f"{me}-cache-reply", ["reply"], "ingress", [f"{r}/state"]),  # each sample's key
+            rule(f"{me}-cache-asked", ["query"], "egress", [f"{r}/state/@adv/**"]),
         ])
         me = bridge_identity(i)
         heard_by_bridge = [f"{r}/state", f"{r}/clock", f"{p}/control/stop", estop]
@@ -190,6 +200,11 @@ def access_control(prefix: str, robots: int) -> dict[str, Any]:
         *latch,  # the recorder holds the estop latch too: a restarted emulator asks it
         rule("recorder-states-ask", ["query"], "ingress", states),
         rule("recorder-states-answer", ["reply"], "egress", states),
+        # the robots' state caches: what it missed across a router restart or its own
+        rule("recorder-caches", ["declare_liveliness_subscriber", "liveliness_query", "query"],
+             "ingress", [f"{p}/robot/*/state/@adv/**"]),
+        rule("recorder-caches-answer", ["liveliness_token", "reply"], "egress",
+             [f"{p}/robot/*/state/@adv/**", f"{p}/robot/*/state"]),
     ])
     # the operator's tool asks who holds what it put
     ask = [rule("operator-estop-ask", ["query"], "ingress", [estop]),

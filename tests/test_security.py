@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
+import signal
 import stat
 import subprocess
 import sys
@@ -35,6 +37,7 @@ from runtime_helpers import (
     fleet_command,
     free_port,
     kill_all,
+    role_pid,
     run_fleet,
     unique_prefix,
     wait_for_port,
@@ -530,6 +533,41 @@ def _attack(port: int, d: Path, p: str, proc: subprocess.Popen[str],
                 session.put(key, payload)
                 counts["puts"] += 1
             time.sleep(0.01)
+
+
+@pytest.mark.fleet
+def test_a_secured_fleet_recovers_what_a_router_restart_cut_off(secure: tuple[Path, str],
+                                                                 tmp_path: Path) -> None:
+    """kill -9 of a secured realtime fleet's router: the recorder gets back from the
+    robots' state caches what they put while it had no router (the access rules let the
+    caches' tokens, queries and replies through, and nothing else)."""
+    d, prefix = secure
+    config = write_config(tmp_path, "paper-case1-eq22", scenario={"duration_s": 10.0},
+                          faults={"on_robot_lost": "hold", "lost_timeout_s": 2.0})
+    port, out = free_port(), tmp_path / "run"
+    cmd = fleet_command(config, out, port, prefix, "--clock", "realtime", "--restart",
+                        "--secure", str(d), "--progress-interval", "0.5")
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    lines: list[str] = []
+    try:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            lines.append(line)
+            if "| samples " in line and int(line.split("| samples ")[1].split()[0]) >= 600:
+                os.kill(role_pid(prefix, "router"), signal.SIGKILL)  # ~3 s into the run
+                break
+        lines += proc.stdout.readlines()
+        code = proc.wait(timeout=120)
+    finally:
+        kill_all(prefix, f"127.0.0.1:{port}")
+    output = "".join(lines)
+    assert code == 0, output
+    assert "router exited with code -9; restarting it" in output, output
+    rec = json.loads((out / "summary.json").read_text())["recording"]
+    (outage,) = rec["router_outages"]
+    assert rec["complete"] is True and rec["missing_samples"] == 0, rec
+    assert outage["samples_from_caches"] > 0, outage
 
 
 @pytest.mark.fleet

@@ -72,18 +72,20 @@ def test_a_killed_router_is_restarted_and_the_run_completes(tmp_path: Path) -> N
     assert "router exited with code -9; restarting it (1 of 3)" in output
     s = json.loads((out / "summary.json").read_text())
     rec = s["recording"]
-    (outage,) = rec["router_outages"]  # the gap the recording states
+    (outage,) = rec["router_outages"]  # the outage the recording states
     assert outage["to_wall"] > outage["from_wall"]  # the router came back
-    assert rec["missing_outside_outages"] == 0 and rec["gaps_explained"] is True, rec
-    assert outage["missing_samples"] == rec["missing_samples"]
+    # and no gap: what the robots put while the recorder had no router came from their
+    # caches once it was back (Zenoh's advanced publisher and subscriber)
+    assert rec["complete"] is True and rec["missing_samples"] == 0, rec
+    assert outage["missing_samples"] == 0 and rec["missing_outside_outages"] == 0
+    assert outage["samples_from_caches"] > 0, outage
     # the robots were not declared lost for the router's death: they ran on, and the
     # emulator carried them again once they had reconnected
     assert s["network"]["lost_robots"] == [] and s["network"]["final"] is True
     traj = np.load(out / "trajectory.npz")
     received = traj["received"]
     assert received[-1].all() and received[: 100].all()
-    for robot, gaps in rec["gaps"].items():
-        assert len(gaps) <= 1, (robot, gaps)  # one hole, the outage's
+    assert rec["gaps"] == {}, rec["gaps"]
     assert np.all(np.isfinite(traj["z"][-1]))
     # the fleet still converges after it
     assert np.ptp(traj["z"][-1], axis=0).max() < np.ptp(traj["z"][0], axis=0).max()

@@ -177,7 +177,10 @@ class Recording(Journaled):
 
         A sample is explained by an outage if its realtime schedule ``t0_wall + t / S`` falls
         inside it, widened by :data:`OUTAGE_MARGIN_S` (the processes lose and regain their
-        own links a little apart from the recorder).
+        own links a little apart from the recorder). ``samples_from_caches``: the samples
+        recorded that were put (their ``tw``) while the recorder had no router, so that
+        only the robots' caches can have brought them (:mod:`nhfleet.net.session`,
+        ``declare_state_publisher``).
         """
         missing = ~self.received
         if not self.outages or self.t0_wall is None or self.rc.clock != "realtime":
@@ -191,7 +194,11 @@ class Recording(Journaled):
                 + OUTAGE_MARGIN_S[1]
             inside = (sched >= lo) & (sched <= hi)
             covered |= inside
-            out.append({**o, "missing_samples": int(missing[inside].sum())})
+            cut_off = self.received & (self.tw >= float(o["from_wall"]))  # type: ignore[arg-type]
+            if o["to_wall"] is not None:
+                cut_off &= self.tw <= float(o["to_wall"])  # type: ignore[arg-type]
+            out.append({**o, "missing_samples": int(missing[inside].sum()),
+                        "samples_from_caches": int(cut_off.sum())})
         return out, int(missing[~covered].sum())
 
     @property

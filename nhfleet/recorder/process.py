@@ -27,7 +27,7 @@ from nhfleet.net.config.scenario import Scenario
 from nhfleet.net.estop import EstopHolder
 from nhfleet.net.lifecycle import StopFlag, process_main
 from nhfleet.net.scheduling import catch_up_cpu, yield_cpu_recoverably
-from nhfleet.net.session import Mailbox, open_session, put_options
+from nhfleet.net.session import Mailbox, open_session, put_options, state_cache
 from nhfleet.net.wire import Keys, Status
 from nhfleet.recorder.collector import Recording
 from nhfleet.recorder.journal import DB_NAME
@@ -87,7 +87,11 @@ def record(scenario: Scenario, rc: RuntimeConfig, out_dir: str | Path, session: 
         for k in watched:
             # the states (N per period) are taken at each look at the mailbox, without a
             # thread woken for each; the control and status keys wake it
-            declared.enter_context(mail.subscribe(session, k, pull=k == states))
+            # realtime: what the robots' caches hold that it did not hear (this recorder
+            # restarted, or the router did) comes again, each sample once
+            declared.enter_context(mail.subscribe(
+                session, k, pull=k == states,
+                history=state_cache(rc) if k == keys.all_states else 0))
         declared.enter_context(session.liveliness().declare_token(keys.recorder_alive))
         # the recorder, always there while a fleet runs, holds the emergency stop's latch
         # too: a restarted emulator (or bridge) asks the holders, the recorder among them
