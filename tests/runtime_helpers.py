@@ -214,3 +214,12 @@ def role_pid(prefix: str, role: str) -> int:
         if cmd.startswith(f"nhfleet {role} "):
             return pid
     raise LookupError(f"no {role} running under {prefix}")
+
+
+def missed_while_down(traj: Any, restart: dict[str, Any]) -> int:
+    """The recorded samples put after the old recorder's last commit and before the new one
+    started: those it can only have asked for again (the robots' caches, the emulator's
+    recent states), each filed once."""
+    put = traj["publish_wall_s"]
+    assert restart["flushed_wall"] is not None, restart
+    return int(((put > restart["flushed_wall"]) & (put < restart["wall"])).sum())

@@ -34,6 +34,7 @@ from runtime_helpers import (
     fleet_command,
     free_port,
     hit_mid_run,
+    missed_while_down,
     role_pid,
     unique_prefix,
     write_config,
@@ -118,9 +119,10 @@ def test_a_restarted_recorder_misses_nothing(tmp_path: Path) -> None:
     rec = s["recording"]
     (restart,) = rec["restarts"]
     assert restart["samples_recovered"] > 0  # from its journal
-    assert restart["samples_from_emulator"] > 0  # what it missed while it was down
     assert rec["complete"] is True and rec["missing_samples"] == 0 and not rec["gaps"], rec
-    assert np.load(out / "trajectory.npz")["received"].all()
+    traj = np.load(out / "trajectory.npz")
+    assert traj["received"].all()
+    assert missed_while_down(traj, restart) > 0
 
 
 def test_a_restarted_emulator_keeps_the_estop_latched(tmp_path: Path) -> None:

@@ -15,7 +15,7 @@ from config_helpers import load_toml
 from nhfleet.agents.errors import ConfigError
 from nhfleet.net.config.runtime import load_runtime
 from nhfleet.net.config.scenario import load_scenario, parse_scenario
-from runtime_helpers import NHFLEET, REPO, kill_all, processes_with
+from runtime_helpers import NHFLEET, REPO, kill_all, missed_while_down, processes_with
 
 from nhfleet.soak import recorder_bytes_per_sample, soak_config, verdict
 from nhfleet.soak.kills import Kill, Recovery, pick_robot, plan_kills, service_times
@@ -181,10 +181,12 @@ def test_a_short_soak_survives_a_robot_the_router_the_emulator_and_the_recorder(
     rec = summary["recording"]
     by = {k["what"]: k["gap"] for k in kills}
     (outage,) = rec["router_outages"]
-    assert by["router"]["missing_samples"] >= outage["missing_samples"] > 0
+    # what the robots put while the recorder had no router came from their state caches
+    assert by["router"]["missing_samples"] >= outage["missing_samples"]
+    assert outage["samples_from_caches"] > 0, outage
     assert by["emulator"]["missing_samples"] == 0 and by["recorder"]["missing_samples"] == 0
     (restart,) = rec["restarts"]
-    assert restart["samples_from_emulator"] > 0
+    assert missed_while_down(np.load(out / "run" / "trajectory.npz"), restart) > 0
     assert summary["network"]["emulator_resumed"] is True
     assert report["gaps"]["unexplained"] == 0
     assert report["gaps"]["missing_samples"] == rec["missing_samples"] == sum(
