@@ -35,7 +35,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -275,7 +275,7 @@ class StepOutcome:
     switches: int
     #: the floats of a sample at ``t1`` in the wire's order (z, q, zdot, u, nu, margins,
     #: margins_min): what :mod:`nhfleet.agents.reporting` puts, without one numpy call each
-    flat: list[float] = field(default_factory=list)
+    flat: list[float]
 
 
 class CompiledStep:

@@ -228,7 +228,7 @@ class SampledAgent:
         out = c[3]
         if self.zdot is not out.zdot or self.margins_min is not out.margins_min:
             return None
-        return out.flat or None
+        return out.flat
 
     def z(self) -> Array:
         """Chained-form state (5,) at ``t_k``: Eq. (3), or (34) with a formation offset."""

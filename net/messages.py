@@ -102,20 +102,8 @@ class Message:
         """Build from a map that :func:`decode` has checked (it is not checked again)."""
         # the fields are checked already: the kind's generated builder fills the frozen
         # instance without re-running __init__ (a delivery is built ~20,000 times a
-        # second in a large fleet); a class outside the schema's table takes the loop
-        build = _BUILDERS.get(cls)
-        if build is not None:
-            return build(msg)
-        attrs: dict[str, Any] = {}
-        get = msg.get
-        for name, wire_name, is_vector in _BUILD[cls.KIND]:
-            value = get(wire_name)
-            attrs[name] = tuple(value) if is_vector and value is not None else value
-        known = _KNOWN[cls.KIND]
-        attrs["extra"] = {k: v for k, v in msg.items() if k not in known}
-        obj = object.__new__(cls)
-        obj.__dict__.update(attrs)
-        return obj
+        # second in a large fleet)
+        return _BUILDERS[cls](msg)
 
     @classmethod
     def made(cls: type[M], **fields: Any) -> M:
@@ -127,11 +115,8 @@ class Message:
         building a sample; a lockstep round builds one per period). A name that is not a
         field, or a required one missing, is refused as ``__init__`` would.
         """
-        maker = _MAKERS.get(cls)
-        if maker is None:
-            return cls(**fields)
         try:
-            return maker(**fields)
+            return _MAKERS[cls](**fields)
         except TypeError:  # say which field, in the schema's words
             names = {n for n, _w, _s, _r in _FIELDS[cls.KIND]}
             unknown = sorted(fields.keys() - names)
@@ -418,9 +403,7 @@ def _schema() -> tuple[dict[str, list[tuple[str, str, Any, bool]]], dict[str, di
 
 
 _FIELDS, _DOCS = _schema()
-#: Per kind: (attribute, wire name, is a vector), and the wire names a decoder knows.
-_BUILD = {k: [(n, w, isinstance(spec, int)) for n, w, spec, _r in rows]
-          for k, rows in _FIELDS.items()}
+#: Per kind, the wire names a decoder knows.
 _KNOWN = {k: {"v", "kind", *(w for _n, w, _s, _r in rows)} for k, rows in _FIELDS.items()}
 #: Per class of the table, its generated :meth:`Message.from_map`; per kind, the generated
 #: test that a map certainly passes :func:`_check` (see :mod:`.schema_compiled`).

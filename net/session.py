@@ -593,13 +593,10 @@ class Mailbox:
                 session, key, handler,
                 history=zext.HistoryConfig(detect_late_publishers=True,
                                            max_samples=int(history)))
-        elif not pull:
-            return session.declare_subscriber(key, self)
         else:
             sub = session.declare_subscriber(key, handler)
-        if not pull:
-            return sub
-        self._pulls.append(sub)
+        if pull:
+            self._pulls.append(sub)
         return sub
 
     def _collect(self) -> None:
