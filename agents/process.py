@@ -78,9 +78,9 @@ from nhfleet.net.wire import (
     Start,
     Stop,
     WireError,
-    decode_bundle,
     parse,
     parse_robot_key,
+    read_bundle,
 )
 
 __all__ = ["Agent", "PoseFeedback", "STATUS_INTERVAL_S", "add_arguments", "run", "main"]
@@ -180,32 +180,31 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
             return
         _, what, sub = parsed
         if what == "inbox" and sub is None:
-            # the checked map, not typed messages: a bundle comes every period
-            bundle = decode_bundle(payload, self.robot)
+            bundle = read_bundle(payload, self.robot)
             if isinstance(bundle, WireError):
                 self.malformed(f"{key}: {bundle}")
                 return
-            tick, deliveries = bundle["tick"], bundle["d"]
+            t, tick, deliveries = bundle
             if tick and self.resume and self.rc.clock == "lockstep" \
-                    and bundle["t"] <= self.gate.t + TIME_EPS:
+                    and t <= self.gate.t + TIME_EPS:
                 return  # the emulator's last grant again, taken before the checkpoint
             # checked whole before any of it is taken: a half-applied bundle (its grant
             # above all) would let the agent integrate without what it should have brought
             links = self.core.links
-            foreign = [d["robot"] for d in deliveries
-                       if d["robot"] not in links and d["robot"] not in self.dropped_links]
+            foreign = [d.sender for d in deliveries
+                       if d.sender not in links and d.sender not in self.dropped_links]
             if foreign:
                 self.foreign_links += 1
                 self.malformed(f"{key}: bundle with deliveries of robots {foreign[:4]}, not "
                                "in-neighbours (a_ij = 0): dropped whole")
                 return
             for d in deliveries:
-                link = links.get(d["robot"])
+                link = links.get(d.sender)
                 if link is not None:
-                    link.add(Sample(float(d["td"]), float(d["t"]), tuple(d["z"]),
-                                    tuple(d["zdot"]), int(d["seq"])))
+                    # vectors are tuples already (Delivery declares them so)
+                    link.add(Sample(float(d.td), float(d.t), d.z, d.zdot, d.seq))
             if tick:
-                self.gate.grant(float(bundle["t"]))
+                self.gate.grant(float(t))
         elif what == "clock":
             msg = parse(payload, _CLOCK_KINDS)
             if isinstance(msg, WireError) or msg.robot not in (None, self.robot):

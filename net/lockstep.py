@@ -72,6 +72,11 @@ class LinkModel:
         #: same order as four at a time: one call to numpy per block, not per sample)
         self._draws: list[list[float]] = []
         self._next = 0
+        #: a link that neither loses nor jitters nor goes down: every fate is this one (its
+        #: draws are still taken, so that its stream stays where the others' are)
+        self._fixed = Fate(None, self.tau) if (
+            net.gilbert_elliott is None and net.loss_probability == 0.0
+            and net.jitter_s == 0.0 and not self.outages) else None
 
     #: Samples whose draws are taken from the stream at once.
     BLOCK = 256
@@ -84,6 +89,9 @@ class LinkModel:
         """
         if self._next >= len(self._draws):
             self._draws, self._next = self.rng.random((self.BLOCK, 4)).tolist(), 0
+        if self._fixed is not None:
+            self._next += 1
+            return self._fixed
         r_ge, r_ge_loss, r_loss, r_jit = self._draws[self._next]
         self._next += 1
         ge = self.net.gilbert_elliott

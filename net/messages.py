@@ -21,6 +21,7 @@ from nhfleet.net.schema_compiled import (
     compile_fields_map,
     compile_maker,
 )
+from nhfleet.net.schema_typed import DecodeFailed, compile_decoder, compile_struct, compile_typed
 
 __all__ = [
     "WIRE_VERSION",
@@ -47,6 +48,9 @@ __all__ = [
     "MESSAGES",
     "ITEMS",
     "decode",
+    "decode_typed",
+    "typed_kind",
+    "typed_message",
 ]
 
 #: Version of the payload schema (the ``v`` field of every message). 2: bundled
@@ -413,6 +417,18 @@ _BUILDERS = {cls: compile_builder(cls, _FIELDS[k], frozenset(_KNOWN[k]))
 _MAKERS = {cls: compile_maker(cls, _FIELDS[k]) for k, cls in {**MESSAGES, **ITEMS}.items()}
 _FIELDS_MAP = {k: compile_fields_map(rows) for k, rows in _FIELDS.items()}
 _ACCEPTS = {k: compile_accepts(rows) for k, rows in _FIELDS.items()}
+#: The msgspec types of the schema (see :mod:`.schema_typed`): each list element kind,
+#: then each payload kind (its ``v``, tagged by ``kind``; a bundle's ``d`` and a ``states``'
+#: ``s`` lists of the element type).
+_ITEM_STRUCTS = {item: compile_struct(item, _FIELDS[item], version=None)
+                 for _name, item in _NESTED.values()}
+_STRUCTS = {k: compile_struct(k, _FIELDS[k], version=WIRE_VERSION,
+                              nested=(_NESTED[k][0], _ITEM_STRUCTS[_NESTED[k][1]])
+                              if k in _NESTED else None) for k in MESSAGES}
+_STRUCT_KIND = {struct: k for k, struct in _STRUCTS.items()}
+#: Per class, the function that fills it from a decoded structure of its kind.
+_TYPED = {cls: compile_typed(cls, _FIELDS[k]) for k, cls in {**MESSAGES, **ITEMS}.items()}
+_DECODERS: dict[tuple[str, ...], Any] = {}
 #: Fields each kind must carry, with their type (derived from the dataclasses).
 _REQUIRED: dict[str, dict[str, Any]] = {
     k: {w: spec for _n, w, spec, req in rows if req} for k, rows in _FIELDS.items()}
@@ -487,6 +503,37 @@ def _accepts(kind: str, msg: dict[str, Any]) -> bool:
         if type(item) is not dict or not accepts(item):
             return False
     return True
+
+
+def decode_typed(payload: bytes | bytearray | memoryview, kinds: tuple[str, ...]) -> Any:
+    """The payload as the msgspec structure of its kind (one of ``kinds``), unpacked and
+    checked in one pass, or None when that path does not accept it: then :func:`decode`
+    decides, and words why (see :mod:`.schema_typed`). Never raises.
+
+    The structure has the fields of the kind's dataclass as attributes (absent optionals
+    ``msgspec.UNSET``); :func:`typed_message` makes it the dataclass.
+    """
+    decoder = _DECODERS.get(kinds)
+    if decoder is None:
+        decoder = _DECODERS[kinds] = compile_decoder([_STRUCTS[k] for k in kinds])
+    try:
+        return decoder.decode(payload)
+    except DecodeFailed:
+        return None
+    except Exception:  # not a buffer, say: the generic path words it
+        return None
+
+
+def typed_kind(struct: Any) -> str:
+    """The kind of a structure :func:`decode_typed` returned."""
+    return _STRUCT_KIND[type(struct)]
+
+
+def typed_message(cls: type[M], struct: Any) -> M:
+    """An instance of ``cls`` from a structure of its kind (:func:`decode_typed`, or an
+    element of a bundle's ``d`` or of a ``states``' ``s``): as :meth:`Message.from_map` of
+    the checked map."""
+    return _TYPED[cls](struct)
 
 
 def decode(payload: bytes | bytearray | memoryview, kinds: tuple[str, ...] | None = None

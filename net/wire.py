@@ -69,6 +69,9 @@ from nhfleet.net.messages import (
     Status,
     Stop,
     decode,
+    decode_typed,
+    typed_kind,
+    typed_message,
 )
 
 __all__ = [
@@ -105,6 +108,7 @@ __all__ = [
     "parse_samples",
     "parse_bundle",
     "decode_bundle",
+    "read_bundle",
     "parse_record",
     "decode_kind",
     "validate_prefix",
@@ -165,6 +169,9 @@ def parse_state(payload: bytes | bytearray | memoryview, robot: int, n: int
     return (Init if msg["kind"] == "init" else State).from_map(msg)
 
 
+_SAMPLE_KINDS = ("init", "state", "states")
+
+
 def parse_samples(payload: bytes | bytearray | memoryview, robot: int, n: int
                   ) -> list[Init | State] | WireError:
     """What robot ``robot`` put on its state key: an ``init``, a ``state`` or the samples
@@ -173,17 +180,31 @@ def parse_samples(payload: bytes | bytearray | memoryview, robot: int, n: int
     Every sample's ``robot`` must equal the key's robot (one of 1..``n``), and a batch's
     ``seq`` must be consecutive.
     """
-    msg = decode(payload, ("init", "state", "states"))
+    typed = decode_typed(payload, _SAMPLE_KINDS)
+    if typed is not None:  # unpacked and checked in one pass (most payloads)
+        kind = typed_kind(typed)
+        if kind == "states":
+            return _batch(robot, n, typed.robot,
+                          [typed_message(State, item) for item in typed.s])
+        return _batch(robot, n, typed.robot,
+                      [typed_message(Init if kind == "init" else State, typed)])
+    msg = decode(payload, _SAMPLE_KINDS)
     if isinstance(msg, WireError):
         return msg
-    if msg["robot"] != robot or not 1 <= robot <= n:
-        return WireError(f"robot field {msg['robot']} does not match the key "
-                         f"(robot {robot} of 1..{n})")
     if msg["kind"] == "init":
-        return [Init.from_map(msg)]
+        return _batch(robot, n, msg["robot"], [Init.from_map(msg)])
     if msg["kind"] == "state":
-        return [State.from_map(msg)]
-    out = [State.from_map(item) for item in msg["s"]]
+        return _batch(robot, n, msg["robot"], [State.from_map(msg)])
+    return _batch(robot, n, msg["robot"], [State.from_map(item) for item in msg["s"]])
+
+
+def _batch(robot: int, n: int, of: int, out: list[Init | State]
+           ) -> list[Init | State] | WireError:
+    """``out`` if the payload's ``robot`` (``of``) and every sample's are the key's robot
+    (one of 1..``n``) and their ``seq`` consecutive."""
+    if of != robot or not 1 <= robot <= n:
+        return WireError(f"robot field {of} does not match the key "
+                         f"(robot {robot} of 1..{n})")
     for n_, st in enumerate(out):
         if st.robot != robot:
             return WireError(f"states element s[{n_}] of robot {st.robot} on robot "
@@ -223,6 +244,22 @@ def decode_bundle(payload: bytes | bytearray | memoryview, robot: int
     if msg["robot"] != robot:
         return WireError(f"bundle for robot {msg['robot']} on robot {robot}'s inbox")
     return msg
+
+
+def read_bundle(payload: bytes | bytearray | memoryview, robot: int
+                ) -> tuple[float, bool, list[Delivery]] | WireError:
+    """What an agent takes of a ``bundle`` for robot ``robot``: its ``t``, its ``tick`` and
+    its deliveries, typed (never raises). A bundle comes every period: it is unpacked and
+    checked in one pass where that path accepts it (:func:`decode_typed`)."""
+    typed = decode_typed(payload, ("bundle",))
+    if typed is not None:
+        if typed.robot != robot:
+            return WireError(f"bundle for robot {typed.robot} on robot {robot}'s inbox")
+        return typed.t, typed.tick, [typed_message(Delivery, item) for item in typed.d]
+    msg = decode_bundle(payload, robot)
+    if isinstance(msg, WireError):
+        return msg
+    return msg["t"], msg["tick"], [Delivery.from_map(item) for item in msg["d"]]
 
 
 def parse_bundle(payload: bytes | bytearray | memoryview, robot: int

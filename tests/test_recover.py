@@ -262,6 +262,42 @@ def _recording(tmp: Path, skip: set[tuple[int, int]] = frozenset()) -> Recording
     return rec
 
 
+def _sample(i: int, k: int) -> dict:
+    return {"robot": i, "seq": k, "t": k * 0.02, "z": [0.1 * i + k / 3, 0.2, 0.3, 0.4, 0.5],
+            "q": [0.0, -0.0, 0.1 * k, 0.3, -0.2], "zdot": [0.0] * 5, "u": [0.0, 1.0, k / 7],
+            "nu": [0.5] * 3, "saturated": k == 2, **({"tw": 1000.0 + k} if k % 3 else {})}
+
+
+def test_a_round_is_filed_and_journaled_as_its_samples_one_by_one(tmp_path):
+    """A lockstep ``states`` is filed with one array assignment per field: the arrays and
+    the journal's rows are those of the same samples put one ``state`` at a time; a round
+    overlapping what is filed already is filed sample by sample (its duplicates counted)."""
+    sc = with_duration(load_scenario(CASE1), 0.2)
+    rc = load_runtime(sc).with_overrides(prefix="nhtest/unit")
+    keys, recs = Keys("nhtest/unit"), []
+    for name, batch in (("one", 1), ("round", 4)):
+        rec = Recording(sc, rc)
+        (tmp_path / name).mkdir()
+        rec.open_journal(tmp_path / name / DB_NAME)
+        for i in range(1, rec.n + 1):
+            for k0 in range(0, rec.K + 1, batch):
+                seqs = range(k0, min(k0 + batch, rec.K + 1))
+                payload = encode("state", **_sample(i, k0)) if batch == 1 else \
+                    encode("states", robot=i, s=[_sample(i, k) for k in seqs])
+                rec.handle(keys, keys.state(i), payload)
+        rec.handle(keys, keys.state(2), encode("states", robot=2, s=[
+            _sample(2, k) for k in (rec.K - 1, rec.K)]))  # filed already: two duplicates
+        rec.journal.flush()
+        recs.append(rec)
+    one, rnd = recs
+    assert rnd.messages == one.messages == 4 * (one.K + 1) and rnd.duplicates == 2
+    for key in ("z", "q", "u", "nu", "tw", "received", "saturated"):
+        assert _same_bits(getattr(rnd, key), getattr(one, key)), key
+    rows = [sqlite3.connect(tmp_path / name / DB_NAME).execute(
+        "SELECT * FROM samples ORDER BY 1, 2").fetchall() for name in ("one", "round")]
+    assert rows[0] == rows[1] and len(rows[0]) == one.messages
+
+
 def test_a_crashed_journal_recovers_every_committed_sample(tmp_path):
     rec = _recording(tmp_path, skip={(2, 4), (4, 9)})
     rec.journal.flush()  # the last commit; then the process "dies"

@@ -275,8 +275,41 @@ class Recording(Journaled):
         if isinstance(samples, WireError):
             self.bad(f"{key}: {samples}")
             return
-        for sample in samples:  # a lockstep round comes as one ``states``
+        if len(samples) > 1 and self._file_round(robot, samples):  # type: ignore[arg-type]
+            return
+        for sample in samples:
             self._file(robot, sample)
+
+    def _file_round(self, robot: int, samples: list[State]) -> bool:
+        """File a lockstep round (one ``states``: consecutive samples) with one array
+        assignment per field, as :meth:`_file` files each; False (nothing filed) if any of
+        them is out of range or filed already (then each is filed on its own)."""
+        k0, i = int(samples[0].seq), robot - 1
+        k1 = k0 + len(samples)  # parse_samples checked that the seqs are consecutive
+        if k0 < 0 or k1 - 1 > self.K or self.received[k0:k1, i].any():
+            return False
+        rows = slice(k0, k1)
+        self.messages += len(samples)
+        self.received[rows, i] = True
+        self.z[rows, i] = [s.z for s in samples]
+        self.q[rows, i] = [s.q for s in samples]
+        self.u[rows, i] = [s.u for s in samples]
+        self.nu[rows, i] = [s.nu for s in samples]
+        tws = [None if s.tw is None else float(s.tw) for s in samples]
+        self.tw[rows, i] = [np.nan if tw is None else tw for tw in tws]
+        saturated = [s.saturated is True for s in samples]
+        self.saturated[rows, i] = saturated
+        if self.journal is not None:
+            # the same rows as _file's, each sample's bytes cut from its field's block
+            z, q = self.z[rows, i].tobytes(), self.q[rows, i].tobytes()
+            u, nu = self.u[rows, i].tobytes(), self.nu[rows, i].tobytes()
+            w5, w3 = 5 * self.z.itemsize, 3 * self.u.itemsize
+            add = self.journal.add
+            for m, s in enumerate(samples):
+                a5, a3 = w5 * m, w3 * m
+                add((robot, k0 + m, float(s.t), z[a5:a5 + w5], q[a5:a5 + w5], u[a3:a3 + w3],
+                     nu[a3:a3 + w3], tws[m], int(saturated[m])))
+        return True
 
     def _file(self, robot: int, sample: Init | State) -> None:
         """File one sample of ``robot``."""
