@@ -229,6 +229,10 @@ def _saturated_failure(status: int, t: float, budget: float) -> str:
     return "Required step size is less than spacing between numbers."
 
 
+#: A state's chart array, (1,) bool, for each chart (copied into every new state).
+_CHART = {False: np.array([False]), True: np.array([True])}
+
+
 @dataclass(slots=True)
 class StepOutcome:
     """What one compiled period produced (the arrays are views of a private buffer).
@@ -305,6 +309,7 @@ class CompiledStep:
                                   max_nfev=max_nfev, nu_limit=nu_limit)
         self.budget = math.inf if max_nfev is None else int(max_nfev)
         self.out = np.zeros(O_COUNT)
+        self._own: PlantState | None = None  # the state of the last outcome
 
     def run(self, state: PlantState, t0: float, t1: float,
             neighbours: Sequence[NeighbourEntry]) -> StepOutcome:
@@ -318,10 +323,11 @@ class CompiledStep:
             The snapshot of the newest usable sample of every in-neighbour.
         """
         x, k = state.x, state.k
-        if x.dtype != np.float64 or not x.flags.c_contiguous:
-            x = np.ascontiguousarray(x, dtype=float)
-        if k.dtype != np.float64 or not k.flags.c_contiguous:
-            k = np.ascontiguousarray(k, dtype=float)
+        if state is not self._own:  # the state of its last outcome is its own kind already
+            if x.dtype != np.float64 or not x.flags.c_contiguous:
+                x = np.ascontiguousarray(x, dtype=float)
+            if k.dtype != np.float64 or not k.flags.c_contiguous:
+                k = np.ascontiguousarray(k, dtype=float)
         self._mod.step(self.params, x, bool(state.chart[0]), k, t0, t1, neighbours, self.out)
         o = self.out.copy()  # the outcome's own buffer: the views below stay valid
         v = o.tolist()  # every scalar as a Python float in one call
@@ -335,8 +341,9 @@ class CompiledStep:
         nonfinite_state = bool(v[O_NONFINITE_STATE])
         new = None
         if not nonfinite_state:
-            new = PlantState.of(o[O_X:O_X + 5].reshape(1, 5), np.array([v[O_CHART] != 0]),
-                                o[O_K:O_K + 2].reshape(1, 2))
+            # (1, 5) and (1, 2) views in one indexing each; the chart a copy of a ready array
+            new = self._own = PlantState.of(o[None, O_X:O_X + 5], _CHART[v[O_CHART] != 0].copy(),
+                                            o[None, O_K:O_K + 2])
         return StepOutcome(
             new, o[O_Z:O_Z + 5], o[O_Q:O_Q + 5], o[O_U:O_U + 3], o[O_ZDOT:O_ZDOT + 5],
             o[O_NU:O_NU + 3], (v[O_MARGINS], v[O_MARGINS + 1]), (v[O_MMIN], v[O_MMIN + 1]),

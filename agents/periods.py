@@ -56,8 +56,7 @@ class PeriodLoop:
         if again is not None:
             self.state_pub.put(again)
         elif lockstep:
-            first = self._sample(final=core.k == self.K)
-            self._put_states([first.fields_map()])
+            self._put_states([self._sample_map(final=core.k == self.K)])
         else:
             self.state_pub.put(self._sample(final=core.k == self.K).to_wire())
         while core.k < self.K:
@@ -102,11 +101,10 @@ class PeriodLoop:
             # causal: a sample usable only after t_k waits, pending, for its period
             core.advance_links(core.t)
             self._step()
-            sample = self._sample(final=core.k == self.K)
             if lockstep:
-                batch.append(sample.fields_map())
+                batch.append(self._sample_map(final=core.k == self.K))
             else:
-                self.state_pub.put(sample.to_wire())
+                self.state_pub.put(self._sample(final=core.k == self.K).to_wire())
         if batch:
             self._put_states(batch)
 

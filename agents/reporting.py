@@ -79,6 +79,23 @@ class Reporting:
         """Put the current sample as one ``state`` (realtime)."""
         self.state_pub.put(self._sample(final).to_wire())
 
+    def _sample_map(self, final: bool) -> dict[str, Any]:
+        """The current sample as the map of its fields, an element of a lockstep round's
+        ``states``: ``self._sample(final).fields_map()`` (the same keys in the same order,
+        the same floats), built at once in the usual case of a compiled period's finite
+        output (~2 us where the message and its map took ~9; a round builds one per
+        period)."""
+        core = self.core
+        flat = core.sample_values()
+        if flat is None or len(flat) != _SAMPLE_VALUES or not _all_finite(flat):
+            return self._sample(final).fields_map()
+        z, q = self._last_finite = (tuple(flat[0:5]), tuple(flat[5:10]))
+        return {"robot": self.robot, "seq": core.k, "t": core.t, "z": z, "q": q,
+                "zdot": tuple(flat[10:15]), "u": tuple(flat[15:18]), "nu": tuple(flat[18:21]),
+                "margins": tuple(flat[21:23]), "margins_min": tuple(flat[23:25]),
+                "saturated": bool(self._saturated_last), "stale": [int(j) for j in core.stale],
+                "chart": int(core.state.chart[0]), "last": final, "tw": time.time()}
+
     def _sample(self, final: bool) -> State:
         """The current sample, every vector finite."""
         core = self.core

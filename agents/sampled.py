@@ -421,28 +421,35 @@ class SampledAgent:
         """
         t0 = self.t
         t1 = (self.k + 1) * self.period
-        horizon = self.horizon
-        links = self.links.values()
-        if any(link.pending for link in links):
-            self.deferred_periods += 1
-        if any(link.current is not None and link.current.td > t0 + TIME_EPS for link in links):
-            self.noncausal_periods += 1  # the caller made a sample usable too early
-        self.stale = [j for j, link in self.links.items() if link.stale(t1, horizon)]
-        if self.stale:
+        # one pass over the links (a period's bookkeeping): what is pending, a sample in
+        # use before its td, the stale ones (NeighbourLink.stale), and what the period uses
+        old_by, soon = self.horizon + TIME_EPS, t0 + TIME_EPS
+        deferred = noncausal = False
+        stale: list[int] = []
+        entries = []
+        for j, link in self.links.items():
+            c = link.current
+            if link.pending:
+                deferred = True
+            if c is None:
+                stale.append(j)
+                continue
+            if c.td > soon:
+                noncausal = True  # the caller made a sample usable too early
+            if c.seq >= 0 and t1 - c.td > old_by:
+                stale.append(j)
+            entries.append((link.weight, c))
+        self.deferred_periods += deferred
+        self.noncausal_periods += noncausal
+        self.stale = stale
+        if stale:
             self.stale_periods += 1
-        snapshot = self._snapshot(t0)
-        if self._compiled is not None:
-            return self._step_compiled(t0, t1, snapshot)
-        return self._step_python(t0, t1, snapshot)
-
-    def _snapshot(self, t0: float) -> list[tuple[float, Sample]]:
-        """``(a_ij, sample)`` of every in-neighbour's current sample: what the period uses."""
-        snapshot = [(link.weight, link.current) for link in self.links.values()
-                    if link.current is not None]
-        if len(snapshot) != len(self.links):
+        if len(entries) != len(self.links):
             raise RuntimeError(f"robot {self.robot}: neighbours {self.missing_neighbours()} "
                                f"have no delivered sample at t = {t0:.6f} s")
-        return snapshot
+        if self._compiled is not None:
+            return self._step_compiled(t0, t1, entries)
+        return self._step_python(t0, t1, entries)
 
     def _step_compiled(self, t0: float, t1: float,
                        snapshot: list[tuple[float, Sample]]) -> bool:

@@ -81,3 +81,39 @@ def test_saturated_fallback_respects_the_wheel_limits():
     assert np.all(np.isfinite(new))
     assert abs(new[3] - q0[3]) <= 2.0 * 0.1 + 1e-9 and abs(new[4] - q0[4]) <= 3.0 * 0.1 + 1e-9
     assert abs(new[3] - q0[3]) > 0.1  # it did move, at the limit
+
+
+def test_a_rounds_sample_map_is_the_sample_messages_fields(monkeypatch):
+    """A lockstep round's element (``Reporting._sample_map``, built at once from the
+    compiled period's floats) is the sample message's map, key for key in the same order,
+    after a compiled period and on the vector-by-vector path alike."""
+    import dataclasses
+    import time
+
+    from nhfleet.agents.reporting import Reporting
+    from nhfleet.net.config.runtime import load_runtime
+    from nhfleet.net.lockstep import simulate_lockstep
+
+    sc = load_scenario(CONFIGS / "paper-case2-eq31-tau0.5.toml")
+    sc = dataclasses.replace(sc, duration=0.4)
+    kept = {}
+    simulate_lockstep(sc, load_runtime(sc), step="c",
+                      on_period=lambda k, agents: kept.setdefault(k, agents) if k == 10 else None)
+
+    class Host(Reporting):
+        def __init__(self, core):
+            self.core, self.robot, self._saturated_last = core, core.robot, False
+            self._last_finite, self.unpublishable = None, 0
+
+    monkeypatch.setattr(time, "time", lambda: 1.5e9)
+    for core in kept[10]:
+        core.stale = [3] if core.robot == 1 else []
+        cached = core._cached
+        for final in (False, True):
+            host = Host(core)
+            core._cached = cached
+            assert core.sample_values() is not None  # the compiled period's own floats
+            fast = host._sample_map(final)
+            assert list(fast.items()) == list(host._sample(final).fields_map().items())
+            core._cached = None  # its values no longer describe the state: the slow path
+            assert host._sample_map(final) == fast
