@@ -90,8 +90,8 @@ RECENT_S = 10.0
 RECORD_EVERY_S = 0.05
 #: At most this many state payloads kept in all (a large fleet keeps fewer seconds each).
 RECENT_TOTAL = 200_000
-#: A pending delivery: (td, tie, sender, configured-delay error, the delivery's map).
-_Pending = tuple[float, int, int, float, dict[str, Any]]
+#: A pending delivery: (td, tie, sender, configured-delay error, the packed delivery).
+_Pending = tuple[float, int, int, float, bytes]
 
 
 
@@ -128,6 +128,9 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
                           for i in range(1, self.n + 1)}
         #: per receiver, the deliveries not yet bundled, by td (a heap)
         self.pending: dict[int, list[_Pending]] = {i: [] for i in range(1, self.n + 1)}
+        #: per sender, each out-link with its statistics and its receiver's heap
+        self._routes = {j: [(link, self.link_stats[(link.i, j)], self.pending[link.i])
+                            for link in links] for j, links in self.out_links.items()}
         #: realtime: the next period whose bundles are due
         self.next_tick = 0
         self.clock_pub = {i: session.declare_publisher(self.keys.clock(i), **opts)
@@ -165,7 +168,7 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         #: each robot's newest state, and each link's newest delivery bundled: what a
         #: restarted robot resumes from (realtime)
         self.last_state: dict[int, State] = {}
-        self.last_put: dict[tuple[int, int], dict[str, Any]] = {}
+        self.last_put: dict[tuple[int, int], bytes] = {}  # packed deliveries
         self.rejoins: list[dict[str, Any]] = []
         #: lockstep: each robot's last grant bundle, put again to a robot restarted under
         #: on_robot_lost = "wait" (it may have died before taking it)
@@ -337,9 +340,9 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         """Every robot has sent its last sample or is lost."""
         return len(self.finished | set(self.lost)) >= self.n
 
-    def _bundle(self, i: int, t: float, tick: bool, items: list[dict[str, Any]]) -> None:
-        """Put one bundle on robot ``i``'s inbox."""
-        payload = Bundle(robot=i, t=t, tick=tick, d=items).to_wire()
+    def _bundle(self, i: int, t: float, tick: bool, items: list[bytes]) -> None:
+        """Put one bundle on robot ``i``'s inbox (its deliveries packed already)."""
+        payload = Bundle.spliced(i, t, tick, items)
         if tick and self.rc.clock == "lockstep":
             self.last_grant[i] = payload
         self.inbox_pub[i].put(payload)
@@ -366,7 +369,7 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         hist = DeliveryPacker(j, -1, 0.0, msg.z, zeros, msg.q, time.time(), hist=True)
         for link in self.out_links[j]:
             self.link_stats[(link.i, j)].history += 1
-            item = hist.item(0.0)
+            item = hist.packed(0.0)
             self._bundle(link.i, 0.0, False, [item])
             self.last_put[(link.i, j)] = item
 
@@ -405,16 +408,15 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
             self.finished.add(j)
         tw = float(msg.tw) if isinstance(msg.tw, float) else arrival
         packer = DeliveryPacker(j, seq, t, msg.z, msg.zdot, msg.q, tw)
-        for link in self.out_links[j]:
+        tie = self._tie
+        for link, st, heap in self._routes[j]:
             fate = link.decide(t)
-            st = self.link_stats[(link.i, j)]
             st.sent += 1
             if fate.dropped is not None:
                 setattr(st, f"dropped_{fate.dropped}", getattr(st, f"dropped_{fate.dropped}") + 1)
                 continue
             td = t + fate.delay
-            heapq.heappush(self.pending[link.i], (td, next(self._tie), j,
-                                                  fate.delay - link.tau, packer.item(td)))
+            heapq.heappush(heap, (td, next(tie), j, fate.delay - link.tau, packer.packed(td)))
         if self.rc.clock == "lockstep":
             self.ledger.sample(j, t)
 

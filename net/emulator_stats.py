@@ -24,9 +24,11 @@ __all__ = ["Reservoir", "LinkStats", "LinkStatistics"]
 class Reservoir:
     """A distribution's exact count, mean, min and max, and a bounded sample for percentiles.
 
-    Up to ``cap`` values are kept as they come; past that each new value replaces a random
-    kept one with probability ``cap / count`` (reservoir sampling, a stream seeded per
-    link, so a run's statistics are reproducible), so a fleet running for hours keeps a
+    Up to ``CAP`` values are kept as they come; past that the kept values stay a uniform
+    sample of everything seen (reservoir sampling, Li's "Algorithm L": the number of values
+    to skip before the next replacement is drawn, so random numbers are drawn only on a
+    replacement, ~``CAP log(count / CAP)`` in all, not one per value; a stream seeded per
+    link, so a run's statistics are reproducible). A fleet running for hours keeps a
     fixed memory per link while short runs (the paper's cases) keep every value.
     """
 
@@ -39,6 +41,16 @@ class Reservoir:
         self.low = math.inf
         self.high = -math.inf
         self._rng = random.Random(seed)
+        self._w = 1.0  # Algorithm L's running weight
+        self._replace_at = 0  # the count at which the next value replaces a kept one
+
+    def _skip(self) -> None:
+        """Draw the next replacement: W *= U^(1/CAP), skip floor(log U / log(1 - W))."""
+        rnd = self._rng.random
+        self._w *= math.exp(math.log(1.0 - rnd()) / self.CAP)  # 1 - U: never log(0)
+        w = self._w
+        gap = math.floor(math.log(1.0 - rnd()) / math.log1p(-w)) if w < 1.0 else 0
+        self._replace_at = self.count + gap + 1
 
     def append(self, x: float) -> None:
         self.count += 1
@@ -51,10 +63,11 @@ class Reservoir:
             self.high = x
         if len(self.values) < self.CAP:
             self.values.append(x)
-        else:
-            k = self._rng.randrange(self.count)
-            if k < self.CAP:
-                self.values[k] = x
+            if len(self.values) == self.CAP:
+                self._skip()
+        elif self.count == self._replace_at:
+            self.values[self._rng.randrange(self.CAP)] = x
+            self._skip()
 
     def __len__(self) -> int:
         return self.count

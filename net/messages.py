@@ -8,6 +8,7 @@ checks a payload against them and never raises.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, TypeVar
@@ -65,6 +66,8 @@ BUNDLE_MARGIN_S = 0.002
 BUNDLE_WAIT_PERIODS = 2
 
 M = TypeVar("M", bound="Message")
+#: Packs the headers of spliced payloads (:meth:`Bundle.spliced`).
+_PACKER = msgpack.Packer(use_bin_type=True)
 
 
 def _f(spec: Any, doc: str, *, optional: bool = False, wire: str | None = None) -> Any:
@@ -219,12 +222,20 @@ class DeliveryPacker:
             self._map["q"] = q
         if tw is not None:
             self._map["tw"] = tw
+        self._packed_td, self._packed = math.nan, b""  # the last packed(td)
 
     def item(self, td: float) -> dict[str, Any]:
         """The delivery usable from ``td`` (a new map)."""
         m = dict(self._map)
         m["td"] = td
         return m
+
+    def packed(self, td: float) -> bytes:
+        """``item(td)`` packed, as it goes into a bundle (:meth:`Bundle.spliced`): packed
+        once per delivery time (every out-link of the same delay shares it)."""
+        if td != self._packed_td:
+            self._packed_td, self._packed = td, msgpack.packb(self.item(td), use_bin_type=True)
+        return self._packed
 
 
 @dataclass(frozen=True)
@@ -245,6 +256,16 @@ class Bundle(Message):
     tick: bool = _f("bool", "true: a period's clock or a grant; false: deliveries only")
     d: list[dict[str, Any]] = _f("list", "the deliveries, each a map of the fields of "
                                  "delivery below")
+
+    @staticmethod
+    def spliced(robot: int, t: float, tick: bool, items: list[bytes]) -> bytes:
+        """The payload ``Bundle(robot, t, tick, d).to_wire()`` of deliveries packed already
+        (:meth:`DeliveryPacker.packed`), byte for byte: the emulator packs each delivery
+        once, not once per bundle field walk (100 bundles of ~100 deliveries a round)."""
+        head = msgpack.packb({"v": WIRE_VERSION, "kind": "bundle", "robot": robot, "t": t,
+                              "tick": tick, "d": []}, use_bin_type=True)
+        # the empty list packs as its one header byte, last: the list of the items instead
+        return b"".join([head[:-1], _PACKER.pack_array_header(len(items)), *items])
 
 
 @dataclass(frozen=True)

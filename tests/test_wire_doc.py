@@ -141,3 +141,20 @@ def test_made_equals_the_constructor_and_refuses_what_it_would() -> None:
         State.made(**fields, zz=1)
     with pytest.raises(TypeError, match="needs 'robot'"):
         State.made(**{k: v for k, v in fields.items() if k != "robot"})
+
+
+def test_a_bundle_of_packed_deliveries_is_the_bundle_byte_for_byte() -> None:
+    from nhfleet.net.wire import DeliveryPacker
+
+    z, zd, q = (0.5, -1.0, 2.0, 0.25, 3.0), (1e-3,) * 5, (1.0, 2.0, 0.5, 0.1, -0.2)
+    packers = [DeliveryPacker(j, 17 + j, 0.34, z, zd, q if j % 2 else None, 1.7e9)
+               for j in range(1, 4)]
+    for count in (0, 1, 3, 20):  # the list's header: one byte up to 15 items, three past
+        tds = [0.84 + 0.02 * (n % 3) for n in range(count)]
+        picks = [packers[n % 3] for n in range(count)]
+        spliced = Bundle.spliced(4, 0.9, True,
+                                 [p.packed(td) for p, td in zip(picks, tds, strict=True)])
+        maps = [p.item(td) for p, td in zip(picks, tds, strict=True)]
+        assert spliced == Bundle(robot=4, t=0.9, tick=True, d=maps).to_wire()
+        got = parse_bundle(spliced, 4)
+        assert not isinstance(got, WireError) and len(got[1]) == count

@@ -1,0 +1,44 @@
+"""The emulator's bounded sample of a link's delays (:class:`Reservoir`): exact count, mean,
+min and max; every value kept up to its cap, a uniform sample of the stream past it."""
+
+from __future__ import annotations
+
+import numpy as np
+from nhfleet.net.emulator_stats import Reservoir
+
+
+class Small(Reservoir):
+    CAP = 50
+
+
+def test_up_to_its_cap_every_value_is_kept_in_order() -> None:
+    r = Small(0)
+    for x in range(50):
+        r.append(float(x))
+    assert list(r.values) == [float(x) for x in range(50)] and len(r) == 50
+
+
+def test_past_its_cap_the_kept_values_are_a_uniform_sample_and_the_moments_exact() -> None:
+    hist, means = np.zeros(10), []
+    for seed in range(400):
+        r = Small(seed)
+        for x in range(5000):
+            r.append(float(x))
+        v = np.asarray(r.values)
+        assert v.size == 50 and len(set(v.tolist())) == 50  # distinct: each value once
+        assert r.count == 5000 and r.low == 0.0 and r.high == 4999.0
+        assert r.total == sum(range(5000))
+        hist += np.histogram(v, bins=10, range=(0, 5000))[0]
+        means.append(v.mean())
+    # each tenth of the stream holds a tenth of the sample (20,000 values: +-0.7 % is ~3.5
+    # standard deviations), and the sample's mean is the stream's
+    assert np.all(np.abs(hist / hist.sum() - 0.1) < 0.007), hist
+    assert abs(np.mean(means) - 2499.5) < 4 * np.std(means) / np.sqrt(len(means))
+
+
+def test_the_same_seed_keeps_the_same_values() -> None:
+    a, b = Small(7), Small(7)
+    for x in range(3000):
+        a.append(x * 0.5)
+        b.append(x * 0.5)
+    assert list(a.values) == list(b.values)
