@@ -268,10 +268,11 @@ def _sample(i: int, k: int) -> dict:
             "nu": [0.5] * 3, "saturated": k == 2, **({"tw": 1000.0 + k} if k % 3 else {})}
 
 
-def test_a_round_is_filed_and_journaled_as_its_samples_one_by_one(tmp_path):
-    """A lockstep ``states`` is filed with one array assignment per field: the arrays and
-    the journal's rows are those of the same samples put one ``state`` at a time; a round
-    overlapping what is filed already is filed sample by sample (its duplicates counted)."""
+def test_a_round_is_filed_and_recovered_as_its_samples_one_by_one(tmp_path):
+    """A lockstep ``states`` is filed with one array assignment per field and journaled as
+    one row: the arrays, and what the journal recovers, are those of the same samples put
+    one ``state`` at a time, bit for bit; a round overlapping what is filed already is
+    filed sample by sample (its duplicates counted)."""
     sc = with_duration(load_scenario(CASE1), 0.2)
     rc = load_runtime(sc).with_overrides(prefix="nhtest/unit")
     keys, recs = Keys("nhtest/unit"), []
@@ -293,9 +294,27 @@ def test_a_round_is_filed_and_journaled_as_its_samples_one_by_one(tmp_path):
     assert rnd.messages == one.messages == 4 * (one.K + 1) and rnd.duplicates == 2
     for key in ("z", "q", "u", "nu", "tw", "received", "saturated"):
         assert _same_bits(getattr(rnd, key), getattr(one, key)), key
-    rows = [sqlite3.connect(tmp_path / name / DB_NAME).execute(
-        "SELECT * FROM samples ORDER BY 1, 2").fetchall() for name in ("one", "round")]
-    assert rows[0] == rows[1] and len(rows[0]) == one.messages
+    count = [sqlite3.connect(tmp_path / name / DB_NAME).execute(
+        f"SELECT count(*) FROM {table}").fetchone()[0]
+        for name, table in (("one", "samples"), ("round", "samples"), ("round", "rounds"))]
+    assert count == [one.messages, 0, 4 * -(-(one.K + 1) // 4)]  # one row per round
+    for name in ("one", "round"):  # each recovers to what was filed
+        back = Recording.from_sqlite(tmp_path / name / DB_NAME)
+        for key in ("z", "q", "u", "nu", "tw", "received", "saturated"):
+            assert _same_bits(getattr(back, key), getattr(one, key)), (name, key)
+    # a layout 1 recording (before the rounds table) still recovers; an unknown one does not
+    for schema, table in ((1, "DROP TABLE rounds"), (3, "SELECT 1")):
+        db = sqlite3.connect(tmp_path / "one" / DB_NAME)
+        with db:
+            db.execute(table)
+            db.execute("UPDATE meta SET value = ? WHERE key = 'schema'", (str(schema),))
+        db.close()
+        if schema == 1:
+            back = Recording.from_sqlite(tmp_path / "one" / DB_NAME)
+            assert _same_bits(back.z, one.z) and _same_bits(back.received, one.received)
+        else:
+            with pytest.raises(ValueError, match="layout 3, expected one of"):
+                Recording.from_sqlite(tmp_path / "one" / DB_NAME)
 
 
 def test_a_crashed_journal_recovers_every_committed_sample(tmp_path):

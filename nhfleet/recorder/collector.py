@@ -295,20 +295,17 @@ class Recording(Journaled):
         self.q[rows, i] = [s.q for s in samples]
         self.u[rows, i] = [s.u for s in samples]
         self.nu[rows, i] = [s.nu for s in samples]
-        tws = [None if s.tw is None else float(s.tw) for s in samples]
-        self.tw[rows, i] = [np.nan if tw is None else tw for tw in tws]
+        self.tw[rows, i] = [np.nan if s.tw is None else float(s.tw) for s in samples]
         saturated = [s.saturated is True for s in samples]
         self.saturated[rows, i] = saturated
         if self.journal is not None:
-            # the same rows as _file's, each sample's bytes cut from its field's block
-            z, q = self.z[rows, i].tobytes(), self.q[rows, i].tobytes()
-            u, nu = self.u[rows, i].tobytes(), self.nu[rows, i].tobytes()
-            w5, w3 = 5 * self.z.itemsize, 3 * self.u.itemsize
-            add = self.journal.add
-            for m, s in enumerate(samples):
-                a5, a3 = w5 * m, w3 * m
-                add((robot, k0 + m, float(s.t), z[a5:a5 + w5], q[a5:a5 + w5], u[a3:a3 + w3],
-                     nu[a3:a3 + w3], tws[m], int(saturated[m])))
+            # one row for the round, its samples' bytes as filed: a recovered run is this
+            # one, bit for bit
+            self.journal.add_round((
+                robot, k0, len(samples), np.array([s.t for s in samples], float).tobytes(),
+                self.z[rows, i].tobytes(), self.q[rows, i].tobytes(),
+                self.u[rows, i].tobytes(), self.nu[rows, i].tobytes(),
+                self.tw[rows, i].tobytes(), bytes(saturated)))
         return True
 
     def _file(self, robot: int, sample: Init | State) -> None:

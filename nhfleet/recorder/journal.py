@@ -16,6 +16,10 @@ would turn ``-0.0`` into ``0.0``):
 
 * ``samples(robot, seq, t, z, q, u, nu, tw, saturated)``: one row per filed sample (``tw``
   NULL if the sample had none);
+* ``rounds(robot, seq, count, t, z, q, u, nu, tw, saturated)``: one row per lockstep round
+  filed whole, its ``count`` consecutive samples from ``seq`` in each blob (``t`` and ``tw``
+  float64 too, NaN where a sample had no ``tw``; ``saturated`` one byte per sample): an
+  SQLite row costs ~13 us to insert here, a round's 26 samples one row;
 * ``agent_status(robot, ord, status)``: each robot's latest status (``ord``: arrival order);
 * ``netstats(id, final, stats)``: the emulator's latest statistics (final once it sent them);
 * ``counters(name, value)``: ``messages``, ``duplicates``, ``out_of_range``,
@@ -59,8 +63,10 @@ __all__ = ["Journal", "Journaled", "DB_NAME", "DB_SCHEMA", "FLUSH_INTERVAL_S"]
 DB_NAME = RECORDING_DB
 #: Wall seconds between two commits of :data:`DB_NAME` (at most: the loss on a crash).
 FLUSH_INTERVAL_S = 0.5
-#: Version of the layout of :data:`DB_NAME`.
-DB_SCHEMA = 1
+#: Version of the layout of :data:`DB_NAME` (2: the ``rounds`` table).
+DB_SCHEMA = 2
+#: Layouts this version reads (1 has no ``rounds``).
+READABLE_SCHEMAS = (1, 2)
 
 
 _DB_TABLES = """
@@ -78,11 +84,16 @@ CREATE TABLE counters (name TEXT PRIMARY KEY, value INTEGER NOT NULL);
 # last statuses go in meta): made in a database of an older recorder too, on --resume
 _DB_BRIDGE_TABLE = """
 CREATE TABLE IF NOT EXISTS bridge_poses (robot INTEGER NOT NULL, pose BLOB NOT NULL);
+CREATE TABLE IF NOT EXISTS rounds (robot INTEGER NOT NULL, seq INTEGER NOT NULL,
+                                   count INTEGER NOT NULL, t BLOB NOT NULL, z BLOB NOT NULL,
+                                   q BLOB NOT NULL, u BLOB NOT NULL, nu BLOB NOT NULL,
+                                   tw BLOB NOT NULL, saturated BLOB NOT NULL);
 """
 #: A measured pose's row (t, x, y, theta) in ``bridge_poses``: float64 bytes, since SQLite's
 #: REAL would turn -0.0 into 0.0, and a recovery is bit for bit.
 _POSE_DTYPE = np.dtype("<f8")
 _INSERT_SAMPLE = "INSERT INTO samples VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)"
+_INSERT_ROUND = "INSERT INTO rounds VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)"
 _UPSERT_STATUS = ("INSERT INTO agent_status VALUES (?, ?, ?) "
                   "ON CONFLICT(robot) DO UPDATE SET status = excluded.status")
 _SET_META = "INSERT OR REPLACE INTO meta VALUES (?, ?)"
@@ -135,6 +146,8 @@ class Journal:
         self.db.execute("PRAGMA journal_mode = WAL")
         self.db.execute("PRAGMA synchronous = NORMAL")
         self._rows: list[tuple[Any, ...]] = []
+        self._round_rows: list[tuple[Any, ...]] = []
+        self._queued = 0  # samples in both
         self._check_at = self.CHECK_EVERY
         self._statuses: dict[str, Any] = {}  # robot -> the status map last written
         self._seen: dict[str, Any] = {}  # meta key -> the object last written
@@ -170,10 +183,18 @@ class Journal:
 
     def add(self, row: tuple[Any, ...]) -> None:
         """Queue one sample row ``(robot, seq, t, z, q, u, nu, tw, saturated)``."""
-        rows = self._rows
-        rows.append(row)
-        if len(rows) >= self._check_at:
-            self._check_at = len(rows) + self.CHECK_EVERY
+        self._rows.append(row)
+        self._queued += 1
+        if self._queued >= self._check_at:
+            self._check_at = self._queued + self.CHECK_EVERY
+            self.tick()
+
+    def add_round(self, row: tuple[Any, ...]) -> None:
+        """Queue one round row ``(robot, seq, count, t, z, q, u, nu, tw, saturated)``."""
+        self._round_rows.append(row)
+        self._queued += row[2]
+        if self._queued >= self._check_at:
+            self._check_at = self._queued + self.CHECK_EVERY
             self.tick()
 
     def tick(self) -> None:
@@ -190,6 +211,8 @@ class Journal:
         if self.db is None:
             return
         rows, self._rows = self._rows, []
+        rounds, self._round_rows = self._round_rows, []
+        queued, self._queued = self._queued, 0
         self._check_at = self.CHECK_EVERY
         self._last = time.monotonic()
         rec = self.rec
@@ -210,13 +233,13 @@ class Journal:
                     ("inits", rec.inits)]
         bridge_steps, written = self._bridge_steps(meta)
         ok = self._transaction([
-            (_INSERT_SAMPLE, rows), (_UPSERT_STATUS, changed),
+            (_INSERT_SAMPLE, rows), (_INSERT_ROUND, rounds), (_UPSERT_STATUS, changed),
             ("INSERT OR REPLACE INTO netstats VALUES (?, ?, ?)", stats), (_SET_META, meta),
             ("INSERT OR REPLACE INTO counters VALUES (?, ?)", counters), *bridge_steps])
         if ok:
             self._poses_written.update(written)
             self._bridge_status = dict(rec.bridges.status)
-            self.rows_written += len(rows)
+            self.rows_written += queued
             for robot, st in rec.agent_status.items():
                 self._statuses[robot] = st
             self._seen.update(t0_wall=rec.t0_wall, emulator_status=rec.emulator_status,
@@ -371,8 +394,9 @@ class Journaled:
     def _from_db(cls, db: sqlite3.Connection, path: Path) -> Self:
         """:meth:`from_sqlite` on an open database (any failure propagates)."""
         meta = {k: json.loads(v) for k, v in db.execute("SELECT key, value FROM meta")}
-        if meta.get("schema") != DB_SCHEMA:
-            raise ValueError(f"layout {meta.get('schema')!r}, expected {DB_SCHEMA}")
+        if meta.get("schema") not in READABLE_SCHEMAS:
+            raise ValueError(f"layout {meta.get('schema')!r}, expected one of "
+                             f"{READABLE_SCHEMAS}")
         scenario = _scenario_from(meta)
         rec = cls(scenario, _runtime_from(meta["runtime"], scenario))
         rec._load(db, meta)
@@ -399,6 +423,34 @@ class Journaled:
             rec.nu[k, i] = _vectors(nu, 3, dtype, "nu")
             rec.tw[k, i] = np.array(tw, dtype=float)  # NULL (None): NaN
             rec.saturated[k, i] = np.asarray(sat, dtype=bool)
+            rec.received[k, i] = True
+        has_rounds = db.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND "
+                                "name = 'rounds'").fetchone()
+        cur = db.execute("SELECT robot, seq, count, z, q, u, nu, tw, saturated FROM rounds"
+                         ) if has_rounds else None  # layout 1 has none
+        while cur is not None and (rows := cur.fetchmany(4096)):
+            robot, seq, count, z, q, u, nu, tw, sat = zip(*rows, strict=True)
+            n = np.asarray(count, dtype=np.int64)
+            if (n < 1).any():
+                raise ValueError("a round of no samples")
+            i = np.repeat(np.asarray(robot, dtype=np.int64) - 1, n)
+            # each round's seq, seq + 1, ..., seq + count - 1
+            k = np.repeat(np.asarray(seq, dtype=np.int64) - np.cumsum(n) + n, n) \
+                + np.arange(int(n.sum()))
+            if ((i < 0) | (i >= rec.n) | (k < 0) | (k > rec.K)).any():
+                raise ValueError(f"a round outside robots 1..{rec.n}, seq 0..{rec.K}")
+            rec.z[k, i] = _vectors(z, 5, dtype, "z", count)
+            rec.q[k, i] = _vectors(q, 5, dtype, "q", count)
+            rec.u[k, i] = _vectors(u, 3, dtype, "u", count)
+            rec.nu[k, i] = _vectors(nu, 3, dtype, "nu", count)
+            rec.tw[k, i] = _vectors(tw, 1, dtype, "tw", count)[:, 0]
+            try:
+                flags = np.frombuffer(b"".join(sat), dtype=np.uint8)
+            except TypeError:
+                raise ValueError("a round's saturated is not a blob") from None
+            if flags.size != k.size:
+                raise ValueError("a round's saturated is not one byte per sample")
+            rec.saturated[k, i] = flags != 0
             rec.received[k, i] = True
         counters = dict(db.execute("SELECT name, value FROM counters"))
         rec.messages = int(counters.get("messages", int(rec.received.sum())))
@@ -450,8 +502,9 @@ class Journaled:
             db = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
             with contextlib.closing(db):
                 meta = {k: json.loads(v) for k, v in db.execute("SELECT key, value FROM meta")}
-                if meta.get("schema") != DB_SCHEMA:
-                    raise ValueError(f"layout {meta.get('schema')!r}, expected {DB_SCHEMA}")
+                if meta.get("schema") not in READABLE_SCHEMAS:
+                    raise ValueError(f"layout {meta.get('schema')!r}, expected one of "
+                                     f"{READABLE_SCHEMAS}")
                 self._load(db, meta)
         except sqlite3.Error as exc:
             raise ValueError(f"{path}: not a readable recording ({exc})") from None
@@ -461,13 +514,19 @@ class Journaled:
 
 
 
-def _vectors(blobs: tuple[Any, ...], width: int, dtype: np.dtype, name: str) -> np.ndarray:
-    """Rows of ``width`` floats from one blob per sample (a blob of another size is refused)."""
+def _vectors(blobs: tuple[Any, ...], width: int, dtype: np.dtype, name: str,
+             counts: tuple[int, ...] | None = None) -> np.ndarray:
+    """Rows of ``width`` floats from the blobs: one row per blob, or ``counts[m]`` rows in
+    blob ``m`` (a round's); a blob of another size is refused."""
+    size = width * dtype.itemsize
     try:
+        if counts is not None and any(len(b) != c * size for b, c in zip(blobs, counts,
+                                                                          strict=True)):
+            raise ValueError(f"a round's {name} is not {width} floats per sample")
         joined = b"".join(blobs)
     except TypeError:
         raise ValueError(f"a sample's {name} is not a blob") from None
-    if len(joined) != len(blobs) * width * dtype.itemsize:
+    if counts is None and len(joined) != len(blobs) * size:
         raise ValueError(f"a sample's {name} is not {width} floats")
     return np.frombuffer(joined, dtype=dtype).astype(float).reshape(-1, width)
 
