@@ -22,7 +22,13 @@ from nhfleet.net.schema_compiled import (
     compile_fields_map,
     compile_maker,
 )
-from nhfleet.net.schema_typed import DecodeFailed, compile_decoder, compile_struct, compile_typed
+from nhfleet.net.schema_typed import (
+    DecodeFailed,
+    compile_decoder,
+    compile_struct,
+    compile_typed,
+    pack,
+)
 
 __all__ = [
     "WIRE_VERSION",
@@ -102,7 +108,9 @@ class Message:
 
     def to_wire(self) -> bytes:
         """The payload bytes (floats stay IEEE doubles)."""
-        return msgpack.packb(self.to_map(), use_bin_type=True)
+        if self.extra:  # whatever a decoder kept (an ext type, say): packed as it came
+            return msgpack.packb(self.to_map(), use_bin_type=True)
+        return pack(self.to_map())
 
     @classmethod
     def from_map(cls: type[M], msg: dict[str, Any]) -> M:
@@ -234,7 +242,7 @@ class DeliveryPacker:
         """``item(td)`` packed, as it goes into a bundle (:meth:`Bundle.spliced`): packed
         once per delivery time (every out-link of the same delay shares it)."""
         if td != self._packed_td:
-            self._packed_td, self._packed = td, msgpack.packb(self.item(td), use_bin_type=True)
+            self._packed_td, self._packed = td, pack(self.item(td))
         return self._packed
 
 
@@ -262,8 +270,8 @@ class Bundle(Message):
         """The payload ``Bundle(robot, t, tick, d).to_wire()`` of deliveries packed already
         (:meth:`DeliveryPacker.packed`), byte for byte: the emulator packs each delivery
         once, not once per bundle field walk (100 bundles of ~100 deliveries a round)."""
-        head = msgpack.packb({"v": WIRE_VERSION, "kind": "bundle", "robot": robot, "t": t,
-                              "tick": tick, "d": []}, use_bin_type=True)
+        head = pack({"v": WIRE_VERSION, "kind": "bundle", "robot": robot, "t": t,
+                     "tick": tick, "d": []})
         # the empty list packs as its one header byte, last: the list of the items instead
         return b"".join([head[:-1], _PACKER.pack_array_header(len(items)), *items])
 

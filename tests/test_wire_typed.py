@@ -168,3 +168,31 @@ def test_a_bundle_reads_the_same_both_ways() -> None:
     assert "robot 1" in str(read_bundle(fast, 3))  # another robot's bundle: refused
     bad = encode("bundle", robot=1, t=0.5, tick=True, d=[{**d, "td": math.nan}])
     assert "'td'" in str(read_bundle(bad, 1))  # the check names the field
+
+
+_VALUES = st.recursive(
+    st.one_of(_SCALARS, st.integers(-(2**63), 2**64 - 1), st.floats(width=64)),
+    lambda inner: st.one_of(st.lists(inner, max_size=5), st.lists(inner, max_size=5).map(tuple),
+                            st.dictionaries(st.text(max_size=5), inner, max_size=5)),
+    max_leaves=25)
+
+
+@FAST
+@given(st.dictionaries(st.text(max_size=8), _VALUES, max_size=8))
+def test_the_fast_packer_gives_msgpacks_bytes(value) -> None:
+    from nhfleet.net.schema_typed import pack
+
+    assert pack(value) == msgpack.packb(value, use_bin_type=True)
+
+
+def test_every_kind_packs_as_msgpack_would() -> None:
+    from nhfleet.net.wire import Bundle, States
+
+    s = State(robot=3, seq=7, t=0.14, z=(0.1, -0.0, 1e300, 2.0, 3.5), q=(0.2,) * 5,
+              zdot=(0.0,) * 5, u=(1.0, 2.0, 3.0), nu=(0.5,) * 3, margins=(0.9, 0.8), last=False,
+              stale=[1, 2], tw=1.7e9)
+    for msg in (s, States(robot=3, s=[s.fields_map()] * 3),
+                Bundle(robot=1, t=0.5, tick=True, d=[]),
+                State(robot=1, seq=0, t=0.0, z=(0.0,) * 5, q=(0.0,) * 5, zdot=(0.0,) * 5,
+                      u=(0.0,) * 3, nu=(0.0,) * 3, extra={"x": msgpack.ExtType(5, b"ab")})):
+        assert msg.to_wire() == msgpack.packb(msg.to_map(), use_bin_type=True)
