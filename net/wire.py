@@ -236,8 +236,8 @@ def parse_record(payload: bytes | bytearray | memoryview, n: int
 def decode_bundle(payload: bytes | bytearray | memoryview, robot: int
                   ) -> dict[str, Any] | WireError:
     """A ``bundle`` for robot ``robot`` as its checked map, each delivery a map of the
-    fields of ``delivery`` (never raises): what an agent reads once a period, without
-    building the typed messages of :func:`parse_bundle`."""
+    fields of ``delivery`` (never raises), by the field-by-field check (an agent reads its
+    bundles with :func:`read_bundle`, which tries the typed path first)."""
     msg = decode(payload, ("bundle",))
     if isinstance(msg, WireError):
         return msg
