@@ -23,7 +23,6 @@ from nhfleet.net.schema_compiled import (
     compile_maker,
 )
 from nhfleet.net.schema_typed import (
-    DecodeFailed,
     compile_decoder,
     compile_struct,
     compile_typed,
@@ -547,9 +546,7 @@ def decode_typed(payload: bytes | bytearray | memoryview, kinds: tuple[str, ...]
         decoder = _DECODERS[kinds] = compile_decoder([_STRUCTS[k] for k in kinds])
     try:
         return decoder.decode(payload)
-    except DecodeFailed:
-        return None
-    except Exception:  # not a buffer, say: the generic path words it
+    except Exception:  # msgspec's decode or validation error, or not a buffer at all
         return None
 
 

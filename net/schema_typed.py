@@ -35,13 +35,10 @@ from typing import Annotated, Any, Literal, Union
 
 import msgspec
 
-__all__ = ["compile_struct", "compile_decoder", "compile_typed", "DecodeFailed", "pack"]
+__all__ = ["compile_struct", "compile_decoder", "compile_typed", "pack"]
 
 #: (attribute, wire name, spec, required): a row of the schema table of a kind.
 Row = tuple[str, str, Any, bool]
-
-#: What a typed decoder raises on anything it does not accept.
-DecodeFailed = (msgspec.DecodeError, msgspec.ValidationError)
 
 #: ``pack(obj) -> bytes``: the payload of a map, byte for byte what
 #: ``msgpack.packb(obj, use_bin_type=True)`` gives for the schema's values (maps, lists and

@@ -132,7 +132,7 @@ def test_the_typed_path_leaves_every_doubtful_state_to_the_check(change, why) ->
         assert isinstance(out, WireError) and str(out) == str(checked)
     else:
         assert out == [State.from_map(checked)]
-        assert out[0].extra == checked.get("extra", out[0].extra)
+        assert out[0].extra == State.from_map(checked).extra  # eq leaves extra out
 
 
 def test_an_unknown_field_still_travels_in_extra() -> None:

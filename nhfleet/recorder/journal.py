@@ -184,15 +184,16 @@ class Journal:
     def add(self, row: tuple[Any, ...]) -> None:
         """Queue one sample row ``(robot, seq, t, z, q, u, nu, tw, saturated)``."""
         self._rows.append(row)
-        self._queued += 1
-        if self._queued >= self._check_at:
-            self._check_at = self._queued + self.CHECK_EVERY
-            self.tick()
+        self._queued_samples(1)
 
     def add_round(self, row: tuple[Any, ...]) -> None:
         """Queue one round row ``(robot, seq, count, t, z, q, u, nu, tw, saturated)``."""
         self._round_rows.append(row)
-        self._queued += row[2]
+        self._queued_samples(row[2])
+
+    def _queued_samples(self, count: int) -> None:
+        """``count`` more samples queued: look at the clock every :data:`CHECK_EVERY`."""
+        self._queued += count
         if self._queued >= self._check_at:
             self._check_at = self._queued + self.CHECK_EVERY
             self.tick()
@@ -394,9 +395,7 @@ class Journaled:
     def _from_db(cls, db: sqlite3.Connection, path: Path) -> Self:
         """:meth:`from_sqlite` on an open database (any failure propagates)."""
         meta = {k: json.loads(v) for k, v in db.execute("SELECT key, value FROM meta")}
-        if meta.get("schema") not in READABLE_SCHEMAS:
-            raise ValueError(f"layout {meta.get('schema')!r}, expected one of "
-                             f"{READABLE_SCHEMAS}")
+        _check_layout(meta)
         scenario = _scenario_from(meta)
         rec = cls(scenario, _runtime_from(meta["runtime"], scenario))
         rec._load(db, meta)
@@ -444,12 +443,7 @@ class Journaled:
             rec.u[k, i] = _vectors(u, 3, dtype, "u", count)
             rec.nu[k, i] = _vectors(nu, 3, dtype, "nu", count)
             rec.tw[k, i] = _vectors(tw, 1, dtype, "tw", count)[:, 0]
-            try:
-                flags = np.frombuffer(b"".join(sat), dtype=np.uint8)
-            except TypeError:
-                raise ValueError("a round's saturated is not a blob") from None
-            if flags.size != k.size:
-                raise ValueError("a round's saturated is not one byte per sample")
+            flags = _vectors(sat, 1, np.dtype(np.uint8), "saturated", count)[:, 0]
             rec.saturated[k, i] = flags != 0
             rec.received[k, i] = True
         counters = dict(db.execute("SELECT name, value FROM counters"))
@@ -502,9 +496,7 @@ class Journaled:
             db = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
             with contextlib.closing(db):
                 meta = {k: json.loads(v) for k, v in db.execute("SELECT key, value FROM meta")}
-                if meta.get("schema") not in READABLE_SCHEMAS:
-                    raise ValueError(f"layout {meta.get('schema')!r}, expected one of "
-                                     f"{READABLE_SCHEMAS}")
+                _check_layout(meta)
                 self._load(db, meta)
         except sqlite3.Error as exc:
             raise ValueError(f"{path}: not a readable recording ({exc})") from None
@@ -512,6 +504,12 @@ class Journaled:
                               "samples_recovered": int(self.received.sum())})
         self.flushed_wall = None
 
+
+
+def _check_layout(meta: dict[str, Any]) -> None:
+    """Refuse a database of a layout this version does not read (its ``meta`` table)."""
+    if meta.get("schema") not in READABLE_SCHEMAS:
+        raise ValueError(f"layout {meta.get('schema')!r}, expected one of {READABLE_SCHEMAS}")
 
 
 def _vectors(blobs: tuple[Any, ...], width: int, dtype: np.dtype, name: str,
@@ -522,7 +520,7 @@ def _vectors(blobs: tuple[Any, ...], width: int, dtype: np.dtype, name: str,
     try:
         if counts is not None and any(len(b) != c * size for b, c in zip(blobs, counts,
                                                                           strict=True)):
-            raise ValueError(f"a round's {name} is not {width} floats per sample")
+            raise ValueError(f"a round's {name} is not {width} values per sample")
         joined = b"".join(blobs)
     except TypeError:
         raise ValueError(f"a sample's {name} is not a blob") from None
