@@ -122,7 +122,11 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
             self.out_links[link.j].append(link)
         self.lookahead = min_link_delay(scenario, rc.network)
         self.ledger = GrantLedger(self.links, self.n, self.lookahead, scenario.duration)
-        self.mail = Mailbox()
+        #: lockstep: state messages heard (counted on Zenoh's thread) and taken (this
+        #: thread), and the count heard at which this thread is woken (see :meth:`_wakes`)
+        self._heard = self._taken = self._wake_at = 0
+        self._state_suffix = "/state"
+        self.mail = Mailbox(self._wakes if rc.clock == "lockstep" else None)
         opts = state_publisher_options()
         self.inbox_pub = {i: session.declare_publisher(self.keys.inbox(i), **opts)
                           for i in range(1, self.n + 1)}
@@ -208,6 +212,20 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         except Exception as exc:  # no message may end the emulator (and so the run)
             self.malformed(f"{mail.key}: handling failed: {type(exc).__name__}: {exc}")
 
+    def _wakes(self, key: str) -> bool:
+        """Lockstep, on Zenoh's thread: wake the emulator for this item?
+
+        A grant needs a message from every robot it waits for, so a robot's state wakes
+        this thread only once the count the thread asked for has come (it sets
+        :attr:`_wake_at` before each wait; any other key wakes it at once). Each wake-up
+        costs ~0.1 ms of CPU here: Case 1 woke it four times a period for one grant. A
+        count that never comes (a robot gone) costs only the loop's timeout.
+        """
+        if not key.endswith(self._state_suffix):
+            return True
+        self._heard += 1
+        return self._heard >= self._wake_at
+
     def _handle_one(self, mail: Mail) -> None:
         key = mail.key
         if mail.alive:
@@ -225,6 +243,8 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         if key == self.keys.control_stop:
             self.stop.set("stop message")
             return
+        if key.endswith(self._state_suffix):
+            self._taken += 1  # as _wakes counted it heard
         parsed = parse_robot_key(self.rc.prefix, key)
         if parsed is None or parsed[1] != "state" or parsed[2] is not None:
             return

@@ -28,6 +28,10 @@ class LockstepRounds:
         grant = self.ledger.advance()
         if grant is None:
             return
+        # the next grant waits for a message from every robot still running: wake for
+        # the last of them (earlier ones wait in the queue; see Emulator._wakes)
+        running = sum(1 for j in self.ledger.latest if j not in self.finished)
+        self._wake_at = self._taken + max(1, running)
         for i in range(1, self.n + 1):
             if i in self.lost:
                 continue
