@@ -54,6 +54,7 @@ class PeriodLoop:
         core = self.core
         lockstep = self.rc.clock == "lockstep"
         if again is not None:
+            self.last_states = again
             self.state_pub.put(again)
         elif lockstep:
             self._put_states([self._sample_map(final=core.k == self.K)])
@@ -113,4 +114,5 @@ class PeriodLoop:
         payload = States(robot=self.robot, s=batch).to_wire()
         if self.checkpoint is not None:
             self._save_checkpoint(payload)
+        self.last_states = payload  # put again if the emulator asks (a grant again)
         self.state_pub.put(payload)

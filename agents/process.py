@@ -118,6 +118,8 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
         self.mail = Mailbox()
         #: the newest period start a bundle clocked (realtime) or granted (lockstep)
         self.gate = Gate()
+        #: lockstep: the last ``states`` put (the last round), put again on a grant again
+        self.last_states: bytes | None = None
         self.started = False
         self.go: Go | None = None
         self.stopped_by: str | None = None
@@ -185,9 +187,13 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
                 self.malformed(f"{key}: {bundle}")
                 return
             t, tick, deliveries = bundle
-            if tick and self.resume and self.rc.clock == "lockstep" \
-                    and t <= self.gate.t + TIME_EPS:
-                return  # the emulator's last grant again, taken before the checkpoint
+            if tick and self.rc.clock == "lockstep" and t <= self.gate.t + TIME_EPS:
+                # a grant it has taken, again: the emulator has not heard its round (the
+                # router died with it in flight), or this agent restarted from its
+                # checkpoint: its round again, and nothing else of the bundle (taken)
+                if self.last_states is not None:
+                    self.state_pub.put(self.last_states)
+                return
             # checked whole before any of it is taken: a half-applied bundle (its grant
             # above all) would let the agent integrate without what it should have brought
             links = self.core.links

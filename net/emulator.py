@@ -53,7 +53,7 @@ from nhfleet.net.checks import MalformedLog
 from nhfleet.net.config.faults import load_faults
 from nhfleet.net.config.runtime import RuntimeConfig, add_run_arguments, min_link_delay, resolve_run
 from nhfleet.net.config.scenario import Scenario
-from nhfleet.net.emulator_lockstep import LockstepRounds
+from nhfleet.net.emulator_lockstep import AGAIN_FIRST_S, LockstepRounds
 from nhfleet.net.emulator_realtime import RealtimeDelivery
 from nhfleet.net.emulator_stats import LinkStatistics, LinkStats
 from nhfleet.net.estop import EstopHolder, EstopLatch
@@ -90,6 +90,14 @@ RECENT_S = 10.0
 RECORD_EVERY_S = 0.05
 #: At most this many state payloads kept in all (a large fleet keeps fewer seconds each).
 RECENT_TOTAL = 200_000
+#: Lockstep: each robot's last state payloads kept for a recorder whose ``record`` messages
+#: a router's death lost (it asks for those from the time of its first missing sample): at
+#: most this many in all, and between :data:`LOCKSTEP_RECENT_MIN` and
+#: :data:`LOCKSTEP_RECENT_MAX` per robot. The clock stops within a round of the router's
+#: death (its bundles are lost too), so only the last few rounds can be missing.
+LOCKSTEP_RECENT_TOTAL = 8_000
+LOCKSTEP_RECENT_MIN = 8
+LOCKSTEP_RECENT_MAX = 256
 #: A pending delivery: (td, tie, sender, configured-delay error, the packed delivery).
 _Pending = tuple[float, int, int, float, bytes]
 
@@ -160,13 +168,23 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         self.gone: dict[int, float] = {}
         #: robots whose token went while this session had no router (not a restart)
         self.unlinked_gone: set[int] = set()
-        #: realtime, each robot's last state payloads (about RECENT_S of wall time): what a
-        #: restarted recorder missed while it was down, sent again on its query
-        self.recent: list[collections.deque[bytes]] | None = None
+        #: each robot's last state payloads with the time of their last sample (realtime:
+        #: about RECENT_S of wall time; lockstep: its last rounds): what a restarted
+        #: recorder missed while it was down, or a recorder whose ``record`` messages a
+        #: router's death lost, sent again on its query (:meth:`_answer_states`)
         if rc.clock == "realtime":
             keep = min(math.ceil(RECENT_S * rc.time_scale / rc.period_s),
                        max(16, RECENT_TOTAL // scenario.n))
-            self.recent = [collections.deque(maxlen=keep) for _ in range(scenario.n)]
+        else:
+            keep = max(LOCKSTEP_RECENT_MIN,
+                       min(LOCKSTEP_RECENT_MAX, LOCKSTEP_RECENT_TOTAL // scenario.n))
+        self.recent: list[collections.deque[tuple[float, bytes]]] = [
+            collections.deque(maxlen=keep) for _ in range(scenario.n)]
+        #: lockstep, after the router came back: (the grant then, the wall time of the next
+        #: put-again of the last grant) until the clock moves (:meth:`_ask_again`)
+        self._again: tuple[float, float] | None = None
+        #: lockstep: how many times the last grant was put again (:meth:`_ask_again`)
+        self.grants_again = 0
         #: robots declared lost: their record in the statistics
         self.lost: dict[int, dict[str, Any]] = {}
         #: each robot's newest state, and each link's newest delivery bundled: what a
@@ -236,6 +254,10 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
                     if self.gone.pop(parsed[0], None) is not None \
                             and parsed[0] not in self.unlinked_gone:
                         self._rejoin(parsed[0])  # back before the timeout: a restart
+                    elif parsed[0] in self.unlinked_gone and self.rc.clock == "lockstep" \
+                            and self._again is None:
+                        # back with the router: what it carried when it died is lost
+                        self._again = (self.ledger.t, time.time() + AGAIN_FIRST_S)
                     self.unlinked_gone.discard(parsed[0])  # back with the router
             else:
                 self._vanished(key)
@@ -256,8 +278,8 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         if isinstance(samples, WireError):
             self.malformed(f"{key}: {samples}")
             return
-        if self.recent is not None:  # what a restarted recorder asks for again
-            self.recent[robot - 1].append(bytes(mail.payload))
+        # what a recorder asks for again (restarted, or its records lost with a router)
+        self.recent[robot - 1].append((float(samples[-1].t), bytes(mail.payload)))
         self.messages_in += 1
         self._on_samples(samples, mail.arrival)
 
@@ -415,8 +437,10 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
                 self.t0_wall = est if self.t0_wall == 0.0 else min(self.t0_wall, est)
                 self.go_given = True  # as estimated: the old emulator's go is gone
         if seq <= self.last_seq[j]:
-            if j in self.waited:
-                return  # a restarted robot's last round again: the emulator has it
+            if j in self.waited or self.rc.clock == "lockstep":
+                # lockstep, a round put again: asked for after the router's return
+                # (_ask_again), or a restarted robot's last one; the emulator has it
+                return
             self.malformed(f"robot {j}: repeated or old seq {seq}")
             return
         if seq != self.last_seq[j] + 1:
@@ -450,14 +474,21 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
 
 
     def _answer_states(self, query: zenoh.Query) -> None:
-        """Reply to a restarted recorder with every state payload kept (:attr:`recent`),
-        each on ``emulator/states/<i>`` (the recorder files them as heard on the robot's
-        state key; what it has already is a duplicate it drops)."""
+        """Reply to a recorder with the state payloads kept (:attr:`recent`), each on
+        ``emulator/states/<i>`` (the recorder files them as heard on the robot's state key;
+        what it has already is a duplicate it drops): all of them (a restarted recorder),
+        or with the selector parameter ``since=T`` those whose last sample is at ``t >= T``
+        (a lockstep recorder whose ``record`` messages a router's death lost)."""
         try:
-            for i, kept in enumerate(self.recent or ()):
+            since = float(query.parameters.get("since") or "-inf")
+        except ValueError:
+            since = -math.inf
+        try:
+            for i, kept in enumerate(self.recent):
                 key = self.keys.emulator_states(i + 1)
-                for payload in list(kept):  # a copy: the main thread appends meanwhile
-                    query.reply(key, payload)
+                for t, payload in list(kept):  # a copy: the main thread appends meanwhile
+                    if t >= since:
+                        query.reply(key, payload)
         except Exception as exc:  # a recorder that went away meanwhile: no reason to fail
             self.malformed(f"{self.keys.emulator_states()}: answering failed: {exc}")
 

@@ -11,7 +11,15 @@ from __future__ import annotations
 import math
 import time
 
-__all__ = ["LockstepRounds"]
+from nhfleet.net.lockstep import TIME_EPS
+
+__all__ = ["LockstepRounds", "AGAIN_FIRST_S", "AGAIN_EVERY_S"]
+
+#: Lockstep, after the router came back: the first put-again of the last grant, then every
+#: :data:`AGAIN_EVERY_S` while the clock has not moved, wall s (a robot's subscriptions
+#: are declared again a moment after its liveliness token, which is what the emulator sees).
+AGAIN_FIRST_S = 0.1
+AGAIN_EVERY_S = 0.5
 
 
 class LockstepRounds:
@@ -44,6 +52,31 @@ class LockstepRounds:
                 items.append(item)
             self._bundle(i, grant, True, items)
 
+    def _ask_again(self) -> None:
+        """After the router's return: put each running robot's last grant again, until the
+        clock moves.
+
+        What the router carried when it died is lost: a robot's bundle (it waits for it
+        for good) or its round (the clock waits for it for good). Lockstep has at most one
+        of each in flight per robot, so the last grant put again mends either: a robot
+        that had it puts its round again (dropped here as a repeat), one that had not
+        integrates it now. Put again every :data:`AGAIN_EVERY_S` while the clock has not
+        moved: a robot's subscriptions come back a moment after its liveliness token.
+        """
+        assert self._again is not None
+        grant, at = self._again
+        if self.ledger.t > grant + TIME_EPS:
+            self._again = None
+            return
+        now = time.time()
+        if now < at:
+            return
+        for i, payload in self.last_grant.items():
+            if i not in self.lost and i not in self.finished:
+                self.inbox_pub[i].put(payload)
+        self.grants_again += 1
+        self._again = (grant, now + AGAIN_EVERY_S)
+
     def _lockstep_loop(self) -> None:
         next_stats = time.time() + self.rc.network.stats_interval_s
         while not self._done() and not self.stop.is_set():
@@ -55,6 +88,8 @@ class LockstepRounds:
             if self.gone:
                 self._declare_lost()
             self._update_grant()
+            if self._again is not None:
+                self._ask_again()
             self._flush_record(time.time())
             if time.time() >= next_stats:
                 self._publish_stats(final=False)

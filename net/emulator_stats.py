@@ -149,6 +149,8 @@ class LinkStatistics:
             "lost_robots": [self.lost[j] for j in sorted(self.lost)],
             "restarts": self.rejoins,
             "emulator_resumed": self.resume,
+            # lockstep: the last grant put again after the router's return (_ask_again)
+            "grants_again": self.grants_again,
         }
 
     def _publish_stats(self, final: bool) -> None:

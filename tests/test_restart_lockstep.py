@@ -12,6 +12,7 @@ import os
 import signal
 import subprocess
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,6 +25,7 @@ from runtime_helpers import (
     kill_all,
     plain_client_config,
     processes_with,
+    role_pid,
     run_fleet,
     unique_prefix,
     wait_for_port,
@@ -35,10 +37,41 @@ pytestmark = pytest.mark.fleet
 ARRAYS = ("t", "z", "q", "u", "nu", "received")
 
 
-def _killed_run(cfg, out, robot: int, after: tuple[int, ...]
+def _config(tmp: Path, name: str, duration: float) -> Path:
+    return write_config(tmp, name, scenario={"duration_s": duration},
+                        runtime={"clock": "lockstep"},
+                        faults={"on_robot_lost": "wait", "lost_timeout_s": 30.0})
+
+
+@pytest.fixture(scope="module")
+def undisturbed(tmp_path_factory):
+    """The undisturbed run of ``(name, duration)``, run once for the module's tests."""
+    runs: dict[tuple[str, float], Path] = {}
+
+    def get(name: str, duration: float) -> Path:
+        if (name, duration) not in runs:
+            tmp = tmp_path_factory.mktemp(f"plain-{name}")
+            plain = run_fleet(_config(tmp, name, duration), tmp / "plain", "--quiet",
+                              tag="restart-plain")
+            assert plain.returncode == 0, plain.stdout + plain.stderr
+            runs[(name, duration)] = tmp / "plain" / "trajectory.npz"
+        return runs[(name, duration)]
+
+    return get
+
+
+def _assert_equal_runs(plain: Path, run: Path) -> None:
+    a, b = np.load(plain), np.load(run)
+    assert b["received"].all(), "every sample of every robot recorded"
+    for key in ARRAYS:
+        assert np.array_equal(a[key], b[key]), f"{key} differs from the undisturbed run"
+
+
+def _killed_run(cfg, out, robot: int, after: tuple[int, ...], role: str = "agent"
                 ) -> tuple[subprocess.CompletedProcess, str]:
-    """``nhfleet run --restart`` of ``cfg``; kill -9 of ``robot``'s agent each time it has
-    put one of the ``after`` counts of messages on its state key."""
+    """``nhfleet run --restart`` of ``cfg``; kill -9 of ``robot``'s agent (or of the fleet's
+    ``role`` process: ``router``) each time robot ``robot`` has put one of the ``after``
+    counts of messages on its state key."""
     port, prefix = free_port(), unique_prefix("restart-wait")
     proc = subprocess.Popen(fleet_command(cfg, out, port, prefix, "--restart", "--quiet"),
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
@@ -50,7 +83,9 @@ def _killed_run(cfg, out, robot: int, after: tuple[int, ...]
             def count(_sample: zenoh.Sample) -> None:
                 seen[0] += 1
                 if seen[0] in after:  # at once: the fleet is not waiting for the test
-                    os.kill(agent_pid(prefix, robot), signal.SIGKILL)
+                    pid = agent_pid(prefix, robot) if role == "agent" else \
+                        role_pid(prefix, role)
+                    os.kill(pid, signal.SIGKILL)
                     if seen[0] == after[-1]:
                         killed.set()
 
@@ -70,14 +105,10 @@ def _killed_run(cfg, out, robot: int, after: tuple[int, ...]
     ("paper-case1-eq22", 3.0, 3, (40, 100)),  # killed twice: restarted twice
     ("paper-case2-eq31-tau0.5", 8.0, 2, (4,)),  # rounds of 0.5 s: 17 states messages
 ])
-def test_kill_9_with_wait_equals_the_undisturbed_run(tmp_path, name: str, duration: float,
-                                                     robot: int, after: tuple[int, ...]
-                                                     ) -> None:
-    cfg = write_config(tmp_path, name, scenario={"duration_s": duration},
-                       runtime={"clock": "lockstep"},
-                       faults={"on_robot_lost": "wait", "lost_timeout_s": 30.0})
-    plain = run_fleet(cfg, tmp_path / "plain", "--quiet", tag="restart-plain")
-    assert plain.returncode == 0, plain.stdout + plain.stderr
+def test_kill_9_with_wait_equals_the_undisturbed_run(tmp_path, undisturbed, name: str,
+                                                     duration: float, robot: int,
+                                                     after: tuple[int, ...]) -> None:
+    cfg = _config(tmp_path, name, duration)
     done, _ = _killed_run(cfg, tmp_path / "killed", robot, after)
     assert done.returncode == 0, done.stdout
     s = json.loads((tmp_path / "killed" / "summary.json").read_text())
@@ -85,11 +116,31 @@ def test_kill_9_with_wait_equals_the_undisturbed_run(tmp_path, name: str, durati
     restarts = s["network"]["restarts"]
     assert [r["robot"] for r in restarts] == [robot] * len(after)
     assert {r["from"] for r in restarts} == {"checkpoint"}
-    a = np.load(tmp_path / "plain" / "trajectory.npz")
-    b = np.load(tmp_path / "killed" / "trajectory.npz")
-    assert b["received"].all(), "every sample of every robot recorded"
-    for key in ARRAYS:
-        assert np.array_equal(a[key], b[key]), f"{key} differs from the undisturbed run"
+    _assert_equal_runs(undisturbed(name, duration), tmp_path / "killed" / "trajectory.npz")
+
+
+@pytest.mark.parametrize("name,duration,after", [
+    ("paper-case1-eq22", 3.0, (60,)),  # a bundle or a state in flight at every instant
+    ("paper-case2-eq31-tau0.5", 8.0, (5,)),  # rounds of 0.5 s
+])
+def test_a_killed_router_is_restarted_and_the_lockstep_run_is_the_undisturbed_one(
+        tmp_path, undisturbed, name: str, duration: float, after: tuple[int, ...]) -> None:
+    """kill -9 of the router mid-run, ``--restart``: the launcher starts it again on the
+    same endpoint, every client reconnects, the clock waits meanwhile, and what the router
+    carried when it died comes again (the emulator's last grant put again, each robot's
+    round put again, the recorder's lost records asked of the emulator): the recording is
+    the undisturbed run, bit for bit, and states the outage."""
+    cfg = _config(tmp_path, name, duration)
+    done, _ = _killed_run(cfg, tmp_path / "killed", 3, after, role="router")
+    assert done.returncode == 0, done.stdout
+    s = json.loads((tmp_path / "killed" / "summary.json").read_text())
+    rec, net = s["recording"], s["network"]
+    assert rec["complete"] and rec["missing_samples"] == 0 and rec["duplicates"] == 0, rec
+    (outage,) = rec["router_outages"]
+    assert outage["to_wall"] > outage["from_wall"]
+    assert net["lost_robots"] == [] and net["restarts"] == [] and net["malformed"] == 0
+    assert net["grants_again"] >= 1  # the clock was restarted by the last grant put again
+    _assert_equal_runs(undisturbed(name, duration), tmp_path / "killed" / "trajectory.npz")
 
 
 def test_wait_without_restart_stops_in_order(tmp_path) -> None:

@@ -355,9 +355,9 @@ def watch(fleet: Fleet, plan: RunPlan, progress: Progress, display: Any, restart
     it, or, with ``restart`` (realtime), it is restarted and resumes from its last state. A
     recorder killed mid-run (not one that wrote its files: exit 0 or 3) is restarted and
     carries on from its journal; an emulator that dies once the fleet runs (realtime) is
-    restarted, the agents holding their neighbours' last values meanwhile; so is the router,
-    on the same endpoints, and every client reconnects to it. Any other death (the router or
-    the emulator without ``restart``) ends the run.
+    restarted, the agents holding their neighbours' last values meanwhile; so is the router
+    (either clock), on the same endpoints, and every client reconnects to it. Any other
+    death (the router or the emulator without ``restart``) ends the run.
     """
     lost_agents: set[str] = set()
     reported_bridges: set[str] = set()
@@ -387,13 +387,14 @@ def watch(fleet: Fleet, plan: RunPlan, progress: Progress, display: Any, restart
                 f"without it (see {fleet.logs / (name + '.log')})")
         _report_bridges(fleet, failed, reported_bridges, say)  # the fleet goes on
         bad = [(n, c) for n, c in failed if not n.startswith(("agent-", "bridge-"))]
-        # realtime, a router or an emulator that dies once the fleet runs is restarted: the
-        # agents run on, holding their neighbours' last values meanwhile; every client
-        # reconnects to the router on its own (Zenoh's connect/retry) and declares again
-        # what it had declared
+        # a router that dies is restarted: every client reconnects to it on its own
+        # (Zenoh's connect/retry) and declares again what it had declared; realtime, the
+        # agents run on meanwhile, holding their neighbours' last values; lockstep, the
+        # clock waits and the emulator puts its last grant again (what the router carried
+        # when it died is lost). Realtime, so is an emulator that dies once the fleet runs
         running = number(progress.report.get("samples"), 0.0) > 0
-        if (restart and realtime and bad
-                and all(n == "router" or (n == "emulator" and running) for n, _ in bad)):
+        if (restart and bad and all(n == "router" or (n == "emulator" and running
+                                                     and realtime) for n, _ in bad)):
             if all([restarts.restart(plan.spec(n), c) for n, c in bad]):
                 continue
         if bad:

@@ -139,6 +139,8 @@ class Recording(Journaled):
         self.received = np.zeros((T, n), dtype=bool)
         self.saturated = np.zeros((T, n), dtype=bool)
         self.duplicates = 0
+        #: lockstep, samples heard again after a router outage (not duplicates)
+        self.samples_again = 0
         self.out_of_range = 0
         self.bad = MalformedLog()
         self.netstats: dict[str, Any] | None = None
@@ -162,14 +164,24 @@ class Recording(Journaled):
         #: wall times the recorder had no router (it died; --restart brought it back)
         self.outages: list[dict[str, float | None]] = []
 
-    def note_link(self, linked: bool, now: float) -> None:
+    def note_link(self, linked: bool, now: float) -> bool:
         """Whether the recorder's session has a router at wall time ``now``: an outage
-        starts when it has none, and ends when it has one again (:attr:`outages`)."""
+        starts when it has none, and ends when it has one again (:attr:`outages`).
+        Returns True when this call ended one."""
         open_ = bool(self.outages) and self.outages[-1]["to_wall"] is None
         if not linked and not open_:
             self.outages.append({"from_wall": now, "to_wall": None})
         elif linked and open_:
             self.outages[-1]["to_wall"] = now
+            return True
+        return False
+
+    def first_missing_t(self) -> float:
+        """The time of the earliest sample not recorded (of any robot), s: where a lockstep
+        recorder's ``record`` messages lost with a router start (the next one due if none
+        is missing)."""
+        rows = np.flatnonzero(~self.received.all(axis=1))
+        return float(rows[0]) * self.rc.period_s if rows.size else math.inf
 
     def explained(self) -> tuple[list[dict[str, Any]], int]:
         """The router outages with the samples each explains, and the missing samples none
@@ -183,8 +195,13 @@ class Recording(Journaled):
         ``declare_state_publisher``).
         """
         missing = ~self.received
-        if not self.outages or self.t0_wall is None or self.rc.clock != "realtime":
+        if not self.outages or self.t0_wall is None:
             return [], int(missing.sum())
+        if self.rc.clock != "realtime":
+            # lockstep: the clock waits out an outage, so no sample is due during one and
+            # none is explained by it; what its ``record`` messages lost came again from the
+            # emulator (``samples_from_emulator``)
+            return [{**o, "missing_samples": 0} for o in self.outages], int(missing.sum())
         sched = self.t0_wall + np.arange(self.K + 1) * self.rc.period_s / self.rc.time_scale
         covered = np.zeros(self.K + 1, dtype=bool)
         out = []
@@ -318,7 +335,12 @@ class Recording(Journaled):
             self.out_of_range += 1
             return
         if self.received[k, i]:
-            self.duplicates += 1
+            if self.outages and self.rc.clock == "lockstep":
+                # after a router outage a lockstep sample can come twice: a round put again
+                # (the emulator asked for it) and the states asked for again
+                self.samples_again += 1
+            else:
+                self.duplicates += 1
             return
         self.messages += 1
         self.received[k, i] = True
@@ -465,6 +487,7 @@ class Recording(Journaled):
             "t_scheduled_end_s": float(t[-1]),
             "gaps": {k: v for k, v in gaps.items() if v},
             "duplicates": self.duplicates,
+            **({"samples_again": self.samples_again} if self.samples_again else {}),
             "out_of_range": self.out_of_range,
             "malformed": self.malformed,
             "malformed_examples": self.malformed_examples,

@@ -40,6 +40,11 @@ PROGRESS_INTERVAL_S = 0.5
 STATS_TIMEOUT_S = 10.0
 #: How long a restarted recorder waits for the emulator's replies of the states it missed.
 RECOVER_TIMEOUT_S = 5.0
+#: Lockstep, after a router outage: when to ask the emulator for the states its lost
+#: ``record`` messages carried, wall s after the recorder's link came back (the emulator's
+#: queryable comes back with its own link, a moment apart; a sample asked for twice is
+#: filed once).
+LOCKSTEP_ASK_AFTER_S = (0.1, 0.5, 1.5, 4.0)
 #: How long the recorder waits after the last sample for the bridges' final statuses, s
 #: (a bridge brakes its vehicle, then HOLD: 4.5 s at most, nhfleet.bridge.process).
 BRIDGE_FINAL_WAIT_S = 6.0
@@ -97,7 +102,9 @@ def record(scenario: Scenario, rc: RuntimeConfig, out_dir: str | Path, session: 
         # too: a restarted emulator (or bridge) asks the holders, the recorder among them
         declared.enter_context(EstopHolder(session, keys))
         if resume:
-            _recover_missed(rec, keys, session)
+            got = _recover_missed(rec, keys, session)
+            if rec.restarts:
+                rec.restarts[-1]["samples_from_emulator"] = got
         complete, reason = _record_until_done(rec, keys, mail, session, rc, stop)
         journal.flush()  # a crash while writing the files leaves the whole run here
         try:
@@ -116,16 +123,22 @@ def record(scenario: Scenario, rc: RuntimeConfig, out_dir: str | Path, session: 
 
 
 def _recover_missed(rec: Recording, keys: Keys, session: zenoh.Session,
-                    timeout: float = RECOVER_TIMEOUT_S) -> int:
-    """A restarted recorder asks the emulator for the robots' recent states (realtime: it
-    keeps about 10 s of them) and files those it missed while it was down; returns how
-    many. Once its subscriptions are declared: what is put meanwhile is heard either way,
-    and a sample heard twice is filed once."""
+                    timeout: float = RECOVER_TIMEOUT_S, since: float | None = None) -> int:
+    """Ask the emulator for the robots' recent states and file those missed; returns how
+    many.
+
+    A restarted recorder asks for all it keeps (realtime: about 10 s of them); a lockstep
+    recorder back from a router outage, for those from ``since`` on (its first missing
+    sample: the ``record`` messages the router's death lost). Once its subscriptions are
+    declared: what is put meanwhile is heard either way, and a sample heard twice is
+    filed once."""
     before, dup = rec.messages, rec.duplicates
     n = 0
+    selector = keys.emulator_states() if since is None else \
+        f"{keys.emulator_states()}?since={since!r}"
     try:
         # no consolidation: every reply of a robot comes on its one key, each one counts
-        for reply in session.get(keys.emulator_states(), timeout=timeout,
+        for reply in session.get(selector, timeout=timeout,
                                  consolidation=zenoh.ConsolidationMode.NONE):
             if reply.ok is None:
                 continue
@@ -138,8 +151,6 @@ def _recover_missed(rec: Recording, keys: Keys, session: zenoh.Session,
               file=sys.stderr, flush=True)
     got = rec.messages - before
     rec.duplicates = dup  # what it had already is no duplicate of the fleet's
-    if rec.restarts:
-        rec.restarts[-1]["samples_from_emulator"] = got
     print(f"recorder: {got} missed samples recovered from the emulator ({n} replies)",
           file=sys.stderr, flush=True)
     return got
@@ -172,6 +183,7 @@ def _record_until_done(rec: Recording, keys: Keys, mail: Mailbox, session: zenoh
     # it (memory piling up, the journal not committing) until the run ends
     high = max(200, int(rec.n * rc.time_scale / rc.period_s))
     behind = False
+    asks: list[float] = []  # lockstep: when to ask the emulator for what an outage lost
     while True:
         item = mail.get(timeout=0.1)
         now = time.time()
@@ -188,7 +200,17 @@ def _record_until_done(rec: Recording, keys: Keys, mail: Mailbox, session: zenoh
                 file(more.key, more.payload)
         if rec.journal is not None:
             rec.journal.tick()
-        rec.note_link(_linked(session), now)
+        if rec.note_link(_linked(session), now) and rc.clock == "lockstep":
+            # back from a router outage: the emulator's records it carried are lost
+            asks = [now + dt for dt in LOCKSTEP_ASK_AFTER_S]
+        final_stats = rec.netstats is not None and rec.netstats.get("final")
+        # what an outage lost is asked for on schedule, and at the latest with the run's
+        # end (the emulator waits a moment before it exits)
+        if asks and (now >= asks[0] or (final_stats and rec.last_in)):
+            asks = [] if final_stats else asks[1:]
+            got = _recover_missed(rec, keys, session, since=rec.first_missing_t())
+            outage = rec.outages[-1]
+            outage["samples_from_emulator"] = int(outage.get("samples_from_emulator") or 0) + got
         if now >= next_progress:
             report = rec.progress_report()
             status = Status(state=report.pop("state"), t=report.pop("t"), extra=report)
@@ -196,7 +218,6 @@ def _record_until_done(rec: Recording, keys: Keys, mail: Mailbox, session: zenoh
             next_progress = now + PROGRESS_INTERVAL_S
         if rec.last_in and last_in_at is None:
             last_in_at = now
-        final_stats = rec.netstats is not None and rec.netstats.get("final")
         # a bridge's final status (its vehicle braked and in HOLD) comes a few seconds after
         # the robot's last sample: wait for it, boundedly (a dead bridge never sends one)
         wait = BRIDGE_FINAL_WAIT_S if rec.bridges.expected else 2.0
