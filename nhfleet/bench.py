@@ -312,15 +312,21 @@ def lockstep_section(tmp: Path, quick: bool, big: int, say: Any = print
                      ) -> dict[str, Any]:
     """Lockstep speed (issue 16, goal 2) beside the Zenoh round trip of the same run.
 
-    The floor of each case: one round trip per grant, ``L h`` simulated seconds per grant
-    (``L`` periods a round: 1 without delay, ``floor(D / h) + 1`` with a lookahead ``D``).
+    The floors of each case, ``L h`` simulated seconds per grant (``L`` periods a round: 1
+    without delay, ``floor(D / h) + 1`` with a lookahead ``D``): per Zenoh round trip
+    (``floor_speedup``), and per grant of ``N`` bare robot processes in the same pattern
+    (``hub_floor_speedup``, :func:`nhfleet.bench_fleet.lockstep_floor`: what the machine
+    allows that many processes, before any law or bookkeeping).
     Paper Case 1 (no delay) >= 20x with the whole command <= 4 s, Case 2 (tau = 0.5 s)
     >= 100x, ring-chords N = ``big`` zero delay >= 1x and tau = 0.5 s >= 10x.
     """
-    from nhfleet.bench_fleet import fleet_run, zenoh_round_trip
+    from nhfleet.bench_fleet import fleet_run, lockstep_floor, zenoh_round_trip
 
     floor = zenoh_round_trip(500 if quick else 2000)
     rtt = floor.get("rtt_p50_ms")
+    # the pattern itself with bare robot processes, at each size: one grant's wall time
+    hubs = {n: lockstep_floor(n, grants=60 if quick else (300 if n <= 8 else 100))
+            for n in sorted({4, big})}
     paper = [("paper-case1-eq22", shipped_config("paper-case1-eq22.toml"), 4, 30.0, 0.0,
               20.0, 4.0),
              ("paper-case2-eq31-tau0.5", shipped_config("paper-case2-eq31-tau0.5.toml"), 4,
@@ -337,22 +343,32 @@ def lockstep_section(tmp: Path, quick: bool, big: int, say: Any = print
         r = fleet_run(cfg, tmp / f"ls-{name}", *args, timeout=900)
         per_round = (math.floor(tau / PERIOD_S + 1e-9) + 1) * PERIOD_S
         floor_x = None if not rtt else per_round / (rtt * 1e-3)
+        grant_wall = hubs[n].get("grant_wall_s")
+        hub_x = per_round / grant_wall if grant_wall else None
         ok = r.get("returncode") == 0 and _ge(r.get("speedup"), goal) and (
             command_goal is None or _le(r.get("command_wall_s"), command_goal))
         runs.append({"case": name, "n": n, "duration_s": sim, "tau_s": tau,
                      "speedup": r.get("speedup"), "goal_speedup": goal,
-                     "floor_speedup": floor_x, "command_wall_s": r.get("command_wall_s"),
+                     "floor_speedup": floor_x, "hub_floor_speedup": hub_x,
+                     "command_wall_s": r.get("command_wall_s"),
                      "goal_command_s": command_goal, "passed": bool(ok)})
     say(f"lockstep: Zenoh round trip p50 {_f(rtt, 0, 3).strip()} ms, p99 "
         f"{_f(floor.get('rtt_p99_ms'), 0, 3).strip()} ms (a grant costs at least one; the "
         "floor: a round's simulated time per round trip)")
+    say("lockstep: bare robot processes in the same pattern (one bundle in, one reply "
+        "out, through the router; no law, emulator or recorder): "
+        + ", ".join(f"N = {n}: {_f(h.get('grant_wall_s'), 0, 4).strip()} s a grant"
+                    for n, h in hubs.items())
+        + " (hub floor: a round's simulated time per grant)")
     say(f"{'case':28s} {'N':>4s} {'x real time':>11s} {'goal':>5s} {'floor':>6s} "
-        f"{'command s':>9s} {'passed':>6s}")
+        f"{'hub floor':>9s} {'command s':>9s} {'passed':>6s}")
     for x in runs:
         say(f"{x['case']:28s} {x['n']:4d} {_f(x['speedup'], 11, 1)} "
             f"{_f(x.get('goal_speedup'), 5, 0)} {_f(x.get('floor_speedup'), 6, 0)} "
+            f"{_f(x.get('hub_floor_speedup'), 9, 1)} "
             f"{_f(x['command_wall_s'], 9, 1)} {x['passed']!s:>6s}")
-    return {"zenoh_rtt": floor, "runs": runs}
+    return {"zenoh_rtt": floor, "hub_floor": {str(n): h for n, h in hubs.items()},
+            "runs": runs}
 
 
 def floor_section(quick: bool, say: Any = print) -> dict[str, Any]:

@@ -11,6 +11,9 @@ through a router, as a floor to compare with, measured in the same call.
   floor of a lockstep barrier per period.
 * :func:`emulator_saturation`: deliveries per second the emulator sustains against raw
   publish/subscribe of the same payload through the same router.
+* :func:`lockstep_floor`: wall time per grant of the lockstep pattern with bare robot
+  processes (one bundle in, one reply out, through a router): the floor of a lockstep
+  fleet of that size.
 * :func:`messaging_floor`: CPU per period of a bare 50 Hz loop that does what an agent does
   besides its law (sleep to the period, take ``D`` messages, publish one), with and without
   a Zenoh session: the least any robot process of this stack can cost.
@@ -33,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["fleet_run", "zenoh_round_trip", "emulator_saturation", "messaging_floor",
-           "PAYLOAD_BYTES"]
+           "lockstep_floor", "PAYLOAD_BYTES"]
 
 #: Size of a payload like a robot's ``state`` message, bytes.
 PAYLOAD_BYTES = 330  # about a State sample on the wire (see _state_payload)
@@ -433,11 +436,121 @@ def messaging_floor(seconds: float = 10.0, fan_ins: tuple[int, ...] = (1, 4),
     return out
 
 
+# ---------------------------------------------------------------------- lockstep floor
+def _echoes(port: int, prefix: str, robots: int, seconds: float) -> None:
+    """``robots`` bare lockstep robots, forked from this process before any Zenoh session
+    (as the fleet's fork server does): each answers every payload on ``<prefix>/in/<i>``
+    (its bundle) with one state-sized payload on ``<prefix>/out/<i>`` (its round), taking
+    them as an agent does (a subscriber callback handing them to its thread), no law."""
+    children = []
+    for i in range(1, robots + 1):
+        pid = os.fork()
+        if pid == 0:  # the child: its own session
+            code = 0
+            try:
+                _echo(port, prefix, i, seconds)
+            except BaseException:  # a helper child says why and exits
+                import traceback
+
+                traceback.print_exc()
+                code = 1
+            os._exit(code)
+        children.append(pid)
+    for pid in children:
+        os.waitpid(pid, 0)
+
+
+def _echo(port: int, prefix: str, i: int, seconds: float) -> None:
+    from nhfleet.net.session import Mailbox, state_publisher_options
+
+    mail = Mailbox()
+    with _client(port) as session:
+        pub = session.declare_publisher(f"{prefix}/out/{i}", **state_publisher_options())
+        with session.declare_subscriber(f"{prefix}/in/{i}", mail):
+            payload = _state_payload(i, 0)
+            end = time.time() + seconds
+            while time.time() < end:
+                item = mail.get(timeout=0.5)
+                if item is None:
+                    continue
+                if item.payload == b"end":
+                    return
+                pub.put(payload)
+
+
+def lockstep_floor(robots: int, grants: int = 300, bundle_bytes: int = 4 * PAYLOAD_BYTES,
+                   seconds: float = 120.0) -> dict[str, Any]:
+    """Wall time per grant of the lockstep pattern without the fleet: one process puts each
+    of ``robots`` bare robot processes one bundle, waits for every one's reply, and puts the
+    next (through a router, every process a client as in the fleet; no law, no emulator's
+    bookkeeping, no recorder).
+
+    The floor of a lockstep fleet of that size on this machine, measured in the same run:
+    a grant of ``L`` periods of ``h`` cannot go faster than ``L h / grant_wall_s`` x real
+    time. Returns ``robots``, ``grants``, ``grant_wall_s`` (median over blocks of 10,
+    after a warm-up) and ``grant_wall_p90_s``.
+    """
+    from nhfleet.net.session import Mailbox, state_publisher_options
+
+    port, prefix = _free_port(), f"nhbench/{uuid.uuid4().hex[:8]}"
+    router = _router(port)
+    me = [sys.executable, "-m", "nhfleet.bench_fleet"]
+    echoes = subprocess.Popen([*me, "echoes", str(port), prefix, str(robots), str(seconds)])
+    mail = Mailbox()
+    blocks: list[float] = []
+    try:
+        with _client(port) as session:
+            pubs = [session.declare_publisher(f"{prefix}/in/{i}", **state_publisher_options())
+                    for i in range(1, robots + 1)]
+            with session.declare_subscriber(f"{prefix}/out/*", mail):
+                bundle = b"b" * bundle_bytes
+                deadline = time.time() + seconds
+
+                def grant(wait: float) -> bool:
+                    for pub in pubs:
+                        pub.put(bundle)
+                    heard: set[str] = set()
+                    until = time.time() + wait
+                    while len(heard) < robots and time.time() < until:
+                        item = mail.get(timeout=0.1)
+                        if item is not None:
+                            heard.add(item.key)
+                    return len(heard) == robots
+
+                while not grant(1.0):  # until every robot answers (they start up)
+                    if time.time() > deadline:
+                        raise TimeoutError(f"{robots} bare robots did not all answer")
+                for _ in range(min(20, grants)):  # warm-up
+                    grant(10.0)
+                t0, done = time.perf_counter(), 0
+                while done < grants and time.time() < deadline:
+                    if not grant(10.0):
+                        raise TimeoutError("a bare robot stopped answering")
+                    done += 1
+                    if done % 10 == 0:
+                        now = time.perf_counter()
+                        blocks.append((now - t0) / 10)
+                        t0 = now
+                for pub in pubs:
+                    pub.put(b"end")
+                time.sleep(0.2)
+    finally:
+        try:
+            echoes.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            echoes.kill()
+        router.kill()
+    blocks.sort()
+    return {"robots": robots, "grants": 10 * len(blocks),
+            "grant_wall_s": statistics.median(blocks) if blocks else None,
+            "grant_wall_p90_s": blocks[int(0.9 * (len(blocks) - 1))] if blocks else None}
+
+
 def main(argv: list[str] | None = None) -> int:
     """Helper processes of the benchmarks (``python -m nhfleet.bench_fleet ROLE ...``)."""
     parser = argparse.ArgumentParser(prog="python -m nhfleet.bench_fleet")
     parser.add_argument("role", choices=("pong", "sink", "drive-raw", "drive-fleet", "feed",
-                                         "bare"))
+                                         "bare", "echoes"))
     parser.add_argument("rest", nargs="*")
     args = parser.parse_args(argv)
     r = args.rest
@@ -452,6 +565,8 @@ def main(argv: list[str] | None = None) -> int:
         _feed(int(r[0]), r[1], int(r[2]), float(r[3]), float(r[4]))
     elif args.role == "bare":
         _bare(int(r[0]), r[1], float(r[2]), float(r[3]), r[4])
+    elif args.role == "echoes":
+        _echoes(int(r[0]), r[1], int(r[2]), float(r[3]))
     else:
         _drive_fleet(int(r[0]), r[1], r[2], float(r[3]))
     return 0

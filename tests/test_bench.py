@@ -40,6 +40,10 @@ def test_bench_json_has_every_section_and_field(tmp_path) -> None:
     assert ls["zenoh_rtt"]["count"] > 0 and ls["zenoh_rtt"]["rtt_p50_ms"] > 0
     assert {r["case"] for r in ls["runs"]} >= {"paper-case1-eq22", "paper-case2-eq31-tau0.5"}
     assert all(r["speedup"] > 0 for r in ls["runs"])
+    # the hub floor ran: 4 bare robot processes answered every grant
+    hub = ls["hub_floor"]["4"]
+    assert hub["robots"] == 4 and hub["grants"] >= 10 and hub["grant_wall_s"] > 0
+    assert all(r["hub_floor_speedup"] > 0 for r in ls["runs"])
     emu = doc["emulator"]
     assert emu["emulator_deliveries_per_s"] > 0 and emu["raw_msgs_per_s"] > 0
     ref = doc["reference"]
