@@ -39,6 +39,7 @@ the periods it integrated. A v1 payload is refused with a message saying so.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import msgpack
@@ -247,15 +248,19 @@ def decode_bundle(payload: bytes | bytearray | memoryview, robot: int
 
 
 def read_bundle(payload: bytes | bytearray | memoryview, robot: int
-                ) -> tuple[float, bool, list[Delivery]] | WireError:
+                ) -> tuple[float, bool, Sequence[Delivery]] | WireError:
     """What an agent takes of a ``bundle`` for robot ``robot``: its ``t``, its ``tick`` and
-    its deliveries, typed (never raises). A bundle comes every period: it is unpacked and
-    checked in one pass where that path accepts it (:func:`decode_typed`)."""
+    its deliveries, typed (never raises). A bundle comes every period (a round's carries
+    every in-neighbour's samples of the round): it is unpacked and checked in one pass
+    where that path accepts it (:func:`decode_typed`), and its deliveries are then the
+    structures of that pass, with the attributes of :class:`Delivery` (an absent optional
+    field ``msgspec.UNSET``; making each a :class:`Delivery` cost as much as the decoding:
+    ~290 us of a Case 2 round's 550); where the check decides, :class:`Delivery` instances."""
     typed = decode_typed(payload, ("bundle",))
     if typed is not None:
         if typed.robot != robot:
             return WireError(f"bundle for robot {typed.robot} on robot {robot}'s inbox")
-        return typed.t, typed.tick, [typed_message(Delivery, item) for item in typed.d]
+        return typed.t, typed.tick, typed.d
     msg = decode_bundle(payload, robot)
     if isinstance(msg, WireError):
         return msg

@@ -163,7 +163,10 @@ def test_a_bundle_reads_the_same_both_ways() -> None:
     assert decode_typed(slow, ("bundle",)) is None  # an unknown field: the check's way
     a, b = read_bundle(fast, 1), read_bundle(slow, 1)
     assert not isinstance(a, WireError) and not isinstance(b, WireError)
-    assert a[:2] == b[:2] == (0.5, True) and a[2] == b[2]
+    assert a[:2] == b[:2] == (0.5, True)
+    # the typed path's deliveries are its structures, with every field of a Delivery
+    assert [typed_message(Delivery, x) for x in a[2]] == list(b[2])
+    assert all(isinstance(x, Delivery) for x in b[2])
     assert [x.sender for x in a[2]] == [2, 2] and [x.seq for x in a[2]] == [4, 5]
     assert "robot 1" in str(read_bundle(fast, 3))  # another robot's bundle: refused
     bad = encode("bundle", robot=1, t=0.5, tick=True, d=[{**d, "td": math.nan}])
