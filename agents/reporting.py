@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -43,8 +44,11 @@ def _floats(a: Any) -> tuple[float, ...]:
     return tuple(np.asarray(a, dtype=float).reshape(-1).tolist())
 
 
-def _all_finite(values: tuple[float, ...]) -> bool:
-    return all(map(math.isfinite, values))
+def _all_finite(values: Sequence[float]) -> bool:
+    # a finite sum has no inf or nan among its terms (either makes the sum inf or nan):
+    # one C loop, ~0.8 us for a sample's 25 floats where the test of each took ~1.9; only
+    # a sum that is not finite (a term that is not, or finite ones overflowing) needs it
+    return math.isfinite(sum(values)) or all(map(math.isfinite, values))
 
 
 def _finite_or_zero(a: Any) -> tuple[float, ...]:

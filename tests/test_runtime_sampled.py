@@ -8,10 +8,14 @@ holds themselves: the first-order hold is O(h^2), the zero-order hold O(h) (ERRA
 from __future__ import annotations
 
 import functools
+import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from nhfleet.agents.chained import Transform
+from nhfleet.agents.reporting import _all_finite
 from nhfleet.agents.sampled import NeighbourLink, Sample, SampledAgent
 from nhfleet.net.config.scenario import load_scenario
 from runtime_helpers import CONFIGS, lockstep_in_process
@@ -117,3 +121,14 @@ def test_a_rounds_sample_map_is_the_sample_messages_fields(monkeypatch):
             assert list(fast.items()) == list(host._sample(final).fields_map().items())
             core._cached = None  # its values no longer describe the state: the slow path
             assert host._sample_map(final) == fast
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.lists(st.floats(allow_nan=True, allow_infinity=True), max_size=30)
+       | st.lists(st.sampled_from([1.7e308, -1.7e308, 1.0, math.inf, -math.inf, math.nan]),
+                  max_size=8))
+def test_a_samples_finiteness_test_is_the_test_of_each_value(values: list[float]) -> None:
+    """The sum's shortcut (agents.reporting._all_finite) decides as testing every value
+    would, finite terms whose sum overflows included: a neighbour never gets inf or nan."""
+    assert _all_finite(values) == all(map(math.isfinite, values))
+    assert _all_finite(tuple(values)) == all(map(math.isfinite, values))
