@@ -96,7 +96,7 @@ RECENT_TOTAL = 200_000
 #: :data:`LOCKSTEP_RECENT_MAX` per robot. The clock stops within a round of the router's
 #: death (its bundles are lost too), so only the last few rounds can be missing.
 LOCKSTEP_RECENT_TOTAL = 8_000
-LOCKSTEP_RECENT_MIN = 8
+LOCKSTEP_RECENT_MIN = 4
 LOCKSTEP_RECENT_MAX = 256
 #: A pending delivery: (td, tie, sender, configured-delay error, the packed delivery).
 _Pending = tuple[float, int, int, float, bytes]
