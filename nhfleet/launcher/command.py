@@ -74,7 +74,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "emulator and the recorder are restarted too and carry on the "
                         "running fleet (the recorder from its journal). Lockstep: only "
                         "with [faults] on_robot_lost = \"wait\"; a robot resumes from its "
-                        "checkpoint, the run bit for bit the undisturbed one")
+                        "checkpoint and a dead router is restarted while the clock waits, "
+                        "the run bit for bit the undisturbed one")
     parser.add_argument("--spawn-agents", action="store_true",
                         help="start each agent as a fresh interpreter instead of forking it "
                         "from one preloaded parent (the default: a fraction of the start-up "
