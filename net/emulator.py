@@ -98,6 +98,9 @@ RECENT_TOTAL = 200_000
 LOCKSTEP_RECENT_TOTAL = 8_000
 LOCKSTEP_RECENT_MIN = 4
 LOCKSTEP_RECENT_MAX = 256
+#: How a robot's state key ends (``<prefix>/robot/<j>/state``): what the lockstep wake-up
+#: gate counts (:meth:`Emulator._wakes`).
+_STATE_SUFFIX = "/state"
 #: A pending delivery: (td, tie, sender, configured-delay error, the packed delivery).
 _Pending = tuple[float, int, int, float, bytes]
 
@@ -133,7 +136,6 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         #: lockstep: state messages heard (counted on Zenoh's thread) and taken (this
         #: thread), and the count heard at which this thread is woken (see :meth:`_wakes`)
         self._heard = self._taken = self._wake_at = 0
-        self._state_suffix = "/state"
         self.mail = Mailbox(self._wakes if rc.clock == "lockstep" else None)
         opts = state_publisher_options()
         self.inbox_pub = {i: session.declare_publisher(self.keys.inbox(i), **opts)
@@ -195,8 +197,6 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         #: lockstep: each robot's last grant bundle, put again to a robot restarted under
         #: on_robot_lost = "wait" (it may have died before taking it)
         self.last_grant: dict[int, bytes] = {}
-        #: robots restarted under "wait": their round put again is no malformed repeat
-        self.waited: set[int] = set()
         #: "wait": a robot did not come back in time and the run was stopped
         self.waited_out = False
         self.alive: set[str] = set()
@@ -239,7 +239,7 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         costs ~0.1 ms of CPU here: Case 1 woke it four times a period for one grant. A
         count that never comes (a robot gone) costs only the loop's timeout.
         """
-        if not key.endswith(self._state_suffix):
+        if not key.endswith(_STATE_SUFFIX):
             return True
         self._heard += 1
         return self._heard >= self._wake_at
@@ -265,7 +265,7 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         if key == self.keys.control_stop:
             self.stop.set("stop message")
             return
-        if key.endswith(self._state_suffix):
+        if key.endswith(_STATE_SUFFIX):
             self._taken += 1  # as _wakes counted it heard
         parsed = parse_robot_key(self.rc.prefix, key)
         if parsed is None or parsed[1] != "state" or parsed[2] is not None:
@@ -325,7 +325,6 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         (its state after its last round, which it puts again); it gets its ``go`` and its
         last grant again (taken already if it died after it: then it ignores it). Nothing
         else: the clock waited for it, so no delivery of the run was missed."""
-        self.waited.add(j)
         self._clock(j, self._go(j))
         if j in self.last_grant:
             self.inbox_pub[j].put(self.last_grant[j])
@@ -437,9 +436,9 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
                 self.t0_wall = est if self.t0_wall == 0.0 else min(self.t0_wall, est)
                 self.go_given = True  # as estimated: the old emulator's go is gone
         if seq <= self.last_seq[j]:
-            if j in self.waited or self.rc.clock == "lockstep":
-                # lockstep, a round put again: asked for after the router's return
-                # (_ask_again), or a restarted robot's last one; the emulator has it
+            if self.rc.clock == "lockstep":
+                # a round put again: asked for after the router's return (_ask_again), or
+                # a restarted robot's last one (_rejoin_waited); the emulator has it
                 return
             self.malformed(f"robot {j}: repeated or old seq {seq}")
             return
