@@ -35,6 +35,12 @@
  *     most (t1 - t0) / 8 per step; if that fails too, the state is held;
  *   - the state, z, q, the input u and zdot (Eq. 4) at t1, and the wheel input nu at t1.
  *
+ * round() integrates a lockstep round (the periods a grant opens) in one call: before each
+ * period it makes the in-neighbours' samples usable as NeighbourLink.advance does and
+ * counts what SampledAgent.step counts, then integrates the period as step() does; it
+ * stops after a period that is not ok, or before one with an in-neighbour of no sample
+ * (SampledAgent.step_round leaves that period to step()).
+ *
  * No numpy C API: arrays come in and go out through the buffer protocol (float64, C order).
  * The layout of the parameter and output vectors is defined once, in agents/cstep.py
  * (P_* and O_* there mirror the enums below).
@@ -817,6 +823,19 @@ static double *dbuf(PyObject *obj, Py_ssize_t n, int writable, const char *what,
     return (double *)b->view.buf;
 }
 
+/* obj as a fast sequence of exactly n items (a new reference), or NULL with ValueError
+ * what (a tuple the Python side builds: one of the wrong size is a caller's error). */
+static PyObject *fixed_items(PyObject *obj, Py_ssize_t n, const char *what)
+{
+    PyObject *f = PySequence_Fast(obj, what);
+    if (f && PySequence_Fast_GET_SIZE(f) != n) {
+        PyErr_SetString(PyExc_ValueError, what);
+        Py_DECREF(f);
+        return NULL;
+    }
+    return f;
+}
+
 static int read_floats(PyObject *seq, double *dst, Py_ssize_t n, const char *what)
 {
     PyObject *fast = PySequence_Fast(seq, what);
@@ -864,14 +883,9 @@ static Py_ssize_t read_neighbours(PyObject *seq, Neighbour *stack, Neighbour **o
     *out = nb;
     PyObject **items = PySequence_Fast_ITEMS(fast);
     for (Py_ssize_t j = 0; j < m; ++j) {
-        PyObject *it = PySequence_Fast(items[j], "a neighbour must be (w, z, zdot, td)");
+        PyObject *it = fixed_items(items[j], 4, "a neighbour must be (w, z, zdot, td)");
         if (!it)
             goto fail;
-        if (PySequence_Fast_GET_SIZE(it) != 4) {
-            PyErr_SetString(PyExc_ValueError, "a neighbour must be (w, z, zdot, td)");
-            Py_DECREF(it);
-            goto fail;
-        }
         PyObject **f = PySequence_Fast_ITEMS(it);
         nb[j].w = PyFloat_AsDouble(f[0]);
         nb[j].td = PyFloat_AsDouble(f[3]);
@@ -982,22 +996,19 @@ PyDoc_STRVAR(step_doc,
 "step(params, x, chart, k, t0, t1, neighbours, out) -> bool\n\n"
 "One robot's control period with the saturated fallback; see nhfleet.agents.cstep.CompiledStep.");
 
-static PyObject *py_step(PyObject *self, PyObject *args)
+/* One period [t0, t1] from the state (X, chart_in, Kk) with the neighbours' snapshot nb:
+ * every output in O (O_COUNT values); returns whether it was ok (no failure, nothing
+ * non-finite). What step() and round() share. */
+static int period(const double *P, const Neighbour *nb, Py_ssize_t m, const double *X,
+                  int chart_in, const double *Kk, double t0, double t1, double *O)
 {
-    Call a;
-    (void)self;
-    if (call_parse(args, &a, O_COUNT) < 0)
-        return NULL;
-    const double *P = a.P;
-    double *O = a.O;
     Ctx c;
-    ctx_init(&c, P, a.nb, a.m);
-    double t0 = a.t0, t1 = a.t1;
+    ctx_init(&c, P, nb, m);
     double x[NX], k[2], x_old[NX], k_old[2], q_old[NX];
-    int chart = a.chart, chart_old = a.chart;
-    memcpy(x, a.X, sizeof x);
-    k[0] = a.Kk[0];
-    k[1] = a.Kk[1];
+    int chart = chart_in, chart_old = chart_in;
+    memcpy(x, X, sizeof x);
+    k[0] = Kk[0];
+    k[1] = Kk[1];
     memcpy(x_old, x, sizeof x);
     memcpy(k_old, k, sizeof k);
     chart_q(x_old, chart_old, k_old, q_old);
@@ -1097,9 +1108,242 @@ static PyObject *py_step(PyObject *self, PyObject *args)
     O[O_SWITCHES] = (double)r.switches;
     O[O_NFEV_MAIN] = (double)nfev_main;
     O[O_NFEV_SAT] = (double)nfev_sat;
+    return r.status == ST_OK && !nonfinite_state && !nonfinite_input;
+}
+
+static PyObject *py_step(PyObject *self, PyObject *args)
+{
+    Call a;
+    (void)self;
+    if (call_parse(args, &a, O_COUNT) < 0)
+        return NULL;
+    int ok = period(a.P, a.nb, a.m, a.X, a.chart, a.Kk, a.t0, a.t1, a.O);
     call_release(&a);
-    int ok = r.status == ST_OK && !nonfinite_state && !nonfinite_input;
     return PyBool_FromLong(ok);
+}
+
+/* ------------------------------------------------------------------------------------------
+ * A lockstep round: periods k0 .. k0 + n - 1 in one call, each in-neighbour's samples
+ * made usable at each period start as nhfleet.agents.held.NeighbourLink.advance does, the
+ * period's bookkeeping as SampledAgent.step's (nhfleet.agents.sampled), then period().
+ */
+#define TIME_EPS 1e-9
+
+typedef struct {
+    double td, t, seq, z[NX], zd[NX];
+} Smp;
+
+typedef struct {
+    double w;
+    int has_cur;
+    Smp cur;
+    Py_ssize_t cur_idx;        /* -1: the sample current before the round */
+    Smp *pend;                 /* sorted by (td, t, arrival) */
+    Py_ssize_t np, next;
+} RLink;
+
+/* (td, t, seq, z (5), zdot (5)) */
+static int read_smp(PyObject *obj, Smp *s)
+{
+    PyObject *f = fixed_items(obj, 5, "a sample must be (td, t, seq, z, zdot)");
+    if (!f)
+        return -1;
+    PyObject **it = PySequence_Fast_ITEMS(f);
+    s->td = PyFloat_AsDouble(it[0]);
+    s->t = PyFloat_AsDouble(it[1]);
+    s->seq = PyFloat_AsDouble(it[2]);
+    int bad = PyErr_Occurred() != NULL
+              || read_floats(it[3], s->z, NX, "a sample's z must have 5 entries")
+              || read_floats(it[4], s->zd, NX, "a sample's zdot must have 5 entries");
+    Py_DECREF(f);
+    return bad ? -1 : 0;
+}
+
+static void rlinks_free(RLink *L, Py_ssize_t nl)
+{
+    if (!L)
+        return;
+    for (Py_ssize_t l = 0; l < nl; ++l)
+        PyMem_Free(L[l].pend);
+    PyMem_Free(L);
+}
+
+/* links: a sequence of (weight, current sample or None, pending samples sorted). */
+static RLink *read_rlinks(PyObject *seq, Py_ssize_t *nl)
+{
+    PyObject *fast = PySequence_Fast(seq, "links must be a sequence");
+    if (!fast)
+        return NULL;
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(fast);
+    RLink *L = PyMem_Calloc((size_t)(n ? n : 1), sizeof(RLink));
+    if (!L) {
+        Py_DECREF(fast);
+        PyErr_NoMemory();
+        return NULL;
+    }
+    PyObject **items = PySequence_Fast_ITEMS(fast);
+    for (Py_ssize_t l = 0; l < n; ++l) {
+        PyObject *it = fixed_items(items[l], 3, "a link must be (w, current, pending)");
+        if (!it)
+            goto fail;
+        PyObject **f = PySequence_Fast_ITEMS(it);
+        L[l].w = PyFloat_AsDouble(f[0]);
+        L[l].cur_idx = -1;
+        L[l].has_cur = f[1] != Py_None;
+        int bad = PyErr_Occurred() != NULL || (L[l].has_cur && read_smp(f[1], &L[l].cur));
+        PyObject *pend = bad ? NULL : PySequence_Fast(f[2], "pending must be a sequence");
+        if (!pend) {
+            Py_DECREF(it);
+            goto fail;
+        }
+        Py_ssize_t np = PySequence_Fast_GET_SIZE(pend);
+        L[l].pend = PyMem_Malloc((size_t)(np ? np : 1) * sizeof(Smp));
+        if (!L[l].pend) {
+            PyErr_NoMemory();
+            Py_DECREF(pend);
+            Py_DECREF(it);
+            goto fail;
+        }
+        L[l].np = np;
+        PyObject **ps = PySequence_Fast_ITEMS(pend);
+        for (Py_ssize_t i = 0; i < np; ++i) {
+            if (read_smp(ps[i], &L[l].pend[i])) {
+                Py_DECREF(pend);
+                Py_DECREF(it);
+                goto fail;
+            }
+        }
+        Py_DECREF(pend);
+        Py_DECREF(it);
+    }
+    Py_DECREF(fast);
+    *nl = n;
+    return L;
+fail:
+    Py_DECREF(fast);
+    rlinks_free(L, n);
+    return NULL;
+}
+
+PyDoc_STRVAR(round_doc,
+"round(params, x, chart, k, k0, h, n, horizon, links, out, aux) -> (done, why)\n\n"
+"Periods k0 .. k0 + n - 1 of one robot (t_k = k h), each as step() integrates it; see\n"
+"nhfleet.agents.cstep.CompiledStep.round. out: n rows of step()'s outputs; aux: per\n"
+"period (deferred, noncausal, stale count, a stale flag per link), then per link (the\n"
+"index of its current sample: -1 the one before the round, else in its pending; the\n"
+"count of pending samples made usable). why: 0 every period ok, 1 period done - 1 was\n"
+"not, 2 stopped before period done: a link with no usable sample.");
+
+static PyObject *py_round(PyObject *self, PyObject *args)
+{
+    PyObject *params, *xo, *ko, *links, *out, *auxo;
+    int chart;
+    Py_ssize_t k0, n;
+    double h, horizon;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOpOndndOOO", &params, &xo, &chart, &ko, &k0, &h, &n,
+                          &horizon, &links, &out, &auxo))
+        return NULL;
+    if (n < 0) {
+        PyErr_SetString(PyExc_ValueError, "n must be >= 0");
+        return NULL;
+    }
+    Buf bp = {0}, bx = {0}, bk = {0}, bo = {0}, ba = {0};
+    Py_ssize_t nl = 0;
+    RLink *L = NULL;
+    Neighbour *nb = NULL;
+    PyObject *result = NULL;
+    const double *P, *X0, *K0;
+    double *O, *A;
+    if (!(P = dbuf(params, P_COUNT, 0, "params", &bp)) || !(X0 = dbuf(xo, NX, 0, "x", &bx))
+        || !(K0 = dbuf(ko, 2, 0, "k", &bk)) || !(L = read_rlinks(links, &nl))
+        || !(O = dbuf(out, n * O_COUNT, 1, "out", &bo))
+        || !(A = dbuf(auxo, n * (3 + nl) + 2 * nl, 1, "aux", &ba)))
+        goto done;
+    nb = PyMem_Malloc((size_t)(nl ? nl : 1) * sizeof(Neighbour));
+    if (!nb) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    double x[NX], kk[2];
+    memcpy(x, X0, sizeof x);
+    kk[0] = K0[0];
+    kk[1] = K0[1];
+    Py_ssize_t p = 0;
+    int why = 0;
+    for (; p < n; ++p) {
+        double t0 = (double)(k0 + p) * h, t1 = (double)(k0 + p + 1) * h;
+        double *row = O + p * O_COUNT, *flags = A + p * (3 + nl);
+        double soon = t0 + TIME_EPS, old_by = horizon + TIME_EPS;
+        int deferred = 0, noncausal = 0, stale = 0, missing = 0;
+        for (Py_ssize_t l = 0; l < nl; ++l) {
+            RLink *r = &L[l];
+            /* NeighbourLink.advance(t0): the newest by sample time of those due */
+            while (r->next < r->np && r->pend[r->next].td <= t0 + TIME_EPS) {
+                const Smp *s = &r->pend[r->next];
+                if (!r->has_cur || s->t > r->cur.t
+                    || (s->t == r->cur.t && r->cur.seq < 0 && s->seq >= 0)) {
+                    r->cur = *s;
+                    r->has_cur = 1;
+                    r->cur_idx = r->next;
+                }
+                r->next++;
+            }
+            int st = 0;
+            if (r->next < r->np)
+                deferred = 1;
+            if (!r->has_cur) {
+                missing = 1;
+                st = 1;
+            } else {
+                if (r->cur.td > soon)
+                    noncausal = 1;
+                if (r->cur.seq >= 0 && t1 - r->cur.td > old_by)
+                    st = 1;
+                nb[l].w = r->w;
+                memcpy(nb[l].z, r->cur.z, sizeof nb[l].z);
+                memcpy(nb[l].zd, r->cur.zd, sizeof nb[l].zd);
+                nb[l].td = r->cur.td;
+            }
+            flags[3 + l] = st;
+            stale += st;
+        }
+        flags[0] = deferred;
+        flags[1] = noncausal;
+        flags[2] = stale;
+        if (missing) {
+            why = 2;
+            break;
+        }
+        /* ok, and every float of its sample finite (nu too: the agent publishes those of
+         * a period that is not as held, vector by vector) */
+        int ok = period(P, nb, nl, x, chart, kk, t0, t1, row)
+                 && finite_n(row + O_Z, O_MMIN + 2 - O_Z);
+        memcpy(x, row + O_X, sizeof x);
+        chart = row[O_CHART] != 0.0;
+        kk[0] = row[O_K];
+        kk[1] = row[O_K + 1];
+        if (!ok) {
+            why = 1;
+            ++p;
+            break;
+        }
+    }
+    double *fin = A + n * (3 + nl);
+    for (Py_ssize_t l = 0; l < nl; ++l) {
+        fin[2 * l] = (double)L[l].cur_idx;
+        fin[2 * l + 1] = (double)L[l].next;
+    }
+    result = Py_BuildValue("(ni)", p, why);
+done:
+    PyMem_Free(nb);
+    rlinks_free(L, nl);
+    buf_release(&bp);
+    buf_release(&bx);
+    buf_release(&bk);
+    buf_release(&bo);
+    buf_release(&ba);
+    return result;
 }
 
 PyDoc_STRVAR(integrate_doc,
@@ -1186,6 +1430,7 @@ static PyObject *py_evaluate(PyObject *self, PyObject *args)
 
 static PyMethodDef methods[] = {
     {"step", py_step, METH_VARARGS, step_doc},
+    {"round", py_round, METH_VARARGS, round_doc},
     {"integrate", py_integrate, METH_VARARGS, integrate_doc},
     {"evaluate", py_evaluate, METH_VARARGS, evaluate_doc},
     {NULL, NULL, 0, NULL},
@@ -1205,7 +1450,7 @@ PyMODINIT_FUNC PyInit__cstep(void)
         return NULL;
     if (PyModule_AddIntConstant(m, "P_COUNT", P_COUNT) < 0
         || PyModule_AddIntConstant(m, "O_COUNT", O_COUNT) < 0
-        || PyModule_AddIntConstant(m, "ABI", 1) < 0) {
+        || PyModule_AddIntConstant(m, "ABI", 2) < 0) {
         Py_DECREF(m);
         return NULL;
     }

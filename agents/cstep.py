@@ -67,6 +67,8 @@ __all__ = [
     "select_step",
     "CompiledStep",
     "StepOutcome",
+    "RoundResult",
+    "RoundLink",
     "integrate_period",
     "evaluate",
 ]
@@ -91,13 +93,21 @@ O_X, O_CHART, O_K, O_Z, O_Q, O_U, O_ZDOT, O_NU = 0, 5, 6, 8, 13, 18, 21, 26
 O_MARGINS, O_MMIN, O_NFEV, O_STATUS, O_T_FAIL, O_NFEV_FAIL = 29, 31, 33, 34, 35, 36
 O_SAT_STATUS, O_SAT_T_FAIL, O_HELD, O_NONFINITE_STATE, O_NONFINITE_INPUT = 37, 38, 39, 40, 41
 O_SWITCHES, O_NFEV_MAIN, O_NFEV_SAT, O_COUNT = 42, 43, 44, 45
+#: The output columns of a sample's floats in the wire's order (z, q, zdot, u, nu,
+#: margins, margins_min): :attr:`StepOutcome.flat`.
+O_WIRE = np.r_[O_Z:O_U, O_ZDOT:O_NU, O_U:O_ZDOT, O_NU:O_MMIN + 2]
 HOLD_CODES = {"zoh": 0, "foh": 1, "given": 2}
 #: Integration outcomes of the C step.
 ST_OK, ST_STEP_TOO_SMALL, ST_SINGULAR, ST_BUDGET, ST_NONFINITE = range(5)
 
-if _cstep is not None and (_cstep.P_COUNT, _cstep.O_COUNT) != (P_COUNT, O_COUNT):
+#: The interface version of agents/_cstep.c this wrapper calls (2: ``round``).
+ABI = 2
+
+if _cstep is not None and (_cstep.P_COUNT, _cstep.O_COUNT, getattr(_cstep, "ABI", 1)) != (
+        P_COUNT, O_COUNT, ABI):
     _IMPORT_ERROR = (f"nhfleet.agents._cstep is stale (layout {_cstep.P_COUNT}/{_cstep.O_COUNT}, "
-                     f"expected {P_COUNT}/{O_COUNT}): rebuild it")
+                     f"interface {getattr(_cstep, 'ABI', 1)}; expected {P_COUNT}/{O_COUNT}, "
+                     f"{ABI}): rebuild it")
     _cstep = None
 
 
@@ -282,6 +292,39 @@ class StepOutcome:
     flat: list[float]
 
 
+#: A link of :meth:`CompiledStep.round`: (a_ij, current sample or None, pending sorted),
+#: a sample being (td, t, seq, z, zdot).
+RoundLink = tuple[float, Any, Sequence[Any]]
+
+
+@dataclass(frozen=True)
+class RoundResult:
+    """What :meth:`CompiledStep.round` integrated.
+
+    Attributes
+    ----------
+    done : int
+        Periods integrated (the last of them not ok if ``why == 1``).
+    why : int
+        0: every period asked, each ok; 1: period ``done - 1`` was not ok; 2: stopped
+        before period ``done``: an in-neighbour had no usable sample.
+    rows : ndarray (n, O_COUNT)
+        Each period's outputs, as :meth:`CompiledStep.run`'s.
+    flags : ndarray (n, 3 + links)
+        Each period's (deferred, noncausal, stale count, a stale flag per link), as
+        :meth:`nhfleet.agents.sampled.SampledAgent.step` counts them.
+    links : ndarray (links, 2)
+        Per link after the last period looked at: the index of its current sample in its
+        pending ones (-1: the one it had), and how many of them were made usable.
+    """
+
+    done: int
+    why: int
+    rows: Array
+    flags: Array
+    links: Array
+
+
 class CompiledStep:
     """One robot's compiled period: its fixed parameters and output buffer.
 
@@ -311,6 +354,16 @@ class CompiledStep:
         self.out = np.zeros(O_COUNT)
         self._own: PlantState | None = None  # the state of the last outcome
 
+    def _arrays(self, state: PlantState) -> tuple[Array, Array]:
+        """``state``'s ``x`` and ``k`` as the C code takes them (float64, C order)."""
+        x, k = state.x, state.k
+        if state is not self._own:  # the state of its last outcome is its own kind already
+            if x.dtype != np.float64 or not x.flags.c_contiguous:
+                x = np.ascontiguousarray(x, dtype=float)
+            if k.dtype != np.float64 or not k.flags.c_contiguous:
+                k = np.ascontiguousarray(k, dtype=float)
+        return x, k
+
     def run(self, state: PlantState, t0: float, t1: float,
             neighbours: Sequence[NeighbourEntry]) -> StepOutcome:
         """Integrate the period ``[t0, t1]`` from ``state`` (not modified).
@@ -322,14 +375,44 @@ class CompiledStep:
         neighbours : sequence of (a_ij, z_j, zdot_j, td_j)
             The snapshot of the newest usable sample of every in-neighbour.
         """
-        x, k = state.x, state.k
-        if state is not self._own:  # the state of its last outcome is its own kind already
-            if x.dtype != np.float64 or not x.flags.c_contiguous:
-                x = np.ascontiguousarray(x, dtype=float)
-            if k.dtype != np.float64 or not k.flags.c_contiguous:
-                k = np.ascontiguousarray(k, dtype=float)
+        x, k = self._arrays(state)
         self._mod.step(self.params, x, bool(state.chart[0]), k, t0, t1, neighbours, self.out)
-        o = self.out.copy()  # the outcome's own buffer: the views below stay valid
+        return self.outcome(self.out.copy(), t1)  # its own buffer: its views stay valid
+
+    def round(self, state: PlantState, k0: int, h: float, n: int, horizon: float,
+              links: Sequence[RoundLink]) -> RoundResult:
+        """Integrate periods ``k0 .. k0 + n - 1`` (``t_k = k h``) from ``state`` in one
+        call, each as :meth:`run` integrates it, each in-neighbour's samples made usable at
+        each period start as :meth:`nhfleet.agents.held.NeighbourLink.advance` does.
+
+        Parameters
+        ----------
+        links : sequence of (a_ij, current, pending)
+            Per in-neighbour, in the order of the law's sum: its current sample (``None``:
+            none yet) and its pending ones sorted by ``(td, t, arrival)``, each ``(td, t,
+            seq, z, zdot)``.
+        horizon : float
+            The foh horizon, s: a sample older than that at a period's end is stale.
+
+        Returns
+        -------
+        RoundResult
+            It stops after a period that was not ok (a failure or a non-finite value) or
+            before one with an in-neighbour of no usable sample.
+        """
+        x, k = self._arrays(state)
+        out = np.empty(n * O_COUNT)
+        nl = len(links)
+        aux = np.empty(n * (3 + nl) + 2 * nl)
+        done, why = self._mod.round(self.params, x, bool(state.chart[0]), k, int(k0), float(h),
+                                    int(n), float(horizon), links, out, aux)
+        per = n * (3 + nl)
+        return RoundResult(done, why, out.reshape(n, O_COUNT), aux[:per].reshape(n, 3 + nl),
+                           aux[per:].reshape(nl, 2))
+
+    def outcome(self, o: Array, t1: float) -> StepOutcome:
+        """The outcome of a period from its output vector ``o`` (:data:`O_COUNT` values,
+        kept: the outcome's arrays are views of it), the period ending at ``t1``."""
         v = o.tolist()  # every scalar as a Python float in one call
         status = int(v[O_STATUS])
         error = ""

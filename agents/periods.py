@@ -86,8 +86,8 @@ class PeriodLoop:
         put the samples (lockstep: one ``states``)."""
         core = self.core
         lockstep = self.rc.clock == "lockstep"
-        batch = []
-        while core.k < self.K:
+        batch = self._integrate_round() if lockstep and not self.pending_drops else []
+        while core.k < self.K:  # realtime; a drop to apply; a period the round left
             if not self.gate.open(core.t):
                 if not self._own_clock(core.t):
                     break
@@ -108,6 +108,28 @@ class PeriodLoop:
                 self.state_pub.put(self._sample(final=core.k == self.K).to_wire())
         if batch:
             self._put_states(batch)
+
+    def _integrate_round(self) -> list[dict[str, Any]]:
+        """Lockstep: the periods the grant opens in one compiled call
+        (:meth:`SampledAgent.step_round`: the same floats as period by period, without
+        ~40 us of Python per period); their samples. What it leaves (a period that is not
+        ok, none compiled) goes period by period."""
+        core = self.core
+        n = 0
+        while core.k + n < self.K and self.gate.open((core.k + n) * core.period):
+            n += 1
+        if n < 2:  # one period: as cheap on its own
+            return []
+        t0 = time.perf_counter()
+        periods = core.step_round(n)
+        self.compute_s += time.perf_counter() - t0
+        if not periods:
+            return []
+        self._saturated_last = False
+        if self.running and time.time() >= self.next_status:
+            self._status("running")
+        return [self._map_of(k, flat, stale, chart, False, k == self.K)
+                for k, flat, stale, chart in periods]
 
     def _put_states(self, batch: list[dict[str, Any]]) -> None:
         """Put one round's ``states`` (checkpointed first under "wait")."""

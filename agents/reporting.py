@@ -93,12 +93,20 @@ class Reporting:
         flat = core.sample_values()
         if flat is None or len(flat) != _SAMPLE_VALUES or not _all_finite(flat):
             return self._sample(final).fields_map()
+        return self._map_of(core.k, flat, core.stale, int(core.state.chart[0]),
+                            bool(self._saturated_last), final)
+
+    def _map_of(self, k: int, flat: list[float], stale: list[int], chart: int,
+                saturated: bool, final: bool) -> dict[str, Any]:
+        """Sample ``k`` as the map of its fields, from its floats in the wire's order
+        (every one finite): what :meth:`_sample_map` builds, for a period of a round
+        integrated in one call too (:meth:`SampledAgent.step_round`)."""
         z, q = self._last_finite = (tuple(flat[0:5]), tuple(flat[5:10]))
-        return {"robot": self.robot, "seq": core.k, "t": core.t, "z": z, "q": q,
+        return {"robot": self.robot, "seq": k, "t": k * self.core.period, "z": z, "q": q,
                 "zdot": tuple(flat[10:15]), "u": tuple(flat[15:18]), "nu": tuple(flat[18:21]),
                 "margins": tuple(flat[21:23]), "margins_min": tuple(flat[23:25]),
-                "saturated": bool(self._saturated_last), "stale": [int(j) for j in core.stale],
-                "chart": int(core.state.chart[0]), "last": final, "tw": time.time()}
+                "saturated": saturated, "stale": [int(j) for j in stale],
+                "chart": chart, "last": final, "tw": time.time()}
 
     def _sample(self, final: bool) -> State:
         """The current sample, every vector finite."""

@@ -451,6 +451,52 @@ class SampledAgent:
             return self._step_compiled(t0, t1, entries)
         return self._step_python(t0, t1, entries)
 
+    def step_round(self, n: int) -> list[tuple[int, list[float], list[int], int]]:
+        """Integrate up to ``n`` periods in one compiled call (a lockstep round), each with
+        what is usable at its start, as :meth:`advance_links` then :meth:`step` would.
+
+        Returns the periods integrated, each ``(k, flat, stale, chart)`` after it: the
+        sample's floats in the wire's order (:meth:`sample_values`), the stale
+        in-neighbours, the chart. It stops short of ``n`` before a period that is not ok
+        (a failure, a non-finite value) or that an in-neighbour has no sample for; that
+        period is left to :meth:`step` (the same inputs, so the same outcome), with its
+        samples made usable already. Without the compiled step: none (``[]``).
+        """
+        c = self._compiled
+        if c is None or n <= 0:
+            return []
+        links = list(self.links.values())
+        pend = [sorted(link.pending) for link in links]
+        spec = [(link.weight,
+                 None if (s := link.current) is None else (s.td, s.t, s.seq, s.z, s.zdot),
+                 [(e[0], e[1], e[3].seq, e[3].z, e[3].zdot) for e in ps])
+                for link, ps in zip(links, pend, strict=True)]
+        res = c.round(self.state, self.k, self.period, n, self.horizon, spec)
+        ok = res.done - (res.why == 1)  # a period not ok: left to step()
+        for link, ps, (cur, used) in zip(links, pend, res.links.tolist(), strict=True):
+            if cur >= 0:
+                link.current = ps[int(cur)][3]
+            link.pending = ps[int(used):]  # sorted: a heap as it is
+        if ok <= 0:
+            return []
+        rows, flags = res.rows[:ok], res.flags[:ok]
+        self.deferred_periods += int(np.count_nonzero(flags[:, 0]))
+        self.noncausal_periods += int(np.count_nonzero(flags[:, 1]))
+        self.nfev += int(rows[:, cstep.O_NFEV].sum())  # whole numbers: summed exactly
+        senders = list(self.links)
+        stale_of = {int(p): [j for j, s in zip(senders, flags[p, 3:].tolist(), strict=True) if s]
+                    for p in np.flatnonzero(flags[:, 2])}
+        self.stale_periods += len(stale_of)
+        flats = rows[:, cstep.O_WIRE].tolist()  # each sample's floats in the wire's order
+        charts = (rows[:, cstep.O_CHART] != 0).tolist()
+        periods = [(self.k + p + 1, flats[p], stale_of.get(p, []), int(charts[p]))
+                   for p in range(ok)]
+        self.stale = stale_of.get(ok - 1, [])
+        # the state after the last period, as _step_compiled leaves it
+        self._take(c.outcome(res.rows[ok - 1].copy(), (self.k + ok) * self.period),
+                   self.k + ok)
+        return periods
+
     def _step_compiled(self, t0: float, t1: float,
                        snapshot: list[tuple[float, Sample]]) -> bool:
         """The period in C (:mod:`nhfleet.agents.cstep`): the same rules as :meth:`_step_python`."""
@@ -472,17 +518,22 @@ class SampledAgent:
             ok = False
             self.nonfinite_periods += 1
             self.last_error = f"t = {t0:.4f} s: non-finite state after the period: state held"
-        else:
-            self.state = out.state
-        self.k += 1
-        self.margins_min = out.margins_min
         if out.nonfinite_input:
             ok = False
             self.nonfinite_periods += 1
             self.last_error = f"t = {t1:.4f} s: non-finite input: published as held (zero)"
+        self._take(out, self.k + 1)
+        return ok
+
+    def _take(self, out: cstep.StepOutcome, k: int) -> None:
+        """The compiled step's outcome at ``t_k`` as the current state (a non-finite one
+        not taken: the last finite state held), input and derivative."""
+        if not (out.nonfinite_state or out.state is None):
+            self.state = out.state
+        self.k = k
+        self.margins_min = out.margins_min
         self.u, self.zdot = out.u, out.zdot
         self._cached = (self.state, self.k, self.u, out)
-        return ok
 
     def _step_python(self, t0: float, t1: float,
                      snapshot: list[tuple[float, Sample]]) -> bool:

@@ -59,6 +59,7 @@ from nhfleet.net.emulator_stats import LinkStatistics, LinkStats
 from nhfleet.net.estop import EstopHolder, EstopLatch
 from nhfleet.net.lifecycle import StopFlag, process_main, wait_until
 from nhfleet.net.lockstep import TIME_EPS, GrantLedger, LinkModel, links_of
+from nhfleet.net.router_link import RouterLink
 from nhfleet.net.scheduling import claim_cpu, settle_gc
 from nhfleet.net.session import Mail, Mailbox, open_session, state_publisher_options
 from nhfleet.net.wire import (
@@ -104,6 +105,10 @@ _STATE_SUFFIX = "/state"
 #: A pending delivery: (td, tie, sender, configured-delay error, the packed delivery).
 _Pending = tuple[float, int, int, float, bytes]
 
+
+
+#: Batches of the emulator's transmit queue at the states' priority (Zenoh's largest).
+EMULATOR_DATA_QUEUE = 16
 
 
 class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
@@ -170,6 +175,10 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         self.gone: dict[int, float] = {}
         #: robots whose token went while this session had no router (not a restart)
         self.unlinked_gone: set[int] = set()
+        #: this session's router, and how many it had lost when each robot's token went:
+        #: one lost since then means the router took the token, not the robot's death
+        self.link = RouterLink(session)
+        self.losses_when_gone: dict[int, int] = {}
         #: each robot's last state payloads with the time of their last sample (realtime:
         #: about RECENT_S of wall time; lockstep: its last rounds): what a restarted
         #: recorder missed while it was down, or a recorder whose ``record`` messages a
@@ -251,14 +260,7 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
                 self.alive.add(key)
                 parsed = parse_robot_key(self.rc.prefix, key)
                 if parsed is not None and parsed[0] not in self.lost:
-                    if self.gone.pop(parsed[0], None) is not None \
-                            and parsed[0] not in self.unlinked_gone:
-                        self._rejoin(parsed[0])  # back before the timeout: a restart
-                    elif parsed[0] in self.unlinked_gone and self.rc.clock == "lockstep" \
-                            and self._again is None:
-                        # back with the router: what it carried when it died is lost
-                        self._again = (self.ledger.t, time.time() + AGAIN_FIRST_S)
-                    self.unlinked_gone.discard(parsed[0])  # back with the router
+                    self._returned(parsed[0])
             else:
                 self._vanished(key)
             return
@@ -294,14 +296,35 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
             self.gone.setdefault(parsed[0], time.time())
             if not self._linked():  # the router went, not the robot: it comes back with it
                 self.unlinked_gone.add(parsed[0])
+            self.losses_when_gone.setdefault(parsed[0], self.link.losses)
             self.status_note = f"robot {parsed[0]} vanished before its last sample"
 
     def _linked(self) -> bool:
         """This session has a router now (every token vanishes when the router does)."""
-        try:
-            return any(True for _ in self.session.info.routers_zid())
-        except Exception:  # a closing session: as good as unlinked
-            return False
+        return self.link.look()
+
+    def _with_router(self, j: int) -> bool:
+        """Robot ``j``'s token went with this session's router, not with the robot, as of
+        the last :meth:`_linked`: it went while the session had none, or the session has
+        lost one since (a router started again can be back before this loop looks: its
+        new id tells)."""
+        return j in self.unlinked_gone or not self.link.zids \
+            or self.link.losses > self.losses_when_gone.get(j, self.link.losses)
+
+    def _returned(self, j: int) -> None:
+        """Robot ``j``'s liveliness token is back: a restart, or the router's return."""
+        if self.gone.pop(j, None) is None:
+            return  # its first token
+        self._linked()  # the router's id now: one started again has a new one
+        router = self._with_router(j)
+        self.unlinked_gone.discard(j)
+        self.losses_when_gone.pop(j, None)
+        if not router:
+            self._rejoin(j)  # back before the timeout: a restart
+        if self.rc.clock == "lockstep" and self._again is None:
+            # what the router carried when it died (or the robot had in flight) is lost:
+            # the last grants again, until the clock moves (LockstepRounds._ask_again)
+            self._again = (self.ledger.t, time.time() + AGAIN_FIRST_S)
 
     def _rejoin(self, j: int) -> None:
         """A restarted robot is back: its clock, its last state, its neighbours' samples."""
@@ -340,10 +363,14 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         "wait" (lockstep): no loss is declared; a robot gone that long stops the run in
         order (going on without it could not be the undisturbed run)."""
         now = time.time()
-        if self.gone and not self._linked():
-            # no router (it died, --restart brings it back): the robots' tokens vanished with
-            # it; the clock of their loss starts once the link is back and they are not
-            self.unlinked_gone.update(self.gone)
+        self._linked()
+        went = [j for j in self.gone if j not in self.unlinked_gone and self._with_router(j)]
+        if went:
+            # the router took their tokens (it died, --restart brings it back): the clock of
+            # their loss starts once the link is back and they are not
+            self.unlinked_gone.update(went)
+            self.gone.update(dict.fromkeys(went, now))
+        if not self.link.zids:
             self.gone = dict.fromkeys(self.gone, now)
             return
         for j in [j for j, since in self.gone.items()
@@ -633,7 +660,10 @@ def run(args: argparse.Namespace) -> int:
     """Run the emulator until the fleet's last sample or a stop."""
     stop = StopFlag()
     scenario, rc = resolve_run(args)
-    with open_session(rc.connect, rc.zenoh_config) as session:
+    # a lockstep grant puts every robot's bundle at once (N = 100, rounds of 25 periods:
+    # ~20 KB each): with Zenoh's 2 batches the puts waited for this process's one Zenoh
+    # thread to be given a core; 16 ran 4-5 % faster (3 runs each, side by side)
+    with open_session(rc.connect, rc.zenoh_config, data_queue=EMULATOR_DATA_QUEUE) as session:
         return Emulator(scenario, rc, session, stop,
                         resume=bool(getattr(args, "resume", False))).run()
 

@@ -15,9 +15,10 @@ from nhfleet.net.lockstep import TIME_EPS
 
 __all__ = ["LockstepRounds", "AGAIN_FIRST_S", "AGAIN_EVERY_S"]
 
-#: Lockstep, after the router came back: the first put-again of the last grant, then every
-#: :data:`AGAIN_EVERY_S` while the clock has not moved, wall s (a robot's subscriptions
-#: are declared again a moment after its liveliness token, which is what the emulator sees).
+#: Lockstep, after a robot's token came back (the router's return, or a restart): the first
+#: put-again of the last grant, then every :data:`AGAIN_EVERY_S` while the clock has not
+#: moved, wall s (a robot's subscriptions are declared again a moment after its liveliness
+#: token, which is what the emulator sees).
 AGAIN_FIRST_S = 0.1
 AGAIN_EVERY_S = 0.5
 
@@ -43,18 +44,28 @@ class LockstepRounds:
         for i in range(1, self.n + 1):
             if i in self.lost:
                 continue
-            items = []
-            for _td, _tie, j, err, item in self._due(i, grant):
-                st = self.link_stats[(i, j)]
-                st.delivered += 1
-                st.delay_minus_configured.append(err)
-                st.lateness.append(0.0)
-                items.append(item)
-            self._bundle(i, grant, True, items)
+            due = self._due(i, grant)
+            self._count_delivered(i, due)
+            self._bundle(i, grant, True, [p[4] for p in due])
+
+    def _count_delivered(self, i: int, due: list) -> None:
+        """Receiver ``i``'s deliveries ``due`` into each link's statistics: per link at
+        once, in their order (on time: lockstep has no lateness)."""
+        errs: dict[int, list[float]] = {}
+        for _td, _tie, j, err, _item in due:
+            errs.setdefault(j, []).append(err)
+        for j, e in errs.items():
+            st = self.link_stats[(i, j)]
+            st.delivered += len(e)
+            st.delay_minus_configured.extend(e)
+            st.lateness.extend([0.0] * len(e))
 
     def _ask_again(self) -> None:
-        """After the router's return: put each running robot's last grant again, until the
-        clock moves.
+        """After a robot's token came back: put each running robot's last grant again,
+        until the clock moves.
+
+        Whether the router or the robot went, the same: a router's return can be seen as
+        restarts (its outage shorter than a look), a restart can follow a router's death.
 
         What the router carried when it died is lost: a robot's bundle (it waits for it
         for good) or its round (the clock waits for it for good). Lockstep has at most one
@@ -98,10 +109,6 @@ class LockstepRounds:
         # put every delivery the network did not drop (the agents are done with them)
         for i in range(1, self.n + 1):
             rest = self._due(i, math.inf)
-            for _td, _tie, j, err, _item in rest:
-                st = self.link_stats[(i, j)]
-                st.delivered += 1
-                st.delay_minus_configured.append(err)
-                st.lateness.append(0.0)
+            self._count_delivered(i, rest)
             if rest and i not in self.lost:
                 self._bundle(i, self.sc.duration, False, [p[4] for p in rest])

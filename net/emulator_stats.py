@@ -69,6 +69,39 @@ class Reservoir:
             self.values[self._rng.randrange(self.CAP)] = x
             self._skip()
 
+    def extend(self, xs: list[float]) -> None:
+        """:meth:`append` each of ``xs`` in order, the same state after (the same kept
+        values, moments and random draws), in a loop over the replacements only: a lockstep
+        grant adds each link's deliveries at once."""
+        n = len(xs)
+        if n == 0:
+            return
+        total = self.total
+        for x in xs:  # in order, as append adds them (a sum could round otherwise)
+            total += x
+        self.total = total
+        low, high = min(xs), max(xs)
+        if low < self.low:
+            self.low = low
+        if high > self.high:
+            self.high = high
+        i = 0
+        room = self.CAP - len(self.values)
+        if room > 0:
+            i = min(room, n)
+            self.values.extend(xs[:i])
+            self.count += i
+            if len(self.values) < self.CAP:
+                return
+            if i == room:
+                self._skip()
+        base = self.count  # the count before xs[i]: xs[j] comes as count base + j - i + 1
+        while (j := self._replace_at - base - 1 + i) < n:
+            self.count = self._replace_at
+            self.values[self._rng.randrange(self.CAP)] = xs[j]
+            self._skip()
+        self.count = base + n - i
+
     def __len__(self) -> int:
         return self.count
 

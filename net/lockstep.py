@@ -32,7 +32,7 @@ from nhfleet.net.config.scenario import Scenario
 from numpy.typing import NDArray
 
 __all__ = ["TIME_EPS", "LinkModel", "GrantLedger", "Gate", "Fate", "LockstepRun",
-           "links_of", "simulate_lockstep"]
+           "links_of", "lockstep_start", "simulate_lockstep"]
 
 #: Tolerance of simulated-time comparisons (a delivery time <= a grant), s.
 TIME_EPS = 1e-9
@@ -197,6 +197,41 @@ class LockstepRun:
     nfev: int = 0
 
 
+def lockstep_start(scenario: Scenario, rc: RuntimeConfig, *, step: str | None = None
+                   ) -> tuple[list[Any], dict[tuple[int, int], LinkModel],
+                              dict[int, list[LinkModel]]]:
+    """A fleet of :class:`~nhfleet.agents.sampled.SampledAgent` at ``t = 0`` under the
+    lockstep rules: the constant history delivered on every link (at once, never
+    dropped), each agent started. Returns the agents, every link's model (as
+    :func:`links_of`) and each sender's out-links, in that order.
+
+    ``step`` as :func:`simulate_lockstep`'s.
+    """
+    from nhfleet.agents.sampled import Sample, SampledAgent
+
+    law, n, h = scenario.law, scenario.n, rc.period_s
+    horizon = 2.0 * h + 2.0 * rc.network.jitter_s
+    kw = {} if step is None else {"step": step}
+    agents = [SampledAgent(i + 1, law.adjacency[i], law.p[i], law.q[i], law.k[i],
+                           scenario.transform, scenario.q0[i],
+                           None if scenario.offsets is None else scenario.offsets[i],
+                           hold=rc.hold, period=h, nu_limit=scenario.nu_limit, rtol=rc.rtol,
+                           atol=rc.atol, foh_horizon=horizon, **kw) for i in range(n)]
+    links = links_of(scenario, rc.network)
+    out: dict[int, list[LinkModel]] = {j: [] for j in range(1, n + 1)}
+    for link in links.values():
+        out[link.j].append(link)
+    zeros = (0.0,) * 5
+    for a in agents:  # the constant history, delivered at once and never dropped
+        z0 = tuple(float(x) for x in a.z())
+        for link in out[a.robot]:
+            agents[link.i - 1].deliver(a.robot, Sample(0.0, 0.0, z0, zeros, -1))
+    for a in agents:
+        a.advance_links(0.0)
+        a.start()
+    return agents, links, out
+
+
 def simulate_lockstep(scenario: Scenario, rc: RuntimeConfig, *, step: str | None = None,
                       on_period: Callable[[int, list[Any]], None] | None = None
                       ) -> LockstepRun:
@@ -218,31 +253,13 @@ def simulate_lockstep(scenario: Scenario, rc: RuntimeConfig, *, step: str | None
         ``on_period(k, agents)`` after every period ``k`` (the agents are
         :class:`~nhfleet.agents.sampled.SampledAgent`), e.g. to record their counters.
     """
-    from nhfleet.agents.sampled import Sample, SampledAgent
+    from nhfleet.agents.sampled import Sample
 
-    law, n, h = scenario.law, scenario.n, rc.period_s
+    n, h = scenario.n, rc.period_s
     K = rc.steps(scenario.duration)
-    horizon = 2.0 * h + 2.0 * rc.network.jitter_s
-    kw = {} if step is None else {"step": step}
-    agents = [SampledAgent(i + 1, law.adjacency[i], law.p[i], law.q[i], law.k[i],
-                           scenario.transform, scenario.q0[i],
-                           None if scenario.offsets is None else scenario.offsets[i],
-                           hold=rc.hold, period=h, nu_limit=scenario.nu_limit, rtol=rc.rtol,
-                           atol=rc.atol, foh_horizon=horizon, **kw) for i in range(n)]
-    links = links_of(scenario, rc.network)
-    out: dict[int, list[LinkModel]] = {j: [] for j in range(1, n + 1)}
-    for link in links.values():
-        out[link.j].append(link)
+    agents, links, out = lockstep_start(scenario, rc, step=step)
     run = LockstepRun(np.arange(K + 1) * h, np.empty((K + 1, n, 5)), np.empty((K + 1, n, 5)),
                       dict.fromkeys(links, 0), dict.fromkeys(links, 0))
-    zeros = (0.0,) * 5
-    for a in agents:  # the constant history, delivered at once and never dropped
-        z0 = tuple(float(x) for x in a.z())
-        for link in out[a.robot]:
-            agents[link.i - 1].deliver(a.robot, Sample(0.0, 0.0, z0, zeros, -1))
-    for a in agents:
-        a.advance_links(0.0)
-        a.start()
     for k in range(K + 1):
         for a in agents:
             z = tuple(float(x) for x in a.z())

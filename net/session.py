@@ -158,6 +158,7 @@ def zenoh_config(
     multicast: bool = False,
     lease_ms: int | None = -1,
     timestamping: bool = False,
+    data_queue: int | None = None,
 ) -> zenoh.Config:
     """A Zenoh configuration.
 
@@ -184,6 +185,9 @@ def zenoh_config(
     timestamping : bool
         Stamp every put with the session's hybrid logical clock: what a publisher that
         keeps a cache of its samples needs (:func:`declare_state_publisher`).
+    data_queue : int, optional
+        Batches (64 KB each) of the transmit queue at the states' priority, unless the
+        configuration file sets it (Zenoh's default: 2; at most 16).
     """
     if mode not in ("client", "peer", "router"):
         raise ValueError(f"zenoh mode must be client, peer or router, got {mode!r}")
@@ -206,6 +210,9 @@ def zenoh_config(
         conf.insert_json5("connect/retry", json.dumps(RECONNECT_RETRY))
     if timestamping:
         conf.insert_json5("timestamping/enabled", "true")
+    queue_key = "transport/link/tx/queue/size/data"
+    if data_queue is not None and conf.get_json(queue_key) == zenoh.Config().get_json(queue_key):
+        conf.insert_json5(queue_key, json.dumps(int(data_queue)))
     if lease_ms is not None and lease_ms < 0:
         lease_ms = _env_lease()
     if lease_ms is not None:
@@ -345,7 +352,8 @@ def put_options() -> dict[str, Any]:
 
 def open_session(connect: Sequence[str], config_file: str | None = None, *,
                  retry_s: float = CONNECT_RETRY_S, one_thread: bool = True,
-                 who: str | None = None, timestamping: bool = False) -> zenoh.Session:
+                 who: str | None = None, timestamping: bool = False,
+                 data_queue: int | None = None) -> zenoh.Session:
     """A client session of the fleet's router (use it in a ``with`` block), retried.
 
     A router busy accepting the other processes of a large fleet (it closes a link at once
@@ -376,6 +384,8 @@ def open_session(connect: Sequence[str], config_file: str | None = None, *,
         error handling names it, as :func:`nhfleet.net.lifecycle.process_main` does).
     timestamping : bool
         As :func:`zenoh_config`'s (a realtime agent's state cache needs it).
+    data_queue : int, optional
+        As :func:`zenoh_config`'s (the emulator's bursts of bundles).
 
     Raises
     ------
@@ -388,7 +398,7 @@ def open_session(connect: Sequence[str], config_file: str | None = None, *,
     name = f"{who}: " if who else ""
     where = ", ".join(connect) or "the configured endpoints"
     conf_of = functools.partial(zenoh_config, "client", connect, config_file=config_file,
-                                timestamping=timestamping)
+                                timestamping=timestamping, data_queue=data_queue)
     t0 = time.monotonic()
     pause = RETRY_FIRST_S
     attempts = 0

@@ -258,3 +258,14 @@ def test_a_large_fleet_gets_a_lease_its_processes_keep_on_two_cores(monkeypatch)
     monkeypatch.setenv(LEASE_ENV, str(LEASE_MS))
     conf = zenoh_config("client", ["tcp/127.0.0.1:7447"])
     assert json.loads(conf.get_json(key)) == 5_000_000
+
+
+def test_the_emulators_transmit_queue_unless_its_configuration_file_sets_one(tmp_path) -> None:
+    """The emulator's bursts of bundles get Zenoh's largest queue at the states' priority;
+    a user's configuration file that sets the queue keeps its own."""
+    key = "transport/link/tx/queue/size/data"
+    assert zenoh_config("client").get_json(key) == "2"  # Zenoh's default, everyone else
+    assert zenoh_config("client", data_queue=16).get_json(key) == "16"
+    own = tmp_path / "zenoh.json5"
+    own.write_text('{ transport: { link: { tx: { queue: { size: { data: 4 } } } } } }')
+    assert zenoh_config("client", config_file=str(own), data_queue=16).get_json(key) == "4"

@@ -27,7 +27,7 @@ LAYERS: dict[str, int] = {
     "net.config": 1,
     # 2: the wire contract, Zenoh session helpers, the pure lockstep core
     "net.wire": 2, "net.keys": 2, "net.messages": 2, "net.session": 2, "net.lifecycle": 2,
-    "net.scheduling": 2, "net.lockstep": 2, "net.estop": 2,
+    "net.scheduling": 2, "net.lockstep": 2, "net.estop": 2, "net.router_link": 2,
     # 3: the processes
     "agents.process": 3, "agents.forkserver": 3, "agents.checkpoint": 3, "net.emulator": 3,
     "agents.periods": 3, "agents.reporting": 3, "agents.rejoin": 3, "agents.feedback": 3,

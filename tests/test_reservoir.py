@@ -42,3 +42,23 @@ def test_the_same_seed_keeps_the_same_values() -> None:
         a.append(x * 0.5)
         b.append(x * 0.5)
     assert list(a.values) == list(b.values)
+
+
+def test_extend_is_append_one_by_one() -> None:
+    """Chunks of any size, across the cap: the same kept values, moments and draws (the
+    next replacement included) as appending each value."""
+    rng = np.random.default_rng(5)
+    for seed in range(30):
+        a, b = Small(seed), Small(seed)
+        values = rng.normal(size=3000).tolist()
+        at = 0
+        while at < len(values):
+            m = int(rng.integers(0, 120))
+            chunk = values[at:at + m]
+            a.extend(chunk)
+            for x in chunk:
+                b.append(x)
+            at += m
+            assert (a.count, a.total, a.low, a.high, a._replace_at) == \
+                (b.count, b.total, b.low, b.high, b._replace_at)
+            assert list(a.values) == list(b.values)

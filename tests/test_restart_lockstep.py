@@ -119,10 +119,9 @@ def test_kill_9_with_wait_equals_the_undisturbed_run(tmp_path, undisturbed, name
     _assert_equal_runs(undisturbed(name, duration), tmp_path / "killed" / "trajectory.npz")
 
 
-# Case 2 (rounds of 0.5 s, killed after 4 rounds) passed 11 runs of 12: in one (a CI) the
-# recorder's asks for the records the router lost got no reply (issue 18, open)
 @pytest.mark.parametrize("name,duration,after", [
     ("paper-case1-eq22", 3.0, (60,)),  # a bundle or a state in flight at every instant
+    ("paper-case2-eq31-tau0.5", 8.0, (5,)),  # rounds of 0.5 s
 ])
 def test_a_killed_router_is_restarted_and_the_lockstep_run_is_the_undisturbed_one(
         tmp_path, undisturbed, name: str, duration: float, after: tuple[int, ...]) -> None:

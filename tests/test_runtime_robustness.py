@@ -400,3 +400,18 @@ def test_an_emulator_restart_keeps_the_earlier_processs_counts_in_the_summary():
     plain, _ = _recording()
     plain.handle(keys, keys.emulator_stats, stats(5.0, False, 100, first, []))
     assert plain.all_netstats() == plain.netstats
+
+
+def test_note_link_states_an_outage_seen_and_one_between_two_looks() -> None:
+    """An outage looked at (no router, then one) and one no look saw (the router lost
+    between two looks, another there at the next): each is stated, from the last look
+    before it to the look that found the link back."""
+    rec, _ = _recording()
+    assert not rec.note_link(True, 10.0)
+    assert not rec.note_link(False, 10.1)
+    assert rec.note_link(True, 10.5)
+    assert rec.outages == [{"from_wall": 10.1, "to_wall": 10.5}]
+    assert not rec.note_link(True, 11.0)
+    assert rec.note_link(True, 11.2, lost=True)
+    assert rec.outages[-1] == {"from_wall": 11.0, "to_wall": 11.2}
+    assert not rec.note_link(True, 11.3) and len(rec.outages) == 2

@@ -163,16 +163,25 @@ class Recording(Journaled):
         self.restarts: list[dict[str, Any]] = []
         #: wall times the recorder had no router (it died; --restart brought it back)
         self.outages: list[dict[str, float | None]] = []
+        #: the wall time of the last look at the link (:meth:`note_link`)
+        self.looked_wall: float | None = None
 
-    def note_link(self, linked: bool, now: float) -> bool:
+    def note_link(self, linked: bool, now: float, lost: bool = False) -> bool:
         """Whether the recorder's session has a router at wall time ``now``: an outage
         starts when it has none, and ends when it has one again (:attr:`outages`).
+        ``lost``: the router of the last look is gone though the session has one (another,
+        started again between two looks): an outage since that look, over now.
         Returns True when this call ended one."""
         open_ = bool(self.outages) and self.outages[-1]["to_wall"] is None
+        looked, self.looked_wall = self.looked_wall, now
         if not linked and not open_:
             self.outages.append({"from_wall": now, "to_wall": None})
         elif linked and open_:
             self.outages[-1]["to_wall"] = now
+            return True
+        elif linked and lost:
+            self.outages.append({"from_wall": now if looked is None else looked,
+                                 "to_wall": now})
             return True
         return False
 

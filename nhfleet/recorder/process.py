@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import itertools
+import math
 import sqlite3
 import sys
 import time
@@ -26,6 +27,7 @@ from nhfleet.net.config.runtime import RuntimeConfig, add_run_arguments, resolve
 from nhfleet.net.config.scenario import Scenario
 from nhfleet.net.estop import EstopHolder
 from nhfleet.net.lifecycle import StopFlag, process_main
+from nhfleet.net.router_link import RouterLink
 from nhfleet.net.scheduling import catch_up_cpu, yield_cpu_recoverably
 from nhfleet.net.session import Mailbox, open_session, put_options, state_cache
 from nhfleet.net.wire import Keys, Status
@@ -156,12 +158,13 @@ def _recover_missed(rec: Recording, keys: Keys, session: zenoh.Session,
     return got
 
 
-def _linked(session: zenoh.Session) -> bool:
-    """The session has a router now (a client's link goes with its router)."""
-    try:
-        return any(True for _ in session.info.routers_zid())
-    except Exception:  # a closing session: as good as unlinked
-        return False
+def _ask_for_lost_records(rec: Recording, keys: Keys, session: zenoh.Session) -> None:
+    """Lockstep: ask the emulator for the samples from the first missing one on (the
+    ``record`` messages a router's death lost); those it brings count to the last outage."""
+    got = _recover_missed(rec, keys, session, since=rec.first_missing_t())
+    if rec.outages:
+        outage = rec.outages[-1]
+        outage["samples_from_emulator"] = int(outage.get("samples_from_emulator") or 0) + got
 
 
 def _record_until_done(rec: Recording, keys: Keys, mail: Mailbox, session: zenoh.Session,
@@ -184,6 +187,8 @@ def _record_until_done(rec: Recording, keys: Keys, mail: Mailbox, session: zenoh
     high = max(200, int(rec.n * rc.time_scale / rc.period_s))
     behind = False
     asks: list[float] = []  # lockstep: when to ask the emulator for what an outage lost
+    asked_at_end = False
+    link = RouterLink(session)
     while True:
         item = mail.get(timeout=0.1)
         now = time.time()
@@ -200,7 +205,9 @@ def _record_until_done(rec: Recording, keys: Keys, mail: Mailbox, session: zenoh
                 file(more.key, more.payload)
         if rec.journal is not None:
             rec.journal.tick()
-        if rec.note_link(_linked(session), now) and rc.clock == "lockstep":
+        losses = link.losses
+        if rec.note_link(link.look(), now, lost=link.losses > losses) \
+                and rc.clock == "lockstep":
             # back from a router outage: the emulator's records it carried are lost
             asks = [now + dt for dt in LOCKSTEP_ASK_AFTER_S]
         final_stats = rec.netstats is not None and rec.netstats.get("final")
@@ -208,9 +215,13 @@ def _record_until_done(rec: Recording, keys: Keys, mail: Mailbox, session: zenoh
         # end (the emulator waits a moment before it exits)
         if asks and (now >= asks[0] or (final_stats and rec.last_in)):
             asks = [] if final_stats else asks[1:]
-            got = _recover_missed(rec, keys, session, since=rec.first_missing_t())
-            outage = rec.outages[-1]
-            outage["samples_from_emulator"] = int(outage.get("samples_from_emulator") or 0) + got
+            _ask_for_lost_records(rec, keys, session)
+        elif final_stats and rec.last_in and rc.clock == "lockstep" and not asked_at_end:
+            # once more at the end, whatever is missing: a loss no look saw (a router back
+            # between two looks), records an ask came too early for
+            asked_at_end = True
+            if math.isfinite(rec.first_missing_t()):
+                _ask_for_lost_records(rec, keys, session)
         if now >= next_progress:
             report = rec.progress_report()
             status = Status(state=report.pop("state"), t=report.pop("t"), extra=report)
