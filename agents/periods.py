@@ -12,7 +12,7 @@ import time
 from typing import Any
 
 from nhfleet.agents.errors import StopRequested
-from nhfleet.net.lifecycle import POLL_FIRST_S
+from nhfleet.net.lifecycle import POLL_FIRST_S, POLL_MAX_S
 from nhfleet.net.lockstep import TIME_EPS
 from nhfleet.net.wire import BUNDLE_WAIT_PERIODS, States
 
@@ -67,8 +67,12 @@ class PeriodLoop:
             t0 = time.perf_counter()
             if not self.gate.open(t_k) and not self._own_clock(t_k):
                 # the first pump of the wait below, without its set-up (a bundle comes
-                # every period, and the loop's top has just looked at the stop)
-                self._pump(POLL_FIRST_S)
+                # every period, and the loop's top has just looked at the stop). Lockstep:
+                # as long as the slowest pump of that wait, since a stop wakes it (the
+                # mailbox's wake): a round of 100 robots takes ~50-70 ms, and a shorter
+                # first wait woke every robot once more a round for nothing (N = 100,
+                # tau = 0.5 s: 7.8x -> 8.0-8.6x real time)
+                self._pump(POLL_MAX_S if lockstep else POLL_FIRST_S)
             if not self.gate.open(t_k):
                 # lockstep: however slow the fleet's slowest robot makes a round, the
                 # bundle comes while the emulator is there (1,000 robots on two cores: a

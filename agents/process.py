@@ -116,6 +116,9 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
         )
         self.K = rc.steps(scenario.duration)
         self.mail = Mailbox()
+        # a stop (SIGTERM, SIGINT) ends a wait for mail at once: the waits need no short
+        # timeout to see it (PeriodLoop: a lockstep agent wakes only for its grant)
+        stop.on_set(self.mail.wake)
         #: the newest period start a bundle clocked (realtime) or granted (lockstep)
         self.gate = Gate()
         #: lockstep: the last ``states`` put (the last round), put again on a grant again
@@ -318,6 +321,21 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
         core.advance_links(0.0)
         core.start()
 
+    def _quiet_until_the_end(self) -> None:
+        """Realtime: hold this robot's closing work (its "done" status, with a walk of its
+        memory map) until the wall time of the run's end, its messages handled meanwhile.
+
+        The robots that get the last bundle first finish first: their closing work (and
+        the recorder's and launcher's for each status) delayed the last ones' final
+        samples, one after the other (48 robots at 50 Hz: the final sample's publish lag
+        grew from ~0 to 31 ms in the emulator's bundle order; 17 late, none before)."""
+        if self.rc.clock != "realtime" or self.go is None:
+            return
+        end = float(self.go.t0_wall) + self.K * self.rc.period_s / self.rc.time_scale
+        while (left := end - time.time()) > 0 and not self.stop.is_set() \
+                and self.stopped_by is None:
+            self._pump(left)
+
     def _run(self) -> int:
         code = 0
         core = self.core
@@ -335,6 +353,7 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
             self.running = True
             self._run_periods(again)
             self.running = False
+            self._quiet_until_the_end()
             self._status("done", detail=f"{self.K} periods{resumed}")
             try:  # hold the session (and the last puts) until the emulator ends the run
                 self._wait(lambda: False, 30.0, "stop")

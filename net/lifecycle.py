@@ -83,6 +83,8 @@ class StopFlag:
                  exit_grace_s: float | None = DEFAULT_EXIT_GRACE_S) -> None:
         self.event = threading.Event()
         self.reason = ""
+        #: called at the first :meth:`set` (from a signal handler, too): what wakes a wait
+        self._on_set: list[Callable[[], None]] = []
         self.exit_grace_s = exit_grace_s
         self._forcing = False
         if install_signals and threading.current_thread() is threading.main_thread():
@@ -130,9 +132,21 @@ class StopFlag:
 
     def set(self, reason: str = "stop requested") -> None:
         """Request a stop (first reason wins)."""
-        if not self.event.is_set():
+        first = not self.event.is_set()
+        if first:
             self.reason = reason
         self.event.set()
+        for wake in self._on_set if first else ():
+            wake()
+
+    def on_set(self, wake: Callable[[], None]) -> None:
+        """Call ``wake`` when a stop is requested (at once if it was): for instance
+        :meth:`nhfleet.net.session.Mailbox.wake`, so that a wait for mail sees the stop
+        at once, not when its timeout runs out. ``wake`` must be safe in a signal
+        handler."""
+        self._on_set.append(wake)
+        if self.event.is_set():
+            wake()
 
     def is_set(self) -> bool:
         return self.event.is_set()

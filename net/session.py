@@ -551,6 +551,9 @@ class Mail(NamedTuple):
     alive: int = 0
 
 
+#: What :meth:`Mailbox.wake` queues: a waiting :meth:`Mailbox.get` returns None for it.
+_WAKE = Mail("", b"", 0.0)
+
 #: Samples a pulled subscription (:meth:`Mailbox.subscribe`) holds before Zenoh's receive
 #: thread waits for its owner: far more than a second of any fleet's samples.
 PULL_CAPACITY = 1 << 20
@@ -635,6 +638,15 @@ class Mailbox:
         """Queue an item by hand (a test, or a process feeding itself)."""
         self._put(mail)
 
+    def wake(self) -> None:
+        """End a waiting :meth:`get` now: it returns None, as when its timeout runs out.
+
+        Safe from a signal handler (:meth:`queue.SimpleQueue.put` is reentrant): a stop
+        (:meth:`nhfleet.net.lifecycle.StopFlag.on_set`) is then seen at once, so a wait
+        need not wake on a short timeout only to look at the stop flag."""
+        self._items.put(_WAKE)
+        self._bell.set()
+
     def _put(self, mail: Mail) -> None:
         self._items.put(mail)
         if self._wakes is not None and (mail.alive or self._wakes(mail.key)):
@@ -657,6 +669,8 @@ class Mailbox:
         except queue.Empty:
             self._collect()  # what the pulled subscriptions took in meanwhile
             return self._ready.popleft() if self._ready else None
+        if item is _WAKE:
+            return None
         if not self._pulls:
             return item
         # samples pulled in while it waited may be older than the item that woke it: they
@@ -696,9 +710,11 @@ class Mailbox:
             called = []
             while True:
                 try:
-                    called.append(self._items.get_nowait())
+                    item = self._items.get_nowait()
                 except queue.Empty:
                     break
+                if item is not _WAKE:  # never in _ready: get returns what it holds
+                    called.append(item)
             self._collect()
             self._ready.extend(called)
         ready = self._ready
@@ -706,7 +722,9 @@ class Mailbox:
             yield ready.popleft()
         while True:
             try:
-                yield self._items.get_nowait()
+                item = self._items.get_nowait()
             except queue.Empty:
                 return
+            if item is not _WAKE:
+                yield item
 

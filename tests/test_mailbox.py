@@ -101,3 +101,27 @@ def test_pulled_samples_wait_for_the_owner_and_none_is_lost() -> None:
         router.put("t/pulled/1", b"after")  # undeclared: nothing, and no error
         time.sleep(0.1)
         assert list(box.drain()) == []
+
+
+def test_a_stop_wakes_a_waiting_get_and_leaves_no_trace() -> None:
+    """``StopFlag.on_set(box.wake)``: a stop ends a long wait for mail at once (the
+    lockstep agent's wait for its grant is long because of it); the wake is never an
+    item: not returned by get or drain, whatever else is queued, waking or not."""
+    from nhfleet.net.lifecycle import StopFlag
+
+    for box in (Mailbox(), Mailbox(wakes=lambda key: False)):
+        stop = StopFlag(install_signals=False, watch_parent=False)
+        stop.on_set(box.wake)
+        threading.Timer(0.05, stop.set, args=("test",)).start()
+        t0 = time.perf_counter()
+        assert box.get(timeout=5.0) is None
+        assert time.perf_counter() - t0 < 2.0 and stop.reason == "test"
+        box.put(_mail("a/inbox/1"))
+        box.wake()
+        box.put(_mail("a/inbox/2"))
+        assert [m.key for m in box.drain()] == ["a/inbox/1", "a/inbox/2"]
+        assert box.get(timeout=0) is None and box.backlog() == 0
+    # registered after the stop: called at once
+    woken = []
+    stop.on_set(lambda: woken.append(1))
+    assert woken == [1]
