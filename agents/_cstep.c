@@ -1143,18 +1143,28 @@ typedef struct {
 } RLink;
 
 /* (td, t, seq, z (5), zdot (5)) */
+/* A sample: (td, t, seq, z, zdot), or a pending row (td, t, n, seq, z, zdot) of
+   nhfleet.agents.held.NeighbourLink.pending as it is (n, its arrival count, unused). */
 static int read_smp(PyObject *obj, Smp *s)
 {
-    PyObject *f = fixed_items(obj, 5, "a sample must be (td, t, seq, z, zdot)");
+    PyObject *f = PySequence_Fast(obj, "a sample must be a sequence");
     if (!f)
         return -1;
+    Py_ssize_t size = PySequence_Fast_GET_SIZE(f);
+    if (size != 5 && size != 6) {
+        PyErr_SetString(PyExc_ValueError,
+                        "a sample must be (td, t, seq, z, zdot) or (td, t, n, seq, z, zdot)");
+        Py_DECREF(f);
+        return -1;
+    }
     PyObject **it = PySequence_Fast_ITEMS(f);
+    Py_ssize_t o = size - 5; /* a row's n skipped */
     s->td = PyFloat_AsDouble(it[0]);
     s->t = PyFloat_AsDouble(it[1]);
-    s->seq = PyFloat_AsDouble(it[2]);
+    s->seq = PyFloat_AsDouble(it[2 + o]);
     int bad = PyErr_Occurred() != NULL
-              || read_floats(it[3], s->z, NX, "a sample's z must have 5 entries")
-              || read_floats(it[4], s->zd, NX, "a sample's zdot must have 5 entries");
+              || read_floats(it[3 + o], s->z, NX, "a sample's z must have 5 entries")
+              || read_floats(it[4 + o], s->zd, NX, "a sample's zdot must have 5 entries");
     Py_DECREF(f);
     return bad ? -1 : 0;
 }
@@ -1450,7 +1460,7 @@ PyMODINIT_FUNC PyInit__cstep(void)
         return NULL;
     if (PyModule_AddIntConstant(m, "P_COUNT", P_COUNT) < 0
         || PyModule_AddIntConstant(m, "O_COUNT", O_COUNT) < 0
-        || PyModule_AddIntConstant(m, "ABI", 2) < 0) {
+        || PyModule_AddIntConstant(m, "ABI", 3) < 0) {
         Py_DECREF(m);
         return NULL;
     }

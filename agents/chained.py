@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from nhfleet.agents import libm
 from nhfleet.agents.errors import SingularStateError
 from numpy.typing import ArrayLike, NDArray
 
@@ -197,9 +198,9 @@ def z_to_q(
         q[..., 0] += offset[..., 0]
         q[..., 1] += offset[..., 1]
     q[..., 2] = theta
-    # arccot(a) in (0, pi) is atan2(1, a).
-    q[..., 3] = np.arctan2(1.0, (1 + B) / (2 * A)) + branch[0] * np.pi
-    q[..., 4] = np.arctan2(1.0, (B - 1) / (2 * A)) + branch[1] * np.pi
+    # arccot(a) in (0, pi) is atan2(1, a); the C library's, the same bits on every CPU
+    q[..., 3] = libm.atan2(1.0, (1 + B) / (2 * A)) + branch[0] * np.pi
+    q[..., 4] = libm.atan2(1.0, (B - 1) / (2 * A)) + branch[1] * np.pi
     return q
 
 

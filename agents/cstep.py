@@ -100,8 +100,9 @@ HOLD_CODES = {"zoh": 0, "foh": 1, "given": 2}
 #: Integration outcomes of the C step.
 ST_OK, ST_STEP_TOO_SMALL, ST_SINGULAR, ST_BUDGET, ST_NONFINITE = range(5)
 
-#: The interface version of agents/_cstep.c this wrapper calls (2: ``round``).
-ABI = 2
+#: The interface version of agents/_cstep.c this wrapper calls (2: ``round``; 3: its
+#: pending samples as :attr:`nhfleet.agents.held.NeighbourLink.pending` rows).
+ABI = 3
 
 if _cstep is not None and (_cstep.P_COUNT, _cstep.O_COUNT, getattr(_cstep, "ABI", 1)) != (
         P_COUNT, O_COUNT, ABI):
@@ -389,8 +390,9 @@ class CompiledStep:
         ----------
         links : sequence of (a_ij, current, pending)
             Per in-neighbour, in the order of the law's sum: its current sample (``None``:
-            none yet) and its pending ones sorted by ``(td, t, arrival)``, each ``(td, t,
-            seq, z, zdot)``.
+            none yet), ``(td, t, seq, z, zdot)``, and its pending ones sorted by ``(td, t,
+            arrival)``, each that or a row ``(td, t, n, seq, z, zdot)`` of
+            :attr:`nhfleet.agents.held.NeighbourLink.pending` (``n`` unused).
         horizon : float
             The foh horizon, s: a sample older than that at a period's end is stale.
 

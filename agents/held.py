@@ -73,24 +73,40 @@ class NeighbourLink:
     def __init__(self, sender: int, weight: float) -> None:
         self.sender = sender
         self.weight = float(weight)
-        #: the samples not yet usable, a heap of ``(td, t, n, sample)``: tuples compare in
-        #: C where the dataclass's ``__lt__`` was a Python call per comparison (~6 % of a
-        #: lockstep agent's CPU); ``n`` (the count received) breaks ties before the sample
-        self.pending: list[tuple[float, float, int, Sample]] = []
+        #: the samples not yet usable, a heap of rows ``(td, t, n, seq, z, zdot)``: tuples
+        #: compare in C where the dataclass's ``__lt__`` was a Python call per comparison
+        #: (~6 % of a lockstep agent's CPU); ``n`` (the count received) breaks ties, so
+        #: nothing after it is ever compared. A row, not a :class:`Sample`: a lockstep
+        #: round's ~100 deliveries go into the compiled round as they are (a Sample made
+        #: of each cost ~0.5 us, a fifth of the round's Python), and only the sample a
+        #: link ends on becomes one (:meth:`sample_of`)
+        self.pending: list[tuple[float, float, int, int, tuple[float, ...],
+                                 tuple[float, ...]]] = []
         self.current: Sample | None = None
         self.received = 0
 
     def add(self, sample: Sample) -> None:
         """Queue a delivered sample; it becomes usable once the clock reaches ``td``."""
-        heapq.heappush(self.pending, (sample.td, sample.t, self.received, sample))
+        self.add_fields(sample.td, sample.t, sample.seq, sample.z, sample.zdot)
+
+    def add_fields(self, td: float, t: float, seq: int, z: tuple[float, ...],
+                   zdot: tuple[float, ...]) -> None:
+        """:meth:`add` of ``Sample(td, t, z, zdot, seq)``, without making the sample."""
+        heapq.heappush(self.pending, (td, t, self.received, seq, z, zdot))
         self.received += 1
+
+    @staticmethod
+    def sample_of(row: tuple[float, float, int, int, tuple[float, ...], tuple[float, ...]]
+                  ) -> Sample:
+        """The :class:`Sample` of a row of :attr:`pending`."""
+        return Sample(row[0], row[1], row[4], row[5], row[3])
 
     def advance(self, t: float | None) -> None:
         """Make every sample delivered by ``t`` usable (all of them if ``t`` is None);
         the current one is the newest by sample time (which of two of the same ``td`` and
         ``t`` comes first changes nothing: the rule below picks the same one)."""
         while self.pending and (t is None or self.pending[0][0] <= t + TIME_EPS):
-            s = heapq.heappop(self.pending)[3]
+            s = self.sample_of(heapq.heappop(self.pending))
             if self.current is None or s.t > self.current.t or (
                 s.t == self.current.t and self.current.seq < 0 <= s.seq
             ):

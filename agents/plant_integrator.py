@@ -33,10 +33,12 @@ with :class:`~nhfleet.agents.chained.SingularStateError`.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+from nhfleet.agents import libm
 from nhfleet.agents.chained import SingularStateError, Transform, omega, q_to_z, u_to_nu
 from nhfleet.agents.plant import plant_rhs
 from numpy.typing import NDArray
@@ -148,8 +150,9 @@ def chart_to_q(x: Array, chart: NDArray[np.bool_], k: Array) -> Array:
     q = x.copy()
     if np.any(chart):
         A, B = x[chart, 3], x[chart, 4]
-        q[chart, 3] = k[chart, 0] * np.pi + np.arctan(2 * A / (1 + B))
-        q[chart, 4] = k[chart, 1] * np.pi + np.arctan(2 * A / (B - 1))
+        # the C library's atan: the same bits on every CPU (agents/libm.py)
+        q[chart, 3] = k[chart, 0] * np.pi + libm.atan(2 * A / (1 + B))
+        q[chart, 4] = k[chart, 1] * np.pi + libm.atan(2 * A / (B - 1))
     return q
 
 
@@ -335,8 +338,8 @@ def _make_exit_event(
 ) -> Callable[[float, Array], float]:
     def event(t: float, x: Array) -> float:
         A, B = x[5 * i + 3], x[5 * i + 4]
-        b1 = np.arctan(2 * A / (1 + B))
-        b2 = np.arctan(2 * A / (B - 1))
+        b1 = math.atan(2 * A / (1 + B))
+        b2 = math.atan(2 * A / (B - 1))
         return abs(np.sin(b2 - b1)) - level
 
     event.terminal = True  # type: ignore[attr-defined]

@@ -52,7 +52,7 @@ from nhfleet.agents.feedback import PoseFeedback, VehicleFeedback
 from nhfleet.agents.periods import PeriodLoop
 from nhfleet.agents.rejoin import Rejoining, _MismatchError
 from nhfleet.agents.reporting import STATUS_INTERVAL_S, Reporting, _floats
-from nhfleet.agents.sampled import Sample, SampledAgent
+from nhfleet.agents.sampled import SampledAgent
 from nhfleet.net.checks import MalformedLog
 from nhfleet.net.config import flags
 from nhfleet.net.config.bridge import BridgeConfig, bridge_of, feedback_filter
@@ -211,7 +211,7 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
                 link = links.get(d.sender)
                 if link is not None:
                     # vectors are tuples already (Delivery declares them so)
-                    link.add(Sample(float(d.td), float(d.t), d.z, d.zdot, d.seq))
+                    link.add_fields(float(d.td), float(d.t), d.seq, d.z, d.zdot)
             if tick:
                 self.gate.grant(float(t))
         elif what == "clock":

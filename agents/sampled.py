@@ -466,16 +466,16 @@ class SampledAgent:
         if c is None or n <= 0:
             return []
         links = list(self.links.values())
-        pend = [sorted(link.pending) for link in links]
+        pend = [sorted(link.pending) for link in links]  # rows the compiled round reads
         spec = [(link.weight,
                  None if (s := link.current) is None else (s.td, s.t, s.seq, s.z, s.zdot),
-                 [(e[0], e[1], e[3].seq, e[3].z, e[3].zdot) for e in ps])
+                 ps)
                 for link, ps in zip(links, pend, strict=True)]
         res = c.round(self.state, self.k, self.period, n, self.horizon, spec)
         ok = res.done - (res.why == 1)  # a period not ok: left to step()
         for link, ps, (cur, used) in zip(links, pend, res.links.tolist(), strict=True):
             if cur >= 0:
-                link.current = ps[int(cur)][3]
+                link.current = link.sample_of(ps[int(cur)])
             link.pending = ps[int(used):]  # sorted: a heap as it is
         if ok <= 0:
             return []

@@ -20,7 +20,7 @@ PACKAGES = ("agents", "net", "bridge", "nhfleet")
 #: Layer of each module, by dotted-name prefix (the longest prefix wins).
 LAYERS: dict[str, int] = {
     # 0: the math, and leaf helpers that import nothing of the project
-    "agents.errors": 0, "net.checks": 0, "agents.plant": 0, "agents.chained": 0,
+    "agents.errors": 0, "net.checks": 0, "agents.plant": 0, "agents.chained": 0, "agents.libm": 0,
     "agents.law": 0, "agents.plant_integrator": 0, "agents.sampled": 0, "agents.cstep": 0,
     "agents._cstep": 0, "net.graph": 0, "net.links": 0, "agents": 0, "net": 0,
     # 1: the scenario and runtime configuration

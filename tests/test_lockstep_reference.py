@@ -64,15 +64,66 @@ def _run(tmp: Path, case: str) -> dict[str, np.ndarray]:
     return {k: tr[k] for k in KEYS}
 
 
+#: Where this machine's floating point differs from the recording machine's: how far a run
+#: may be from the recording (``np.allclose``; the wheel inputs ``nu`` divide by the
+#: singular margins and carry a last-bit difference furthest: 5e-7 in the lossy ring).
+OTHER_ARITHMETIC_RTOL, OTHER_ARITHMETIC_ATOL = 1e-6, 1e-9
+
+
+def _simulated(tmp: Path, case: str) -> dict[str, np.ndarray]:
+    """z and q of the case in one process on this machine, under the networked run's
+    rules (:func:`nhfleet.net.lockstep.simulate_lockstep`: the same agent core, no
+    transport)."""
+    import dataclasses
+
+    from nhfleet.net.config.runtime import load_runtime
+    from nhfleet.net.config.scenario import load_scenario
+    from nhfleet.net.lockstep import simulate_lockstep
+
+    cfg, extra = _config(tmp, case)
+    sc = load_scenario(cfg)
+    if extra:
+        sc = dataclasses.replace(sc, duration=float(extra[extra.index("--duration") + 1]))
+    rc = dataclasses.replace(load_runtime(sc), clock="lockstep", hold="foh", period_s=0.02)
+    run = simulate_lockstep(sc, rc)
+    return {"z": run.z, "q": run.q}
+
+
 @pytest.mark.parametrize("case", CASES)
 def test_lockstep_trajectories_equal_the_recorded_arrays(tmp_path, case):
+    """Bit for bit, where this machine computes what the recording machine computed.
+
+    A machine's C library can round differently from the recording machine's (numpy's
+    SIMD arctan2 did on an AMD EPYC with AVX-512, one ulp in a robot's initial angle, before
+    the angles came from the C library: agents/libm.py): then no code can give the
+    recorded bits, and the test asserts instead that the networked run equals the same core
+    run in one process on this machine bit for bit (the transport changes nothing) and the
+    recording within :data:`OTHER_ARITHMETIC_RTOL` and :data:`OTHER_ARITHMETIC_ATOL`.
+    """
     with np.load(DATA / f"lockstep-{case}.npz") as data:
         want = {k: data[k] for k in KEYS}
     got = _run(tmp_path, case)
+    sim = _simulated(tmp_path, case)
     for k in KEYS:
         assert got[k].shape == want[k].shape, (case, k)
-        assert np.array_equal(got[k], want[k]), \
-            f"{case}: {k} differs, max {np.nanmax(np.abs(got[k] - want[k])):.3g}"
+    same_arithmetic = all(np.array_equal(sim[k], want[k]) for k in sim)
+    if not same_arithmetic:
+        import warnings
+
+        warnings.warn(f"{case}: this machine's floating point does not reproduce the "
+                      "recording: compared within a tolerance", stacklevel=1)
+    for k in KEYS:
+        if same_arithmetic:
+            assert np.array_equal(got[k], want[k]), \
+                f"{case}: {k} differs, max {np.nanmax(np.abs(got[k] - want[k])):.3g}"
+        else:
+            assert np.allclose(got[k], want[k], rtol=OTHER_ARITHMETIC_RTOL,
+                               atol=OTHER_ARITHMETIC_ATOL, equal_nan=True), \
+                f"{case}: {k} differs, max {np.nanmax(np.abs(got[k] - want[k])):.3g}"
+    for k in sim:
+        assert np.array_equal(got[k], sim[k]), \
+            f"{case}: {k} differs from the in-process run of the same core, max " \
+            f"{np.nanmax(np.abs(got[k] - sim[k])):.3g}"
 
 
 def _record() -> None:  # pragma: no cover - run by hand

@@ -45,6 +45,28 @@ def test_a_real_sample_replaces_the_history_at_the_same_time():
         NeighbourLink(3, 1.0).value(0.0, "foh")
 
 
+def test_a_delivery_added_by_its_fields_is_the_sample_added_whole():
+    """``add_fields`` (a lockstep agent's ~100 deliveries a round, no Sample made of each)
+    queues what ``add`` of the same Sample queues: the same rows, the same current."""
+    samples = [Sample(td=1.0, t=0.5, z=(0.5,) * 5, zdot=(1.0,) * 5, seq=25),
+               Sample(td=0.8, t=0.4, z=(0.4,) * 5, zdot=(2.0,) * 5, seq=20),
+               Sample(td=1.0, t=0.6, z=(0.6,) * 5, zdot=(3.0,) * 5, seq=30)]
+    whole, fields = NeighbourLink(2, 0.5), NeighbourLink(2, 0.5)
+    for s in samples:
+        whole.add(s)
+        fields.add_fields(s.td, s.t, s.seq, s.z, s.zdot)
+    assert whole.pending == fields.pending
+    def whole_of(s: Sample) -> tuple:  # every field (a Sample compares td and t only)
+        return (s.td, s.t, s.z, s.zdot, s.seq)
+
+    assert [whole_of(NeighbourLink.sample_of(r)) for r in sorted(fields.pending)] == \
+        [whole_of(s) for s in sorted(samples, key=lambda s: (s.td, s.t))]
+    for link in (whole, fields):
+        link.advance(1.0)
+    assert whole_of(whole.current) == whole_of(fields.current) == whole_of(samples[2])
+    assert not fields.pending
+
+
 def _simulate(name: str, hold: str, h: float, duration: float) -> float:
     """Max z error against the reference of an in-process sampled fleet."""
     Z = lockstep_in_process(name, hold, duration, h, require_regular=True)
@@ -132,3 +154,22 @@ def test_a_samples_finiteness_test_is_the_test_of_each_value(values: list[float]
     would, finite terms whose sum overflows included: a neighbour never gets inf or nan."""
     assert _all_finite(values) == all(map(math.isfinite, values))
     assert _all_finite(tuple(values)) == all(map(math.isfinite, values))
+
+
+def test_angles_come_from_the_c_library_the_same_bits_on_every_cpu():
+    """``agents/libm.py``: numpy's SIMD ``arctan2`` and ``arctan`` round differently on
+    different CPUs (an AMD EPYC with AVX-512: ``np.arctan2(1, -0.7)`` one ulp above the C
+    library's); the inverse transformation (3) and the ``(A, B)`` chart take the C
+    library's, elementwise. Robot 3 of paper Case 1, z0 = (-0.5, 0, 0, 4, -2.3): beta1 is
+    ``atan2(1, (1 + B) / (2 A))`` with A = -4, B = 4.6, as ``math.atan2`` gives it."""
+    from nhfleet.agents import libm
+
+    rng = np.random.default_rng(1)
+    y, x = rng.uniform(-5, 5, 2000), rng.uniform(-5, 5, 2000)
+    got = libm.atan2(y, x)
+    assert got.dtype == float and got.shape == (2000,)
+    assert got.tolist() == [math.atan2(a, b) for a, b in zip(y, x, strict=True)]
+    assert libm.atan(x).tolist() == [math.atan(b) for b in x]
+    assert libm.atan2(1.0, np.array([[-0.7]])).shape == (1, 1)
+    sc = load_scenario(CONFIGS / "paper-case1-eq22.toml")
+    assert sc.q0[2, 3] == math.atan2(1.0, (1 + 4.6) / (2 * -4.0))
