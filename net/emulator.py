@@ -200,7 +200,9 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         self.lost: dict[int, dict[str, Any]] = {}
         #: each robot's newest state, and each link's newest delivery bundled: what a
         #: restarted robot resumes from (realtime)
-        self.last_state: dict[int, State] = {}
+        #: each robot's last sample: a State, or a batch's checked structure (the same
+        #: attributes; parse_samples(structs=True))
+        self.last_state: dict[int, Any] = {}
         self.last_put: dict[tuple[int, int], bytes] = {}  # packed deliveries
         self.rejoins: list[dict[str, Any]] = []
         #: lockstep: each robot's last grant bundle, put again to a robot restarted under
@@ -276,7 +278,7 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         if self.to_record is not None:  # as heard: the recorder checks it as it would
             self.to_record.append((robot, bytes(mail.payload)))
         # parse_samples refuses a non-finite vector: inf/nan is never forwarded to a law.
-        samples = parse_samples(mail.payload, robot, self.n)
+        samples = parse_samples(mail.payload, robot, self.n, structs=True)
         if isinstance(samples, WireError):
             self.malformed(f"{key}: {samples}")
             return

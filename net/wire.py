@@ -173,19 +173,25 @@ def parse_state(payload: bytes | bytearray | memoryview, robot: int, n: int
 _SAMPLE_KINDS = ("init", "state", "states")
 
 
-def parse_samples(payload: bytes | bytearray | memoryview, robot: int, n: int
-                  ) -> list[Init | State] | WireError:
+def parse_samples(payload: bytes | bytearray | memoryview, robot: int, n: int, *,
+                  structs: bool = False) -> list[Init | State] | WireError:
     """What robot ``robot`` put on its state key: an ``init``, a ``state`` or the samples
     of a ``states`` batch, as typed messages in order (never raises).
 
     Every sample's ``robot`` must equal the key's robot (one of 1..``n``), and a batch's
     ``seq`` must be consecutive.
+
+    ``structs``: a batch's samples as the structures of the one-pass check where it took
+    them (:func:`decode_typed`: the attributes of :class:`State`, an absent optional field
+    ``msgspec.UNSET`` instead of None), not made :class:`State` each: for a reader of a
+    lockstep round's 25 samples from every robot (the emulator, the recorder), making them
+    was a third of the recorder's filing.
     """
     typed = decode_typed(payload, _SAMPLE_KINDS)
     if typed is not None:  # unpacked and checked in one pass (most payloads)
         kind = typed_kind(typed)
         if kind == "states":
-            return _batch(robot, n, typed.robot,
+            return _batch(robot, n, typed.robot, list(typed.s) if structs else
                           [typed_message(State, item) for item in typed.s])
         return _batch(robot, n, typed.robot,
                       [typed_message(Init if kind == "init" else State, typed)])

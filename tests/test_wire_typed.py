@@ -135,6 +135,31 @@ def test_the_typed_path_leaves_every_doubtful_state_to_the_check(change, why) ->
         assert out[0].extra == State.from_map(checked).extra  # eq leaves extra out
 
 
+def test_a_batch_read_as_structures_has_the_samples_values() -> None:
+    """``parse_samples(..., structs=True)``: a ``states`` batch's samples as the one-pass
+    check's structures (the emulator and the recorder read a lockstep round so), with
+    every value of the :class:`State` each would be; an absent optional field is
+    ``msgspec.UNSET`` there, None in the State. A single ``state`` is a State either way,
+    and a batch the check refuses is refused the same."""
+    import msgspec
+
+    items = [_state(seq=3), _state(seq=4, tw=_ABSENT, saturated=True)]
+    payload = encode("states", robot=1, s=items)
+    states = parse_samples(payload, 1, 4)
+    structs = parse_samples(payload, 1, 4, structs=True)
+    assert not isinstance(structs, WireError) and len(structs) == 2
+    assert not any(isinstance(x, State) for x in structs)
+    for state, x in zip(states, structs, strict=True):
+        for name in ("robot", "seq", "t", "z", "q", "zdot", "u", "nu", "saturated", "tw"):
+            want = getattr(state, name)
+            assert getattr(x, name) == (msgspec.UNSET if want is None else want), name
+    assert structs[1].tw is msgspec.UNSET and structs[1].saturated is True
+    one = parse_samples(encode("state", **_state()), 1, 4, structs=True)
+    assert isinstance(one[0], State)
+    bad = encode("states", robot=1, s=[_state(seq=3), _state(seq=5)])
+    assert str(parse_samples(bad, 1, 4, structs=True)) == str(parse_samples(bad, 1, 4))
+
+
 def test_an_unknown_field_still_travels_in_extra() -> None:
     out = parse_samples(encode("state", **_state(extra_field=7)), 1, 4)
     assert not isinstance(out, WireError) and out[0].extra == {"extra_field": 7}

@@ -297,7 +297,9 @@ class Recording(Journaled):
             return
         if what != "state":
             return
-        samples = parse_samples(payload, robot, self.n)
+        # a lockstep round's samples as the checked structures (parse_samples): their
+        # optional fields absent are UNSET, not None, hence the isinstance tests below
+        samples = parse_samples(payload, robot, self.n, structs=True)
         if isinstance(samples, WireError):
             self.bad(f"{key}: {samples}")
             return
@@ -321,7 +323,7 @@ class Recording(Journaled):
         self.q[rows, i] = [s.q for s in samples]
         self.u[rows, i] = [s.u for s in samples]
         self.nu[rows, i] = [s.nu for s in samples]
-        self.tw[rows, i] = [np.nan if s.tw is None else float(s.tw) for s in samples]
+        self.tw[rows, i] = [s.tw if isinstance(s.tw, float) else np.nan for s in samples]
         saturated = [s.saturated is True for s in samples]
         self.saturated[rows, i] = saturated
         if self.journal is not None:
@@ -358,7 +360,7 @@ class Recording(Journaled):
         self.u[k, i] = sample.u
         self.nu[k, i] = sample.nu
         # parse_samples checked that tw is a finite number and saturated a bool when present
-        tw = float(sample.tw) if sample.tw is not None else None
+        tw = sample.tw if isinstance(sample.tw, float) else None
         self.tw[k, i] = np.nan if tw is None else tw
         saturated = sample.saturated is True
         self.saturated[k, i] = saturated
