@@ -509,12 +509,20 @@ def _open(conf: zenoh.Config, one_thread: bool) -> zenoh.Session:
 #:   shared-memory segment of the router's, and once they are used up ("No available SHM
 #:   counters" in its debug log) it fails every further local session at once: here
 #:   after ~350 clients (measured), whatever the limits above. The fleet's payloads are a
-#:   few hundred bytes, below Zenoh's shared-memory threshold (3 KB): nothing used it.
+#:   few hundred bytes, below Zenoh's shared-memory threshold (3 KB): nothing used it;
+#: * ``scouting/delay`` (default 500 ms) is how long ``zenoh.open`` waits for scouted
+#:   routers and peers before it returns, while its endpoints accept clients from the first
+#:   millisecond: a router's own declarations (``--exit-after-fleet``'s watch of the
+#:   fleet's liveliness) came that much after the clients, and a lockstep Case 1 of 2 s
+#:   split over four `nhfleet run` came and went within it (0.1 s at 32x real time): the
+#:   router never saw it and waited for good. 0: ``open`` returns in ~4 ms; the routers it
+#:   connects to (``--connect``) are reached in the background as before.
 ROUTER_SETTINGS: dict[str, Any] = {
     "transport/unicast/max_sessions": 10_000,
     "transport/unicast/accept_pending": 2_000,
     "transport/unicast/accept_timeout": 60_000,
     "transport/shared_memory/enabled": False,
+    "scouting/delay": 0,
 }
 
 
