@@ -649,11 +649,14 @@ class Mailbox:
     def wake(self) -> None:
         """End a waiting :meth:`get` now: it returns None, as when its timeout runs out.
 
-        Safe from a signal handler (:meth:`queue.SimpleQueue.put` is reentrant): a stop
-        (:meth:`nhfleet.net.lifecycle.StopFlag.on_set`) is then seen at once, so a wait
-        need not wake on a short timeout only to look at the stop flag."""
+        A stop (:meth:`nhfleet.net.lifecycle.StopFlag.on_set`) is then seen at once, so a
+        wait need not wake on a short timeout only to look at the stop flag. Safe from a
+        signal handler for a mailbox without ``wakes`` (:meth:`queue.SimpleQueue.put` is
+        reentrant); one with ``wakes`` rings its bell too, a :class:`threading.Event`
+        whose lock the interrupted thread may hold: wake that one from another thread."""
         self._items.put(_WAKE)
-        self._bell.set()
+        if self._wakes is not None:
+            self._bell.set()
 
     def _put(self, mail: Mail) -> None:
         self._items.put(mail)
