@@ -294,7 +294,8 @@ class StepOutcome:
 
 
 #: A link of :meth:`CompiledStep.round`: (a_ij, current sample or None, pending sorted),
-#: a sample being (td, t, seq, z, zdot).
+#: a sample being (td, t, seq, z, zdot), a pending one that or a row (td, t, n, seq, z,
+#: zdot) of :attr:`nhfleet.agents.held.NeighbourLink.pending`.
 RoundLink = tuple[float, Any, Sequence[Any]]
 
 

@@ -32,8 +32,7 @@ class PeriodLoop:
             if self.singular_events == 1:
                 self._status("running", detail=f"singular set reached, saturating: "
                              f"{self.core.last_error}")
-        if self.running and time.time() >= self.next_status:
-            self._status("running")
+        self._status_if_due()
 
     def _own_clock(self, t_k: float) -> bool:
         """Realtime: no bundle of ``t_k`` by :data:`BUNDLE_WAIT_PERIODS` periods after its
@@ -130,8 +129,7 @@ class PeriodLoop:
         if not periods:
             return []
         self._saturated_last = False
-        if self.running and time.time() >= self.next_status:
-            self._status("running")
+        self._status_if_due()
         return [self._map_of(k, flat, stale, chart, False, k == self.K)
                 for k, flat, stale, chart in periods]
 

@@ -244,8 +244,7 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
     def _wait(self, cond, timeout: float, what: str,
               alive: Callable[[], bool] | None = None) -> None:
         def pump(dt: float) -> None:
-            if self.running and time.time() >= self.next_status:
-                self._status("running", detail=f"waiting for {what}")
+            self._status_if_due(detail=f"waiting for {what}")
             self._pump(dt)
 
         def stopped() -> str | None:

@@ -168,6 +168,11 @@ class Reporting:
             self._memory_cache, self._memory_at = _memory_mb(), now
         return self._memory_cache
 
+    def _status_if_due(self, detail: str = "") -> None:
+        """The "running" status, once its interval has passed since the last status."""
+        if self.running and time.time() >= self.next_status:
+            self._status("running", detail=detail)
+
     def _status(self, state: str, detail: str = "") -> None:
         core = self.core
         pss, rss = self._memory(final=state != "running")

@@ -198,10 +198,9 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         self.grants_again = 0
         #: robots declared lost: their record in the statistics
         self.lost: dict[int, dict[str, Any]] = {}
-        #: each robot's newest state, and each link's newest delivery bundled: what a
-        #: restarted robot resumes from (realtime)
-        #: each robot's last sample: a State, or a batch's checked structure (the same
-        #: attributes; parse_samples(structs=True))
+        #: each robot's newest state (a State, or a ``states`` batch's checked structure
+        #: with the same attributes: parse_samples(structs=True)), and each link's newest
+        #: delivery bundled: what a restarted robot resumes from (realtime)
         self.last_state: dict[int, Any] = {}
         self.last_put: dict[tuple[int, int], bytes] = {}  # packed deliveries
         self.rejoins: list[dict[str, Any]] = []
