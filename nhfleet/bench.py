@@ -227,7 +227,8 @@ def _fleet_row(n: int, duration: float, period: float, tmp: Path) -> dict[str, A
     row = {"n": n, "period_s": period, "duration_s": duration, **{k: r.get(k) for k in (
         "publish_lag_p99_ms", "max_publish_lag_ms", "late_periods", "missing", "lost",
         "cpu_ms_per_robot_period", "agent_pss_mb", "agent_rss_mb",
-        "delivery_error_p99_ms", "startup_s", "command_wall_s", "returncode")}}
+        "delivery_error_p99_ms", "startup_s", "command_wall_s", "returncode",
+        "cpu_ms_per_robot_period_by_role", "machine_busy_share")}}
     row["passed"] = bool(r.get("returncode") == 0 and floor_passes(row, period))
     row["per_robot_passed"] = bool(_le(r.get("cpu_ms_per_robot_period"), GOAL_CPU_MS)
                                    and _le(r.get("agent_pss_mb"), GOAL_PSS_MB))
@@ -279,6 +280,8 @@ def realtime_section(sizes: Sequence[int], duration: float, tmp: Path,
             f"{row['passed']!s:>5s} | {_f(fl.get('publish_lag_p99_ms'), 14, 2)} "
             f"{_f(fl.get('late_periods'), 6, 0)} {_f(fl.get('missing'), 6, 0)} "
             f"{_f(fcpu, 7, 3)} {fl['passed']!s:>5s} | {_f(row['cpu_vs_floor'], 11, 2)}")
+        if "skipped" not in row:
+            say(f"      | where the CPU went, us per robot-period: {cpu_split(row)}")
         fleet_over = fleet_over or "skipped" in row or _overloaded(row, period)
         floor_over = floor_over or _overloaded(fl, period)
         if fleet_over and floor_over:
@@ -306,6 +309,20 @@ def capacity_goal(rows: Sequence[dict[str, Any]], say: Any = print) -> dict[str,
         f"robot-period {_f(cpu_ratio, 0, 2).strip()} x the floor's (goal <= "
         f"{GOAL_CPU_RATIO}); passed: {out['passed']}")
     return out
+
+
+def cpu_split(row: dict[str, Any]) -> str:
+    """A run's CPU per robot-period by process role, as one line of text."""
+    by = row.get("cpu_ms_per_robot_period_by_role")
+    if not by:
+        return "not measured"
+    roles = ["agent", "emulator", "recorder", "router"]
+    parts = [f"{r} {1e3 * by[r]:.1f}" for r in roles if r in by]
+    rest = sum(v for r, v in by.items() if r not in roles)
+    busy = row.get("machine_busy_share")
+    return (", ".join(parts) + f", rest {1e3 * rest:.1f}; total "
+            f"{1e3 * sum(by.values()):.1f} us; machine "
+            + ("?" if busy is None else f"{100 * busy:.0f} % busy"))
 
 
 def lockstep_section(tmp: Path, quick: bool, big: int, say: Any = print
@@ -351,7 +368,10 @@ def lockstep_section(tmp: Path, quick: bool, big: int, say: Any = print
                      "speedup": r.get("speedup"), "goal_speedup": goal,
                      "floor_speedup": floor_x, "hub_floor_speedup": hub_x,
                      "command_wall_s": r.get("command_wall_s"),
-                     "goal_command_s": command_goal, "passed": bool(ok)})
+                     "goal_command_s": command_goal, "passed": bool(ok),
+                     "cpu_ms_per_robot_period_by_role":
+                         r.get("cpu_ms_per_robot_period_by_role"),
+                     "machine_busy_share": r.get("machine_busy_share")})
     say(f"lockstep: Zenoh round trip p50 {_f(rtt, 0, 3).strip()} ms, p99 "
         f"{_f(floor.get('rtt_p99_ms'), 0, 3).strip()} ms (a grant costs at least one; the "
         "floor: a round's simulated time per round trip)")
@@ -367,6 +387,11 @@ def lockstep_section(tmp: Path, quick: bool, big: int, say: Any = print
             f"{_f(x.get('goal_speedup'), 5, 0)} {_f(x.get('floor_speedup'), 6, 0)} "
             f"{_f(x.get('hub_floor_speedup'), 9, 1)} "
             f"{_f(x['command_wall_s'], 9, 1)} {x['passed']!s:>6s}")
+    say("lockstep: where the CPU went from go to the last sample, us per robot-period "
+        "(every robot's agent, the emulator, the recorder, the router), and the share of "
+        "the machine busy (any process):")
+    for x in runs:
+        say(f"  {x['case']:28s} {cpu_split(x)}")
     return {"zenoh_rtt": floor, "hub_floor": {str(n): h for n, h in hubs.items()},
             "runs": runs}
 

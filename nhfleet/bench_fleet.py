@@ -6,7 +6,8 @@ subprocess (its own loopback port and key prefix), read back from its ``summary.
 through a router, as a floor to compare with, measured in the same call.
 
 * :func:`fleet_run`: one networked run and its figures (publish lag, missing samples, lost
-  messages, CPU per robot-period, agent PSS, delivery error, start-up, speed).
+  messages, CPU per robot-period, agent PSS, delivery error, start-up, speed), and where
+  the machine's CPU went while the fleet ran, per process role (:class:`RoleCpu`).
 * :func:`zenoh_round_trip`: ping-pong between two client processes through a router: the
   floor of a lockstep barrier per period.
 * :func:`emulator_saturation`: deliveries per second the emulator sustains against raw
@@ -35,8 +36,8 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-__all__ = ["fleet_run", "zenoh_round_trip", "emulator_saturation", "messaging_floor",
-           "lockstep_floor", "PAYLOAD_BYTES"]
+__all__ = ["fleet_run", "RoleCpu", "zenoh_round_trip", "emulator_saturation",
+           "messaging_floor", "lockstep_floor", "PAYLOAD_BYTES"]
 
 #: Size of a payload like a robot's ``state`` message, bytes.
 PAYLOAD_BYTES = 330  # about a State sample on the wire (see _state_payload)
@@ -64,6 +65,120 @@ def _median(values: list[float]) -> float | None:
     return statistics.median(values) if values else None
 
 
+class RoleCpu(threading.Thread):
+    """The CPU time of one fleet's processes, per role, polled from ``/proc`` (Linux).
+
+    A fleet process's command line starts with its title (``nhfleet <role> ...``, see
+    :func:`nhfleet.net.lifecycle.set_process_title`) and names the fleet's key prefix (the
+    router's, in its ``--exit-after-fleet``): every process whose command line holds
+    ``marker`` is counted under its role (``agent``, ``emulator``, ``recorder``,
+    ``router``, ``run`` for the launcher, ``forkserver``; ``other`` before a process's title
+    is set). Each poll also reads the
+    machine's busy and total time (``/proc/stat``), so that :meth:`window` can say how
+    much of the machine the fleet had and how much was idle.
+
+    Polled every ``interval`` s (the fleet's command lines and ``stat`` at each poll, any
+    other process's command line once: a few ms a poll for 100 robots). A process that
+    exits keeps its last polled time (at most ``interval`` of it is missed).
+    """
+
+    def __init__(self, marker: str, interval: float = 0.5) -> None:
+        super().__init__(daemon=True)
+        self.marker = marker
+        self.interval = interval
+        #: (wall time, {role: cumulative CPU s}, machine busy s, machine total s)
+        self.samples: list[tuple[float, dict[str, float], float, float]] = []
+        self._roles: dict[str, str | None] = {}  # pid -> role; None: not this fleet's
+        self._cpu: dict[str, tuple[str, float]] = {}
+        self._tck = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+        self._finished = threading.Event()
+
+    def _role(self, pid: str) -> str | None:
+        """The role of a fleet process (None: not one of this fleet's). Read at every poll
+        for the fleet's own: a robot forked by the fork server bears the server's title
+        until it sets its own; any other process is never looked at again."""
+        if self._roles.get(pid, "") is None:
+            return None
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                line = f.read().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            return None  # gone, or not ours to read
+        words = line.split()
+        if not words or self.marker not in line:
+            self._roles[pid] = None
+            return None
+        # before its title is set (a moment after its start): "other"
+        role = words[1] if words[0] == "nhfleet" and len(words) > 1 else "other"
+        self._roles[pid] = role
+        return role
+
+    def poll(self) -> None:
+        """One sample of every fleet process's CPU and of the machine's."""
+        try:
+            pids = [p for p in os.listdir("/proc") if p.isdigit()]
+            with open("/proc/stat") as f:
+                cpu = [int(v) for v in f.readline().split()[1:]]
+        except OSError:
+            return
+        for pid in pids:
+            role = self._role(pid)
+            if role is None:
+                continue
+            try:
+                with open(f"/proc/{pid}/stat") as f:
+                    st = f.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            self._cpu[pid] = (role, (int(st[11]) + int(st[12])) / self._tck)
+        by_role: dict[str, float] = {}
+        for role, t in self._cpu.values():
+            by_role[role] = by_role.get(role, 0.0) + t
+        idle = cpu[3] + (cpu[4] if len(cpu) > 4 else 0)
+        total = sum(cpu[:8])
+        self.samples.append((time.time(), by_role, (total - idle) / self._tck,
+                             total / self._tck))
+
+    def start(self) -> None:
+        """Poll once now (a window may start at once), then every ``interval`` s."""
+        self.poll()
+        super().start()
+
+    def run(self) -> None:
+        while not self._finished.wait(self.interval):
+            self.poll()
+
+    def stop(self) -> None:
+        """Stop polling (after one last poll)."""
+        self._finished.set()
+        self.join(timeout=5.0)
+        self.poll()
+
+    def window(self, t0: float, t1: float) -> dict[str, Any] | None:
+        """The CPU each role used from wall time ``t0`` to ``t1`` (interpolated between
+        polls), s; and the machine's busy share over that time (every process, the fleet's
+        and any other), in [0, 1]. None if the polls do not span the window."""
+        s = self.samples
+        if len(s) < 2 or not (s[0][0] <= t0 < t1 <= s[-1][0]):
+            return None
+
+        def at(t: float, value: Any) -> float:
+            j = next(k for k in range(1, len(s)) if s[k][0] >= t)
+            (ta, *a), (tb, *b) = s[j - 1], s[j]
+            w = (t - ta) / (tb - ta) if tb > ta else 1.0
+            va, vb = value(a), value(b)
+            return va + w * (vb - va)
+
+        roles = sorted({r for _, by_role, _, _ in s for r in by_role})
+        cpu = {r: max(0.0, at(t1, lambda x, r=r: x[0].get(r, 0.0))
+                      - at(t0, lambda x, r=r: x[0].get(r, 0.0))) for r in roles}
+        busy = at(t1, lambda x: x[1]) - at(t0, lambda x: x[1])
+        total = at(t1, lambda x: x[2]) - at(t0, lambda x: x[2])
+        share = min(1.0, max(0.0, busy / total)) if total > 0 else None  # rounding: [0, 1]
+        return {"cpu_s": cpu, "machine_busy_share": share,
+                "wall_s": t1 - t0}
+
+
 def fleet_run(config: str | Path, out: str | Path, *args: str, timeout: float = 900.0
               ) -> dict[str, Any]:
     """Run ``nhfleet run CONFIG --out OUT ARGS`` on a fresh port; return its figures.
@@ -77,22 +192,51 @@ def fleet_run(config: str | Path, out: str | Path, *args: str, timeout: float = 
         ``lost`` (messages neither delivered nor dropped on purpose),
         ``cpu_ms_per_robot_period`` (median over agents, compute and messaging),
         ``agent_pss_mb`` / ``agent_rss_mb`` (median), ``delivery_error_p99_ms`` (delivered
-        minus configured delay at the emulator's put, absolute p99), ``returncode``.
+        minus configured delay at the emulator's put, absolute p99), ``returncode``; and
+        from ``go`` to the last sample (:class:`RoleCpu`): ``cpu_by_role_s`` (each process
+        role's CPU time, s: ``agent`` all robots together, ``emulator``, ``recorder``,
+        ``router``, ``run`` the launcher), ``cpu_ms_per_robot_period_by_role`` (the same
+        per robot-period of that time) and ``machine_busy_share`` (of every core, busy).
     """
     port = _free_port()
     prefix = f"nhbench/{uuid.uuid4().hex[:10]}"
     cmd = [*_NHFLEET, "run", str(config), "--out", str(out), "--listen",
            f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--quiet", *args]
+    watch = RoleCpu(prefix)
+    watch.start()
     started = time.time()
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    finally:
+        watch.stop()
     wall = time.time() - started
     try:
         summary = json.loads((Path(out) / "summary.json").read_text())
     except (OSError, ValueError):
         return {"returncode": proc.returncode, "error": proc.stderr[-2000:],
                 "command_wall_s": wall}
-    return {**summary_figures(summary, started), "returncode": proc.returncode,
+    figures = summary_figures(summary, started)
+    return {**figures, **_cpu_figures(watch, summary, figures), "returncode": proc.returncode,
             "command_wall_s": wall}
+
+
+def _cpu_figures(watch: RoleCpu, summary: dict[str, Any], figures: dict[str, Any]
+                 ) -> dict[str, Any]:
+    """Where the CPU went from ``go`` to the last sample (see :func:`fleet_run`)."""
+    rec = summary.get("recording", {})
+    t0, t1 = rec.get("t0_wall"), rec.get("last_put_wall")
+    win = watch.window(t0, t1) if isinstance(t0, float) and isinstance(t1, float) else None
+    if win is None:
+        return {"cpu_by_role_s": None, "cpu_ms_per_robot_period_by_role": None,
+                "machine_busy_share": None}
+    period = summary.get("runtime", {}).get("period_s")
+    duration = summary.get("config", {}).get("scenario", {}).get("duration_s")
+    n = figures.get("n")
+    robot_periods = n * duration / period if n and duration and period else None
+    return {"cpu_by_role_s": win["cpu_s"],
+            "cpu_ms_per_robot_period_by_role": None if not robot_periods else
+            {r: 1e3 * c / robot_periods for r, c in win["cpu_s"].items()},
+            "machine_busy_share": win["machine_busy_share"]}
 
 
 def summary_figures(summary: dict[str, Any], launched: float | None = None) -> dict[str, Any]:

@@ -35,6 +35,12 @@ def test_bench_json_has_every_section_and_field(tmp_path) -> None:
     # a real run happened: every sample in, nothing lost, CPU and memory measured
     assert row["missing"] == 0 and row["lost"] == 0
     assert row["cpu_ms_per_robot_period"] > 0 and row["agent_pss_mb"] > 0
+    # where the CPU went, per process role, polled from /proc beside the run (in clock
+    # ticks, 10 ms: a second of 4 robots is too short to compare with their own figure)
+    by_role = row["cpu_ms_per_robot_period_by_role"]
+    assert {"agent", "emulator", "recorder", "router"} <= set(by_role), by_role
+    assert all(v >= 0 for v in by_role.values())
+    assert 0 < row["machine_busy_share"] <= 1
     assert isinstance(row["passed"], bool)
     ls = doc["lockstep"]
     assert ls["zenoh_rtt"]["count"] > 0 and ls["zenoh_rtt"]["rtt_p50_ms"] > 0
@@ -44,6 +50,7 @@ def test_bench_json_has_every_section_and_field(tmp_path) -> None:
     hub = ls["hub_floor"]["4"]
     assert hub["robots"] == 4 and hub["grants"] >= 10 and hub["grant_wall_s"] > 0
     assert all(r["hub_floor_speedup"] > 0 for r in ls["runs"])
+    assert sum(r["cpu_ms_per_robot_period_by_role"]["agent"] for r in ls["runs"]) > 0
     emu = doc["emulator"]
     assert emu["emulator_deliveries_per_s"] > 0 and emu["raw_msgs_per_s"] > 0
     ref = doc["reference"]
