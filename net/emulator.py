@@ -39,10 +39,12 @@ publishes its final ``netstats`` and sends ``stop``.
 from __future__ import annotations
 
 import argparse
+import bisect
 import collections
 import heapq
 import itertools
 import math
+import operator
 import sys
 import time
 from typing import Any
@@ -104,6 +106,7 @@ LOCKSTEP_RECENT_MAX = 256
 _STATE_SUFFIX = "/state"
 #: A pending delivery: (td, tie, sender, configured-delay error, the packed delivery).
 _Pending = tuple[float, int, int, float, bytes]
+_TD = operator.itemgetter(0)  # a pending delivery's td
 
 
 
@@ -497,6 +500,20 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         out = []
         while heap and heap[0][0] <= t + TIME_EPS:
             out.append(heapq.heappop(heap))
+        return out
+
+    def _due_round(self, i: int, t: float) -> list[_Pending]:
+        """:meth:`_due` of a lockstep grant, the same list in the same order: most of what
+        is pending is due (a round's ~100 deliveries of each receiver), so the heap is
+        sorted once (a sorted list is a heap) and cut where ``td`` passes ``t``, where a
+        pop per delivery cost ~0.75 us (a 100-robot round: 75 us per receiver)."""
+        heap = self.pending[i]
+        if not heap or heap[0][0] > t + TIME_EPS:
+            return []
+        heap.sort()  # (td, tie, ...): ties are unique, so heappop's order exactly
+        k = bisect.bisect_right(heap, t + TIME_EPS, key=_TD)
+        out = heap[:k]
+        del heap[:k]  # what stays is sorted: still a heap
         return out
 
 

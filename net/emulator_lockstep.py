@@ -8,7 +8,9 @@ the grant and those deliveries (see :mod:`nhfleet.net.emulator` and
 
 from __future__ import annotations
 
+import itertools
 import math
+import operator
 import time
 
 from nhfleet.net.lockstep import TIME_EPS
@@ -21,6 +23,8 @@ __all__ = ["LockstepRounds", "AGAIN_FIRST_S", "AGAIN_EVERY_S"]
 #: token, which is what the emulator sees).
 AGAIN_FIRST_S = 0.1
 AGAIN_EVERY_S = 0.5
+
+_SENDER, _ERR = operator.itemgetter(2), operator.itemgetter(3)  # of a pending delivery
 
 
 class LockstepRounds:
@@ -44,17 +48,17 @@ class LockstepRounds:
         for i in range(1, self.n + 1):
             if i in self.lost:
                 continue
-            due = self._due(i, grant)
+            due = self._due_round(i, grant)
             self._count_delivered(i, due)
             self._bundle(i, grant, True, [p[4] for p in due])
 
     def _count_delivered(self, i: int, due: list) -> None:
         """Receiver ``i``'s deliveries ``due`` into each link's statistics: per link at
         once, in their order (on time: lockstep has no lateness)."""
-        errs: dict[int, list[float]] = {}
-        for _td, _tie, j, err, _item in due:
-            errs.setdefault(j, []).append(err)
-        for j, e in errs.items():
+        # grouped by sender in C (a stable sort: each link's own order kept), not a dict
+        # append per delivery (a 100-robot round: 79 us per receiver)
+        for j, group in itertools.groupby(sorted(due, key=_SENDER), key=_SENDER):
+            e = list(map(_ERR, group))
             st = self.link_stats[(i, j)]
             st.delivered += len(e)
             st.delay_minus_configured.extend(e)
@@ -108,7 +112,7 @@ class LockstepRounds:
         # the deliveries usable only after the end (td > duration): put as lockstep always
         # put every delivery the network did not drop (the agents are done with them)
         for i in range(1, self.n + 1):
-            rest = self._due(i, math.inf)
+            rest = self._due_round(i, math.inf)
             self._count_delivered(i, rest)
             if rest and i not in self.lost:
                 self._bundle(i, self.sc.duration, False, [p[4] for p in rest])

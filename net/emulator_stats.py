@@ -7,7 +7,9 @@ emulator publishes on ``<prefix>/emulator/stats``.
 
 from __future__ import annotations
 
+import functools
 import math
+import operator
 import random
 import time
 from array import array
@@ -76,10 +78,8 @@ class Reservoir:
         n = len(xs)
         if n == 0:
             return
-        total = self.total
-        for x in xs:  # in order, as append adds them (a sum could round otherwise)
-            total += x
-        self.total = total
+        # in order, as append adds them (sum() could round otherwise): a left fold in C
+        self.total = functools.reduce(operator.add, xs, self.total)
         low, high = min(xs), max(xs)
         if low < self.low:
             self.low = low
