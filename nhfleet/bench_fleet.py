@@ -73,9 +73,8 @@ class RoleCpu(threading.Thread):
     router's, in its ``--exit-after-fleet``): every process whose command line holds
     ``marker`` is counted under its role (``agent``, ``emulator``, ``recorder``,
     ``router``, ``run`` for the launcher, ``forkserver``; ``other`` before a process's title
-    is set). Each poll also reads the
-    machine's busy and total time (``/proc/stat``), so that :meth:`window` can say how
-    much of the machine the fleet had and how much was idle.
+    is set). Each poll also reads the machine's busy and total time (``/proc/stat``), so
+    that :meth:`window` can say how much of the machine was busy meanwhile.
 
     Polled every ``interval`` s (the fleet's command lines and ``stat`` at each poll, any
     other process's command line once: a few ms a poll for 100 robots). A process that
