@@ -81,7 +81,7 @@ class RoleCpu(threading.Thread):
     exits keeps its last polled time (at most ``interval`` of it is missed).
     """
 
-    def __init__(self, marker: str, interval: float = 0.5) -> None:
+    def __init__(self, marker: str, interval: float = 0.25) -> None:
         super().__init__(daemon=True)
         self.marker = marker
         self.interval = interval
@@ -155,8 +155,9 @@ class RoleCpu(threading.Thread):
 
     def window(self, t0: float, t1: float) -> dict[str, Any] | None:
         """The CPU each role used from wall time ``t0`` to ``t1`` (interpolated between
-        polls), s; and the machine's busy share over that time (every process, the fleet's
-        and any other), in [0, 1]. None if the polls do not span the window."""
+        polls), s, of each role seen by a poll (a process that came and went between two
+        polls is not); and the machine's busy share over that time (every process, the
+        fleet's and any other), in [0, 1]. None if the polls do not span the window."""
         s = self.samples
         if len(s) < 2 or not (s[0][0] <= t0 < t1 <= s[-1][0]):
             return None
