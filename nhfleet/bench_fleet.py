@@ -36,6 +36,9 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+from nhfleet.procfs import cpu_seconds, kind
+from nhfleet.procfs import role as procfs_role
+
 __all__ = ["fleet_run", "RoleCpu", "zenoh_round_trip", "emulator_saturation",
            "messaging_floor", "lockstep_floor", "PAYLOAD_BYTES"]
 
@@ -72,9 +75,10 @@ class RoleCpu(threading.Thread):
     :func:`nhfleet.net.lifecycle.set_process_title`) and names the fleet's key prefix (the
     router's, in its ``--exit-after-fleet``): every process whose command line holds
     ``marker`` is counted under its role (``agent``, ``emulator``, ``recorder``,
-    ``router``, ``run`` for the launcher, ``forkserver``; ``other`` before a process's title
-    is set). Each poll also reads the machine's busy and total time (``/proc/stat``), so
-    that :meth:`window` can say how much of the machine was busy meanwhile.
+    ``router``, ``run`` for the launcher, ``forkserver``, as :mod:`nhfleet.procfs`
+    reads a title; ``other`` before a process's title is set). Each poll also reads the
+    machine's busy and total time (``/proc/stat``), so that :meth:`window` can say how much
+    of the machine was busy meanwhile.
 
     Polled every ``interval`` s (the fleet's command lines and ``stat`` at each poll, any
     other process's command line once: a few ms a poll for 100 robots). A process that
@@ -93,7 +97,7 @@ class RoleCpu(threading.Thread):
         self._finished = threading.Event()
 
     def _role(self, pid: str) -> str | None:
-        """The role of a fleet process (None: not one of this fleet's). Read at every poll
+        """The kind of a fleet process (None: not one of this fleet's). Read at every poll
         for the fleet's own: a robot forked by the fork server bears the server's title
         until it sets its own; any other process is never looked at again."""
         if self._roles.get(pid, "") is None:
@@ -103,12 +107,11 @@ class RoleCpu(threading.Thread):
                 line = f.read().replace(b"\0", b" ").decode(errors="replace")
         except OSError:
             return None  # gone, or not ours to read
-        words = line.split()
-        if not words or self.marker not in line:
+        if self.marker not in line:
             self._roles[pid] = None
             return None
         # before its title is set (a moment after its start): "other"
-        role = words[1] if words[0] == "nhfleet" and len(words) > 1 else "other"
+        role = kind(procfs_role(line)) if line.startswith("nhfleet ") else "other"
         self._roles[pid] = role
         return role
 
@@ -122,14 +125,8 @@ class RoleCpu(threading.Thread):
             return
         for pid in pids:
             role = self._role(pid)
-            if role is None:
-                continue
-            try:
-                with open(f"/proc/{pid}/stat") as f:
-                    st = f.read().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            self._cpu[pid] = (role, (int(st[11]) + int(st[12])) / self._tck)
+            if role is not None and (used := cpu_seconds(pid)) is not None:
+                self._cpu[pid] = (role, used)
         by_role: dict[str, float] = {}
         for role, t in self._cpu.values():
             by_role[role] = by_role.get(role, 0.0) + t

@@ -21,7 +21,7 @@ import numpy as np
 import zenoh
 from config_helpers import write_config
 
-from nhfleet.soak.procfs import fleet_pids
+from nhfleet.procfs import fleet_pids
 
 __all__ = [
     "REPO",

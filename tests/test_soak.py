@@ -17,9 +17,9 @@ from nhfleet.net.config.runtime import load_runtime
 from nhfleet.net.config.scenario import load_scenario, parse_scenario
 from runtime_helpers import NHFLEET, REPO, kill_all, missed_while_down, processes_with
 
+from nhfleet.procfs import Series
 from nhfleet.soak import recorder_bytes_per_sample, soak_config, verdict
 from nhfleet.soak.kills import Kill, Recovery, pick_robot, plan_kills, service_times
-from nhfleet.soak.procfs import Series
 
 
 def test_the_soak_scenario_adds_loss_jitter_and_flaps_on_real_links() -> None:

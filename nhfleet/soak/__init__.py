@@ -34,9 +34,9 @@ import tomli_w
 
 from nhfleet.bench_fleet import _free_port
 from nhfleet.net.config import flags
+from nhfleet.procfs import kind_table, process_table
 from nhfleet.soak import verdict
 from nhfleet.soak.kills import SERVICES, WARMUP_S, Kill, plan_kills, service_times
-from nhfleet.soak.procfs import kind_table, process_table
 from nhfleet.soak.report import print_report
 from nhfleet.soak.runner import Watch
 

@@ -13,6 +13,7 @@ import threading
 import time
 from pathlib import Path
 
+from nhfleet.procfs import Series, fleet_pids, role, sample
 from nhfleet.soak.kills import (
     END_MARGIN_S,
     RECOVER_LIMIT_S,
@@ -23,7 +24,6 @@ from nhfleet.soak.kills import (
     Recovery,
     pick_robot,
 )
-from nhfleet.soak.procfs import Series, fleet_pids, role, sample
 
 __all__ = ["Watch", "SAMPLE_EVERY_S", "LEFT_GRACE_S"]
 

@@ -31,9 +31,9 @@ from typing import Any
 
 import numpy as np
 
+from nhfleet.procfs import Series, kind
 from nhfleet.recorder.collector import OUTAGE_MARGIN_S
 from nhfleet.soak.kills import Kill
-from nhfleet.soak.procfs import Series, kind
 
 __all__ = ["GAP_MARGIN_S", "MIN_LIFE_S", "MEM_TOL_MB", "MEM_TOL_FRACTION", "gaps",
            "memory", "errors"]

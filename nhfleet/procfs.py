@@ -1,5 +1,6 @@
-"""A soak's view of the fleet's processes from ``/proc``: which are running, and each one's
-CPU time and memory (RSS, PSS) over the soak.
+"""A fleet's processes seen from ``/proc``: which are running, and each one's CPU time and
+memory (RSS, PSS), for the soak (over its hours) and the bench (:class:`nhfleet.bench_fleet.
+RoleCpu`, over one run).
 
 Every fleet process carries a title (``nhfleet <role> ...``, :func:`nhfleet.net.lifecycle.
 set_process_title`) naming the fleet's key prefix or endpoint, so one fleet's processes are
@@ -14,7 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-__all__ = ["fleet_pids", "sample", "role", "kind", "Series", "process_table", "kind_table"]
+__all__ = ["fleet_pids", "cpu_seconds", "sample", "role", "kind", "Series", "process_table",
+           "kind_table"]
 
 
 def fleet_pids(*markers: str) -> dict[int, str]:
@@ -33,12 +35,21 @@ def fleet_pids(*markers: str) -> dict[int, str]:
     return out
 
 
-def sample(pid: int) -> dict[str, float] | None:
-    """CPU seconds, RSS and PSS (MB) of a process, or None if it is gone."""
+def cpu_seconds(pid: int | str) -> float | None:
+    """A process's CPU time so far (user + system), s, or None if it is gone."""
     try:
         fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        tick = os.sysconf("SC_CLK_TCK")
-        cpu = (int(fields[11]) + int(fields[12])) / tick
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def sample(pid: int) -> dict[str, float] | None:
+    """CPU seconds, RSS and PSS (MB) of a process, or None if it is gone."""
+    cpu = cpu_seconds(pid)
+    if cpu is None:
+        return None
+    try:
         mem = {}
         for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
             key = line.split(":", 1)[0]
