@@ -505,8 +505,10 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
     def _due_round(self, i: int, t: float) -> list[_Pending]:
         """:meth:`_due` of a lockstep grant, the same list in the same order: most of what
         is pending is due (a round's ~100 deliveries of each receiver), so the heap is
-        sorted once (a sorted list is a heap) and cut where ``td`` passes ``t``, where a
-        pop per delivery cost ~0.75 us (a 100-robot round: 75 us per receiver)."""
+        sorted once (a sorted list is a heap) and cut where ``td`` passes ``t``, not popped
+        once per delivery (75 us per receiver of a 100-robot round, timed in the fleet;
+        with the grouping of :meth:`_count_delivered`, ~3 % of the emulator's CPU saved,
+        side by side). Realtime keeps :meth:`_due`: a period takes a few of many."""
         heap = self.pending[i]
         if not heap or heap[0][0] > t + TIME_EPS:
             return []
