@@ -32,7 +32,6 @@ class PeriodLoop:
             if self.singular_events == 1:
                 self._status("running", detail=f"singular set reached, saturating: "
                              f"{self.core.last_error}")
-        self._status_if_due()
 
     def _own_clock(self, t_k: float) -> bool:
         """Realtime: no bundle of ``t_k`` by :data:`BUNDLE_WAIT_PERIODS` periods after its
@@ -109,8 +108,12 @@ class PeriodLoop:
                 batch.append(self._sample_map(final=core.k == self.K))
             else:
                 self.state_pub.put(self._sample(final=core.k == self.K).to_wire())
+                # after the put: a status (and its memory reading, 2-8 ms) waits for the
+                # period's slack, never delays the sample
+                self._status_if_due()
         if batch:
             self._put_states(batch)
+            self._status_if_due()
 
     def _integrate_round(self) -> list[dict[str, Any]]:
         """Lockstep: the periods the grant opens in one compiled call
@@ -129,7 +132,6 @@ class PeriodLoop:
         if not periods:
             return []
         self._saturated_last = False
-        self._status_if_due()
         return [self._map_of(k, flat, stale, chart, False, k == self.K)
                 for k, flat, stale, chart in periods]
 

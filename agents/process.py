@@ -349,6 +349,7 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
             self.cpu_at_go = time.process_time()
             resumed = f" (resumed at t = {core.t:.2f} s)" if self.resume else ""
             self._status("running", detail=resumed.strip(" ()"))
+            self._stagger_statuses()
             self.running = True
             self._run_periods(again)
             self.running = False

@@ -161,10 +161,13 @@ class Reporting:
         )
 
     def _memory(self, final: bool) -> tuple[float, float]:
-        """PSS and RSS, MB, read at most every :data:`MEMORY_INTERVAL_S` (and at the end):
-        the kernel walks every mapping to answer, ~1 ms, too much for every status."""
+        """PSS and RSS, MB, read at most every :data:`MEMORY_INTERVAL_S` of the periodic
+        statuses (and at the end): the kernel walks every mapping to answer, 2-8 ms of
+        CPU for an agent here, too much for every status. Not for the status at ``go``
+        (``running`` is not set yet): read by every robot at once, 32 robots' readings
+        made the first samples of a realtime run 12-15 ms late."""
         now = time.time()
-        if final or now - self._memory_at >= MEMORY_INTERVAL_S:
+        if final or (self.running and now - self._memory_at >= MEMORY_INTERVAL_S):
             self._memory_cache, self._memory_at = _memory_mb(), now
         return self._memory_cache
 
@@ -172,6 +175,16 @@ class Reporting:
         """The "running" status, once its interval has passed since the last status."""
         if self.running and time.time() >= self.next_status:
             self._status("running", detail=detail)
+
+    def _stagger_statuses(self) -> None:
+        """At ``go``: the first periodic status of robot ``i`` a share ``(i - 1) / N`` of
+        the interval later, so that the fleet's statuses and memory readings spread over
+        the interval. Taken all at once, every 10 s, the readings cost 32 agents 60-100
+        ms of CPU within a period, and a realtime fleet's samples of that moment came
+        20-40 ms late (measured, N = 32 at 50 Hz: 15-30 of 32,032 samples a period
+        late per 20 s run)."""
+        n = max(1, self.sc.n)
+        self.next_status = time.time() + status_interval_s(n) * ((self.robot - 1) % n) / n
 
     def _status(self, state: str, detail: str = "") -> None:
         core = self.core

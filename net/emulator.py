@@ -636,6 +636,7 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
             self.go_given = True
             self._status("running")
             if realtime:
+                settle_gc(young_threshold=None)
                 self._realtime_loop()
             else:
                 settle_gc()

@@ -18,7 +18,7 @@ __all__ = ["yield_cpu", "yield_cpu_recoverably", "can_leave_idle", "catch_up_cpu
 GC_YOUNG_THRESHOLD = 50_000
 
 
-def settle_gc() -> None:
+def settle_gc(young_threshold: int | None = GC_YOUNG_THRESHOLD) -> None:
     """Collect once, freeze what survives, and collect the young generation seldom.
 
     A process that carries a fleet's messages (the emulator, the recorder) allocates a
@@ -29,11 +29,18 @@ def settle_gc() -> None:
     reference cycles; the few there are live a little longer), and the frozen start-up
     objects (modules, the scenario, the links) are never walked again. Lockstep only: a
     young collection of 50,000 objects is a pause a realtime delivery would feel.
+
+    ``young_threshold = None`` (realtime): the thresholds stay, only the start-up is
+    frozen. Unfrozen, the first full collection of a realtime emulator walked every
+    module's objects in one 22-25 ms pause about 2 s into the run, and every robot's
+    bundle of that period went out that late (N = 32 at 50 Hz: all 32 samples of the
+    period a period late, in each of four runs).
     """
     gc.collect()
     gc.freeze()
-    _g0, g1, g2 = gc.get_threshold()
-    gc.set_threshold(GC_YOUNG_THRESHOLD, g1, g2)
+    if young_threshold is not None:
+        _g0, g1, g2 = gc.get_threshold()
+        gc.set_threshold(young_threshold, g1, g2)
 
 
 def yield_cpu() -> None:
