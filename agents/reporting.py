@@ -14,8 +14,8 @@ from typing import Any
 import numpy as np
 from nhfleet.net.wire import State, Status
 
-__all__ = ["STATUS_INTERVAL_S", "STATUS_FLEET_RATE_HZ", "MEMORY_INTERVAL_S", "Reporting",
-           "status_interval_s"]
+__all__ = ["STATUS_INTERVAL_S", "STATUS_FLEET_RATE_HZ", "MEMORY_INTERVAL_S",
+           "MEMORY_FLEET_RATE_HZ", "Reporting", "status_interval_s", "memory_interval_s"]
 
 #: Wall seconds between two status reports of a running agent (in a fleet of up to
 #: :data:`STATUS_FLEET_RATE_HZ` robots; see :func:`status_interval_s`).
@@ -24,8 +24,13 @@ STATUS_INTERVAL_S = 1.0
 #: and the agent ~0.1 ms (1,000 robots at one a second each kept a third of a core
 #: busy in the recorder alone).
 STATUS_FLEET_RATE_HZ = 100.0
-#: Wall seconds between two readings of the agent's memory for its status.
+#: Wall seconds between two readings of the agent's memory for its status (in a fleet of
+#: up to 10 x :data:`MEMORY_FLEET_RATE_HZ` robots; see :func:`memory_interval_s`).
 MEMORY_INTERVAL_S = 10.0
+#: The memory readings a second of a whole fleet, at most: each is 2-8 ms of the agent's
+#: CPU (the kernel walks every mapping), so 1,000 robots reading every 10 s kept half a
+#: core busy.
+MEMORY_FLEET_RATE_HZ = 10.0
 #: Floats of a sample's vectors: z, q, zdot (5 each), u, nu (3 each), both margins (2 each).
 _SAMPLE_VALUES = 25
 
@@ -37,6 +42,14 @@ def status_interval_s(n: int) -> float:
     :data:`STATUS_INTERVAL_S`, longer above :data:`STATUS_FLEET_RATE_HZ` robots (10 s at
     1,000) so that the fleet's statuses stay at that rate."""
     return max(STATUS_INTERVAL_S, n / STATUS_FLEET_RATE_HZ)
+
+
+def memory_interval_s(n: int) -> float:
+    """Wall seconds between two memory readings of each agent of an ``n``-robot fleet:
+    :data:`MEMORY_INTERVAL_S`, longer above 10 x :data:`MEMORY_FLEET_RATE_HZ` robots (100 s
+    at 1,000), so that the fleet's readings stay at that rate (the last status reads it
+    whatever the interval)."""
+    return max(MEMORY_INTERVAL_S, n / MEMORY_FLEET_RATE_HZ)
 
 
 def _floats(a: Any) -> tuple[float, ...]:
@@ -161,13 +174,13 @@ class Reporting:
         )
 
     def _memory(self, final: bool) -> tuple[float, float]:
-        """PSS and RSS, MB, read at most every :data:`MEMORY_INTERVAL_S` of the periodic
+        """PSS and RSS, MB, read at most every :func:`memory_interval_s` by the periodic
         statuses (and at the end): the kernel walks every mapping to answer, 2-8 ms of
         CPU for an agent here, too much for every status. Not for the status at ``go``
         (``running`` is not set yet): read by every robot at once, 32 robots' readings
         made the first samples of a realtime run 12-15 ms late."""
         now = time.time()
-        if final or (self.running and now - self._memory_at >= MEMORY_INTERVAL_S):
+        if final or (self.running and now - self._memory_at >= memory_interval_s(self.sc.n)):
             self._memory_cache, self._memory_at = _memory_mb(), now
         return self._memory_cache
 

@@ -11,9 +11,12 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 from nhfleet.agents.reporting import (
+    MEMORY_FLEET_RATE_HZ,
+    MEMORY_INTERVAL_S,
     STATUS_FLEET_RATE_HZ,
     STATUS_INTERVAL_S,
     Reporting,
+    memory_interval_s,
     status_interval_s,
 )
 
@@ -63,7 +66,7 @@ def test_memory_is_read_by_the_periodic_statuses_not_at_go() -> None:
     a.running = True
     pss, rss = Reporting._memory(a, final=False)
     assert pss > 0 and rss > 0
-    a._memory_cache = (-2.0, -2.0)  # within MEMORY_INTERVAL_S: the reading is kept
+    a._memory_cache = (-2.0, -2.0)  # within the interval: the reading is kept
     assert Reporting._memory(a, final=False) == (-2.0, -2.0)
     assert Reporting._memory(a, final=True)[0] > 0  # the last status reads it again
 
@@ -74,3 +77,10 @@ def test_a_realtime_emulator_freezes_its_start_up_and_keeps_the_thresholds() -> 
             "assert gc.get_threshold() == t and gc.get_freeze_count() > 0, t\n"
             "settle_gc(); assert gc.get_threshold()[0] == GC_YOUNG_THRESHOLD\n")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+@pytest.mark.parametrize("n", [1, 32, 100, 1000])
+def test_a_fleet_reads_its_memory_at_most_ten_times_a_second(n: int) -> None:
+    assert memory_interval_s(n) >= MEMORY_INTERVAL_S
+    assert n / memory_interval_s(n) <= MEMORY_FLEET_RATE_HZ + 1e-9
+    assert memory_interval_s(1000) == pytest.approx(100.0)
