@@ -108,7 +108,7 @@ class PeriodLoop:
                 batch.append(self._sample_map(final=core.k == self.K))
             else:
                 self.state_pub.put(self._sample(final=core.k == self.K).to_wire())
-                # after the put: a status (and its memory reading, 2-8 ms) waits for the
+                # after the put: a status (and its memory reading, ~2 ms) waits for the
                 # period's slack, never delays the sample
                 self._status_if_due()
         if batch:

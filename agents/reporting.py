@@ -27,9 +27,9 @@ STATUS_FLEET_RATE_HZ = 100.0
 #: Wall seconds between two readings of the agent's memory for its status (in a fleet of
 #: up to 10 x :data:`MEMORY_FLEET_RATE_HZ` robots; see :func:`memory_interval_s`).
 MEMORY_INTERVAL_S = 10.0
-#: The memory readings a second of a whole fleet, at most: each is 2-8 ms of the agent's
-#: CPU (the kernel walks every mapping), so 1,000 robots reading every 10 s kept half a
-#: core busy.
+#: The memory readings a second of a whole fleet, at most: each is ~2 ms of the agent's
+#: CPU (the kernel walks every mapping), so 1,000 robots reading every 10 s kept 0.2-0.4
+#: of a core busy.
 MEMORY_FLEET_RATE_HZ = 10.0
 #: Floats of a sample's vectors: z, q, zdot (5 each), u, nu (3 each), both margins (2 each).
 _SAMPLE_VALUES = 25
@@ -175,7 +175,7 @@ class Reporting:
 
     def _memory(self, final: bool) -> tuple[float, float]:
         """PSS and RSS, MB, read at most every :func:`memory_interval_s` by the periodic
-        statuses (and at the end): the kernel walks every mapping to answer, 2-8 ms of
+        statuses (and at the end): the kernel walks every mapping to answer, ~2 ms of
         CPU for an agent here, too much for every status. Not for the status at ``go``
         (``running`` is not set yet): read by every robot at once, 32 robots' readings
         made the first samples of a realtime run 12-15 ms late."""
@@ -192,10 +192,10 @@ class Reporting:
     def _stagger_statuses(self) -> None:
         """At ``go``: the first periodic status of robot ``i`` a share ``(i - 1) / N`` of
         the interval later, so that the fleet's statuses and memory readings spread over
-        the interval. Taken all at once, every 10 s, the readings cost 32 agents 60-100
-        ms of CPU within a period, and a realtime fleet's samples of that moment came
-        20-40 ms late (measured, N = 32 at 50 Hz: 15-30 of 32,032 samples a period
-        late per 20 s run)."""
+        the interval. Taken all at once, every 10 s, the readings cost 32 agents ~60 ms
+        of CPU within a period, and a realtime fleet's samples of that moment came
+        20-40 ms late (measured, N = 32 at 50 Hz: 9-74 of 32,032 samples a period late
+        per 20 s run, none once spread)."""
         n = max(1, self.sc.n)
         self.next_status = time.time() + status_interval_s(n) * ((self.robot - 1) % n) / n
 
