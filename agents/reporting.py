@@ -37,11 +37,17 @@ _SAMPLE_VALUES = 25
 Vec = tuple[float, ...]
 
 
+def _fleet_interval(n: int, interval_s: float, fleet_rate_hz: float) -> float:
+    """Each agent's ``interval_s``, longer where ``n`` agents at that interval would
+    exceed ``fleet_rate_hz`` for the whole fleet."""
+    return max(interval_s, n / fleet_rate_hz)
+
+
 def status_interval_s(n: int) -> float:
     """Wall seconds between two status reports of each agent of an ``n``-robot fleet:
     :data:`STATUS_INTERVAL_S`, longer above :data:`STATUS_FLEET_RATE_HZ` robots (10 s at
     1,000) so that the fleet's statuses stay at that rate."""
-    return max(STATUS_INTERVAL_S, n / STATUS_FLEET_RATE_HZ)
+    return _fleet_interval(n, STATUS_INTERVAL_S, STATUS_FLEET_RATE_HZ)
 
 
 def memory_interval_s(n: int) -> float:
@@ -49,7 +55,7 @@ def memory_interval_s(n: int) -> float:
     :data:`MEMORY_INTERVAL_S`, longer above 10 x :data:`MEMORY_FLEET_RATE_HZ` robots (100 s
     at 1,000), so that the fleet's readings stay at that rate (the last status reads it
     whatever the interval)."""
-    return max(MEMORY_INTERVAL_S, n / MEMORY_FLEET_RATE_HZ)
+    return _fleet_interval(n, MEMORY_INTERVAL_S, MEMORY_FLEET_RATE_HZ)
 
 
 def _floats(a: Any) -> tuple[float, ...]:
@@ -196,8 +202,8 @@ class Reporting:
         of CPU within a period, and a realtime fleet's samples of that moment came
         20-40 ms late (measured, N = 32 at 50 Hz: 9-74 of 32,032 samples a period late
         per 20 s run, none once spread)."""
-        n = max(1, self.sc.n)
-        self.next_status = time.time() + status_interval_s(n) * ((self.robot - 1) % n) / n
+        n = self.sc.n  # robots are 1..n
+        self.next_status = time.time() + status_interval_s(n) * (self.robot - 1) / n
 
     def _status(self, state: str, detail: str = "") -> None:
         core = self.core
