@@ -63,6 +63,7 @@ class PeriodLoop:
                 raise StopRequested(self.stop.reason or str(self.stopped_by))
             t_k = core.t
             t0 = time.perf_counter()
+            c0 = time.thread_time()  # this thread's CPU: a wait costs it nothing
             if not self.gate.open(t_k) and not self._own_clock(t_k):
                 # the first pump of the wait below, without its set-up (a bundle comes
                 # every period, and the loop's top has just looked at the stop). Lockstep:
@@ -81,6 +82,7 @@ class PeriodLoop:
             for item in self.mail.drain():
                 self._handle(item)
             self.wait_s += time.perf_counter() - t0
+            self.cpu_phase_s["take"] += time.thread_time() - c0
             self._integrate_open()
 
     def _integrate_open(self) -> None:
@@ -88,6 +90,8 @@ class PeriodLoop:
         put the samples (lockstep: one ``states``)."""
         core = self.core
         lockstep = self.rc.clock == "lockstep"
+        phase = self.cpu_phase_s
+        c0 = time.thread_time()
         batch = self._integrate_round() if lockstep and not self.pending_drops else []
         while core.k < self.K:  # realtime; a drop to apply; a period the round left
             if not self.gate.open(core.t):
@@ -107,12 +111,21 @@ class PeriodLoop:
             if lockstep:
                 batch.append(self._sample_map(final=core.k == self.K))
             else:
-                self.state_pub.put(self._sample(final=core.k == self.K).to_wire())
+                payload = self._sample(final=core.k == self.K).to_wire()
+                c1 = time.thread_time()
+                phase["integrate"] += c1 - c0
+                self.state_pub.put(payload)
+                c0 = time.thread_time()
+                phase["put"] += c0 - c1
                 # after the put: a status (and its memory reading, ~2 ms) waits for the
                 # period's slack, never delays the sample
                 self._status_if_due()
+                c0 = time.thread_time()
+        c1 = time.thread_time()
+        phase["integrate"] += c1 - c0
         if batch:
             self._put_states(batch)
+            phase["put"] += time.thread_time() - c1
             self._status_if_due()
 
     def _integrate_round(self) -> list[dict[str, Any]]:

@@ -51,7 +51,7 @@ from nhfleet.agents.errors import ConfigError, StopRequested
 from nhfleet.agents.feedback import PoseFeedback, VehicleFeedback
 from nhfleet.agents.periods import PeriodLoop
 from nhfleet.agents.rejoin import Rejoining, _MismatchError
-from nhfleet.agents.reporting import STATUS_INTERVAL_S, Reporting, _floats
+from nhfleet.agents.reporting import CPU_PHASES, STATUS_INTERVAL_S, Reporting, _floats
 from nhfleet.agents.sampled import SampledAgent
 from nhfleet.net.checks import MalformedLog
 from nhfleet.net.config import flags
@@ -143,6 +143,10 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
         self.status_pub = session.declare_publisher(self.keys.status(robot), **put_options())
         self.wait_s = 0.0
         self.compute_s = 0.0
+        #: this agent's main-thread CPU in the periods, s, by phase (status ``cpu_phases_s``):
+        #: ``take`` the bundles (decoded, delivered to the links), ``integrate`` the
+        #: periods (their samples built), ``put`` the samples (encoded and put)
+        self.cpu_phase_s = dict.fromkeys(CPU_PHASES, 0.0)
         self.cpu_at_go: float | None = None  # process CPU time when the periods began
         self._memory_cache: tuple[float, float] = (-1.0, -1.0)
         self._memory_at = -math.inf

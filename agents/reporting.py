@@ -14,12 +14,15 @@ from typing import Any
 import numpy as np
 from nhfleet.net.wire import State, Status
 
-__all__ = ["STATUS_INTERVAL_S", "STATUS_FLEET_RATE_HZ", "MEMORY_INTERVAL_S",
+__all__ = ["STATUS_INTERVAL_S", "CPU_PHASES", "STATUS_FLEET_RATE_HZ", "MEMORY_INTERVAL_S",
            "MEMORY_FLEET_RATE_HZ", "Reporting", "status_interval_s", "memory_interval_s"]
 
 #: Wall seconds between two status reports of a running agent (in a fleet of up to
 #: :data:`STATUS_FLEET_RATE_HZ` robots; see :func:`status_interval_s`).
 STATUS_INTERVAL_S = 1.0
+#: The phases of an agent's periods whose main-thread CPU a status reports
+#: (``cpu_phases_s``); the rest of ``cpu_s`` is its Zenoh threads, statuses and collector.
+CPU_PHASES = ("take", "integrate", "put")
 #: The statuses a second of a whole fleet, at most: each costs the recorder ~0.3 ms of CPU
 #: and the agent ~0.1 ms (1,000 robots at one a second each kept a third of a core
 #: busy in the recorder alone).
@@ -215,6 +218,7 @@ class Reporting:
             malformed_examples=self.malformed.examples, overruns=self.overruns,
             nfev=core.nfev, wait_s=self.wait_s, compute_s=self.compute_s,
             cpu_s=0.0 if self.cpu_at_go is None else time.process_time() - self.cpu_at_go,
+            cpu_phases_s=dict(self.cpu_phase_s),
             periods=core.k, pss_mb=pss, rss_mb=rss,
             budget_periods=core.budget_periods, held_periods=core.held_periods,
             nonfinite_periods=core.nonfinite_periods + self.unpublishable,

@@ -228,7 +228,8 @@ def _fleet_row(n: int, duration: float, period: float, tmp: Path) -> dict[str, A
         "publish_lag_p99_ms", "max_publish_lag_ms", "late_periods", "missing", "lost",
         "cpu_ms_per_robot_period", "agent_pss_mb", "agent_rss_mb",
         "delivery_error_p99_ms", "startup_s", "command_wall_s", "returncode",
-        "cpu_ms_per_robot_period_by_role", "machine_busy_share")}}
+        "cpu_ms_per_robot_period_by_role", "machine_busy_share",
+        "agent_cpu_us_per_period_by_phase")}}
     row["passed"] = bool(r.get("returncode") == 0 and floor_passes(row, period))
     row["per_robot_passed"] = bool(_le(r.get("cpu_ms_per_robot_period"), GOAL_CPU_MS)
                                    and _le(r.get("agent_pss_mb"), GOAL_PSS_MB))
@@ -320,9 +321,12 @@ def cpu_split(row: dict[str, Any]) -> str:
     parts = [f"{r} {1e3 * by[r]:.1f}" for r in roles if r in by]
     rest = sum(v for r, v in by.items() if r not in roles)
     busy = row.get("machine_busy_share")
+    phases = row.get("agent_cpu_us_per_period_by_phase")
+    agent = "" if not phases else ("; an agent's: " + ", ".join(
+        f"{k} {v:.1f}" for k, v in phases.items()))
     return (", ".join(parts) + f", rest {1e3 * rest:.1f}; total "
             f"{1e3 * sum(by.values()):.1f} us; machine "
-            + ("?" if busy is None else f"{100 * busy:.0f} % busy"))
+            + ("?" if busy is None else f"{100 * busy:.0f} % busy") + agent)
 
 
 def lockstep_section(tmp: Path, quick: bool, big: int, say: Any = print
@@ -371,7 +375,9 @@ def lockstep_section(tmp: Path, quick: bool, big: int, say: Any = print
                      "goal_command_s": command_goal, "passed": bool(ok),
                      "cpu_ms_per_robot_period_by_role":
                          r.get("cpu_ms_per_robot_period_by_role"),
-                     "machine_busy_share": r.get("machine_busy_share")})
+                     "machine_busy_share": r.get("machine_busy_share"),
+                     "agent_cpu_us_per_period_by_phase":
+                         r.get("agent_cpu_us_per_period_by_phase")})
     say(f"lockstep: Zenoh round trip p50 {_f(rtt, 0, 3).strip()} ms, p99 "
         f"{_f(floor.get('rtt_p99_ms'), 0, 3).strip()} ms (a grant costs at least one; the "
         "floor: a round's simulated time per round trip)")
@@ -388,8 +394,9 @@ def lockstep_section(tmp: Path, quick: bool, big: int, say: Any = print
             f"{_f(x.get('hub_floor_speedup'), 9, 1)} "
             f"{_f(x['command_wall_s'], 9, 1)} {x['passed']!s:>6s}")
     say("lockstep: where the CPU went from go to the last sample, us per robot-period "
-        "(every robot's agent, the emulator, the recorder, the router), and the share of "
-        "the machine busy (any process):")
+        "(every robot's agent, the emulator, the recorder, the router), the share of "
+        "the machine busy (any process), and an agent's own split (its main thread taking "
+        "the bundles, integrating, putting the samples; the rest of its CPU):")
     for x in runs:
         say(f"  {x['case']:28s} {cpu_split(x)}")
     return {"zenoh_rtt": floor, "hub_floor": {str(n): h for n, h in hubs.items()},

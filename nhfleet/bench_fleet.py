@@ -39,7 +39,7 @@ from typing import Any
 from nhfleet.procfs import cpu_seconds, kind
 from nhfleet.procfs import role as procfs_role
 
-__all__ = ["fleet_run", "RoleCpu", "zenoh_round_trip", "emulator_saturation",
+__all__ = ["fleet_run", "agent_phases", "RoleCpu", "zenoh_round_trip", "emulator_saturation",
            "messaging_floor", "lockstep_floor", "PAYLOAD_BYTES"]
 
 #: Size of a payload like a robot's ``state`` message, bytes.
@@ -236,6 +236,25 @@ def _cpu_figures(watch: RoleCpu, summary: dict[str, Any], figures: dict[str, Any
             "machine_busy_share": win["machine_busy_share"]}
 
 
+def agent_phases(agents: dict[str, Any]) -> dict[str, float] | None:
+    """Where an agent's CPU went from ``go``, us per period, the median over the robots of
+    each phase of its final status' ``cpu_phases_s`` (its main thread: ``take`` the
+    bundles, ``integrate`` the periods, ``put`` the samples) and ``other``: the rest of its
+    ``cpu_s`` (its Zenoh threads, its statuses, its collector). None without them (a
+    robot that was not there at the end, an older agent)."""
+    rows = []
+    for a in agents.values():
+        phases, cpu, periods = a.get("cpu_phases_s"), a.get("cpu_s"), a.get("periods")
+        if not (isinstance(phases, dict) and isinstance(cpu, float) and periods):
+            continue
+        row = {k: 1e6 * float(v) / periods for k, v in phases.items()}
+        row["other"] = 1e6 * cpu / periods - sum(row.values())
+        rows.append(row)
+    if not rows:
+        return None
+    return {k: float(statistics.median(r[k] for r in rows)) for k in rows[0]}
+
+
 def summary_figures(summary: dict[str, Any], launched: float | None = None) -> dict[str, Any]:
     """The benchmark's figures of one run's ``summary.json`` (see :func:`fleet_run`)."""
     rec, net = summary.get("recording", {}), summary.get("network", {})
@@ -267,6 +286,7 @@ def summary_figures(summary: dict[str, Any], launched: float | None = None) -> d
         "lost": sent - delivered - dropped - pending,
         "dropped": dropped,
         "cpu_ms_per_robot_period": _median(cpu),
+        "agent_cpu_us_per_period_by_phase": agent_phases(agents),
         "agent_pss_mb": _median(pss),
         "agent_rss_mb": _median(rss),
         "delivery_error_p99_ms": None if err is None else 1e3 * err,

@@ -41,6 +41,8 @@ def test_bench_json_has_every_section_and_field(tmp_path) -> None:
     assert {"agent", "emulator", "recorder", "router"} <= set(by_role), by_role
     assert all(v >= 0 for v in by_role.values())
     assert 0 < row["machine_busy_share"] <= 1
+    # and an agent's own split: its main thread's phases, the rest of its CPU beside them
+    _assert_agent_phases(row["agent_cpu_us_per_period_by_phase"])
     assert isinstance(row["passed"], bool)
     ls = doc["lockstep"]
     assert ls["zenoh_rtt"]["count"] > 0 and ls["zenoh_rtt"]["rtt_p50_ms"] > 0
@@ -54,7 +56,16 @@ def test_bench_json_has_every_section_and_field(tmp_path) -> None:
     for r in ls["runs"]:
         by = r["cpu_ms_per_robot_period_by_role"]
         assert by is None or all(v >= 0 for v in by.values()), r
+        _assert_agent_phases(r["agent_cpu_us_per_period_by_phase"])
     emu = doc["emulator"]
     assert emu["emulator_deliveries_per_s"] > 0 and emu["raw_msgs_per_s"] > 0
     ref = doc["reference"]
     assert ref and {"n", "law", "wall_s", "passed"} <= set(ref[0])
+
+
+def _assert_agent_phases(phases: dict[str, float]) -> None:
+    """An agent's CPU per period by phase: every phase measured (a robot takes, integrates
+    and puts every period), the rest of its process's CPU not negative."""
+    assert set(phases) == {"take", "integrate", "put", "other"}, phases
+    assert all(phases[k] > 0 for k in ("take", "integrate", "put")), phases
+    assert phases["other"] > -1.0, phases  # us: the two clocks' rounding at most

@@ -1,4 +1,5 @@
-"""``RoleCpu``: where a fleet's CPU went, per process role, from ``/proc`` (the bench)."""
+"""Where a fleet's CPU went: per process role from ``/proc`` (``RoleCpu``), and within an
+agent by phase from its statuses (``agent_phases``), as the bench reports them."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import uuid
 
 import pytest
 
-from nhfleet.bench_fleet import RoleCpu
+from nhfleet.bench_fleet import RoleCpu, agent_phases
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc")
 
@@ -43,3 +44,17 @@ def test_the_window_interpolates_between_polls() -> None:
     assert win["cpu_s"] == pytest.approx({"agent": 1.5, "emulator": 0.5})
     assert win["machine_busy_share"] == pytest.approx(1.5 / 2.0)
     assert watch.window(-1.0, 1.0) is None and watch.window(1.0, 3.0) is None
+
+
+def test_an_agents_phases_are_per_period_and_the_rest_is_its_other_cpu() -> None:
+    def agent(take: float, cpu: float, periods: int = 1000) -> dict:
+        return {"cpu_phases_s": {"take": take, "integrate": 0.2, "put": 0.05},
+                "cpu_s": cpu, "periods": periods}
+
+    # us per period; the median over the robots; a robot without the figures left out
+    got = agent_phases({"1": agent(0.1, 0.5), "2": agent(0.3, 0.7), "3": agent(0.2, 0.6),
+                        "4": {"cpu_s": 1.0, "periods": 10}})
+    assert got == pytest.approx({"take": 200.0, "integrate": 200.0, "put": 50.0,
+                                 "other": 150.0})
+    assert agent_phases({"1": {"cpu_s": 1.0, "periods": 10}}) is None
+    assert agent_phases({}) is None
