@@ -823,6 +823,27 @@ static double *dbuf(PyObject *obj, Py_ssize_t n, int writable, const char *what,
     return (double *)b->view.buf;
 }
 
+/* A C-contiguous float64 buffer of whole rows of ``row`` items; their count in *rows. */
+static double *dbuf_rows(PyObject *obj, Py_ssize_t row, int writable, const char *what,
+                         Buf *b, Py_ssize_t *rows)
+{
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, &b->view, flags) < 0)
+        return NULL;
+    b->held = 1;
+    const char *f = b->view.format;
+    if (b->view.itemsize != 8 || (f && strcmp(f, "d") != 0 && strcmp(f, "<d") != 0
+                                    && strcmp(f, "=d") != 0)
+        || b->view.len % (row * 8) != 0) {
+        PyErr_Format(PyExc_ValueError, "%s must be rows of %zd float64 values (C order)", what,
+                     row);
+        buf_release(b);
+        return NULL;
+    }
+    *rows = b->view.len / (row * 8);
+    return (double *)b->view.buf;
+}
+
 /* obj as a fast sequence of exactly n items (a new reference), or NULL with ValueError
  * what (a tuple the Python side builds: one of the wrong size is a caller's error). */
 static PyObject *fixed_items(PyObject *obj, Py_ssize_t n, const char *what)
@@ -1128,9 +1149,11 @@ static PyObject *py_step(PyObject *self, PyObject *args)
  * period's bookkeeping as SampledAgent.step's (nhfleet.agents.sampled), then period().
  */
 #define TIME_EPS 1e-9
+/* a row of a block of deliveries (nhfleet.net.bundle_rows) */
+#define BLOCK_ROW 14
 
 typedef struct {
-    double td, t, seq, z[NX], zd[NX];
+    double td, t, n, seq, z[NX], zd[NX];   /* n: a pending row's arrival count */
 } Smp;
 
 typedef struct {
@@ -1158,9 +1181,10 @@ static int read_smp(PyObject *obj, Smp *s)
         return -1;
     }
     PyObject **it = PySequence_Fast_ITEMS(f);
-    Py_ssize_t o = size - 5; /* a row's n skipped */
+    Py_ssize_t o = size - 5; /* a row's n: its arrival count */
     s->td = PyFloat_AsDouble(it[0]);
     s->t = PyFloat_AsDouble(it[1]);
+    s->n = o ? PyFloat_AsDouble(it[2]) : 0.0;
     s->seq = PyFloat_AsDouble(it[2 + o]);
     int bad = PyErr_Occurred() != NULL
               || read_floats(it[3 + o], s->z, NX, "a sample's z must have 5 entries")
@@ -1176,6 +1200,55 @@ static void rlinks_free(RLink *L, Py_ssize_t nl)
     for (Py_ssize_t l = 0; l < nl; ++l)
         PyMem_Free(L[l].pend);
     PyMem_Free(L);
+}
+
+/* the order of NeighbourLink.pending's rows: (td, t, n) */
+static int smp_cmp(const void *a, const void *b)
+{
+    const Smp *x = a, *y = b;
+    if (x->td != y->td)
+        return x->td < y->td ? -1 : 1;
+    if (x->t != y->t)
+        return x->t < y->t ? -1 : 1;
+    return (x->n > y->n) - (x->n < y->n);
+}
+
+/* Block rows (nhfleet.net.bundle_rows: link, td, t, seq, z, zdot) of link l appended to its
+   pending ones, each numbered on from received[l] as NeighbourLink.add_fields numbers them,
+   the whole sorted as sorted() sorts the rows; received[l] counts them in. */
+static int add_block(RLink *r, Py_ssize_t l, const double *block, Py_ssize_t m,
+                     double *received)
+{
+    Py_ssize_t c = 0;
+    for (Py_ssize_t i = 0; i < m; ++i)
+        c += block[i * BLOCK_ROW] == (double)l;
+    if (!c)
+        return 0;
+    Smp *pend = PyMem_Realloc(r->pend, (size_t)(r->np + c) * sizeof(Smp));
+    if (!pend) {
+        PyErr_NoMemory();
+        return -1;
+    }
+    r->pend = pend;
+    int sorted = r->np == 0;
+    for (Py_ssize_t i = 0; i < m; ++i) {
+        const double *b = block + i * BLOCK_ROW;
+        if (b[0] != (double)l)
+            continue;
+        Smp *s = &pend[r->np];
+        s->td = b[1];
+        s->t = b[2];
+        s->seq = b[3];
+        s->n = received[l]++;
+        memcpy(s->z, b + 4, sizeof s->z);
+        memcpy(s->zd, b + 4 + NX, sizeof s->zd);
+        if (r->np && smp_cmp(&pend[r->np - 1], s) > 0)
+            sorted = 0;
+        r->np++;
+    }
+    if (!sorted)
+        qsort(r->pend, (size_t)r->np, sizeof(Smp), smp_cmp);
+    return 0;
 }
 
 /* links: a sequence of (weight, current sample or None, pending samples sorted). */
@@ -1236,40 +1309,76 @@ fail:
 }
 
 PyDoc_STRVAR(round_doc,
-"round(params, x, chart, k, k0, h, n, horizon, links, out, aux) -> (done, why)\n\n"
+"round(params, x, chart, k, k0, h, n, horizon, links, out, aux[, block, received, merged])\n"
+"-> (done, why)\n\n"
 "Periods k0 .. k0 + n - 1 of one robot (t_k = k h), each as step() integrates it; see\n"
 "nhfleet.agents.cstep.CompiledStep.round. out: n rows of step()'s outputs; aux: per\n"
 "period (deferred, noncausal, stale count, a stale flag per link), then per link (the\n"
 "index of its current sample: -1 the one before the round, else in its pending; the\n"
 "count of pending samples made usable). why: 0 every period ok, 1 period done - 1 was\n"
-"not, 2 stopped before period done: a link with no usable sample.");
+"not, 2 stopped before period done: a link with no usable sample.\n"
+"block: rows of deliveries (link, td, t, seq, z, zdot) added to the links' pending ones\n"
+"first, numbered on from received (each link's count, updated); merged: each link's\n"
+"pending rows then, (td, t, n, seq, z, zdot), link after link (what the indices index).");
 
 static PyObject *py_round(PyObject *self, PyObject *args)
 {
-    PyObject *params, *xo, *ko, *links, *out, *auxo;
+    PyObject *params, *xo, *ko, *links, *out, *auxo, *blocko = Py_None, *recvo = Py_None,
+             *mergedo = Py_None;
     int chart;
     Py_ssize_t k0, n;
     double h, horizon;
     (void)self;
-    if (!PyArg_ParseTuple(args, "OOpOndndOOO", &params, &xo, &chart, &ko, &k0, &h, &n,
-                          &horizon, &links, &out, &auxo))
+    if (!PyArg_ParseTuple(args, "OOpOndndOOO|OOO", &params, &xo, &chart, &ko, &k0, &h, &n,
+                          &horizon, &links, &out, &auxo, &blocko, &recvo, &mergedo))
         return NULL;
     if (n < 0) {
         PyErr_SetString(PyExc_ValueError, "n must be >= 0");
         return NULL;
     }
-    Buf bp = {0}, bx = {0}, bk = {0}, bo = {0}, ba = {0};
-    Py_ssize_t nl = 0;
+    Buf bp = {0}, bx = {0}, bk = {0}, bo = {0}, ba = {0}, bb = {0}, br = {0}, bm = {0};
+    Py_ssize_t nl = 0, m = 0, nm = 0;
     RLink *L = NULL;
     Neighbour *nb = NULL;
     PyObject *result = NULL;
-    const double *P, *X0, *K0;
-    double *O, *A;
+    const double *P, *X0, *K0, *B = NULL;
+    double *O, *A, *R = NULL, *M = NULL;
     if (!(P = dbuf(params, P_COUNT, 0, "params", &bp)) || !(X0 = dbuf(xo, NX, 0, "x", &bx))
         || !(K0 = dbuf(ko, 2, 0, "k", &bk)) || !(L = read_rlinks(links, &nl))
         || !(O = dbuf(out, n * O_COUNT, 1, "out", &bo))
         || !(A = dbuf(auxo, n * (3 + nl) + 2 * nl, 1, "aux", &ba)))
         goto done;
+    if (blocko != Py_None) {
+        if (!(B = dbuf_rows(blocko, BLOCK_ROW, 0, "block", &bb, &m))
+            || !(R = dbuf(recvo, nl, 1, "received", &br)))
+            goto done;
+        for (Py_ssize_t l = 0; l < nl; ++l)
+            if (add_block(&L[l], l, B, m, R) < 0)
+                goto done;
+    }
+    if (mergedo != Py_None) {
+        Py_ssize_t want = 0;
+        for (Py_ssize_t l = 0; l < nl; ++l)
+            want += L[l].np;
+        if (!(M = dbuf_rows(mergedo, BLOCK_ROW, 1, "merged", &bm, &nm)))
+            goto done;
+        if (nm != want) {
+            PyErr_Format(PyExc_ValueError, "merged must have %zd rows (the links' pending "
+                         "ones and the block's), not %zd", want, nm);
+            goto done;
+        }
+        for (Py_ssize_t l = 0, o = 0; l < nl; ++l)
+            for (Py_ssize_t i = 0; i < L[l].np; ++i, ++o) {
+                const Smp *sm = &L[l].pend[i];
+                double *row = M + o * BLOCK_ROW;
+                row[0] = sm->td;
+                row[1] = sm->t;
+                row[2] = sm->n;
+                row[3] = sm->seq;
+                memcpy(row + 4, sm->z, sizeof sm->z);
+                memcpy(row + 4 + NX, sm->zd, sizeof sm->zd);
+            }
+    }
     nb = PyMem_Malloc((size_t)(nl ? nl : 1) * sizeof(Neighbour));
     if (!nb) {
         PyErr_NoMemory();
@@ -1353,6 +1462,9 @@ done:
     buf_release(&bk);
     buf_release(&bo);
     buf_release(&ba);
+    buf_release(&bb);
+    buf_release(&br);
+    buf_release(&bm);
     return result;
 }
 

@@ -382,7 +382,8 @@ class CompiledStep:
         return self.outcome(self.out.copy(), t1)  # its own buffer: its views stay valid
 
     def round(self, state: PlantState, k0: int, h: float, n: int, horizon: float,
-              links: Sequence[RoundLink]) -> RoundResult:
+              links: Sequence[RoundLink], *, block: Array | None = None,
+              received: Array | None = None, merged: Array | None = None) -> RoundResult:
         """Integrate periods ``k0 .. k0 + n - 1`` (``t_k = k h``) from ``state`` in one
         call, each as :meth:`run` integrates it, each in-neighbour's samples made usable at
         each period start as :meth:`nhfleet.agents.held.NeighbourLink.advance` does.
@@ -396,6 +397,13 @@ class CompiledStep:
             :attr:`nhfleet.agents.held.NeighbourLink.pending` (``n`` unused).
         horizon : float
             The foh horizon, s: a sample older than that at a period's end is stale.
+        block : ndarray (m, DELIVERY_ROW), optional
+            Deliveries not yet in ``links`` (:meth:`SampledAgent.deliver_rows`), added to
+            each link's pending ones first, numbered on from its ``received`` count as
+            :meth:`nhfleet.agents.held.NeighbourLink.add_fields` numbers them, and sorted
+            with them; then ``received`` (float64, a count per link) is updated and
+            ``merged`` (float64, a row ``(td, t, n, seq, z, zdot)`` per pending sample,
+            link after link) holds what the result's link indices index.
 
         Returns
         -------
@@ -407,8 +415,9 @@ class CompiledStep:
         out = np.empty(n * O_COUNT)
         nl = len(links)
         aux = np.empty(n * (3 + nl) + 2 * nl)
+        extra = () if block is None else (block, received, merged)
         done, why = self._mod.round(self.params, x, bool(state.chart[0]), k, int(k0), float(h),
-                                    int(n), float(horizon), links, out, aux)
+                                    int(n), float(horizon), links, out, aux, *extra)
         per = n * (3 + nl)
         return RoundResult(done, why, out.reshape(n, O_COUNT), aux[:per].reshape(n, 3 + nl),
                            aux[per:].reshape(nl, 2))

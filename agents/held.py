@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["HOLDS", "TIME_EPS", "Sample", "held_value", "NeighbourLink"]
+__all__ = ["HOLDS", "TIME_EPS", "DELIVERY_ROW", "Sample", "held_value", "NeighbourLink"]
 
 Array = NDArray[np.float64]
 
@@ -26,6 +26,11 @@ HOLDS: tuple[str, str] = ("zoh", "foh")
 
 #: Tolerance on sim-time comparisons (delivery time <= t), s.
 TIME_EPS = 1e-9
+
+#: A delivery as a row of floats (a block of them: a lockstep grant's, read without an
+#: object per delivery, :func:`nhfleet.net.wire.bundle_rows`): the index of its sender's
+#: link, ``td``, ``t``, ``seq``, ``z`` (5), ``zdot`` (5).
+DELIVERY_ROW = 14
 
 
 @dataclass(frozen=True, order=True)

@@ -78,6 +78,7 @@ from nhfleet.net.wire import (
     Start,
     Stop,
     WireError,
+    bundle_rows,
     parse,
     parse_robot_key,
     read_bundle,
@@ -189,6 +190,8 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
             return
         _, what, sub = parsed
         if what == "inbox" and sub is None:
+            if self.running and self.rc.clock == "lockstep" and self._take_grant(payload):
+                return
             bundle = read_bundle(payload, self.robot)
             if isinstance(bundle, WireError):
                 self.malformed(f"{key}: {bundle}")
@@ -203,6 +206,7 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
                 return
             # checked whole before any of it is taken: a half-applied bundle (its grant
             # above all) would let the agent integrate without what it should have brought
+            self.core.flush_rows()  # the blocks of earlier grants first, in their order
             links = self.core.links
             foreign = [d.sender for d in deliveries
                        if d.sender not in links and d.sender not in self.dropped_links]
@@ -237,6 +241,24 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
                 self.stopped_by = str(msg.reason or "stop")
         else:
             self.malformed(f"{key}: unexpected key")
+
+    def _take_grant(self, payload: bytes) -> bool:
+        """A lockstep grant in the emulator's own layout, its deliveries read as one block
+        (:func:`nhfleet.net.wire.bundle_rows`) for the round's compiled call, as
+        :meth:`_handle_one` takes any other bundle (a grant again: the round again). False:
+        not such a grant (a history or catch-up bundle, a sender not a neighbour, another
+        layout), left to the general reading and its checks."""
+        got = bundle_rows(payload, self.robot, tuple(self.core.links))
+        if got is None or not got[1] or got[3]:
+            return False
+        t = got[0]
+        if t <= self.gate.t + TIME_EPS:
+            if self.last_states is not None:
+                self.state_pub.put(self.last_states)
+            return True
+        self.core.deliver_rows(got[2])
+        self.gate.grant(t)
+        return True
 
     def _pump(self, timeout: float) -> None:
         item = self.mail.get(timeout=timeout)

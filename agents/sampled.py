@@ -66,7 +66,14 @@ from nhfleet.agents.chained import (
     singular_margins,
     u_to_nu,
 )
-from nhfleet.agents.held import HOLDS, TIME_EPS, NeighbourLink, Sample, held_value
+from nhfleet.agents.held import (
+    DELIVERY_ROW,
+    HOLDS,
+    TIME_EPS,
+    NeighbourLink,
+    Sample,
+    held_value,
+)
 from nhfleet.agents.law import control_input
 from nhfleet.agents.plant import plant_rhs
 from nhfleet.agents.plant_integrator import (
@@ -167,6 +174,8 @@ class SampledAgent:
             int(j) + 1: NeighbourLink(int(j) + 1, row[j]) for j in np.flatnonzero(row > 0)
         }
         self.degree = float(row.sum())
+        #: blocks of deliveries not yet in the links (:meth:`deliver_rows`)
+        self._rows: list[Array] = []
         self.gains = (float(p), float(q), float(k))
         self.tf = tf
         self.offset = None if offset is None else np.asarray(offset, dtype=float).reshape(1, 2)
@@ -265,6 +274,7 @@ class SampledAgent:
     # ------------------------------------------------------------------ neighbours
     def deliver(self, sender: int, sample: Sample) -> bool:
         """Hand a delivered sample of robot ``sender`` to its link; False if not a neighbour."""
+        self.flush_rows()
         link = self.links.get(int(sender))
         if link is None:
             return False
@@ -277,6 +287,7 @@ class SampledAgent:
         From the next period on, the in-degree ``d_i`` and the neighbour sum ``S_i`` of the
         law run over the links that remain. Returns False if ``sender`` was no neighbour.
         """
+        self.flush_rows()  # their link indices are those of the links before the drop
         link = self.links.pop(int(sender), None)
         if link is None:
             return False
@@ -285,17 +296,42 @@ class SampledAgent:
             self._compiled.params[cstep.P_DEGREE] = self.degree
         return True
 
+    def deliver_rows(self, rows: Array) -> None:
+        """Hand a block of deliveries to the links: rows of
+        :data:`~nhfleet.agents.held.DELIVERY_ROW` columns (:func:`nhfleet.net.wire.bundle_rows`),
+        each sender's link index the one of ``list(self.links)`` (every sender an
+        in-neighbour), in the order they came. The next :meth:`step_round` takes them as
+        they are (~100 a round without an object each); whatever reads the links first
+        takes them row by row (:meth:`flush_rows`): the same samples, numbered alike."""
+        if len(rows):
+            self._rows.append(rows)
+
+    def flush_rows(self) -> None:
+        """The blocks of :meth:`deliver_rows` into the links, as :meth:`deliver` of each
+        row in turn would put them."""
+        if not self._rows:
+            return
+        blocks, self._rows = self._rows, []
+        links = list(self.links.values())
+        for rows in blocks:
+            for r in rows.tolist():
+                links[int(r[0])].add_fields(r[1], r[2], int(r[3]), tuple(r[4:9]),
+                                            tuple(r[9:14]))
+
     def missing_neighbours(self) -> list[int]:
         """In-neighbours of which no sample is usable yet."""
+        self.flush_rows()
         return [j for j, link in self.links.items() if link.current is None]
 
     def advance_links(self, t: float | None) -> None:
         """Make every sample delivered by ``t`` usable (``None``: all received)."""
+        self.flush_rows()
         for link in self.links.values():
             link.advance(t)
 
     def neighbour_sum(self, t: float) -> Array:
         """``S_i(t) = sum_j a_ij z_j(t - tau_ij)`` as the hold reconstructs it."""
+        self.flush_rows()
         S = np.zeros(5)
         for link in self.links.values():
             S += link.weight * link.value(t, self.hold, self.horizon)
@@ -333,6 +369,7 @@ class SampledAgent:
         could differ in the last bit) and every counter. Copies, never views: a later
         :meth:`step` leaves it unchanged. Picklable (floats, tuples, numpy arrays).
         """
+        self.flush_rows()
         cached = None
         if self._cached is not None and self._cached[0] is self.state \
                 and self._cached[1] == self.k:
@@ -363,6 +400,7 @@ class SampledAgent:
         if unknown:
             raise ValueError(f"robot {self.robot}: a snapshot with links from robots "
                              f"{sorted(unknown)}, not in-neighbours")
+        self._rows = []  # deliveries of the state this one replaces
         for j in [j for j in self.links if j not in snap["links"]]:
             self.drop_link(j)  # removed by a "drop" before the snapshot
         self.degree = float(snap["degree"])
@@ -419,6 +457,7 @@ class SampledAgent:
         instead, or if its result was not finite and the last finite state was held (the
         agent reports both).
         """
+        self.flush_rows()
         t0 = self.t
         t1 = (self.k + 1) * self.period
         # one pass over the links (a period's bookkeeping): what is pending, a sample in
@@ -471,12 +510,15 @@ class SampledAgent:
                  None if (s := link.current) is None else (s.td, s.t, s.seq, s.z, s.zdot),
                  ps)
                 for link, ps in zip(links, pend, strict=True)]
-        res = c.round(self.state, self.k, self.period, n, self.horizon, spec)
+        if self._rows:
+            res = self._round_rows(c, n, links, pend, spec)
+        else:
+            res = c.round(self.state, self.k, self.period, n, self.horizon, spec)
+            for link, ps, (cur, used) in zip(links, pend, res.links.tolist(), strict=True):
+                if cur >= 0:
+                    link.current = link.sample_of(ps[int(cur)])
+                link.pending = ps[int(used):]  # sorted: a heap as it is
         ok = res.done - (res.why == 1)  # a period not ok: left to step()
-        for link, ps, (cur, used) in zip(links, pend, res.links.tolist(), strict=True):
-            if cur >= 0:
-                link.current = link.sample_of(ps[int(cur)])
-            link.pending = ps[int(used):]  # sorted: a heap as it is
         if ok <= 0:
             return []
         rows, flags = res.rows[:ok], res.flags[:ok]
@@ -496,6 +538,33 @@ class SampledAgent:
         self._take(c.outcome(res.rows[ok - 1].copy(), (self.k + ok) * self.period),
                    self.k + ok)
         return periods
+
+    def _round_rows(self, c: cstep.CompiledStep, n: int, links: list[NeighbourLink],
+                    pend: list[list[Any]], spec: list[Any]) -> cstep.RoundResult:
+        """:meth:`step_round`'s compiled call with the blocks of :meth:`deliver_rows`: the
+        round adds them to the links' pending rows itself (numbered on from each link's
+        count, sorted as ``sorted`` sorts rows) and hands back every link's rows merged;
+        the links then end as with the rows delivered one by one."""
+        block = self._rows[0] if len(self._rows) == 1 else np.concatenate(self._rows)
+        received = np.array([float(link.received) for link in links])
+        merged = np.empty((sum(map(len, pend)) + len(block), DELIVERY_ROW))
+        res = c.round(self.state, self.k, self.period, n, self.horizon, spec,
+                      block=block, received=received, merged=merged)
+        self._rows = []
+        off = 0
+        for link, ps, (cur, used), count in zip(links, pend, res.links.tolist(),
+                                                received.tolist(), strict=True):
+            size = len(ps) + int(count) - link.received
+            link.received = int(count)
+            # only the rows kept become objects: the current one and those still pending
+            # (none, mostly: a grant brings what its round uses)
+            if cur >= 0:
+                r = merged[off + int(cur)].tolist()
+                link.current = Sample(r[0], r[1], tuple(r[4:9]), tuple(r[9:14]), int(r[3]))
+            link.pending = [(r[0], r[1], int(r[2]), int(r[3]), tuple(r[4:9]), tuple(r[9:14]))
+                            for r in merged[off + int(used):off + size].tolist()]
+            off += size
+        return res
 
     def _step_compiled(self, t0: float, t1: float,
                        snapshot: list[tuple[float, Sample]]) -> bool:

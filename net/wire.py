@@ -43,7 +43,9 @@ from collections.abc import Sequence
 from typing import Any
 
 import msgpack
+import numpy as np
 from nhfleet.agents.errors import WireError
+from nhfleet.agents.held import DELIVERY_ROW
 from nhfleet.net.config.runtime import DEFAULT_PREFIX_ROOT, validate_prefix
 from nhfleet.net.keys import Keys, parse_robot_key
 from nhfleet.net.messages import (
@@ -110,6 +112,8 @@ __all__ = [
     "parse_bundle",
     "decode_bundle",
     "read_bundle",
+    "bundle_rows",
+    "BUNDLE_ROW",
     "parse_record",
     "decode_kind",
     "validate_prefix",
@@ -271,6 +275,39 @@ def read_bundle(payload: bytes | bytearray | memoryview, robot: int
     if isinstance(msg, WireError):
         return msg
     return msg["t"], msg["tick"], [Delivery.from_map(item) for item in msg["d"]]
+
+
+try:  # compiled (net/_bundle.c); without it every bundle is decoded the general way
+    from nhfleet.net import _bundle
+except ImportError:  # pragma: no cover - a build without a C compiler
+    _bundle = None
+
+#: The columns of a row of :func:`bundle_rows`: the index of the delivery's sender among
+#: the given senders (-1: another), ``td``, ``t``, ``seq``, ``z`` (5), ``zdot`` (5).
+BUNDLE_ROW = DELIVERY_ROW
+
+
+def bundle_rows(payload: bytes | bytearray | memoryview, robot: int, senders: Sequence[int]
+                ) -> tuple[float, bool, np.ndarray, int] | None:
+    """A lockstep grant's deliveries as one block of floats, without an object per delivery:
+    ``(t, tick, rows, unknown)``, ``rows`` of :data:`BUNDLE_ROW` columns in the bundle's
+    order and ``unknown`` the count of them whose sender is not in ``senders``.
+
+    Only for the canonical layout, the emulator's (:meth:`Bundle.spliced` of
+    :class:`DeliveryPacker` items): the fields in the packer's order, every float a finite
+    float64, every vector of 5. None for any other payload, valid or not: the caller then
+    reads it the general way (:func:`read_bundle`), which accepts what the schema allows
+    and says what is wrong with the rest; whatever this takes, that way takes with the same
+    values (``tests/test_bundle_rows.py``). Never raises for a payload; None without the
+    compiled reader.
+    """
+    if _bundle is None:
+        return None
+    got = _bundle.rows(payload, robot, WIRE_VERSION, senders)
+    if got is None:
+        return None
+    t, tick, blob, unknown = got
+    return t, tick, np.frombuffer(blob, dtype=np.float64).reshape(-1, BUNDLE_ROW), unknown
 
 
 def parse_bundle(payload: bytes | bytearray | memoryview, robot: int

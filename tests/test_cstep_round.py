@@ -35,23 +35,31 @@ pytestmark = pytest.mark.skipif(not cstep.available(),
 TF = Transform(l_r=0.5, rho=1.0, gamma1=1.0, gamma2=1.0)
 
 
-def _in_rounds(sc, rc, one_call: bool
+def _in_rounds(sc, rc, one_call: bool, rows: bool = False
                ) -> tuple[np.ndarray, np.ndarray, list[SampledAgent], list[int]]:
     """z, q (K+1, N, 5) of the fleet stepped a round at a time, each round's samples
     delivered after it as the emulator delivers them (``one_call``: each round in one
-    ``step_round``, else period by period); the agents, and the periods each round
-    integrated in one call."""
+    ``step_round``, else period by period; ``rows``: a round's deliveries to each robot in
+    one block, ``deliver_rows``, as a lockstep agent takes its grant); the agents, and the
+    periods each round integrated in one call."""
     n, h = sc.n, rc.period_s
     K = rc.steps(sc.duration)
     L = max(1, int(min_link_delay(sc, rc.network) / h + 1e-9) + 1)
     agents, _links, out = lockstep_start(sc, rc, step="c")
     z, q = np.empty((K + 1, n, 5)), np.empty((K + 1, n, 5))
+    blocks: dict[int, list[list[float]]] = {}  # rows mode: the next round's, per receiver
 
     def deliver(k: int, a: SampledAgent, zk: tuple, zdot: tuple) -> None:
         for link in out[a.robot]:
             fate = link.decide(k * h)
             if fate.dropped is None:
-                agents[link.i - 1].deliver(a.robot, Sample(k * h + fate.delay, k * h, zk, zdot, k))
+                to = agents[link.i - 1]
+                if rows and k > 0:
+                    blocks.setdefault(link.i, []).append(
+                        [list(to.links).index(a.robot), k * h + fate.delay, k * h, k,
+                         *zk, *zdot])
+                else:
+                    to.deliver(a.robot, Sample(k * h + fate.delay, k * h, zk, zdot, k))
 
     for a in agents:
         z[0, a.robot - 1], q[0, a.robot - 1] = a.z(), a.q()
@@ -61,6 +69,8 @@ def _in_rounds(sc, rc, one_call: bool
         m = min(L, K - k0)
         samples: dict[int, list] = {}
         for a in agents:
+            if a.robot in blocks:
+                a.deliver_rows(np.array(blocks.pop(a.robot), dtype=float))
             got = a.step_round(m) if one_call else []
             called.append(len(got))
             rows = [(flat[0:5], flat[5:10], flat[10:15]) for _k, flat, _s, _c in got]
@@ -86,13 +96,7 @@ def _ring8_lossy():
     return parse_scenario(tomllib.loads(text), "ring8-lossy")
 
 
-@pytest.mark.parametrize("case", ["case2-tau0.5", "ring8-lossy", "case2-zoh"])
-def test_a_fleet_in_rounds_is_the_fleet_period_by_period(case: str) -> None:
-    """Case 2 (tau = 0.5 s: rounds of 26 periods), a lossy, jittered ring (lookahead
-    0.09 s: rounds of 5, samples dropped, delivered out of order and stale), and the zoh:
-    every z and q, the counters and every link's samples equal, bit for bit, those of the
-    same rounds integrated period by period; and the trajectory that of
-    :func:`simulate_lockstep` (which delivers each sample right after its period)."""
+def _fleet_case(case: str):
     if case == "ring8-lossy":
         sc = _ring8_lossy()
     else:
@@ -100,12 +104,10 @@ def test_a_fleet_in_rounds_is_the_fleet_period_by_period(case: str) -> None:
     sc = dataclasses.replace(sc, duration=3.0)
     rc = dataclasses.replace(load_runtime(sc), hold="zoh" if case == "case2-zoh" else "foh",
                              period_s=0.02)
-    z, q, agents, called = _in_rounds(sc, rc, one_call=True)
-    z_ref, q_ref, ref, _ = _in_rounds(sc, rc, one_call=False)
-    assert np.array_equal(z, z_ref) and np.array_equal(q, q_ref)
-    run = simulate_lockstep(sc, rc, step="c")
-    assert np.array_equal(z, run.z) and np.array_equal(q, run.q)
-    assert max(called) > 1  # rounds were integrated in one call
+    return sc, rc
+
+
+def _assert_same_agents(agents: list[SampledAgent], ref: list[SampledAgent]) -> None:
     for a, b in zip(agents, ref, strict=True):
         sa, sb = a.snapshot(), b.snapshot()
         assert sa["counters"] == sb["counters"] and sa["stale"] == sb["stale"]
@@ -114,6 +116,44 @@ def test_a_fleet_in_rounds_is_the_fleet_period_by_period(case: str) -> None:
         for j in sa["links"]:
             (wa, pa, ca, ra), (wb, pb, cb, rb) = sa["links"][j], sb["links"][j]
             assert (wa, sorted(pa), ca, ra) == (wb, sorted(pb), cb, rb)
+
+
+@pytest.mark.parametrize("case", ["case2-tau0.5", "ring8-lossy", "case2-zoh"])
+@pytest.mark.parametrize("one_call", [True, False])
+def test_a_grant_taken_as_one_block_is_the_same_as_sample_by_sample(case: str,
+                                                                    one_call: bool) -> None:
+    """A round's deliveries handed over as one block of rows (``deliver_rows``: what a
+    lockstep agent reads from its grant, ``nhfleet.net.wire.bundle_rows``) and taken by the
+    compiled round itself, or row by row when the periods go one at a time: the same
+    trajectory, counters and link samples (numbered alike) as each delivered on its own,
+    bit for bit; with the lossy ring's late and reordered deliveries (the block sorted in
+    with what was pending) and what a round leaves pending."""
+    sc, rc = _fleet_case(case)
+    z, q, agents, called = _in_rounds(sc, rc, one_call=one_call, rows=True)
+    z_ref, q_ref, ref, _ = _in_rounds(sc, rc, one_call=True)
+    assert np.array_equal(z, z_ref) and np.array_equal(q, q_ref)
+    _assert_same_agents(agents, ref)
+    if one_call:
+        assert max(called) > 1
+    if case == "ring8-lossy":  # what made the block path sort and keep rows pending
+        assert sum(a.deferred_periods for a in agents) > 0
+
+
+@pytest.mark.parametrize("case", ["case2-tau0.5", "ring8-lossy", "case2-zoh"])
+def test_a_fleet_in_rounds_is_the_fleet_period_by_period(case: str) -> None:
+    """Case 2 (tau = 0.5 s: rounds of 26 periods), a lossy, jittered ring (lookahead
+    0.09 s: rounds of 5, samples dropped, delivered out of order and stale), and the zoh:
+    every z and q, the counters and every link's samples equal, bit for bit, those of the
+    same rounds integrated period by period; and the trajectory that of
+    :func:`simulate_lockstep` (which delivers each sample right after its period)."""
+    sc, rc = _fleet_case(case)
+    z, q, agents, called = _in_rounds(sc, rc, one_call=True)
+    z_ref, q_ref, ref, _ = _in_rounds(sc, rc, one_call=False)
+    assert np.array_equal(z, z_ref) and np.array_equal(q, q_ref)
+    run = simulate_lockstep(sc, rc, step="c")
+    assert np.array_equal(z, run.z) and np.array_equal(q, run.q)
+    assert max(called) > 1  # rounds were integrated in one call
+    _assert_same_agents(agents, ref)
     if case == "ring8-lossy":
         assert sum(a.stale_periods for a in agents) > 0  # the lossy links went stale
 
