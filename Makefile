@@ -10,7 +10,7 @@ DEMO_RUN_FLAGS ?=
 
 .PHONY: demo test check lint clean bytecode
 
-$(STAMP): pyproject.toml agents/_cstep.c net/_bundle.c
+$(STAMP): pyproject.toml agents/_cstep.c net/_rounds.c
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev]'

@@ -14,6 +14,7 @@ from typing import Any
 from nhfleet.agents.errors import StopRequested
 from nhfleet.net.lifecycle import POLL_FIRST_S, POLL_MAX_S
 from nhfleet.net.lockstep import TIME_EPS
+from nhfleet.net.schema_typed import pack
 from nhfleet.net.wire import BUNDLE_WAIT_PERIODS, States
 
 __all__ = ["PeriodLoop"]
@@ -128,11 +129,12 @@ class PeriodLoop:
             phase["put"] += time.thread_time() - c1
             self._status_if_due()
 
-    def _integrate_round(self) -> list[dict[str, Any]]:
+    def _integrate_round(self) -> list[dict[str, Any] | tuple[int, bytes]]:
         """Lockstep: the periods the grant opens in one compiled call
-        (:meth:`SampledAgent.step_round`: the same floats as period by period, without
-        ~40 us of Python per period); their samples. What it leaves (a period that is not
-        ok, none compiled) goes period by period."""
+        (:meth:`SampledAgent.step_round_block`: the same floats as period by period,
+        without ~40 us of Python per period); their samples, packed
+        (:meth:`_round_samples`). What it leaves (a period that is not ok, none compiled)
+        goes period by period."""
         core = self.core
         n = 0
         while core.k + n < self.K and self.gate.open((core.k + n) * core.period):
@@ -140,17 +142,25 @@ class PeriodLoop:
         if n < 2:  # one period: as cheap on its own
             return []
         t0 = time.perf_counter()
-        periods = core.step_round(n)
+        got = core.step_round_block(n)
         self.compute_s += time.perf_counter() - t0
-        if not periods:
+        if got is None:
             return []
         self._saturated_last = False
-        return [self._map_of(k, flat, stale, chart, False, k == self.K)
-                for k, flat, stale, chart in periods]
+        return self._round_samples(got)
 
-    def _put_states(self, batch: list[dict[str, Any]]) -> None:
-        """Put one round's ``states`` (checkpointed first under "wait")."""
-        payload = States(robot=self.robot, s=batch).to_wire()
+    def _put_states(self, batch: list[dict[str, Any] | tuple[int, bytes]]) -> None:
+        """Put one round's ``states`` (checkpointed first under "wait"): ``batch`` its
+        samples in order, each a map or ``(count, bytes)`` of maps packed already."""
+        count, parts = 0, []
+        for item in batch:
+            if isinstance(item, tuple):
+                count += item[0]
+                parts.append(item[1])
+            else:
+                count += 1
+                parts.append(pack(item))
+        payload = States.spliced(self.robot, count, parts)
         if self.checkpoint is not None:
             self._save_checkpoint(payload)
         self.last_states = payload  # put again if the emulator asks (a grant again)

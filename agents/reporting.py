@@ -9,10 +9,13 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from nhfleet.net.wire import State, Status
+from nhfleet.net.wire import State, Status, pack_samples
+
+if TYPE_CHECKING:
+    from nhfleet.agents.sampled import RoundSamples
 
 __all__ = ["STATUS_INTERVAL_S", "CPU_PHASES", "STATUS_FLEET_RATE_HZ", "MEMORY_INTERVAL_S",
            "MEMORY_FLEET_RATE_HZ", "Reporting", "status_interval_s", "memory_interval_s"]
@@ -129,6 +132,21 @@ class Reporting:
                 "margins": tuple(flat[21:23]), "margins_min": tuple(flat[23:25]),
                 "saturated": saturated, "stale": [int(j) for j in stale],
                 "chart": chart, "last": final, "tw": time.time()}
+
+    def _round_samples(self, got: RoundSamples) -> list[dict[str, Any] | tuple[int, bytes]]:
+        """A round's samples as elements of its ``states``: packed from the round's floats
+        at once (:func:`nhfleet.net.wire.pack_samples`: the bytes of :meth:`_map_of`'s
+        maps, without making them: ~2 us of Python a period, on cold caches ~5), or its
+        maps without the compiled packer. One ``tw`` for the round: its samples go out in
+        one put."""
+        last = got.wire[-1].tolist()
+        packed = pack_samples(self.robot, got.k0, self.core.period, self.K, got.wire,
+                              got.chart, got.stale, got.senders, time.time())
+        if packed is None:
+            return [self._map_of(k, flat, stale, chart, False, k == self.K)
+                    for k, flat, stale, chart in got.periods()]
+        self._last_finite = (tuple(last[0:5]), tuple(last[5:10]))
+        return [(len(got.wire), packed)]
 
     def _sample(self, final: bool) -> State:
         """The current sample, every vector finite."""

@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import copy
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -91,6 +92,7 @@ __all__ = [
     "Sample",
     "held_value",
     "NeighbourLink",
+    "RoundSamples",
     "SampledAgent",
 ]
 
@@ -101,6 +103,41 @@ FALLBACK_NU_LIMIT = 50.0
 #: The counters of a :class:`SampledAgent` its snapshot carries.
 _COUNTERS = ("saturated_periods", "budget_periods", "held_periods", "nonfinite_periods",
              "stale_periods", "deferred_periods", "noncausal_periods", "last_error", "nfev")
+
+
+@dataclass(frozen=True)
+class RoundSamples:
+    """The samples of a round's periods (:meth:`SampledAgent.step_round_block`), as the
+    compiled round left them: one row per period, samples ``k0, k0 + 1, ...``.
+
+    Attributes
+    ----------
+    k0 : int
+        The first sample's number.
+    wire : ndarray (n, 25)
+        Each sample's floats in the wire's order (:meth:`SampledAgent.sample_values`).
+    chart : ndarray (n,)
+        Each sample's chart (0.0: the beta chart).
+    stale : ndarray (n, links)
+        Per sample, 1.0 for each in-neighbour (in the order of ``senders``) stale then.
+    senders : list of int
+        The in-neighbours, in the order of the links.
+    stale_of : dict
+        The stale in-neighbours of each period that had some (its index in the round).
+    """
+
+    k0: int
+    wire: Array
+    chart: Array
+    stale: Array
+    senders: list[int]
+    stale_of: dict[int, list[int]]
+
+    def periods(self) -> list[tuple[int, list[float], list[int], int]]:
+        """Each ``(k, flat, stale, chart)``: as Python lists and ints."""
+        flats, charts = self.wire.tolist(), (self.chart != 0).tolist()
+        return [(self.k0 + p, flats[p], self.stale_of.get(p, []), int(charts[p]))
+                for p in range(len(flats))]
 
 
 class SampledAgent:
@@ -491,19 +528,25 @@ class SampledAgent:
         return self._step_python(t0, t1, entries)
 
     def step_round(self, n: int) -> list[tuple[int, list[float], list[int], int]]:
+        """:meth:`step_round_block`'s periods one by one, each ``(k, flat, stale, chart)``
+        after it: the sample's floats in the wire's order (:meth:`sample_values`), the
+        stale in-neighbours, the chart (``[]``: none integrated)."""
+        got = self.step_round_block(n)
+        return [] if got is None else got.periods()
+
+    def step_round_block(self, n: int) -> RoundSamples | None:
         """Integrate up to ``n`` periods in one compiled call (a lockstep round), each with
         what is usable at its start, as :meth:`advance_links` then :meth:`step` would.
 
-        Returns the periods integrated, each ``(k, flat, stale, chart)`` after it: the
-        sample's floats in the wire's order (:meth:`sample_values`), the stale
-        in-neighbours, the chart. It stops short of ``n`` before a period that is not ok
-        (a failure, a non-finite value) or that an in-neighbour has no sample for; that
-        period is left to :meth:`step` (the same inputs, so the same outcome), with its
-        samples made usable already. Without the compiled step: none (``[]``).
+        Returns the samples of the periods integrated (:class:`RoundSamples`). It stops
+        short of ``n`` before a period that is not ok (a failure, a non-finite value) or
+        that an in-neighbour has no sample for; that period is left to :meth:`step` (the
+        same inputs, so the same outcome), with its samples made usable already. None:
+        none integrated (or no compiled step).
         """
         c = self._compiled
         if c is None or n <= 0:
-            return []
+            return None
         links = list(self.links.values())
         pend = [sorted(link.pending) for link in links]  # rows the compiled round reads
         spec = [(link.weight,
@@ -520,7 +563,7 @@ class SampledAgent:
                 link.pending = ps[int(used):]  # sorted: a heap as it is
         ok = res.done - (res.why == 1)  # a period not ok: left to step()
         if ok <= 0:
-            return []
+            return None
         rows, flags = res.rows[:ok], res.flags[:ok]
         self.deferred_periods += int(np.count_nonzero(flags[:, 0]))
         self.noncausal_periods += int(np.count_nonzero(flags[:, 1]))
@@ -529,15 +572,15 @@ class SampledAgent:
         stale_of = {int(p): [j for j, s in zip(senders, flags[p, 3:].tolist(), strict=True) if s]
                     for p in np.flatnonzero(flags[:, 2])}
         self.stale_periods += len(stale_of)
-        flats = rows[:, cstep.O_WIRE].tolist()  # each sample's floats in the wire's order
-        charts = (rows[:, cstep.O_CHART] != 0).tolist()
-        periods = [(self.k + p + 1, flats[p], stale_of.get(p, []), int(charts[p]))
-                   for p in range(ok)]
+        # copies in C order (what the packer reads): the columns' indexing gives neither
+        out = RoundSamples(self.k + 1, np.ascontiguousarray(rows[:, cstep.O_WIRE]),
+                           np.ascontiguousarray(rows[:, cstep.O_CHART]),
+                           np.ascontiguousarray(flags[:, 3:]), senders, stale_of)
         self.stale = stale_of.get(ok - 1, [])
         # the state after the last period, as _step_compiled leaves it
         self._take(c.outcome(res.rows[ok - 1].copy(), (self.k + ok) * self.period),
                    self.k + ok)
-        return periods
+        return out
 
     def _round_rows(self, c: cstep.CompiledStep, n: int, links: list[NeighbourLink],
                     pend: list[list[Any]], spec: list[Any]) -> cstep.RoundResult:

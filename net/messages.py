@@ -284,6 +284,14 @@ class States(Message):
     s: list[dict[str, Any]] = _f("list", "consecutive samples, each a map of the fields of "
                                  "state above")
 
+    @staticmethod
+    def spliced(robot: int, count: int, parts: list[bytes]) -> bytes:
+        """The payload ``States(robot, s).to_wire()`` of ``count`` samples packed already
+        (``parts``: their maps' bytes, concatenated, one or more samples each; a round's
+        from :func:`nhfleet.net.wire.pack_samples`), byte for byte."""
+        head = pack({"v": WIRE_VERSION, "kind": "states", "robot": robot, "s": []})
+        return b"".join([head[:-1], _PACKER.pack_array_header(count), *parts])
+
 
 @dataclass(frozen=True)
 class Record(Message):

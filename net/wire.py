@@ -114,6 +114,7 @@ __all__ = [
     "read_bundle",
     "bundle_rows",
     "BUNDLE_ROW",
+    "pack_samples",
     "parse_record",
     "decode_kind",
     "validate_prefix",
@@ -277,10 +278,10 @@ def read_bundle(payload: bytes | bytearray | memoryview, robot: int
     return msg["t"], msg["tick"], [Delivery.from_map(item) for item in msg["d"]]
 
 
-try:  # compiled (net/_bundle.c); without it every bundle is decoded the general way
-    from nhfleet.net import _bundle
+try:  # compiled (net/_rounds.c); without it every message goes the general way
+    from nhfleet.net import _rounds
 except ImportError:  # pragma: no cover - a build without a C compiler
-    _bundle = None
+    _rounds = None
 
 #: The columns of a row of :func:`bundle_rows`: the index of the delivery's sender among
 #: the given senders (-1: another), ``td``, ``t``, ``seq``, ``z`` (5), ``zdot`` (5).
@@ -298,16 +299,32 @@ def bundle_rows(payload: bytes | bytearray | memoryview, robot: int, senders: Se
     float64, every vector of 5. None for any other payload, valid or not: the caller then
     reads it the general way (:func:`read_bundle`), which accepts what the schema allows
     and says what is wrong with the rest; whatever this takes, that way takes with the same
-    values (``tests/test_bundle_rows.py``). Never raises for a payload; None without the
+    values (``tests/test_round_blocks.py``). Never raises for a payload; None without the
     compiled reader.
     """
-    if _bundle is None:
+    if _rounds is None:
         return None
-    got = _bundle.rows(payload, robot, WIRE_VERSION, senders)
+    got = _rounds.rows(payload, robot, WIRE_VERSION, senders)
     if got is None:
         return None
     t, tick, blob, unknown = got
     return t, tick, np.frombuffer(blob, dtype=np.float64).reshape(-1, BUNDLE_ROW), unknown
+
+
+def pack_samples(robot: int, k0: int, h: float, last_k: int, wire: np.ndarray,
+                 chart: np.ndarray, stale: np.ndarray, senders: Sequence[int], tw: float
+                 ) -> bytes | None:
+    """The maps of a round's samples ``k0, k0 + 1, ...`` (an element of ``states``' ``s``
+    each), packed from their floats without an object per value: those the agent builds
+    (``Reporting._map_of``: ``t = k h``, not saturated, ``last`` for ``k = last_k``, the
+    stale senders of each row's flags, one ``tw``), byte for byte as
+    :func:`nhfleet.net.schema_typed.pack` packs them (``tests/test_round_blocks.py``); for
+    :meth:`States.spliced`. ``wire``: rows of the 25 floats of a sample in the wire's order
+    (every one finite), ``chart`` one per row, ``stale`` a 0/1 per sender per row (float64,
+    C order). None without the compiled packer."""
+    if _rounds is None:
+        return None
+    return _rounds.samples(robot, k0, h, last_k, wire, chart, stale, senders, tw)
 
 
 def parse_bundle(payload: bytes | bytearray | memoryview, robot: int

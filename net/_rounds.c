@@ -1,13 +1,16 @@
 /*
- * net/_bundle.c -- a lockstep bundle's deliveries as one block of floats (CPython extension
- * nhfleet.net._bundle; the Python interface and reference: nhfleet.net.bundle_rows).
+ * net/_rounds.c -- a lockstep round's messages as blocks of floats (CPython extension
+ * nhfleet.net._rounds; the Python interface and reference: nhfleet.net.wire.bundle_rows and
+ * nhfleet.net.wire.pack_samples).
  *
- * A lockstep agent's grant brings ~100 deliveries a round. Decoded into objects (a
- * structure, two tuples and their floats each), they cost more of the agent's CPU than
- * the physics, on the cold caches of a fleet's processes taking turns. This reads the
- * payload in one pass into rows of doubles that the compiled round takes as they are.
+ * A lockstep agent's grant brings ~100 deliveries a round and its answer carries ~25
+ * samples. Decoded into objects (a structure, two tuples and their floats each) or built
+ * of them (a map of seven vectors each), they cost more of the agent's CPU than the
+ * physics, on the cold caches of a fleet's processes taking turns. rows() reads a grant in
+ * one pass into rows of doubles that the compiled round takes as they are; samples() packs
+ * a round's samples from its rows of doubles.
  *
- * It reads only the canonical layout, the one the emulator packs (Bundle.spliced of
+ * rows() reads only the canonical layout, the one the emulator packs (Bundle.spliced of
  * DeliveryPacker items): a map of v, kind, robot, t, tick, d in that order, each delivery a
  * map of robot, seq, t, td, z, zdot, hist and optionally q, tw in that order, every float a
  * float64, every vector of 5 of them. Anything else (another order, a float32, a missing
@@ -15,6 +18,9 @@
  * way (msgspec, with its checks and its messages). Within the layout it checks what that
  * way checks: the version, the kind, the robot, every float finite. So a payload is either
  * taken here with the values the general way would give, or left to it.
+ *
+ * samples() writes the bytes msgspec writes for the agent's sample maps (the same keys in
+ * the same order, floats as float64, integers in their shortest form), byte for byte.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -253,19 +259,196 @@ done:
     return result;
 }
 
+/* ---------------------------------------------------------------- packing samples */
+typedef struct {
+    char *p;
+} Wr;
+
+static void put_raw(Wr *w, const void *b, size_t n)
+{
+    memcpy(w->p, b, n);
+    w->p += n;
+}
+
+static void put_key(Wr *w, const char *s)
+{
+    size_t n = strlen(s);
+    *w->p++ = (char)(0xa0 | n);
+    put_raw(w, s, n);
+}
+
+/* a non-negative integer, shortest form (as msgspec writes it) */
+static void put_uint(Wr *w, uint64_t v)
+{
+    int n;
+    if (v < 0x80) {
+        *w->p++ = (char)v;
+        return;
+    }
+    if (v <= 0xff) {
+        *w->p++ = (char)0xcc;
+        n = 1;
+    } else if (v <= 0xffff) {
+        *w->p++ = (char)0xcd;
+        n = 2;
+    } else if (v <= 0xffffffffu) {
+        *w->p++ = (char)0xce;
+        n = 4;
+    } else {
+        *w->p++ = (char)0xcf;
+        n = 8;
+    }
+    for (int i = n - 1; i >= 0; --i)
+        *w->p++ = (char)((v >> (8 * i)) & 0xff);
+}
+
+static void put_f64(Wr *w, double d)
+{
+    uint64_t u;
+    memcpy(&u, &d, sizeof u);
+    *w->p++ = (char)0xcb;
+    for (int i = 7; i >= 0; --i)
+        *w->p++ = (char)((u >> (8 * i)) & 0xff);
+}
+
+static void put_vec(Wr *w, const double *v, int n)
+{
+    *w->p++ = (char)(0x90 | n);
+    for (int i = 0; i < n; ++i)
+        put_f64(w, v[i]);
+}
+
+/* the most one sample map takes: 15 keys (< 12 bytes each), 3 integers (9), 26 floats (9),
+   the stale list (an array32 header and an integer per sender) */
+#define SAMPLE_MAX(nl) (15 * 12 + 3 * 9 + 26 * 9 + 5 + 9 * (nl))
+
+PyDoc_STRVAR(samples_doc,
+"samples(robot, k0, h, last_k, wire, chart, stale, senders, tw) -> bytes\n\n"
+"The sample maps of periods k0, k0 + 1, ... of robot ``robot`` (t = k h), one per row of\n"
+"``wire`` (25 float64: z, q, zdot, u, nu, margins, margins_min), each with its\n"
+"``chart`` (0 or 1), its stale senders (``stale``: a 0/1 per sender of ``senders`` per\n"
+"row), not saturated, ``last`` for k = last_k, and ``tw``: msgspec's bytes of\n"
+"nhfleet.agents.reporting.Reporting._map_of's maps, concatenated.");
+
+static PyObject *py_samples(PyObject *self, PyObject *args)
+{
+    long long robot, k0, last_k;
+    double h, tw;
+    Py_buffer wb, cb, sb;
+    PyObject *senders;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "LLdLy*y*y*Od", &robot, &k0, &h, &last_k, &wb, &cb, &sb,
+                          &senders, &tw))
+        return NULL;
+    PyObject *fast = PySequence_Fast(senders, "senders must be a sequence"), *out = NULL;
+    uint64_t *ids = NULL;
+    if (!fast)
+        goto done;
+    Py_ssize_t nl = PySequence_Fast_GET_SIZE(fast);
+    Py_ssize_t n = wb.len / (25 * (Py_ssize_t)sizeof(double));
+    if (robot < 1 || k0 < 0 || wb.len != n * 25 * (Py_ssize_t)sizeof(double)
+        || cb.len != n * (Py_ssize_t)sizeof(double)
+        || sb.len != n * nl * (Py_ssize_t)sizeof(double)) {
+        PyErr_SetString(PyExc_ValueError, "samples: wire must be rows of 25 float64, chart "
+                        "one and stale one per sender per row, robot >= 1, k0 >= 0");
+        goto done;
+    }
+    ids = PyMem_Malloc((size_t)(nl ? nl : 1) * sizeof *ids);
+    if (!ids) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    for (Py_ssize_t l = 0; l < nl; ++l) {
+        long long v = PyLong_AsLongLong(PySequence_Fast_GET_ITEM(fast, l));
+        if (PyErr_Occurred())
+            goto done;
+        if (v < 0) {
+            PyErr_SetString(PyExc_ValueError, "samples: senders must be >= 0");
+            goto done;
+        }
+        ids[l] = (uint64_t)v;
+    }
+    out = PyBytes_FromStringAndSize(NULL, n * SAMPLE_MAX(nl));
+    if (!out)
+        goto done;
+    Wr w = {PyBytes_AS_STRING(out)};
+    const double *wire = wb.buf, *chart = cb.buf, *stale = sb.buf;
+    for (Py_ssize_t p = 0; p < n; ++p) {
+        const double *f = wire + 25 * p, *st = stale + nl * p;
+        long long k = k0 + p;
+        *w.p++ = (char)0x8f;
+        put_key(&w, "robot");
+        put_uint(&w, (uint64_t)robot);
+        put_key(&w, "seq");
+        put_uint(&w, (uint64_t)k);
+        put_key(&w, "t");
+        put_f64(&w, (double)k * h);
+        put_key(&w, "z");
+        put_vec(&w, f, 5);
+        put_key(&w, "q");
+        put_vec(&w, f + 5, 5);
+        put_key(&w, "zdot");
+        put_vec(&w, f + 10, 5);
+        put_key(&w, "u");
+        put_vec(&w, f + 15, 3);
+        put_key(&w, "nu");
+        put_vec(&w, f + 18, 3);
+        put_key(&w, "margins");
+        put_vec(&w, f + 21, 2);
+        put_key(&w, "margins_min");
+        put_vec(&w, f + 23, 2);
+        put_key(&w, "saturated");
+        *w.p++ = (char)0xc2;
+        put_key(&w, "stale");
+        Py_ssize_t ns = 0;
+        for (Py_ssize_t l = 0; l < nl; ++l)
+            ns += st[l] != 0.0;
+        if (ns < 16) {
+            *w.p++ = (char)(0x90 | ns);
+        } else if (ns <= 0xffff) {
+            *w.p++ = (char)0xdc;
+            *w.p++ = (char)(ns >> 8);
+            *w.p++ = (char)(ns & 0xff);
+        } else {
+            *w.p++ = (char)0xdd;
+            for (int i = 3; i >= 0; --i)
+                *w.p++ = (char)((ns >> (8 * i)) & 0xff);
+        }
+        for (Py_ssize_t l = 0; l < nl; ++l)
+            if (st[l] != 0.0)
+                put_uint(&w, ids[l]);
+        put_key(&w, "chart");
+        *w.p++ = (char)(chart[p] != 0.0);
+        put_key(&w, "last");
+        *w.p++ = (char)(k == last_k ? 0xc3 : 0xc2);
+        put_key(&w, "tw");
+        put_f64(&w, tw);
+    }
+    if (_PyBytes_Resize(&out, w.p - PyBytes_AS_STRING(out)) < 0)
+        out = NULL;
+done:
+    PyMem_Free(ids);
+    Py_XDECREF(fast);
+    PyBuffer_Release(&wb);
+    PyBuffer_Release(&cb);
+    PyBuffer_Release(&sb);
+    return out;
+}
+
 static PyMethodDef methods[] = {
     {"rows", py_rows, METH_VARARGS, rows_doc},
+    {"samples", py_samples, METH_VARARGS, samples_doc},
     {NULL, NULL, 0, NULL},
 };
 
 static struct PyModuleDef module = {
-    PyModuleDef_HEAD_INIT, "nhfleet.net._bundle",
+    PyModuleDef_HEAD_INIT, "nhfleet.net._rounds",
     "A canonical lockstep bundle's deliveries as one block of float64 rows; the Python "
     "interface is nhfleet.net.bundle_rows.",
     -1, methods, NULL, NULL, NULL, NULL,
 };
 
-PyMODINIT_FUNC PyInit__bundle(void)
+PyMODINIT_FUNC PyInit__rounds(void)
 {
     return PyModule_Create(&module);
 }

@@ -1,9 +1,11 @@
-"""``bundle_rows``: a lockstep grant's deliveries read as one block of floats (net/_bundle.c)
-against the general reading (``read_bundle``, msgspec with the schema's checks).
+"""A lockstep round's messages as blocks of floats (net/_rounds.c) against the general
+reading and packing (msgspec with the schema's checks).
 
-Whatever the compiled reader takes, the general one takes with the same values; what it
-does not take (another layout, a value the schema refuses, bytes that are no bundle) it
-leaves to the general one, never raising.
+``bundle_rows``: whatever the compiled reader takes of a grant, the general one
+(``read_bundle``) takes with the same values; what it does not take (another layout, a
+value the schema refuses, bytes that are no bundle) it leaves to the general one, never
+raising. ``pack_samples``: a round's samples packed from their floats are the bytes of the
+maps the agent builds, byte for byte, and a ``states`` of them reads back as sent.
 """
 
 from __future__ import annotations
@@ -17,10 +19,20 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from nhfleet.agents.errors import WireError
 from nhfleet.net import wire
-from nhfleet.net.wire import WIRE_VERSION, Bundle, DeliveryPacker, bundle_rows, read_bundle
+from nhfleet.net.schema_typed import pack
+from nhfleet.net.wire import (
+    WIRE_VERSION,
+    Bundle,
+    DeliveryPacker,
+    States,
+    bundle_rows,
+    pack_samples,
+    parse_samples,
+    read_bundle,
+)
 
-pytestmark = pytest.mark.skipif(wire._bundle is None,
-                                reason="nhfleet.net._bundle is not built (pip install -e .)")
+pytestmark = pytest.mark.skipif(wire._rounds is None,
+                                reason="nhfleet.net._rounds is not built (pip install -e .)")
 
 ROBOT = 5
 SENDERS = (2, 4, 7)
@@ -150,3 +162,54 @@ def test_rows_are_float64_in_the_bundles_order() -> None:
     assert rows.dtype == np.float64 and rows.shape == (9, wire.BUNDLE_ROW) and unknown == 0
     assert rows[:, 0].tolist() == [0.0, 1.0, 2.0] * 3
     assert rows[:, 3].tolist() == [0.0] * 3 + [1.0] * 3 + [2.0] * 3
+
+
+def _maps(robot, k0, h, last_k, wire, chart, stale, senders, tw) -> list[dict]:
+    """The agent's maps of these samples (``Reporting._map_of``)."""
+    out = []
+    for p, f in enumerate(wire.tolist()):
+        k = k0 + p
+        out.append({"robot": robot, "seq": k, "t": k * h, "z": tuple(f[0:5]),
+                    "q": tuple(f[5:10]), "zdot": tuple(f[10:15]), "u": tuple(f[15:18]),
+                    "nu": tuple(f[18:21]), "margins": tuple(f[21:23]),
+                    "margins_min": tuple(f[23:25]), "saturated": False,
+                    "stale": [int(j) for j, s in zip(senders, stale[p], strict=True) if s],
+                    "chart": int(chart[p] != 0), "last": k == last_k, "tw": tw})
+    return out
+
+
+@pytest.mark.parametrize("robot", [1, 127, 128, 255, 256, 70000])
+@pytest.mark.parametrize("k0", [0, 1, 120, 250, 65530, 2**32 - 3])
+@pytest.mark.parametrize("links", [0, 4, 20])
+def test_a_rounds_samples_pack_as_the_agents_maps(robot, k0, links) -> None:
+    """Every integer width (robot, seq across 127/128, 255/256, 65535/65536, 2^32), stale
+    lists empty to 20 senders (an array16 header), both charts, the last sample."""
+    rng = np.random.default_rng(robot * 7 + k0 + links)
+    n = 10
+    wire_ = rng.normal(size=(n, 25)) * 10.0 ** rng.integers(-300, 300, size=(n, 25))
+    chart = rng.integers(0, 2, n).astype(float)
+    stale = (rng.random((n, links)) < 0.4).astype(float)
+    if links:
+        stale[0] = 1.0
+    senders = [int(x) for x in rng.integers(1, 70000, links)]
+    args = (robot, k0, 0.02, k0 + 5, wire_, chart, stale, senders, 1.7e9 + 0.123)
+    maps = _maps(*args)
+    assert pack_samples(*args) == b"".join(pack(m) for m in maps)
+    payload = States.spliced(robot, n, [pack_samples(*args)])
+    assert payload == States(robot=robot, s=maps).to_wire()
+
+
+def test_a_states_of_packed_and_built_samples_reads_back_as_sent() -> None:
+    """A round packed at once, then a period integrated on its own (a map): one
+    ``states``, read back (the emulator's and the recorder's way) sample by sample."""
+    wire_ = np.arange(3 * 25, dtype=float).reshape(3, 25) / 7.0
+    args = (3, 10, 0.02, 13, wire_, np.zeros(3), np.zeros((3, 2)), [2, 4], 1.7e9)
+    extra = _maps(3, 13, 0.02, 13, np.ones((1, 25)), np.ones(1), np.ones((1, 2)), [2, 4],
+                  1.7e9)[0]
+    payload = States.spliced(3, 4, [pack_samples(*args), pack(extra)])
+    got = parse_samples(payload, 3, 5)
+    assert not isinstance(got, WireError), got
+    assert [s.seq for s in got] == [10, 11, 12, 13]
+    assert [s.last for s in got] == [False, False, False, True]
+    assert got[3].stale == [2, 4] and got[3].chart == 1 and got[0].stale == []
+    assert got[1].z == tuple(wire_[1, :5].tolist()) and got[2].t == 12 * 0.02
