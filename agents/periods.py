@@ -119,7 +119,7 @@ class PeriodLoop:
                 c0 = time.thread_time()
                 phase["put"] += c0 - c1
                 # after the put: a status (and its memory reading, ~2 ms) waits for the
-                # period's slack, never delays the sample
+                # period's slack, never delays the sample; its CPU is in no phase (other)
                 self._status_if_due()
                 c0 = time.thread_time()
         c1 = time.thread_time()

@@ -337,11 +337,22 @@ class SampledAgent:
         """Hand a block of deliveries to the links: rows of
         :data:`~nhfleet.agents.held.DELIVERY_ROW` columns (:func:`nhfleet.net.wire.bundle_rows`),
         each sender's link index the one of ``list(self.links)`` (every sender an
-        in-neighbour), in the order they came. The next :meth:`step_round` takes them as
-        they are (~100 a round without an object each); whatever reads the links first
-        takes them row by row (:meth:`flush_rows`): the same samples, numbered alike."""
-        if len(rows):
-            self._rows.append(rows)
+        in-neighbour), in the order they came. The next :meth:`step_round_block` takes
+        them as they are (~100 a round without an object each); whatever reads the links
+        first takes them row by row (:meth:`flush_rows`): the same samples, numbered alike.
+
+        Raises
+        ------
+        ValueError
+            A row whose link index is not one of the links (a sender not an in-neighbour).
+        """
+        if not len(rows):
+            return
+        links = rows[:, 0]
+        if not (links.min() >= 0 and links.max() < len(self.links)):
+            raise ValueError(f"robot {self.robot}: deliveries of link indices outside "
+                             f"0..{len(self.links) - 1} (senders not in-neighbours)")
+        self._rows.append(rows)
 
     def flush_rows(self) -> None:
         """The blocks of :meth:`deliver_rows` into the links, as :meth:`deliver` of each

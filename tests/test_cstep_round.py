@@ -217,3 +217,17 @@ def test_a_round_without_the_compiled_step_is_none() -> None:
     a.start()
     assert a.step_round(5) == [] and a.k == 0
     assert math.isfinite(a.t)
+
+
+def test_deliveries_of_a_link_it_does_not_have_are_refused() -> None:
+    a = SampledAgent(1, np.array([0.0, 1.0]), 1.0, 0.0, 0.0, TF,
+                     np.array([0.0, 0.0, 0.3, 0.6, 2.2]), period=0.02, step="c")
+    row = [0.0, 0.0, 0.0, -1.0, *([0.0] * 10)]
+    for link in (-1.0, 1.0):  # one link: index 0 only
+        row[0] = link
+        with pytest.raises(ValueError, match=r"link indices outside 0\.\.0"):
+            a.deliver_rows(np.array([row]))
+    row[0] = 0.0
+    a.deliver_rows(np.array([row]))
+    a.advance_links(0.0)  # taken into the link row by row, then usable
+    assert a.missing_neighbours() == [] and a.links[2].received == 1
