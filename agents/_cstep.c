@@ -805,17 +805,26 @@ static void buf_release(Buf *b)
     }
 }
 
-/* A C-contiguous float64 buffer of exactly n items. */
-static double *dbuf(PyObject *obj, Py_ssize_t n, int writable, const char *what, Buf *b)
+/* obj's C-contiguous float64 buffer into b: its item count, -1 if its items are not float64
+   (the buffer held), -2 if obj has no such buffer (an exception set, nothing held). */
+static Py_ssize_t f64_buffer(PyObject *obj, int writable, Buf *b)
 {
     int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
     if (PyObject_GetBuffer(obj, &b->view, flags) < 0)
-        return NULL;
+        return -2;
     b->held = 1;
     const char *f = b->view.format;
-    if (b->view.itemsize != 8 || (f && strcmp(f, "d") != 0 && strcmp(f, "<d") != 0
-                                    && strcmp(f, "=d") != 0)
-        || b->view.len != n * 8) {
+    return b->view.itemsize == 8 && (!f || strcmp(f, "d") == 0 || strcmp(f, "<d") == 0
+                                     || strcmp(f, "=d") == 0) ? b->view.len / 8 : -1;
+}
+
+/* A C-contiguous float64 buffer of exactly n items. */
+static double *dbuf(PyObject *obj, Py_ssize_t n, int writable, const char *what, Buf *b)
+{
+    Py_ssize_t count = f64_buffer(obj, writable, b);
+    if (count == -2)
+        return NULL;
+    if (count != n) {
         PyErr_Format(PyExc_ValueError, "%s must be %zd float64 values (C order)", what, n);
         buf_release(b);
         return NULL;
@@ -827,20 +836,16 @@ static double *dbuf(PyObject *obj, Py_ssize_t n, int writable, const char *what,
 static double *dbuf_rows(PyObject *obj, Py_ssize_t row, int writable, const char *what,
                          Buf *b, Py_ssize_t *rows)
 {
-    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
-    if (PyObject_GetBuffer(obj, &b->view, flags) < 0)
+    Py_ssize_t count = f64_buffer(obj, writable, b);
+    if (count == -2)
         return NULL;
-    b->held = 1;
-    const char *f = b->view.format;
-    if (b->view.itemsize != 8 || (f && strcmp(f, "d") != 0 && strcmp(f, "<d") != 0
-                                    && strcmp(f, "=d") != 0)
-        || b->view.len % (row * 8) != 0) {
+    if (count < 0 || count % row != 0) {
         PyErr_Format(PyExc_ValueError, "%s must be rows of %zd float64 values (C order)", what,
                      row);
         buf_release(b);
         return NULL;
     }
-    *rows = b->view.len / (row * 8);
+    *rows = count / row;
     return (double *)b->view.buf;
 }
 

@@ -139,12 +139,12 @@ class Reporting:
         maps, without making them: ~2 us of Python a period, on cold caches ~5), or its
         maps without the compiled packer. One ``tw`` for the round: its samples go out in
         one put."""
-        last = got.wire[-1].tolist()
         packed = pack_samples(self.robot, got.k0, self.core.period, self.K, got.wire,
                               got.chart, got.stale, got.senders, time.time())
         if packed is None:
             return [self._map_of(k, flat, stale, chart, False, k == self.K)
                     for k, flat, stale, chart in got.periods()]
+        last = got.wire[-1].tolist()
         self._last_finite = (tuple(last[0:5]), tuple(last[5:10]))
         return [(len(got.wire), packed)]
 

@@ -443,8 +443,9 @@ static PyMethodDef methods[] = {
 
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT, "nhfleet.net._rounds",
-    "A canonical lockstep bundle's deliveries as one block of float64 rows; the Python "
-    "interface is nhfleet.net.bundle_rows.",
+    "A lockstep round's messages as blocks of float64: a canonical grant's deliveries "
+    "read, a round's samples packed; the Python interface is nhfleet.net.wire.bundle_rows "
+    "and pack_samples.",
     -1, methods, NULL, NULL, NULL, NULL,
 };
 

@@ -75,6 +75,13 @@ M = TypeVar("M", bound="Message")
 _PACKER = msgpack.Packer(use_bin_type=True)
 
 
+def _spliced(head: dict[str, Any], count: int, parts: list[bytes]) -> bytes:
+    """``head`` packed with its last field, an empty list, holding ``count`` elements packed
+    already (``parts``, concatenated): the empty list packs as its one header byte, last,
+    so that byte becomes the list's header of ``count``."""
+    return b"".join([pack(head)[:-1], _PACKER.pack_array_header(count), *parts])
+
+
 def _f(spec: Any, doc: str, *, optional: bool = False, wire: str | None = None) -> Any:
     """A message field: its wire type ``spec`` ("int", "float", "str", "bool", "map",
     "list", "ints", or a vector length), its meaning, and its wire name if it differs."""
@@ -269,10 +276,8 @@ class Bundle(Message):
         """The payload ``Bundle(robot, t, tick, d).to_wire()`` of deliveries packed already
         (:meth:`DeliveryPacker.packed`), byte for byte: the emulator packs each delivery
         once, not once per bundle field walk (100 bundles of ~100 deliveries a round)."""
-        head = pack({"v": WIRE_VERSION, "kind": "bundle", "robot": robot, "t": t,
-                     "tick": tick, "d": []})
-        # the empty list packs as its one header byte, last: the list of the items instead
-        return b"".join([head[:-1], _PACKER.pack_array_header(len(items)), *items])
+        return _spliced({"v": WIRE_VERSION, "kind": "bundle", "robot": robot, "t": t,
+                         "tick": tick, "d": []}, len(items), items)
 
 
 @dataclass(frozen=True)
@@ -289,8 +294,8 @@ class States(Message):
         """The payload ``States(robot, s).to_wire()`` of ``count`` samples packed already
         (``parts``: their maps' bytes, concatenated, one or more samples each; a round's
         from :func:`nhfleet.net.wire.pack_samples`), byte for byte."""
-        head = pack({"v": WIRE_VERSION, "kind": "states", "robot": robot, "s": []})
-        return b"".join([head[:-1], _PACKER.pack_array_header(count), *parts])
+        return _spliced({"v": WIRE_VERSION, "kind": "states", "robot": robot, "s": []},
+                        count, parts)
 
 
 @dataclass(frozen=True)
