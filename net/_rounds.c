@@ -21,6 +21,12 @@
  *
  * samples() writes the bytes msgspec writes for the agent's sample maps (the same keys in
  * the same order, floats as float64, integers in their shortest form), byte for byte.
+ *
+ * The emulator's side (nhfleet.net.wire.state_rows and pack_deliveries): state_rows() reads
+ * a round's ``states`` in the agent's own layout (samples()' maps), with the checks of the
+ * general reading (version, kind, every sample's robot, seq consecutive, every float
+ * finite), into rows of doubles; deliveries() packs a receiver's deliveries of those rows
+ * over a link of constant delay, byte for byte as DeliveryPacker.packed.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -435,9 +441,166 @@ done:
     return out;
 }
 
+/* ---------------------------------------------------------------- the emulator's side */
+/* the columns of a state row: seq, t, z (5), zdot (5), q (5), tw */
+#define SROW 18
+
+static int vecn(Rd *r, int n)
+{
+    const unsigned char *b;
+    double v;
+    if (take(r, 1, &b) < 0 || b[0] != (0x90 | n))
+        return -1;
+    for (int i = 0; i < n; ++i)
+        if (float64(r, &v) < 0)
+            return -1;
+    return 0;
+}
+
+/* one sample map of pack_samples' layout into row; its robot must be ``robot`` */
+static int sample(Rd *r, double *row, int64_t robot, int64_t *seq)
+{
+    const unsigned char *b;
+    int64_t rb, chart, s;
+    int flag;
+    Py_ssize_t ns;
+    if (take(r, 1, &b) < 0 || b[0] != 0x8f || key(r, "robot") || integer(r, &rb)
+        || rb != robot || key(r, "seq") || integer(r, seq) || *seq < 0 || key(r, "t")
+        || float64(r, row + 1) || key(r, "z") || vec5(r, row + 2) || key(r, "q")
+        || vec5(r, row + 12) || key(r, "zdot") || vec5(r, row + 7) || key(r, "u")
+        || vecn(r, 3) || key(r, "nu") || vecn(r, 3) || key(r, "margins") || vecn(r, 2)
+        || key(r, "margins_min") || vecn(r, 2) || key(r, "saturated") || boolean(r, &flag)
+        || key(r, "stale") || array_len(r, &ns) || ns > r->end - r->p)
+        return -1;
+    for (Py_ssize_t i = 0; i < ns; ++i)
+        if (integer(r, &s) || s < 1)
+            return -1;
+    if (key(r, "chart") || integer(r, &chart) || (chart != 0 && chart != 1)
+        || key(r, "last") || boolean(r, &flag) || key(r, "tw") || float64(r, row + 17))
+        return -1;
+    row[0] = (double)*seq;
+    return 0;
+}
+
+PyDoc_STRVAR(state_rows_doc,
+"state_rows(payload, robot, version) -> bytes or None\n\n"
+"A canonical ``states`` batch of ``robot`` of wire ``version`` (the agent's own layout:\n"
+"samples() and msgspec's bytes of its maps) as bytes of float64 rows, one per sample: seq,\n"
+"t, z (5), zdot (5), q (5), tw. None: not in that layout, or not valid (a robot that is not\n"
+"``robot``, seq not consecutive, a float not finite): decode it the general way.");
+
+static PyObject *py_state_rows(PyObject *self, PyObject *args)
+{
+    Py_buffer pb;
+    long long robot, version;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*LL", &pb, &robot, &version))
+        return NULL;
+    Rd r = {(const unsigned char *)pb.buf, (const unsigned char *)pb.buf + pb.len};
+    const unsigned char *b;
+    int64_t v, rb, seq, prev = -1;
+    Py_ssize_t n;
+    PyObject *blob = NULL;
+    if (take(&r, 1, &b) < 0 || b[0] != 0x84 || key(&r, "v") || integer(&r, &v)
+        || v != version || key(&r, "kind") || key(&r, "states") || key(&r, "robot")
+        || integer(&r, &rb) || rb != robot || key(&r, "s") || array_len(&r, &n) || n < 1
+        || n > (r.end - r.p) / 64) /* a sample takes more than 64 bytes: no huge alloc */
+        goto canonical_no;
+    blob = PyBytes_FromStringAndSize(NULL, n * SROW * (Py_ssize_t)sizeof(double));
+    if (!blob)
+        goto done;
+    double *rows = (double *)PyBytes_AS_STRING(blob);
+    for (Py_ssize_t i = 0; i < n; ++i) {
+        if (sample(&r, rows + i * SROW, robot, &seq) || (i && seq != prev + 1))
+            goto canonical_no;
+        prev = seq;
+    }
+    if (r.p != r.end)
+        goto canonical_no;
+    PyBuffer_Release(&pb);
+    return blob;
+canonical_no:
+    Py_CLEAR(blob);
+    blob = Py_None;
+    Py_INCREF(blob);
+done:
+    PyBuffer_Release(&pb);
+    return blob;
+}
+
+/* the most one delivery map takes: 9 keys (< 8 bytes each), 2 integers (9), 18 floats (9) */
+#define DELIVERY_MAX (9 * 8 + 2 * 9 + 18 * 9 + 4)
+
+PyDoc_STRVAR(deliveries_doc,
+"deliveries(rows, start, sender, tau, limit) -> (bytes, count)\n\n"
+"The deliveries to one receiver of the state rows ``rows`` (state_rows) of ``sender`` from\n"
+"row ``start`` on, each usable from ``td = t + tau``, for as long as ``td <= limit``:\n"
+"msgspec's bytes of their maps (nhfleet.net.messages.DeliveryPacker.packed: robot, seq, t,\n"
+"td, z, zdot, hist = false, q, tw), concatenated, and how many.");
+
+static PyObject *py_deliveries(PyObject *self, PyObject *args)
+{
+    Py_buffer rb;
+    Py_ssize_t start;
+    long long sender;
+    double tau, limit;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*nLdd", &rb, &start, &sender, &tau, &limit))
+        return NULL;
+    PyObject *out = NULL;
+    Py_ssize_t n = rb.len / (SROW * (Py_ssize_t)sizeof(double));
+    if (rb.len != n * SROW * (Py_ssize_t)sizeof(double) || start < 0 || start > n
+        || sender < 0) {
+        PyErr_SetString(PyExc_ValueError, "deliveries: rows must be rows of 18 float64, "
+                        "0 <= start <= rows, sender >= 0");
+        goto done;
+    }
+    const double *rows = rb.buf;
+    Py_ssize_t end = start;
+    while (end < n && rows[end * SROW + 1] + tau <= limit)
+        ++end;
+    out = PyBytes_FromStringAndSize(NULL, (end - start) * DELIVERY_MAX);
+    if (!out)
+        goto done;
+    Wr w = {PyBytes_AS_STRING(out)};
+    for (Py_ssize_t i = start; i < end; ++i) {
+        const double *f = rows + i * SROW;
+        *w.p++ = (char)0x89;
+        put_key(&w, "robot");
+        put_uint(&w, (uint64_t)sender);
+        put_key(&w, "seq");
+        put_uint(&w, (uint64_t)f[0]);
+        put_key(&w, "t");
+        put_f64(&w, f[1]);
+        put_key(&w, "td");
+        put_f64(&w, f[1] + tau);
+        put_key(&w, "z");
+        put_vec(&w, f + 2, 5);
+        put_key(&w, "zdot");
+        put_vec(&w, f + 7, 5);
+        put_key(&w, "hist");
+        *w.p++ = (char)0xc2;
+        put_key(&w, "q");
+        put_vec(&w, f + 12, 5);
+        put_key(&w, "tw");
+        put_f64(&w, f[17]);
+    }
+    if (_PyBytes_Resize(&out, w.p - PyBytes_AS_STRING(out)) < 0) {
+        out = NULL;
+        goto done;
+    }
+    PyObject *pair = Py_BuildValue("(Nn)", out, end - start);
+    out = pair;
+done:
+    PyBuffer_Release(&rb);
+    return out;
+}
+
 static PyMethodDef methods[] = {
     {"rows", py_rows, METH_VARARGS, rows_doc},
     {"samples", py_samples, METH_VARARGS, samples_doc},
+    {"state_rows", py_state_rows, METH_VARARGS, state_rows_doc},
+    {"deliveries", py_deliveries, METH_VARARGS, deliveries_doc},
     {NULL, NULL, 0, NULL},
 };
 

@@ -153,6 +153,7 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         #: per sender, each out-link with its statistics and its receiver's heap
         self._routes = {j: [(link, self.link_stats[(link.i, j)], self.pending[link.i])
                             for link in links] for j, links in self.out_links.items()}
+        self._init_blocks()
         #: realtime: the next period whose bundles are due
         self.next_tick = 0
         self.clock_pub = {i: session.declare_publisher(self.keys.clock(i), **opts)
@@ -279,6 +280,8 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         robot = parsed[0]
         if self.to_record is not None:  # as heard: the recorder checks it as it would
             self.to_record.append((robot, bytes(mail.payload)))
+        if robot in self._block_routes and self._on_rows(robot, mail.payload):
+            return
         # parse_samples refuses a non-finite vector: inf/nan is never forwarded to a law.
         samples = parse_samples(mail.payload, robot, self.n, structs=True)
         if isinstance(samples, WireError):
@@ -412,9 +415,11 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         """Every robot has sent its last sample or is lost."""
         return len(self.finished | set(self.lost)) >= self.n
 
-    def _bundle(self, i: int, t: float, tick: bool, items: list[bytes]) -> None:
-        """Put one bundle on robot ``i``'s inbox (its deliveries packed already)."""
-        payload = Bundle.spliced(i, t, tick, items)
+    def _bundle(self, i: int, t: float, tick: bool, items: list[bytes],
+                count: int | None = None) -> None:
+        """Put one bundle on robot ``i``'s inbox (its deliveries packed already: ``count``
+        of them if an item holds several)."""
+        payload = Bundle.spliced(i, t, tick, items, count)
         if tick and self.rc.clock == "lockstep":
             self.last_grant[i] = payload
         self.inbox_pub[i].put(payload)

@@ -78,6 +78,12 @@ class LinkModel:
             net.gilbert_elliott is None and net.loss_probability == 0.0
             and net.jitter_s == 0.0 and not self.outages) else None
 
+    @property
+    def fixed(self) -> bool:
+        """Whether every sample's fate is delivery after ``tau``: no loss, no jitter, no
+        outage (its draws, taken all the same, decide nothing)."""
+        return self._fixed is not None
+
     #: Samples whose draws are taken from the stream at once.
     BLOCK = 256
 

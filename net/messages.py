@@ -272,12 +272,16 @@ class Bundle(Message):
                                  "delivery below")
 
     @staticmethod
-    def spliced(robot: int, t: float, tick: bool, items: list[bytes]) -> bytes:
+    def spliced(robot: int, t: float, tick: bool, items: list[bytes],
+                count: int | None = None) -> bytes:
         """The payload ``Bundle(robot, t, tick, d).to_wire()`` of deliveries packed already
         (:meth:`DeliveryPacker.packed`), byte for byte: the emulator packs each delivery
-        once, not once per bundle field walk (100 bundles of ~100 deliveries a round)."""
+        once, not once per bundle field walk (100 bundles of ~100 deliveries a round).
+        ``count``: how many deliveries ``items`` hold, if some hold more than one
+        (:func:`nhfleet.net.wire.pack_deliveries`); default one each."""
         return _spliced({"v": WIRE_VERSION, "kind": "bundle", "robot": robot, "t": t,
-                         "tick": tick, "d": []}, len(items), items)
+                         "tick": tick, "d": []}, len(items) if count is None else count,
+                        items)
 
 
 @dataclass(frozen=True)

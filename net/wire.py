@@ -115,6 +115,10 @@ __all__ = [
     "bundle_rows",
     "BUNDLE_ROW",
     "pack_samples",
+    "state_rows",
+    "STATE_ROW",
+    "ROUNDS_COMPILED",
+    "pack_deliveries",
     "parse_record",
     "decode_kind",
     "validate_prefix",
@@ -283,6 +287,9 @@ try:  # compiled (net/_rounds.c); without it every message goes the general way
 except ImportError:  # pragma: no cover - a build without a C compiler
     _rounds = None
 
+#: Whether the compiled readers and packers of rounds (net/_rounds.c) are built.
+ROUNDS_COMPILED = _rounds is not None
+
 #: The columns of a row of :func:`bundle_rows`: the index of the delivery's sender among
 #: the given senders (-1: another), ``td``, ``t``, ``seq``, ``z`` (5), ``zdot`` (5).
 BUNDLE_ROW = DELIVERY_ROW
@@ -325,6 +332,39 @@ def pack_samples(robot: int, k0: int, h: float, last_k: int, wire: np.ndarray,
     if _rounds is None:
         return None
     return _rounds.samples(robot, k0, h, last_k, wire, chart, stale, senders, tw)
+
+
+#: The columns of a row of :func:`state_rows`: ``seq``, ``t``, ``z`` (5), ``zdot`` (5), ``q``
+#: (5), ``tw``.
+STATE_ROW = 18
+
+
+def state_rows(payload: bytes | bytearray | memoryview, robot: int) -> bytes | None:
+    """A lockstep round's ``states`` of ``robot`` as one block of floats, without an object
+    per sample: float64 rows of :data:`STATE_ROW` columns (C order), in the batch's order.
+
+    Only for the canonical layout, the agent's (:func:`pack_samples`, and msgspec's bytes
+    of the maps it builds otherwise): the fields in that order, every float a finite
+    float64. Within it, what :func:`parse_samples` checks: the version, the kind, every
+    sample's robot the key's, ``seq`` consecutive. None for any other payload, valid or
+    not: the caller reads it the general way, which says what is wrong; whatever this
+    takes, that way takes with the same values (``tests/test_emulator_blocks.py``). Never
+    raises for a payload; None without the compiled reader.
+    """
+    if _rounds is None:
+        return None
+    return _rounds.state_rows(payload, robot, WIRE_VERSION)
+
+
+def pack_deliveries(rows: bytes, start: int, sender: int, tau: float, limit: float
+                    ) -> tuple[bytes, int]:
+    """The deliveries of ``sender``'s state rows (:func:`state_rows`) from row ``start`` on,
+    over a link of constant delay ``tau``, for as long as ``td = t + tau <= limit``:
+    :meth:`DeliveryPacker.packed` of each, byte for byte, concatenated (for
+    :meth:`Bundle.spliced`), and how many. Needs the compiled packer (only called where
+    :func:`state_rows` gave rows)."""
+    assert _rounds is not None
+    return _rounds.deliveries(rows, start, sender, tau, limit)
 
 
 def parse_bundle(payload: bytes | bytearray | memoryview, robot: int

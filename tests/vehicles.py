@@ -407,7 +407,9 @@ class Vehicle(threading.Thread):
     def _set_mode(self, mode: int, now: float) -> None:
         if mode != self.mode:
             self.mode = mode
-            self.modes.append((now, mode))
+            # stamped as it happens, as its HEARTBEAT is: the loop's ``now`` was taken
+            # before the command that asked for it was read, and can precede its sending
+            self.modes.append((time.time(), mode))
             self._heartbeat_now = True
             if self.kind == PX4 and mode != PX4_OFFBOARD:
                 self.target = _Target()
