@@ -118,9 +118,8 @@ class LockstepRounds:
                 queue.popleft()
             if k:
                 st.delivered += k
-                zeros = [0.0] * k
-                st.delay_minus_configured.extend(zeros)
-                st.lateness.extend(zeros)
+                st.delay_minus_configured.extend_same(0.0, k)
+                st.lateness.extend_same(0.0, k)
                 count += k
         return items, count
 

@@ -8,6 +8,7 @@ emulator publishes on ``<prefix>/emulator/stats``.
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 import operator
 import random
@@ -45,6 +46,8 @@ class Reservoir:
         self._rng = random.Random(seed)
         self._w = 1.0  # Algorithm L's running weight
         self._replace_at = 0  # the count at which the next value replaces a kept one
+        #: past CAP, no replacement drawn: every value so far was the same (extend_same)
+        self._lazy = False
 
     def _skip(self) -> None:
         """Draw the next replacement: W *= U^(1/CAP), skip floor(log U / log(1 - W))."""
@@ -54,7 +57,21 @@ class Reservoir:
         gap = math.floor(math.log(1.0 - rnd()) / math.log1p(-w)) if w < 1.0 else 0
         self._replace_at = self.count + gap + 1
 
+    def _wake(self) -> None:
+        """After :meth:`extend_same` left the replacements undrawn: draw the next one from
+        here. Algorithm L's weight after ``n`` values is distributed as the CAP-th
+        smallest of ``n`` uniforms, Beta(CAP, n - CAP + 1); the kept values (all one
+        value) do not depend on it, so drawing it now is drawing it then."""
+        self._lazy = False
+        self._w = self._rng.betavariate(self.CAP, self.count - self.CAP + 1)
+        w = self._w
+        gap = math.floor(math.log(1.0 - self._rng.random()) / math.log1p(-w)) \
+            if w < 1.0 else 0
+        self._replace_at = self.count + gap + 1
+
     def append(self, x: float) -> None:
+        if self._lazy:
+            self._wake()
         self.count += 1
         self.total += x
         # comparisons, not min()/max(): the same values, without two calls per delivery
@@ -78,6 +95,8 @@ class Reservoir:
         n = len(xs)
         if n == 0:
             return
+        if self._lazy:
+            self._wake()
         # in order, as append adds them (sum() could round otherwise): a left fold in C
         self.total = functools.reduce(operator.add, xs, self.total)
         low, high = min(xs), max(xs)
@@ -101,6 +120,27 @@ class Reservoir:
             self.values[self._rng.randrange(self.CAP)] = xs[j]
             self._skip()
         self.count = base + n - i
+
+    def extend_same(self, x: float, k: int) -> None:
+        """:meth:`extend` of ``k`` copies of ``x`` (a lockstep link's on-time deliveries at
+        their configured delay: 0.0 each): the same count, moments and kept values. While
+        every value so far is ``x``, a kept value replaced is ``x`` by ``x``, so past CAP
+        no replacement is drawn (a drawn one cost ~3 us, and a 100-robot fleet's 800 such
+        samples draw ~CAP log 2 each as their count doubles past CAP); the next other value
+        draws them from where the stream then is (:meth:`_wake`)."""
+        if k <= 0:
+            return
+        if self.count and not self.low == x == self.high:
+            self.extend([x] * k)
+            return
+        self.total = functools.reduce(operator.add, itertools.repeat(x, k), self.total)
+        self.low = self.high = x
+        room = self.CAP - len(self.values)
+        if room > 0:
+            self.values.extend(itertools.repeat(x, min(room, k)))
+        self.count += k
+        if len(self.values) == self.CAP:
+            self._lazy = True
 
     def __len__(self) -> int:
         return self.count

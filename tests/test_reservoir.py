@@ -62,3 +62,38 @@ def test_extend_is_append_one_by_one() -> None:
             assert (a.count, a.total, a.low, a.high, a._replace_at) == \
                 (b.count, b.total, b.low, b.high, b._replace_at)
             assert list(a.values) == list(b.values)
+
+
+def test_extend_same_keeps_the_count_moments_and_values_of_extend() -> None:
+    """Copies of one value across the cap, in chunks: what ``extend`` keeps; and what
+    comes after another value goes as it would (the replacements drawn from there)."""
+    for x in (0.0, 1.5, -2.0):
+        a, b = Small(3), Small(3)
+        for m in (7, 30, 13, 0, 200, 1):
+            a.extend_same(x, m)
+            b.extend([x] * m)
+            assert (a.count, a.total, a.low, a.high) == (b.count, b.total, b.low, b.high)
+            assert list(a.values) == list(b.values)
+        a.extend([x, 9.0])  # another value: extend_same of x goes the general way now
+        a.extend_same(x, 5)
+        assert a.count == b.count + 7 and a.high == 9.0 and len(a.values) == 50
+
+
+def test_past_its_cap_extend_same_then_other_values_keep_a_uniform_sample() -> None:
+    """2,000 zeros by extend_same (no draw past the cap), then 2,000 distinct values one by
+    one: the kept sample holds each half of the stream in half (as all-append does)."""
+    nonzero, spread = [], np.zeros(4)
+    for seed in range(400):
+        r = Small(seed)
+        r.extend_same(0.0, 1000)
+        r.extend_same(0.0, 1000)
+        for x in range(1, 2001):
+            r.append(float(x))
+        v = np.asarray(r.values)
+        assert v.size == 50 and r.count == 4000 and r.total == sum(range(1, 2001))
+        nonzero.append(np.count_nonzero(v) / 50)
+        spread += np.histogram(v[v > 0], bins=4, range=(0, 2000))[0]
+    # 20,000 kept values: half from each half of the stream (+-1.5 % is ~4 standard
+    # deviations), the later half spread evenly over its values
+    assert abs(np.mean(nonzero) - 0.5) < 0.015, np.mean(nonzero)
+    assert np.all(np.abs(spread / spread.sum() - 0.25) < 0.015), spread
