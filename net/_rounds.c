@@ -442,17 +442,21 @@ done:
 }
 
 /* ---------------------------------------------------------------- the emulator's side */
-/* the columns of a state row: seq, t, z (5), zdot (5), q (5), tw */
-#define SROW 18
+/* the columns of a state row: seq, t, z (5), q (5), zdot (5), u (3), nu (3), margins (2),
+   margins_min (2), saturated, chart, last, tw (nhfleet.net.wire.STATE_COLUMNS) */
+#define SROW 31
+#define S_Z 2
+#define S_Q 7
+#define S_ZDOT 12
+#define S_TW 30
 
-static int vecn(Rd *r, int n)
+static int vecn(Rd *r, int n, double *v)
 {
     const unsigned char *b;
-    double v;
     if (take(r, 1, &b) < 0 || b[0] != (0x90 | n))
         return -1;
     for (int i = 0; i < n; ++i)
-        if (float64(r, &v) < 0)
+        if (float64(r, v + i) < 0)
             return -1;
     return 0;
 }
@@ -462,23 +466,27 @@ static int sample(Rd *r, double *row, int64_t robot, int64_t *seq)
 {
     const unsigned char *b;
     int64_t rb, chart, s;
-    int flag;
+    int saturated, last;
     Py_ssize_t ns;
     if (take(r, 1, &b) < 0 || b[0] != 0x8f || key(r, "robot") || integer(r, &rb)
         || rb != robot || key(r, "seq") || integer(r, seq) || *seq < 0 || key(r, "t")
-        || float64(r, row + 1) || key(r, "z") || vec5(r, row + 2) || key(r, "q")
-        || vec5(r, row + 12) || key(r, "zdot") || vec5(r, row + 7) || key(r, "u")
-        || vecn(r, 3) || key(r, "nu") || vecn(r, 3) || key(r, "margins") || vecn(r, 2)
-        || key(r, "margins_min") || vecn(r, 2) || key(r, "saturated") || boolean(r, &flag)
+        || float64(r, row + 1) || key(r, "z") || vec5(r, row + S_Z) || key(r, "q")
+        || vec5(r, row + S_Q) || key(r, "zdot") || vec5(r, row + S_ZDOT) || key(r, "u")
+        || vecn(r, 3, row + 17) || key(r, "nu") || vecn(r, 3, row + 20)
+        || key(r, "margins") || vecn(r, 2, row + 23) || key(r, "margins_min")
+        || vecn(r, 2, row + 25) || key(r, "saturated") || boolean(r, &saturated)
         || key(r, "stale") || array_len(r, &ns) || ns > r->end - r->p)
         return -1;
     for (Py_ssize_t i = 0; i < ns; ++i)
         if (integer(r, &s) || s < 1)
             return -1;
     if (key(r, "chart") || integer(r, &chart) || (chart != 0 && chart != 1)
-        || key(r, "last") || boolean(r, &flag) || key(r, "tw") || float64(r, row + 17))
+        || key(r, "last") || boolean(r, &last) || key(r, "tw") || float64(r, row + S_TW))
         return -1;
     row[0] = (double)*seq;
+    row[27] = saturated;
+    row[28] = (double)chart;
+    row[29] = last;
     return 0;
 }
 
@@ -486,8 +494,9 @@ PyDoc_STRVAR(state_rows_doc,
 "state_rows(payload, robot, version) -> bytes or None\n\n"
 "A canonical ``states`` batch of ``robot`` of wire ``version`` (the agent's own layout:\n"
 "samples() and msgspec's bytes of its maps) as bytes of float64 rows, one per sample: seq,\n"
-"t, z (5), zdot (5), q (5), tw. None: not in that layout, or not valid (a robot that is not\n"
-"``robot``, seq not consecutive, a float not finite): decode it the general way.");
+"t, z (5), q (5), zdot (5), u (3), nu (3), margins (2), margins_min (2), saturated, chart,\n"
+"last, tw. None: not in that layout, or not valid (a robot that is not ``robot``, seq not\n"
+"consecutive, a float not finite): decode it the general way.");
 
 static PyObject *py_state_rows(PyObject *self, PyObject *args)
 {
@@ -551,7 +560,7 @@ static PyObject *py_deliveries(PyObject *self, PyObject *args)
     Py_ssize_t n = rb.len / (SROW * (Py_ssize_t)sizeof(double));
     if (rb.len != n * SROW * (Py_ssize_t)sizeof(double) || start < 0 || start > n
         || sender < 0) {
-        PyErr_SetString(PyExc_ValueError, "deliveries: rows must be rows of 18 float64, "
+        PyErr_SetString(PyExc_ValueError, "deliveries: rows must be rows of 31 float64, "
                         "0 <= start <= rows, sender >= 0");
         goto done;
     }
@@ -575,15 +584,15 @@ static PyObject *py_deliveries(PyObject *self, PyObject *args)
         put_key(&w, "td");
         put_f64(&w, f[1] + tau);
         put_key(&w, "z");
-        put_vec(&w, f + 2, 5);
+        put_vec(&w, f + S_Z, 5);
         put_key(&w, "zdot");
-        put_vec(&w, f + 7, 5);
+        put_vec(&w, f + S_ZDOT, 5);
         put_key(&w, "hist");
         *w.p++ = (char)0xc2;
         put_key(&w, "q");
-        put_vec(&w, f + 12, 5);
+        put_vec(&w, f + S_Q, 5);
         put_key(&w, "tw");
-        put_f64(&w, f[17]);
+        put_f64(&w, f[S_TW]);
     }
     if (_PyBytes_Resize(&out, w.p - PyBytes_AS_STRING(out)) < 0) {
         out = NULL;

@@ -117,6 +117,7 @@ __all__ = [
     "pack_samples",
     "state_rows",
     "STATE_ROW",
+    "STATE_COLUMNS",
     "ROUNDS_COMPILED",
     "pack_deliveries",
     "parse_record",
@@ -334,14 +335,20 @@ def pack_samples(robot: int, k0: int, h: float, last_k: int, wire: np.ndarray,
     return _rounds.samples(robot, k0, h, last_k, wire, chart, stale, senders, tw)
 
 
-#: The columns of a row of :func:`state_rows`: ``seq``, ``t``, ``z`` (5), ``zdot`` (5), ``q``
-#: (5), ``tw``.
-STATE_ROW = 18
+#: The columns of a row of :func:`state_rows`, a sample's fields in the wire's order
+#: (``stale`` left out; ``saturated``, ``chart`` and ``last`` as 0.0 or 1.0): name -> slice.
+STATE_COLUMNS = {"seq": slice(0, 1), "t": slice(1, 2), "z": slice(2, 7), "q": slice(7, 12),
+                 "zdot": slice(12, 17), "u": slice(17, 20), "nu": slice(20, 23),
+                 "margins": slice(23, 25), "margins_min": slice(25, 27),
+                 "saturated": slice(27, 28), "chart": slice(28, 29), "last": slice(29, 30),
+                 "tw": slice(30, 31)}
+STATE_ROW = 31
 
 
 def state_rows(payload: bytes | bytearray | memoryview, robot: int) -> bytes | None:
     """A lockstep round's ``states`` of ``robot`` as one block of floats, without an object
-    per sample: float64 rows of :data:`STATE_ROW` columns (C order), in the batch's order.
+    per sample: float64 rows of :data:`STATE_ROW` columns (:data:`STATE_COLUMNS`, C order),
+    in the batch's order (the emulator's deliveries and the recorder's filing).
 
     Only for the canonical layout, the agent's (:func:`pack_samples`, and msgspec's bytes
     of the maps it builds otherwise): the fields in that order, every float a finite

@@ -1,7 +1,9 @@
-"""A lockstep round as a block of floats on the emulator's side (net/_rounds.c): a sender's
-``states`` read in one pass (``state_rows``) and its deliveries packed from the rows
-(``pack_deliveries``), against the general reading and packing, and the emulator's bundles
-and link statistics with the block path against the general one, round by round.
+"""A lockstep round as a block of floats on the emulator's and the recorder's side
+(net/_rounds.c): a sender's ``states`` read in one pass (``state_rows``) and its deliveries
+packed from the rows (``pack_deliveries``), against the general reading and packing; the
+emulator's bundles and link statistics with the block path against the general one, round
+by round; and the recorder's arrays and journal filed from the rows against the same
+rounds read the general way.
 
 Starts no fleet: the emulators run on a real Zenoh session without a router, fed the
 agents' own payloads through their mailbox handler.
@@ -78,7 +80,9 @@ def _same(payload: bytes, robot: int, rows: bytes) -> None:
     got = np.frombuffer(rows).reshape(-1, STATE_ROW).tolist()
     assert len(got) == len(samples)
     for row, s in zip(got, samples, strict=True):
-        assert row == [s.seq, s.t, *s.z, *s.zdot, *s.q, s.tw]
+        assert row == [s.seq, s.t, *s.z, *s.q, *s.zdot, *s.u, *s.nu, *s.margins,
+                       *s.margins_min, float(s.saturated), float(s.chart), float(s.last),
+                       s.tw]
 
 
 @given(batches())
@@ -180,9 +184,9 @@ def test_deliveries_pack_as_the_emulators_packer(sender, tau) -> None:
             due = [r for r in rows[start:].tolist() if r[1] + tau <= limit]
             assert count == len(due)
             assert packed == b"".join(
-                DeliveryPacker(sender, int(r[0]), r[1], r[2:7], r[7:12], r[12:17], r[17])
+                DeliveryPacker(sender, int(r[0]), r[1], r[2:7], r[12:17], r[7:12], r[30])
                 .packed(r[1] + tau) for r in due)
-    with pytest.raises(ValueError, match="rows of 18"):
+    with pytest.raises(ValueError, match="rows of 31"):
         pack_deliveries(blob[:-8], 0, sender, tau, 1.0)
 
 
@@ -287,3 +291,71 @@ def test_a_lossy_link_keeps_its_sender_on_the_general_path(session, tmp_path) ->
     em = _emulator(session, tmp_path, "lossy", True,
                    network={"loss_probability": 0.1})
     assert em._block_routes == {}
+
+
+# ---------------------------------------------------------------- the recorder's filing
+def test_the_recorder_files_rounds_as_rows_as_it_files_their_samples(tmp_path,
+                                                                     monkeypatch) -> None:
+    """Rounds in the agents' layout, relayed by the emulator (``record``) and on a robot's
+    key, one overlapping what is filed (filed sample by sample, its duplicates counted):
+    the arrays, the counters and the journal's rows are those of the general reading,
+    bit for bit."""
+    import sqlite3
+
+    from nhfleet.net.config.runtime import with_duration
+    from nhfleet.net.wire import Keys, Record
+
+    from nhfleet.recorder import DB_NAME, Recording, collector
+
+    sc = with_duration(_case2(), 1.0)
+    rc = load_runtime(sc).with_overrides(prefix="nhtest/unit", clock="lockstep")
+    keys = Keys("nhtest/unit")
+    rng = np.random.default_rng(3)
+    rounds = []
+    for i in range(1, sc.n + 1):
+        for k0, k1 in ((0, 0), (1, 26), (27, 40), (41, 50)):
+            rounds.append((i, encode("states", robot=i, s=[
+                _sample(i, k, [k * 0.02, *rng.normal(size=25).tolist()],
+                        saturated=k % 7 == 0, last=k == 50) for k in range(k0, k1 + 1)])))
+    again = (2, encode("states", robot=2, s=[_sample(2, k, [k * 0.02, *[0.5] * 25])
+                                             for k in (49, 50)]))
+    got, parsed = [], []
+    general = collector.parse_samples
+
+    def counted(*args, **kw):
+        parsed[-1] += 1
+        return general(*args, **kw)
+
+    monkeypatch.setattr(collector, "parse_samples", counted)
+    for name, rows in (("rows", True), ("general", False)):
+        if not rows:
+            monkeypatch.setattr(collector, "state_rows", lambda payload, robot: None)
+        parsed.append(0)
+        rec = Recording(sc, rc)
+        (tmp_path / name).mkdir()
+        rec.open_journal(tmp_path / name / DB_NAME)
+        half = len(rounds) // 2
+        rec.handle(keys, keys.emulator_record, Record(
+            robots=[r for r, _ in rounds[:half]], p=[p for _, p in rounds[:half]]).to_wire())
+        for robot, payload in [*rounds[half:], again]:
+            rec.handle(keys, keys.state(robot), payload)
+        rec.journal.flush()
+        db = sqlite3.connect(tmp_path / name / DB_NAME)
+        tables = {t: db.execute(f"SELECT * FROM {t} ORDER BY rowid").fetchall()
+                  for t in ("samples", "rounds")}
+        got.append((rec, tables))
+    (a, ta), (b, tb) = got
+    assert (a.messages, a.duplicates, a.out_of_range) == (b.messages, b.duplicates,
+                                                          b.out_of_range)
+    assert a.messages == sc.n * 51 and a.duplicates == 2
+    for key in ("z", "q", "u", "nu", "tw", "received", "saturated"):
+        assert getattr(a, key).tobytes() == getattr(b, key).tobytes(), key
+    assert ta == tb and len(ta["rounds"]) == sc.n * 3
+    # the rows took every round but each robot's lone sample 0 and the one filed already
+    assert parsed == [sc.n + 1, len(rounds) + 1]
+
+
+def _case2():
+    from runtime_helpers import CONFIGS
+
+    return load_scenario(CONFIGS / "paper-case2-eq31-tau0.5.toml")

@@ -27,6 +27,8 @@ from nhfleet.net.checks import MalformedLog, is_real
 from nhfleet.net.config.runtime import RuntimeConfig
 from nhfleet.net.config.scenario import Scenario
 from nhfleet.net.wire import (
+    STATE_COLUMNS,
+    STATE_ROW,
     Init,
     Keys,
     State,
@@ -36,6 +38,7 @@ from nhfleet.net.wire import (
     parse_record,
     parse_robot_key,
     parse_samples,
+    state_rows,
 )
 from nhfleet.recorder.journal import Journal, Journaled
 from nhfleet.runfiles import SCHEMA_VERSION, last_complete_row, write_run, write_summary
@@ -269,7 +272,7 @@ class Recording(Journaled):
                 self.bad(f"{key}: {relayed}")
                 return
             for robot, heard in relayed:  # as if heard on the robot's own key
-                self.handle(keys, keys.state(robot), heard)
+                self._file_payload(keys, robot, heard)
             return
         if key == keys.emulator_status:
             msg = decode(payload, ("status",))
@@ -295,18 +298,50 @@ class Recording(Journaled):
             else:
                 self.agent_status[str(robot)] = msg
             return
-        if what != "state":
+        if what == "state":
+            self._file_payload(keys, robot, payload)
+
+    def _file_payload(self, keys: Keys, robot: int, payload: bytes) -> None:
+        """File what robot ``robot`` put on its state key (or the emulator relayed of it)."""
+        # a lockstep round in the agent's own layout: its floats in one pass, filed a
+        # column at a time (no object per sample or value)
+        if 1 <= robot <= self.n and (rows := state_rows(payload, robot)) is not None \
+                and self._file_rows(robot, rows):
             return
         # a lockstep round's samples as the checked structures (parse_samples): their
         # optional fields absent are UNSET, not None, hence the isinstance tests below
         samples = parse_samples(payload, robot, self.n, structs=True)
         if isinstance(samples, WireError):
-            self.bad(f"{key}: {samples}")
+            self.bad(f"{keys.state(robot)}: {samples}")
             return
         if len(samples) > 1 and self._file_round(robot, samples):  # type: ignore[arg-type]
             return
         for sample in samples:
             self._file(robot, sample)
+
+    def _file_rows(self, robot: int, rows: bytes) -> bool:
+        """:meth:`_file_round` of a round read as rows of floats (:func:`state_rows`): the
+        same arrays and journal row; False (nothing filed) where it would be."""
+        a = np.frombuffer(rows).reshape(-1, STATE_ROW)
+        n, k0, i = len(a), int(a[0, 0]), robot - 1
+        if n < 2 or k0 < 0 or k0 + n - 1 > self.K or self.received[k0:k0 + n, i].any():
+            return False
+        c, at = STATE_COLUMNS, slice(k0, k0 + n)
+        self.messages += n
+        self.received[at, i] = True
+        self.z[at, i] = a[:, c["z"]]
+        self.q[at, i] = a[:, c["q"]]
+        self.u[at, i] = a[:, c["u"]]
+        self.nu[at, i] = a[:, c["nu"]]
+        self.tw[at, i] = a[:, c["tw"]].ravel()
+        saturated = (a[:, c["saturated"]] != 0.0).ravel()
+        self.saturated[at, i] = saturated
+        if self.journal is not None:
+            self.journal.add_round((
+                robot, k0, n, a[:, c["t"]].tobytes(), self.z[at, i].tobytes(),
+                self.q[at, i].tobytes(), self.u[at, i].tobytes(), self.nu[at, i].tobytes(),
+                self.tw[at, i].tobytes(), bytes(saturated.tolist())))
+        return True
 
     def _file_round(self, robot: int, samples: list[State]) -> bool:
         """File a lockstep round (one ``states``: consecutive samples) with one array
