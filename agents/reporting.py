@@ -225,6 +225,10 @@ class Reporting:
         per 20 s run, none once spread)."""
         n = self.sc.n  # robots are 1..n
         self.next_status = time.time() + status_interval_s(n) * (self.robot - 1) / n
+        # the first reading a memory interval after go, not at the first periodic status:
+        # a short lockstep run (100 robots, 2 s of wall) spent ~0.3 s of CPU on a reading
+        # per robot within its first second; the last status reads it whatever the length
+        self._memory_at = time.time()
 
     def _status(self, state: str, detail: str = "") -> None:
         core = self.core

@@ -71,6 +71,17 @@ def test_memory_is_read_by_the_periodic_statuses_not_at_go() -> None:
     assert Reporting._memory(a, final=True)[0] > 0  # the last status reads it again
 
 
+@pytest.mark.skipif(not Path("/proc/self/smaps_rollup").exists(), reason="Linux only")
+def test_the_first_reading_comes_a_memory_interval_after_go() -> None:
+    """Not at the first periodic status, a second or less after go: a short run reads its
+    memory once, at its last status."""
+    a = _agent(1, 4)
+    Reporting._stagger_statuses(a)
+    assert Reporting._memory(a, final=False) == (-1.0, -1.0)
+    a._memory_at -= memory_interval_s(4)  # as if the interval had passed since go
+    assert Reporting._memory(a, final=False)[0] > 0
+
+
 def test_a_realtime_emulator_freezes_its_start_up_and_keeps_the_thresholds() -> None:
     code = ("import gc; from nhfleet.net.scheduling import settle_gc, GC_YOUNG_THRESHOLD\n"
             "t = gc.get_threshold(); settle_gc(young_threshold=None)\n"
