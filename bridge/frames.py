@@ -44,6 +44,7 @@ __all__ = [
     "yaw_ned_of_theta",
     "theta_of_yaw_ned",
     "wrap_pi",
+    "heading_hold",
     "PoseAnchor",
     "lead",
 ]
@@ -226,6 +227,21 @@ def lead(now: BodyVelocity, then: BodyVelocity, dt: float, lead_s: float) -> Bod
                        now.left + k * (now.left - then.left),
                        now.yaw_rate + k * (now.yaw_rate - then.yaw_rate))
     return out if all(map(math.isfinite, (out.forward, out.left, out.yaw_rate))) else now
+
+
+def heading_hold(v: BodyVelocity, theta_robot: float, theta_vehicle: float, gain: float
+                 ) -> BodyVelocity:
+    """``v`` with its yaw rate corrected by ``gain (theta_robot - theta_vehicle)``, the
+    error wrapped to ``(-pi, pi]``: the heading loop that a base whose autopilot follows a
+    yaw *rate* leaves open. Its own yaw-rate loop lags (the PX4-like base: 0.2 s), so the
+    rates sent alone leave a heading error that feedback of the pose then carries into
+    z1; held with a gain, the vehicle's heading keeps to its robot's. ``gain`` in 1/s
+    (wall), ``theta`` in the simulation's frame (counter-clockwise); 0: ``v`` unchanged.
+    """
+    if gain <= 0.0:
+        return v
+    return BodyVelocity(v.forward, v.left,
+                        v.yaw_rate + gain * wrap_pi(theta_robot - theta_vehicle))
 
 
 def flu_to_frd(v: BodyVelocity) -> tuple[float, float, float]:

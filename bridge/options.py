@@ -20,7 +20,13 @@ from nhfleet.bridge.mav import read_signing_key
 from nhfleet.bridge.profiles import PROFILES, Profile
 from nhfleet.bridge.safety import Geofence
 from nhfleet.net.config import flags
-from nhfleet.net.config.bridge import COMMAND_MODES, FEEDBACK_KINDS, BridgeConfig, bridge_of
+from nhfleet.net.config.bridge import (
+    COMMAND_MODES,
+    FEEDBACK_KINDS,
+    HEADING_GAIN_MAX,
+    BridgeConfig,
+    bridge_of,
+)
 from nhfleet.net.config.runtime import RuntimeConfig, add_run_arguments, resolve_run
 from nhfleet.net.config.scenario import Scenario
 
@@ -95,6 +101,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lead", type=flags.nonneg, default=None, metavar="SECONDS",
                         help="velocity: send v + SECONDS x dv/dt, the vehicle's own velocity "
                         "lag compensated (default 0: off)")
+    parser.add_argument("--heading-gain", type=flags.nonneg, default=None, metavar="PER_S",
+                        help="velocity: add PER_S x (the robot's heading - the vehicle's) to "
+                        "the yaw rate sent, holding the robot's heading (default 0: off)")
     parser.add_argument("--tlog", default=None, metavar="FILE",
                         help="the .tlog of all MAVLink traffic (default: DIR/bridge-<I>.tlog "
                         "with --out DIR, else runs/bridge-<I>-<UTC time>.tlog; said at start)")
@@ -119,6 +128,7 @@ def options_of(args: argparse.Namespace, scenario: Scenario) -> BridgeOptions:
                        ("max_yaw_rate", "max_yaw_rate_rad_s"),
                        ("stale_after", "stale_after_s"), ("ready_timeout", "ready_timeout_s"),
                        ("lookahead", "lookahead_s"), ("lead", "lead_s"),
+                       ("heading_gain", "heading_gain_per_s"),
                        ("signing_key", "signing_key"), ("geofence_margin", "geofence_margin_m")):
         value = getattr(args, flag, None)
         if value is not None:
@@ -223,6 +233,10 @@ def _check(cfg: BridgeConfig) -> None:
                           f"{cfg.rate_hz:g}")
     if not (math.isfinite(cfg.lead_s) and 0.0 <= cfg.lead_s <= 1.0):
         raise ConfigError(f"--lead must be 0..1 s, got {cfg.lead_s!r}")
+    if not (math.isfinite(cfg.heading_gain_per_s)
+            and 0.0 <= cfg.heading_gain_per_s <= HEADING_GAIN_MAX):
+        raise ConfigError(f"--heading-gain must be 0..{HEADING_GAIN_MAX:g} per s, got "
+                          f"{cfg.heading_gain_per_s!r}")
     if cfg.rate_hz > 50.0:
         raise ConfigError(f"--rate must be at most 50 Hz, got {cfg.rate_hz:g}")
 

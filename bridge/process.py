@@ -39,7 +39,15 @@ from typing import Any
 
 import zenoh
 from nhfleet.bridge.fleet import FleetSide
-from nhfleet.bridge.frames import BodyVelocity, Clamped, body_velocity, clamp, lead, scaled
+from nhfleet.bridge.frames import (
+    BodyVelocity,
+    Clamped,
+    body_velocity,
+    clamp,
+    heading_hold,
+    lead,
+    scaled,
+)
 from nhfleet.bridge.mav import Link
 from nhfleet.bridge.options import (
     BridgeOptions,
@@ -113,6 +121,9 @@ class Bridge:
             t0, then = hist[0]
             if t - t0 >= 0.5 * LEAD_WINDOW_S:
                 cmd = lead(cmd, then, t - t0, cfg.lead_s)
+        pose = self.driver.sim_pose  # the vehicle's measured pose, once anchored
+        if cfg.heading_gain_per_s > 0 and pose is not None:
+            cmd = heading_hold(cmd, float(state.q[2]), pose[2], cfg.heading_gain_per_s)
         return cmd, clamp(cmd, cfg.max_speed_m_s, cfg.max_yaw_rate_rad_s,
                           self.opts.profile.lateral)
 

@@ -19,6 +19,7 @@ from nhfleet.bridge.frames import (
     clamp,
     flu_to_frd,
     frd_to_ned,
+    heading_hold,
     scaled,
     theta_of_yaw_ned,
     wrap_pi,
@@ -82,6 +83,22 @@ def test_clamp_keeps_curvature_and_drops_lateral_for_a_rover() -> None:
     assert not calm.clamped and calm.sent == BodyVelocity(0.1, 0.0, 0.1)
     bad = clamp(BodyVelocity(math.nan, 0.0, 1.0), 1.0, 1.0, lateral=True)
     assert bad.sent == BodyVelocity(0.0, 0.0, 0.0)
+
+
+def test_heading_hold_turns_the_vehicle_toward_its_robots_heading() -> None:
+    """The yaw rate gains ``gain x (theta_robot - theta_vehicle)``, the error wrapped: a
+    vehicle behind turns faster, one ahead slower, one across the wrap the short way;
+    gain 0 sends the rates as they are."""
+    v = BodyVelocity(0.4, 0.1, 0.3)
+    assert heading_hold(v, 1.0, 1.0, 2.0) == v
+    assert heading_hold(v, 1.2, 1.0, 0.0) == v
+    behind = heading_hold(v, 1.2, 1.0, 2.0)
+    assert (behind.forward, behind.left) == (0.4, 0.1)
+    assert behind.yaw_rate == pytest.approx(0.3 + 2.0 * 0.2)
+    assert heading_hold(v, 1.0, 1.2, 2.0).yaw_rate == pytest.approx(0.3 - 0.4)
+    # pi - 0.1 against -pi + 0.1: 0.2 rad the short way (clockwise), not 2 pi - 0.2
+    across = heading_hold(v, math.pi - 0.1, -math.pi + 0.1, 1.0)
+    assert across.yaw_rate == pytest.approx(0.3 - 0.2)
 
 
 def test_clamp_stats_time_weighted() -> None:

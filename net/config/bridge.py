@@ -14,6 +14,7 @@ robot; ``nhfleet bridge CONFIG --robot I`` reads the same table, its flags overr
     lookahead_s = 1.0                  # track: look-ahead on the robot's path, wall s
     reverse = true                     # track: drive backwards to a point behind (Rover)
     lead_s = 0.0                       # velocity: lead for the vehicle's own lag, s
+    heading_gain_per_s = 0.0           # velocity: hold the robot's heading, 1/s (0: off)
     feedback = false                   # true, "pose" or "position": measured pose -> agent
     feedback_tau_s = 6.0               # feedback: the correction's time constant, wall s
     feedback_leash_m = 1.0             # feedback: farthest a robot runs from its vehicle, m
@@ -54,6 +55,7 @@ from nhfleet.net.config.fields import Table, config_error
 
 __all__ = ["BRIDGE_KEYS", "BRIDGE_PROFILES", "COMMAND_MODES", "FEEDBACK_KINDS",
            "FEEDBACK_TAU_S", "FEEDBACK_LEASH_M", "feedback_filter", "FEEDBACK_TAU_MAX_S",
+           "HEADING_GAIN_MAX",
            "PROFILE_DEFAULTS",
            "REVERSES", "BridgeConfig", "parse_bridges", "load_bridges", "bridge_of", "link_error"]
 
@@ -102,6 +104,9 @@ def feedback_filter(kind: str, tau_s: float | None, leash_m: float | None
     return tau, leash
 
 
+#: The largest ``heading_gain_per_s``, 1/s: beyond it the heading loop would outrun the
+#: telemetry it closes on (20 Hz).
+HEADING_GAIN_MAX = 20.0
 #: The longest ``feedback_tau_s``: beyond it a vehicle's pose would hardly draw its robot.
 FEEDBACK_TAU_MAX_S = 30.0
 #: pymavlink link kinds with a HOST:PORT.
@@ -110,8 +115,8 @@ NET_LINKS: tuple[str, ...] = ("tcp", "tcpin", "udp", "udpin", "udpout", "udpbcas
 BRIDGE_KEYS: set[str] = {
     "robot", "mavlink", "profile", "rate_hz", "arm", "signing_key", "feedback",
     "feedback_tau_s", "feedback_leash_m", "command", "reverse",
-    "lookahead_s", "lead_s", "scale_m_per_m", "max_speed_m_s", "max_yaw_rate_rad_s",
-    "stale_after_s",
+    "lookahead_s", "lead_s", "heading_gain_per_s", "scale_m_per_m", "max_speed_m_s",
+    "max_yaw_rate_rad_s", "stale_after_s",
     "ready_timeout_s", "geofence_circle_m", "geofence_polygon_m", "geofence_margin_m",
     "geofence_lookahead_s",
 }
@@ -141,6 +146,9 @@ class BridgeConfig:
     reverse: bool | None = None
     #: velocity: a first-order lead of this many s (the vehicle's own velocity lag)
     lead_s: float = 0.0
+    #: velocity: the yaw rate corrected by this gain times the heading error of the
+    #: vehicle against its robot, 1/s (0: rates only; nhfleet.bridge.frames.heading_hold)
+    heading_gain_per_s: float = 0.0
     scale_m_per_m: float = 1.0
     max_speed_m_s: float = 1.0
     max_yaw_rate_rad_s: float = 1.0
@@ -233,6 +241,8 @@ def _one(t: Table, n: int) -> BridgeConfig:
         lookahead_s=t.number("lookahead_s", 1.0, positive=True, hi=5.0),
         reverse=t.boolean("reverse", False) if "reverse" in t else None,
         lead_s=t.number("lead_s", 0.0, nonneg=True, hi=1.0),
+        heading_gain_per_s=t.number("heading_gain_per_s", 0.0, nonneg=True,
+                                    hi=HEADING_GAIN_MAX),
         scale_m_per_m=t.number("scale_m_per_m", 1.0, positive=True),
         max_speed_m_s=t.number("max_speed_m_s", 1.0, positive=True),
         max_yaw_rate_rad_s=t.number("max_yaw_rate_rad_s", 1.0, positive=True),
