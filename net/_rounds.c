@@ -117,15 +117,21 @@ static int float64(Rd *r, double *v)
     return isfinite(*v) ? 0 : -1;
 }
 
-static int vec5(Rd *r, double *v)
+/* an array of n finite float64 into v */
+static int vecn(Rd *r, int n, double *v)
 {
     const unsigned char *b;
-    if (take(r, 1, &b) < 0 || b[0] != 0x95)
+    if (take(r, 1, &b) < 0 || b[0] != (0x90 | n))
         return -1;
-    for (int i = 0; i < 5; ++i)
+    for (int i = 0; i < n; ++i)
         if (float64(r, v + i) < 0)
             return -1;
     return 0;
+}
+
+static int vec5(Rd *r, double *v)
+{
+    return vecn(r, 5, v);
 }
 
 static int boolean(Rd *r, int *v)
@@ -150,6 +156,19 @@ static int array_len(Rd *r, Py_ssize_t *n)
     if (!w || take(r, w, &b) < 0)
         return -1;
     *n = (Py_ssize_t)be(b, w);
+    return 0;
+}
+
+/* a payload's head as its packer writes it: a map of ``fields`` fields, then v = ``version``,
+   kind = ``kind``, robot = ``robot`` */
+static int head(Rd *r, int fields, int64_t version, const char *kind, int64_t robot)
+{
+    const unsigned char *b;
+    int64_t v, rb;
+    if (take(r, 1, &b) < 0 || b[0] != (0x80 | fields) || key(r, "v") || integer(r, &v)
+        || v != version || key(r, "kind") || key(r, kind) || key(r, "robot")
+        || integer(r, &rb) || rb != robot)
+        return -1;
     return 0;
 }
 
@@ -221,15 +240,11 @@ static PyObject *py_rows(PyObject *self, PyObject *args)
             goto done;
     }
     Rd r = {(const unsigned char *)pb.buf, (const unsigned char *)pb.buf + pb.len};
-    const unsigned char *b;
-    int64_t v, rb;
     double t;
     int tick;
     Py_ssize_t n;
-    if (take(&r, 1, &b) < 0 || b[0] != 0x86 || key(&r, "v") || integer(&r, &v) || v != version
-        || key(&r, "kind") || key(&r, "bundle") || key(&r, "robot") || integer(&r, &rb)
-        || rb != robot || key(&r, "t") || float64(&r, &t) || key(&r, "tick")
-        || boolean(&r, &tick) || key(&r, "d") || array_len(&r, &n)
+    if (head(&r, 6, version, "bundle", robot) || key(&r, "t") || float64(&r, &t)
+        || key(&r, "tick") || boolean(&r, &tick) || key(&r, "d") || array_len(&r, &n)
         || n > (r.end - r.p) / 8) /* a delivery takes more than 8 bytes: no huge alloc */
         goto canonical_no;
     blob = PyBytes_FromStringAndSize(NULL, n * ROW * (Py_ssize_t)sizeof(double));
@@ -450,17 +465,6 @@ done:
 #define S_ZDOT 12
 #define S_TW 30
 
-static int vecn(Rd *r, int n, double *v)
-{
-    const unsigned char *b;
-    if (take(r, 1, &b) < 0 || b[0] != (0x90 | n))
-        return -1;
-    for (int i = 0; i < n; ++i)
-        if (float64(r, v + i) < 0)
-            return -1;
-    return 0;
-}
-
 /* one sample map of pack_samples' layout into row; its robot must be ``robot`` */
 static int sample(Rd *r, double *row, int64_t robot, int64_t *seq)
 {
@@ -506,13 +510,10 @@ static PyObject *py_state_rows(PyObject *self, PyObject *args)
     if (!PyArg_ParseTuple(args, "y*LL", &pb, &robot, &version))
         return NULL;
     Rd r = {(const unsigned char *)pb.buf, (const unsigned char *)pb.buf + pb.len};
-    const unsigned char *b;
-    int64_t v, rb, seq, prev = -1;
+    int64_t seq, prev = -1;
     Py_ssize_t n;
     PyObject *blob = NULL;
-    if (take(&r, 1, &b) < 0 || b[0] != 0x84 || key(&r, "v") || integer(&r, &v)
-        || v != version || key(&r, "kind") || key(&r, "states") || key(&r, "robot")
-        || integer(&r, &rb) || rb != robot || key(&r, "s") || array_len(&r, &n) || n < 1
+    if (head(&r, 4, version, "states", robot) || key(&r, "s") || array_len(&r, &n) || n < 1
         || n > (r.end - r.p) / 64) /* a sample takes more than 64 bytes: no huge alloc */
         goto canonical_no;
     blob = PyBytes_FromStringAndSize(NULL, n * SROW * (Py_ssize_t)sizeof(double));
