@@ -277,18 +277,18 @@ class Emulator(LockstepRounds, RealtimeDelivery, LinkStatistics):
         parsed = parse_robot_key(self.rc.prefix, key)
         if parsed is None or parsed[1] != "state" or parsed[2] is not None:
             return
-        robot = parsed[0]
+        robot, payload = parsed[0], bytes(mail.payload)  # kept: one copy for all below
         if self.to_record is not None:  # as heard: the recorder checks it as it would
-            self.to_record.append((robot, bytes(mail.payload)))
-        if robot in self._block_routes and self._on_rows(robot, mail.payload):
+            self.to_record.append((robot, payload))
+        if robot in self._block_routes and self._on_rows(robot, payload):
             return
         # parse_samples refuses a non-finite vector: inf/nan is never forwarded to a law.
-        samples = parse_samples(mail.payload, robot, self.n, structs=True)
+        samples = parse_samples(payload, robot, self.n, structs=True)
         if isinstance(samples, WireError):
             self.malformed(f"{key}: {samples}")
             return
         # what a recorder asks for again (restarted, or its records lost with a router)
-        self.recent[robot - 1].append((float(samples[-1].t), bytes(mail.payload)))
+        self.recent[robot - 1].append((float(samples[-1].t), payload))
         self.messages_in += 1
         self._on_samples(samples, mail.arrival)
 

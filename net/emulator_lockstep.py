@@ -49,7 +49,8 @@ class LockstepRounds:
         same deliveries at the same ``td`` (``t + tau``, the same additions) go in the same
         grants with the same statistics; within a bundle they follow the pending ones
         (nothing depends on that order: docs/wire.md). Anything else (another layout, a
-        repeat or gap, a restarted fleet's first round) goes the general way.
+        repeat or gap, a restarted emulator's first round of each robot) goes the general
+        way.
         """
         #: per sender: its out-links as (tau, statistics, queue of [rows, next row, rows])
         self._block_routes: dict[int, list[tuple[float, Any, collections.deque]]] = {}
@@ -71,7 +72,7 @@ class LockstepRounds:
         for ins in self._block_in.values():
             ins.sort(key=operator.itemgetter(0))
 
-    def _on_rows(self, j: int, payload: Any) -> bool:
+    def _on_rows(self, j: int, payload: bytes) -> bool:
         """Robot ``j``'s round as a block, queued on its out-links; False (nothing done) if
         it is not a canonical next round (the general way takes it and says why)."""
         if self.resume and j not in self._resumed_robots:
@@ -86,7 +87,7 @@ class LockstepRounds:
             return False
         t, seq = f[last + 1], int(f[last])
         # what _handle_one and _on_state keep of each payload and sample
-        self.recent[j - 1].append((t, bytes(payload)))
+        self.recent[j - 1].append((t, payload))
         self.messages_in += 1
         self.last_seq[j], self.latest_t[j] = seq, t
         if seq >= self.K:

@@ -323,53 +323,53 @@ class Recording(Journaled):
         """:meth:`_file_round` of a round read as rows of floats (:func:`state_rows`): the
         same arrays and journal row; False (nothing filed) where it would be."""
         a = np.frombuffer(rows).reshape(-1, STATE_ROW)
-        n, k0, i = len(a), int(a[0, 0]), robot - 1
-        if n < 2 or k0 < 0 or k0 + n - 1 > self.K or self.received[k0:k0 + n, i].any():
+        if len(a) < 2 or not self._round_fits(robot, int(a[0, 0]), len(a)):
             return False
-        c, at = STATE_COLUMNS, slice(k0, k0 + n)
-        self.messages += n
-        self.received[at, i] = True
-        self.z[at, i] = a[:, c["z"]]
-        self.q[at, i] = a[:, c["q"]]
-        self.u[at, i] = a[:, c["u"]]
-        self.nu[at, i] = a[:, c["nu"]]
-        self.tw[at, i] = a[:, c["tw"]].ravel()
-        saturated = (a[:, c["saturated"]] != 0.0).ravel()
-        self.saturated[at, i] = saturated
-        if self.journal is not None:
-            self.journal.add_round((
-                robot, k0, n, a[:, c["t"]].tobytes(), self.z[at, i].tobytes(),
-                self.q[at, i].tobytes(), self.u[at, i].tobytes(), self.nu[at, i].tobytes(),
-                self.tw[at, i].tobytes(), bytes(saturated.tolist())))
+        c = STATE_COLUMNS
+        self._file_block(robot, int(a[0, 0]), a[:, c["t"]].ravel(), a[:, c["z"]],
+                         a[:, c["q"]], a[:, c["u"]], a[:, c["nu"]], a[:, c["tw"]].ravel(),
+                         a[:, c["saturated"]].ravel() != 0.0)
         return True
 
     def _file_round(self, robot: int, samples: list[State]) -> bool:
         """File a lockstep round (one ``states``: consecutive samples) with one array
         assignment per field, as :meth:`_file` files each; False (nothing filed) if any of
         them is out of range or filed already (then each is filed on its own)."""
-        k0, i = int(samples[0].seq), robot - 1
-        k1 = k0 + len(samples)  # parse_samples checked that the seqs are consecutive
-        if k0 < 0 or k1 - 1 > self.K or self.received[k0:k1, i].any():
+        # parse_samples checked that the seqs are consecutive
+        if not self._round_fits(robot, int(samples[0].seq), len(samples)):
             return False
-        rows = slice(k0, k1)
-        self.messages += len(samples)
-        self.received[rows, i] = True
-        self.z[rows, i] = [s.z for s in samples]
-        self.q[rows, i] = [s.q for s in samples]
-        self.u[rows, i] = [s.u for s in samples]
-        self.nu[rows, i] = [s.nu for s in samples]
-        self.tw[rows, i] = [s.tw if isinstance(s.tw, float) else np.nan for s in samples]
-        saturated = [s.saturated is True for s in samples]
-        self.saturated[rows, i] = saturated
-        if self.journal is not None:
-            # one row for the round, its samples' bytes as filed: a recovered run is this
-            # one, bit for bit
-            self.journal.add_round((
-                robot, k0, len(samples), np.array([s.t for s in samples], float).tobytes(),
-                self.z[rows, i].tobytes(), self.q[rows, i].tobytes(),
-                self.u[rows, i].tobytes(), self.nu[rows, i].tobytes(),
-                self.tw[rows, i].tobytes(), bytes(saturated)))
+        self._file_block(
+            robot, int(samples[0].seq), [s.t for s in samples], [s.z for s in samples],
+            [s.q for s in samples], [s.u for s in samples], [s.nu for s in samples],
+            [s.tw if isinstance(s.tw, float) else np.nan for s in samples],
+            [s.saturated is True for s in samples])
         return True
+
+    def _round_fits(self, robot: int, k0: int, n: int) -> bool:
+        """Samples ``k0 .. k0 + n - 1`` of ``robot`` are in range and none filed yet."""
+        return k0 >= 0 and k0 + n - 1 <= self.K and \
+            not self.received[k0:k0 + n, robot - 1].any()
+
+    def _file_block(self, robot: int, k0: int, t: Any, z: Any, q: Any, u: Any, nu: Any,
+                    tw: Any, saturated: Any) -> None:
+        """File the consecutive samples from ``k0`` on (:meth:`_round_fits`), one array
+        assignment per field, and journal them as one row: their bytes as filed, so that
+        a recovered run is this one, bit for bit."""
+        at, i = slice(k0, k0 + len(t)), robot - 1
+        self.messages += len(t)
+        self.received[at, i] = True
+        self.z[at, i] = z
+        self.q[at, i] = q
+        self.u[at, i] = u
+        self.nu[at, i] = nu
+        self.tw[at, i] = tw
+        flags = np.asarray(saturated, dtype=bool)
+        self.saturated[at, i] = flags
+        if self.journal is not None:
+            self.journal.add_round((
+                robot, k0, len(t), np.asarray(t, dtype=float).tobytes(),
+                self.z[at, i].tobytes(), self.q[at, i].tobytes(), self.u[at, i].tobytes(),
+                self.nu[at, i].tobytes(), self.tw[at, i].tobytes(), bytes(flags.tolist())))
 
     def _file(self, robot: int, sample: Init | State) -> None:
         """File one sample of ``robot``."""
