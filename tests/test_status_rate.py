@@ -46,10 +46,12 @@ def _agent(robot: int, n: int, running: bool = True) -> SimpleNamespace:
 def test_the_first_periodic_statuses_spread_over_the_interval(n: int) -> None:
     """Robot i's first periodic status (and so its memory reading) comes (i - 1) / N of
     the interval after go: no moment where the whole fleet reads its memory at once."""
-    before = time.time()
     due = []
     for i in range(1, n + 1):
         a = _agent(i, n)
+        # each from the moment of its own go: the loop's own time (1,000 agents on a
+        # loaded machine: ~10 ms) is not the stagger's
+        before = time.time()
         Reporting._stagger_statuses(a)
         due.append(a.next_status - before)
     interval = status_interval_s(n)
