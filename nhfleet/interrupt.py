@@ -11,11 +11,13 @@ later, once that import is over, and the command ends as on any Ctrl-C (exit 130
 
 from __future__ import annotations
 
-# only what Python has loaded already (os, types) or loads in a millisecond (signal): until
-# the handler is installed, a Ctrl-C is Python's own (threading and typing took ~10 ms here,
-# and a Ctrl-C 50 ms after the start fell in them)
+# only what Python has loaded already (os, types) or loads in a millisecond (signal, and
+# the built-in _thread and time): until the handler is installed, a Ctrl-C is Python's own
+# (threading and typing took ~10 ms here, and a Ctrl-C 50 ms after the start fell in them)
+import _thread
 import os
 import signal
+import time
 from types import FrameType
 
 __all__ = ["quiet_imports", "finish", "RETRY_S"]
@@ -38,21 +40,22 @@ def _importing(frame: FrameType | None) -> bool:
 
 
 def _deliver() -> None:
+    time.sleep(RETRY_S)
     if not _state["finished"]:
         os.kill(os.getpid(), signal.SIGINT)
 
 
 def _interrupt(signum: int, frame: FrameType | None) -> None:
     if _importing(frame):
+        # nothing imported here: the import this signal fell in may be one that another
+        # import needs (threading's needs _weakrefset, and a Ctrl-C inside _weakrefset's
+        # made threading's fail and the interrupt come as a traceback). A bare _thread
+        # thread is never waited for at exit.
         try:
-            import threading
-
-            timer = threading.Timer(RETRY_S, _deliver)
-        except Exception:
+            _thread.start_new_thread(_deliver, ())
+        except RuntimeError:  # no thread to be had: Python's own behaviour
             raise KeyboardInterrupt from None
         _state["pending"] = True
-        timer.daemon = True  # never waited for at exit
-        timer.start()
         return
     _state["pending"] = False
     raise KeyboardInterrupt

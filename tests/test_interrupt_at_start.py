@@ -96,3 +96,45 @@ def test_ctrl_c_while_importing(tmp_path: Path, argv: list[str], library: str) -
 def test_ctrl_c_at_any_moment_of_the_start(tmp_path: Path, delay: float) -> None:
     _quiet(_interrupted(["reference", CASE1, "--out", str(tmp_path / "ref")], delay=delay),
            startup_ok=True)
+
+
+_IMPORT_CUT = """
+import os, signal, sys
+from nhfleet.interrupt import quiet_imports
+quiet_imports()
+sys.path.insert(0, sys.argv[1])
+try:
+    import cut_module
+    print("imported", cut_module.DONE)
+    import time
+    time.sleep(5)
+    print("not interrupted")
+except KeyboardInterrupt:
+    print("interrupted after the import")
+"""
+
+#: A module that gets a Ctrl-C in the middle of its own code while threading cannot be
+#: imported: as when the signal fell inside ``_weakrefset``, which threading imports
+#: (CI, 2026-12-25: the handler's own ``import threading`` failed and the Ctrl-C came out
+#: as a traceback from inside the import).
+_CUT_MODULE = """
+import os, signal, sys
+saved = sys.modules.get("threading")
+sys.modules["threading"] = None
+os.kill(os.getpid(), signal.SIGINT)
+sum(range(100000))  # the handler runs here, inside this import
+if saved is None:
+    del sys.modules["threading"]
+else:
+    sys.modules["threading"] = saved
+DONE = True
+"""
+
+
+def test_ctrl_c_in_an_import_that_threading_needs_is_delivered_after_it(tmp_path: Path) -> None:
+    """The handler imports nothing, so a Ctrl-C inside any import waits for its end."""
+    (tmp_path / "cut_module.py").write_text(_CUT_MODULE)
+    res = subprocess.run([sys.executable, "-c", _IMPORT_CUT, str(tmp_path)],
+                         capture_output=True, text=True, timeout=60)
+    assert res.stdout.split("\n")[:2] == ["imported True", "interrupted after the import"], \
+        (res.stdout, res.stderr)
