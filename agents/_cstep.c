@@ -178,6 +178,7 @@ typedef struct {
     int saturate;              /* saturated fallback: clip nu, beta chart only */
     double nu_lim[3];
     long nfev, budget;         /* budget < 0: unbounded */
+    double clk_t, sin_t, cos_t; /* sin t and cos t of the last t asked (clock_at) */
     double t_over;             /* where the budget ran out */
     double probe;              /* smallest max(|s21|, |s1 s2|) of the beta-chart calls */
 } Ctx;
@@ -205,6 +206,18 @@ static int finite_n(const double *v, int n)
 /* Python's builtin max(a, b): a unless b > a. */
 static inline double pymax(double a, double b) { return b > a ? b : a; }
 
+/* sin t and cos t, computed once per instant: one right-hand side asks for them in the law,
+ * in z1 and in omega (four calls of ~20 ns each, of ~12 in all), and the same t gives the
+ * same values bit for bit. */
+static inline void clock_at(Ctx *c, double t)
+{
+    if (!(t == c->clk_t)) { /* NaN: never remembered */
+        c->sin_t = sin(t);
+        c->cos_t = cos(t);
+        c->clk_t = t;
+    }
+}
+
 /* S_i(t) from the snapshot (nhfleet.agents.sampled.held_value). */
 static void neighbour_sum(const Ctx *c, double t, int extrapolate, double S[NX])
 {
@@ -227,9 +240,10 @@ static void neighbour_sum(const Ctx *c, double t, int extrapolate, double S[NX])
 
 /* The law (17)/(22)/(27)/(31), nhfleet.agents.law.control_input, with the cancelling terms of
  * Remark 5. */
-static void law(const Ctx *c, double t, const double z[NX], const double S[NX], double u[3])
+static void law(Ctx *c, double t, const double z[NX], const double S[NX], double u[3])
 {
-    double w = c->rho * sin(t), wd = c->rho * cos(t);
+    clock_at(c, t);
+    double w = c->rho * c->sin_t, wd = c->rho * c->cos_t;
     double g1 = c->g1, g2 = c->g2;
     double u1 = -(c->d * z[0] - S[0]) - c->p * z[0] + w;
     u[0] = u1;
@@ -240,7 +254,7 @@ static void law(const Ctx *c, double t, const double z[NX], const double S[NX], 
 }
 
 /* The input in force at t for own state z: held, or the law on the extrapolated sum. */
-static void input(const Ctx *c, double t, const double z[NX], double u[3])
+static void input(Ctx *c, double t, const double z[NX], double u[3])
 {
     if (c->hold == HOLD_FOH) {
         double S[NX];
@@ -254,20 +268,22 @@ static void input(const Ctx *c, double t, const double z[NX], double u[3])
 }
 
 /* z1, z2, z3 of Eq. (3)/(34): they do not involve the steering angles. */
-static void z123(const Ctx *c, double t, const double *x, double z[NX])
+static void z123(Ctx *c, double t, const double *x, double z[NX])
 {
     double xb = x[0] - c->px, yb = x[1] - c->py, th = x[2];
     double ct = cos(th), st = sin(th);
-    z[0] = th - c->rho * (1.0 - cos(t));
+    clock_at(c, t);
+    z[0] = th - c->rho * (1.0 - c->cos_t);
     z[1] = xb * ct + yb * st;
     z[2] = xb * st - yb * ct;
 }
 
 /* z4, z5 from the steering chart: z4 = -z3 - 2 l_r A + gamma1 omega z2,
  * z5 = z2 - l_r B + gamma2 omega z3 (Eq. 3 with A, B as in the header). */
-static void z45_ab(const Ctx *c, double t, double A, double B, double z[NX])
+static void z45_ab(Ctx *c, double t, double A, double B, double z[NX])
 {
-    double w = c->rho * sin(t);
+    clock_at(c, t);
+    double w = c->rho * c->sin_t;
     z[3] = -z[2] - 2.0 * c->l_r * A + c->g1 * w * z[1];
     z[4] = z[1] - c->l_r * B + c->g2 * w * z[2];
 }
@@ -286,9 +302,10 @@ static void trig(const double *q, Trig *g)
 }
 
 /* Eq. (3)/(34), nhfleet.agents.chained.q_to_z (inf/nan on sin(b2 - b1) = 0). */
-static void q_to_z(const Ctx *c, double t, const double *q, const Trig *g, double z[NX])
+static void q_to_z(Ctx *c, double t, const double *q, const Trig *g, double z[NX])
 {
-    double w = c->rho * sin(t);
+    clock_at(c, t);
+    double w = c->rho * c->sin_t;
     z123(c, t, q, z);
     double A = g->s1 * g->s2 / g->s21;
     z[3] = -z[2] - 2.0 * c->l_r * A + c->g1 * w * z[1];
@@ -389,7 +406,7 @@ static void chart_q(const double *x, int chart, const double k[2], double q[NX])
     }
 }
 
-static void chart_z(const Ctx *c, double t, const double *x, int chart, const double k[2],
+static void chart_z(Ctx *c, double t, const double *x, int chart, const double k[2],
                     double z[NX])
 {
     if (chart) {
@@ -955,6 +972,7 @@ static void ctx_init(Ctx *c, const double *P, const Neighbour *nb, Py_ssize_t m)
     c->nu_lim[2] = P[P_NU3];
     c->budget = P[P_MAX_NFEV] < 0 ? -1 : (long)P[P_MAX_NFEV];
     c->probe = INFINITY;
+    c->clk_t = NAN;
 }
 
 /* The zoh input of the period: the law at t0 on the state at t0 and the held values. */
@@ -1092,7 +1110,8 @@ static int period(const double *P, const Neighbour *nb, Py_ssize_t m, const doub
     input(&c, t1, z, u);
     {
         /* Eq. (4) */
-        double w = c.rho * sin(t1), wd = c.rho * cos(t1), g1 = c.g1, g2 = c.g2, u1 = u[0];
+        clock_at(&c, t1);
+        double w = c.rho * c.sin_t, wd = c.rho * c.cos_t, g1 = c.g1, g2 = c.g2, u1 = u[0];
         zdot[0] = u1 - w;
         zdot[1] = -g1 * z[1] * (w * w) + w * z[3] + (u1 - w) * (z[3] - g1 * w * z[1]);
         zdot[2] = -g2 * z[2] * (w * w) + w * z[4] + (u1 - w) * (z[4] - g2 * w * z[2]);
@@ -1543,7 +1562,8 @@ static PyObject *py_evaluate(PyObject *self, PyObject *args)
     {
         const double *z = O, *u = O + 10;
         double *zd = O + 21;
-        double w = c.rho * sin(t), wd = c.rho * cos(t), g1 = c.g1, g2 = c.g2, u1 = u[0];
+        clock_at(&c, t);
+        double w = c.rho * c.sin_t, wd = c.rho * c.cos_t, g1 = c.g1, g2 = c.g2, u1 = u[0];
         zd[0] = u1 - w;
         zd[1] = -g1 * z[1] * (w * w) + w * z[3] + (u1 - w) * (z[3] - g1 * w * z[1]);
         zd[2] = -g2 * z[2] * (w * w) + w * z[4] + (u1 - w) * (z[4] - g2 * w * z[2]);
