@@ -87,6 +87,8 @@ from nhfleet.net.wire import (
 __all__ = ["Agent", "PoseFeedback", "STATUS_INTERVAL_S", "add_arguments", "run", "main"]
 
 _CLOCK_KINDS = ("start", "go", "lost", "resume", "stop")
+#: How long a robot whose periods are all done waits for the emulator's stop, s.
+END_WAIT_S = 30.0
 
 
 class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
@@ -347,16 +349,23 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
         core.start()
 
     def _quiet_until_the_end(self) -> None:
-        """Realtime: hold this robot's closing work (its "done" status, with a walk of its
-        memory map) until the wall time of the run's end, its messages handled meanwhile.
+        """Hold this robot's closing work (its "done" status, with a walk of its memory
+        map) until the run's end, its messages handled meanwhile: realtime, the wall time
+        of the end; lockstep, the emulator's stop, which comes once every final sample is
+        in (or at most :data:`END_WAIT_S`).
 
         The robots that get the last bundle first finish first: their closing work (and
         the recorder's and launcher's for each status) delayed the last ones' final
-        samples, one after the other (48 robots at 50 Hz: the final sample's publish lag
-        grew from ~0 to 31 ms in the emulator's bundle order; 17 late, none before)."""
-        if self.rc.clock != "realtime" or self.go is None:
+        samples, one after the other (realtime, 48 robots at 50 Hz: the final sample's
+        publish lag grew from ~0 to 31 ms in the emulator's bundle order; 17 late, none
+        before; lockstep, 100 robots: the last round of 6 periods took 0.28 s against
+        0.08-0.12 s for the rounds of 26 before it)."""
+        if self.go is None:
             return
-        end = float(self.go.t0_wall) + self.K * self.rc.period_s / self.rc.time_scale
+        if self.rc.clock == "lockstep":
+            end = time.time() + END_WAIT_S
+        else:
+            end = float(self.go.t0_wall) + self.K * self.rc.period_s / self.rc.time_scale
         while (left := end - time.time()) > 0 and not self.stop.is_set() \
                 and self.stopped_by is None:
             self._pump(left)
@@ -381,10 +390,11 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
             self.running = False
             self._quiet_until_the_end()
             self._status("done", detail=f"{self.K} periods{resumed}")
-            try:  # hold the session (and the last puts) until the emulator ends the run
-                self._wait(lambda: False, 30.0, "stop")
-            except TimeoutError:
-                pass
+            if self.stopped_by is None and not self.stop.is_set():
+                try:  # hold the session (and the last puts) until the emulator ends the run
+                    self._wait(lambda: False, END_WAIT_S, "stop")
+                except TimeoutError:
+                    pass
         except StopRequested as exc:
             if self.core.k < self.K:
                 self._status("stopped", detail=str(exc))
