@@ -44,7 +44,8 @@ HISTORY_PERIODS = 200
 
 def corrected(history: deque[tuple[float, float, float, float]], t_m: float,
               measured: tuple[float, float, float], gain: float, with_theta: bool,
-              leash: float = math.inf) -> tuple[float, float, float]:
+              leash: float = math.inf, heading_gain: float | None = None
+              ) -> tuple[float, float, float]:
     """The error of a measurement against the pose the agent had at its time, times ``gain``.
 
     Parameters
@@ -63,6 +64,9 @@ def corrected(history: deque[tuple[float, float, float, float]], t_m: float,
     leash : float
         The farthest the robot may be from its vehicle, simulated m: the part of a position
         error beyond it is taken at once, whatever ``gain``.
+    heading_gain : float, optional
+        The share of the heading error taken now (``with_theta``), in [0, 1]; None:
+        ``gain``.
 
     Returns
     -------
@@ -87,7 +91,7 @@ def corrected(history: deque[tuple[float, float, float, float]], t_m: float,
     e = math.hypot(ex, ey)
     # beyond the leash at once, within it filtered
     g = gain if e <= leash else gain + (1.0 - gain) * (1.0 - leash / e)
-    d = (g * ex, g * ey, gain * eth)
+    d = (g * ex, g * ey, (gain if heading_gain is None else heading_gain) * eth)
     for i, (t, x, y, th) in enumerate(history):
         if t > t_m:
             history[i] = (t, x + d[0], y + d[1], th + d[2])
@@ -102,14 +106,16 @@ class PoseFeedback:
     (:meth:`Agent._apply_feedback`). Kept apart from the mailbox and its deliveries.
     """
 
-    def __init__(self, kind: str = "pose", tau_s: float = 0.0, leash: float = math.inf
-                 ) -> None:
+    def __init__(self, kind: str = "pose", tau_s: float = 0.0, leash: float = math.inf,
+                 heading_tau_s: float | None = None) -> None:
         #: "pose": the measured (x, y, theta); "position": (x, y), theta stays modelled
         self.kind = kind
         #: the correction's time constant, wall s (0: the whole error at once)
         self.tau_s = tau_s
         #: the farthest the robot may be from its vehicle, simulated m (inf: no leash)
         self.leash = leash
+        #: "pose": the heading's own time constant, wall s (None: ``tau_s``)
+        self.heading_tau_s = heading_tau_s
         #: the agent's pose at its recent period starts: (t, x, y, theta)
         self.history: deque[tuple[float, float, float, float]] = deque(maxlen=HISTORY_PERIODS)
         #: the largest position error met (simulated m), the last one
@@ -124,12 +130,14 @@ class PoseFeedback:
     def __call__(self, sample: zenoh.Sample) -> None:
         self.payload = sample.payload.to_bytes()  # one reference swap: no lock needed
 
-    def gain(self, tw: float) -> float:
+    def gain(self, tw: float, tau_s: float | None = None) -> float:
         """The share of the error a measurement at wall time ``tw`` takes: the filter's
-        step over the wall time since the previous one applied."""
-        if self.tau_s <= 0.0 or not math.isfinite(self.last_tw):
-            return 1.0 if self.tau_s <= 0.0 else 0.0
-        return 1.0 - math.exp(-max(0.0, tw - self.last_tw) / self.tau_s)
+        step over the wall time since the previous one applied (of time constant
+        ``tau_s``, default :attr:`tau_s`)."""
+        tau = self.tau_s if tau_s is None else tau_s
+        if tau <= 0.0 or not math.isfinite(self.last_tw):
+            return 1.0 if tau <= 0.0 else 0.0
+        return 1.0 - math.exp(-max(0.0, tw - self.last_tw) / tau)
 
     def take(self, robot: int) -> Pose | None:
         """The newest pose not applied yet, or None."""
@@ -169,12 +177,15 @@ class VehicleFeedback:
         if pose is not None:
             t_m = float(pose.t) if pose.t is not None else core.t
             gain = fb.gain(float(pose.tw))
+            heading = None if fb.heading_tau_s is None else \
+                fb.gain(float(pose.tw), fb.heading_tau_s)
             fb.last_tw = float(pose.tw)
             err = math.hypot(pose.pose[0] - x, pose.pose[1] - y)
             fb.error_last_m, fb.error_max_m = err, max(fb.error_max_m, err)
             # a car-like vehicle's heading is not the robot's: "position" keeps it modelled
             dx, dy, dth = corrected(fb.history, min(t_m, core.t), pose.pose, gain,
-                                    with_theta=fb.kind == "pose", leash=fb.leash)
+                                    with_theta=fb.kind == "pose", leash=fb.leash,
+                                    heading_gain=heading)
             x, y, theta = x + dx, y + dy, theta + dth
             core.set_pose(x, y, theta)
             fb.applied += 1
@@ -184,7 +195,7 @@ class VehicleFeedback:
     def _feedback_status(self) -> dict[str, Any]:
         fb = self.feedback
         return {} if fb is None else {"feedback": {
-            "kind": fb.kind, "tau_s": fb.tau_s,
+            "kind": fb.kind, "tau_s": fb.tau_s, "heading_tau_s": fb.heading_tau_s,
             "leash_m": fb.leash if math.isfinite(fb.leash) else None, "applied": fb.applied,
             "malformed": fb.malformed, "age_max_s": fb.age_max_s,
             "error_max_m": fb.error_max_m, "error_last_m": fb.error_last_m}}

@@ -55,7 +55,13 @@ from nhfleet.agents.reporting import CPU_PHASES, STATUS_INTERVAL_S, Reporting, _
 from nhfleet.agents.sampled import SampledAgent
 from nhfleet.net.checks import MalformedLog
 from nhfleet.net.config import flags
-from nhfleet.net.config.bridge import BridgeConfig, bridge_of, feedback_filter
+from nhfleet.net.config.bridge import (
+    FEEDBACK_HEADING_TAU_MAX_S,
+    FEEDBACK_HEADING_TAU_S,
+    BridgeConfig,
+    bridge_of,
+    feedback_filter,
+)
 from nhfleet.net.config.runtime import RuntimeConfig, add_run_arguments, resolve_run
 from nhfleet.net.config.scenario import Scenario
 from nhfleet.net.lifecycle import StopFlag, process_main, token_alive, wait_until
@@ -427,6 +433,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="--feedback: the measured pose draws the simulated one to it with "
                         "this time constant, wall s (0: at once; default: the [[bridge]] "
                         "table's feedback_tau_s, else 6 for position, 3 for pose)")
+    parser.add_argument("--feedback-heading-tau", type=flags.real(0.0, FEEDBACK_HEADING_TAU_MAX_S),
+                        default=None, metavar="S",
+                        help="--feedback pose: the measured heading draws the simulated one "
+                        "with this time constant of its own, wall s (default: the [[bridge]] "
+                        f"table's feedback_heading_tau_s, else {FEEDBACK_HEADING_TAU_S:g})")
     parser.add_argument("--feedback-leash", type=flags.positive, default=None, metavar="M",
                         help="--feedback: the farthest the robot may run from its vehicle, "
                         "vehicle m (default: the [[bridge]] table's feedback_leash_m, else 1 "
@@ -459,7 +470,8 @@ def run(args: argparse.Namespace, scenario: Scenario | None = None) -> int:
         agent = Agent(scenario, rc, args.robot, session, stop, resume=args.resume,
                       checkpoint=checkpoint if rc.clock == "lockstep" else None)
         if feedback:
-            agent.feedback = PoseFeedback(feedback, *_feedback_filter(args, table, feedback))
+            agent.feedback = PoseFeedback(feedback, *_feedback_filter(args, table, feedback),
+                                          heading_tau_s=_heading_tau(args, table, feedback))
         return agent.run()
 
 
@@ -476,6 +488,18 @@ def _feedback_filter(args: argparse.Namespace, table: BridgeConfig | None, kind:
     tau, leash = feedback_filter(kind, tau, leash)
     scale = table.scale_m_per_m if table is not None else 1.0
     return float(tau), float(leash) / scale
+
+
+def _heading_tau(args: argparse.Namespace, table: BridgeConfig | None, kind: str
+                 ) -> float | None:
+    """``pose``: the heading's time constant (wall s): the flag, else the robot's
+    ``[[bridge]]`` table, else :data:`FEEDBACK_HEADING_TAU_S`. None for ``position``."""
+    if kind != "pose":
+        return None
+    tau = getattr(args, "feedback_heading_tau", None)
+    if tau is None and table is not None:
+        tau = table.feedback_heading_tau_s
+    return FEEDBACK_HEADING_TAU_S if tau is None else float(tau)
 
 
 def main(argv: list[str] | None = None, scenario: Scenario | None = None) -> int:

@@ -72,7 +72,7 @@ FIELDS: dict[tuple[str, str], str] = {
     ("bridge", "geofence_polygon_m"): "matrix", ("bridge", "geofence_margin_m"): "nonneg",
     ("bridge", "geofence_lookahead_s"): "nonneg", ("bridge", "lookahead_s"): "lookahead",
     ("bridge", "lead_s"): "nonneg", ("bridge", "feedback_tau_s"): "nonneg",
-    ("bridge", "heading_gain_per_s"): "nonneg",
+    ("bridge", "heading_gain_per_s"): "nonneg", ("bridge", "feedback_heading_tau_s"): "nonneg",
     ("bridge", "feedback_leash_m"): "positive", ("bridge", "reverse"): "boolean",
 }
 
@@ -269,6 +269,7 @@ FLAGS: list[tuple[str, str, str]] = [
     (f"compose {CASE1} --out {{tmp}}/c.json", "--run-dir", "outdir"),
     (f"agent {CASE1} --robot 1", "--checkpoint", "outdir"),
     (f"agent {CASE1} --robot 1", "--feedback-tau", "nonneg"),
+    (f"agent {CASE1} --robot 1", "--feedback-heading-tau", "nonneg"),
     (f"agent {CASE1} --robot 1", "--feedback-leash", "positive"),
     # where the output goes: a file for a directory, a directory for a file, a wrong suffix
     *[(line, "--out", "outdir") for line in (

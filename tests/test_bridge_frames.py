@@ -27,7 +27,7 @@ from nhfleet.bridge.frames import (
 )
 from nhfleet.bridge.profiles import ARDUPILOT_ROVER, PX4, profile
 from nhfleet.bridge.safety import EstopLatch, Geofence, Watchdog
-from nhfleet.net.config.bridge import parse_bridges
+from nhfleet.net.config.bridge import FEEDBACK_HEADING_TAU_S, parse_bridges
 from nhfleet.net.config.scenario import parse_scenario
 
 angles = st.floats(-6.0, 6.0)
@@ -195,11 +195,31 @@ def test_bridge_table_loads_with_defaults() -> None:
     ({"geofence_circle_m": [0, 0, -1]}, "radius > 0"),
     ({"geofence_polygon_m": [[0, 0], [1, 1]]}, "at least 3"),
     ({"arm": "yes"}, "arm: must be true or false"),
+    ({"feedback_heading_tau_s": 10.0}, 'applies to feedback = "pose"'),
+    ({"profile": "px4", "feedback": "position", "feedback_heading_tau_s": 10.0},
+     'feedback is position: remove it, or set feedback = "pose"'),
+    ({"feedback": "pose", "feedback_heading_tau_s": 301.0}, "feedback_heading_tau_s: must be"),
 ])
 def test_bridge_table_errors_name_the_field_and_the_fix(fields, needle) -> None:
     with pytest.raises(ConfigError) as exc:
         parse_scenario(_with_bridge(**fields), "b.toml")
     assert str(exc.value).startswith("b.toml: ") and needle in str(exc.value)
+
+
+def test_the_heading_time_constant_of_pose_feedback() -> None:
+    """``pose``: 30 s unless given (the position's 3 s); no heading taken otherwise."""
+    def one(**fields):
+        sc = parse_scenario(_with_bridge(**fields), "b.toml")
+        return parse_bridges(sc.raw["bridge"], "b.toml", sc.n)[0]
+
+    px4 = one(profile="px4", feedback=True)
+    assert px4.feedback_kind == "pose" and px4.feedback_heading_tau == FEEDBACK_HEADING_TAU_S
+    assert px4.feedback_tau == 3.0 and px4.to_json()["feedback_heading_tau_s"] == 30.0
+    assert one(profile="px4", feedback=True,
+               feedback_heading_tau_s=0.0).feedback_heading_tau == 0.0
+    rover = one(feedback=True)
+    assert rover.feedback_kind == "position" and rover.feedback_heading_tau is None
+    assert rover.to_json()["feedback_heading_tau_s"] is None
 
 
 def test_a_plain_bridge_table_and_a_robot_twice_are_refused() -> None:

@@ -71,3 +71,22 @@ def test_a_heading_is_corrected_the_short_way_round() -> None:
     hist = deque([(0.0, 0.0, 0.0, 3.1)])
     d = corrected(hist, 0.0, (0.0, 0.0, -3.1), 1.0, with_theta=True)
     assert d[2] == pytest.approx(2 * math.pi - 6.2)
+
+
+def test_the_heading_has_a_time_constant_of_its_own() -> None:
+    """``pose`` with ``heading_tau_s``: the position drawn with ``tau_s``, the heading
+    with its own (slower) filter; the leash never takes a heading at once."""
+    fb = PoseFeedback("pose", tau_s=3.0, leash=0.5, heading_tau_s=30.0)
+    fb.last_tw = 0.0
+    g, gh = fb.gain(0.1), fb.gain(0.1, fb.heading_tau_s)
+    assert g == pytest.approx(1.0 - math.exp(-0.1 / 3.0))
+    assert gh == pytest.approx(1.0 - math.exp(-0.1 / 30.0))
+    hist = deque([(0.0, 0.0, 0.0, 0.0)])
+    d = corrected(hist, 0.0, (0.2, 0.0, 0.1), g, with_theta=True, leash=0.5, heading_gain=gh)
+    assert d == pytest.approx((0.2 * g, 0.0, 0.1 * gh))
+    far = corrected(deque([(0.0, 0.0, 0.0, 0.0)]), 0.0, (2.0, 0.0, 0.1), g, with_theta=True,
+                    leash=0.5, heading_gain=gh)
+    assert far[0] == pytest.approx(1.5 + 0.5 * g) and far[2] == pytest.approx(0.1 * gh)
+    # without one, the heading takes the position's share (position: none at all)
+    assert corrected(deque([(0.0, 0.0, 0.0, 0.0)]), 0.0, (0.0, 0.0, 0.1), g,
+                     with_theta=True)[2] == pytest.approx(0.1 * g)

@@ -20,6 +20,7 @@ robot; ``nhfleet bridge CONFIG --robot I`` reads the same table, its flags overr
     feedback_leash_m = 1.0             # feedback: farthest a robot runs from its vehicle, m
                                        # (both: per feedback kind, position 6 s 1 m, pose 3 s
                                        # 0.05 m)
+    feedback_heading_tau_s = 30.0      # feedback = "pose": the heading's time constant, s
     scale_m_per_m = 1.0                # vehicle metres per simulated metre
     max_speed_m_s = 1.0                # clamp of |velocity| sent
     max_yaw_rate_rad_s = 1.0           # clamp of |yaw rate| sent
@@ -41,7 +42,9 @@ constant (0: at once), compared at the measurement's own time
 (:func:`nhfleet.agents.feedback.corrected`); longer than the vehicle's tracking lag, so that
 the law does not run on the lag (default per feedback kind: :data:`FEEDBACK_TAU_S`);
 ``feedback_leash_m`` (vehicle metres): beyond it the error is taken at once, so a robot never
-runs farther than that from its vehicle (default per kind: :data:`FEEDBACK_LEASH_M`).
+runs farther than that from its vehicle (default per kind: :data:`FEEDBACK_LEASH_M`);
+``feedback_heading_tau_s`` (``pose`` only): the measured heading draws the agent's with this
+time constant of its own (default :data:`FEEDBACK_HEADING_TAU_S`).
 """
 
 from __future__ import annotations
@@ -55,6 +58,7 @@ from nhfleet.net.config.fields import Table, config_error
 
 __all__ = ["BRIDGE_KEYS", "BRIDGE_PROFILES", "COMMAND_MODES", "FEEDBACK_KINDS",
            "FEEDBACK_TAU_S", "FEEDBACK_LEASH_M", "feedback_filter", "FEEDBACK_TAU_MAX_S",
+           "FEEDBACK_HEADING_TAU_S", "FEEDBACK_HEADING_TAU_MAX_S",
            "HEADING_GAIN_MAX",
            "PROFILE_DEFAULTS",
            "REVERSES", "BridgeConfig", "parse_bridges", "load_bridges", "bridge_of", "link_error"]
@@ -92,6 +96,15 @@ REVERSES: dict[str, bool] = {"ardupilot-rover": True, "px4": False}
 #: 0.07 (unbridged 0.001), with 3 s and a leash of 0.05 m 0.014, the path within 0.1 m.
 FEEDBACK_TAU_S: dict[str, float] = {"position": 6.0, "pose": 3.0}
 FEEDBACK_LEASH_M: dict[str, float] = {"position": 1.0, "pose": 0.05}
+#: The default ``feedback_heading_tau_s`` of ``pose``, wall s: ten times the position's. The
+#: vehicle's heading error against its robot (its yaw loop's lag, the phase of its own
+#: setpoint stream, its telemetry's) differs from vehicle to vehicle by a few milliradians
+#: as the fleet turns; drawn in with the position's 3 s, each robot's heading took its
+#: vehicle's error and z1's spread was 5-9x the unbridged run's (PX4-like bases, Case 1,
+#: heading held by the bridge at 2 per s); with 30 s, 1.2-1.7x. The bridge's heading hold
+#: (``heading_gain_per_s``) turns the vehicle to its robot meanwhile: the inner loop fast,
+#: the outer slow.
+FEEDBACK_HEADING_TAU_S = 30.0
 
 
 def feedback_filter(kind: str, tau_s: float | None, leash_m: float | None
@@ -109,12 +122,14 @@ def feedback_filter(kind: str, tau_s: float | None, leash_m: float | None
 HEADING_GAIN_MAX = 20.0
 #: The longest ``feedback_tau_s``: beyond it a vehicle's pose would hardly draw its robot.
 FEEDBACK_TAU_MAX_S = 30.0
+#: The longest ``feedback_heading_tau_s``, s (a heading not to be drawn at all: ``position``).
+FEEDBACK_HEADING_TAU_MAX_S = 300.0
 #: pymavlink link kinds with a HOST:PORT.
 NET_LINKS: tuple[str, ...] = ("tcp", "tcpin", "udp", "udpin", "udpout", "udpbcast")
 #: The fields of a ``[[bridge]]`` table.
 BRIDGE_KEYS: set[str] = {
     "robot", "mavlink", "profile", "rate_hz", "arm", "signing_key", "feedback",
-    "feedback_tau_s", "feedback_leash_m", "command", "reverse",
+    "feedback_tau_s", "feedback_leash_m", "feedback_heading_tau_s", "command", "reverse",
     "lookahead_s", "lead_s", "heading_gain_per_s", "scale_m_per_m", "max_speed_m_s",
     "max_yaw_rate_rad_s", "stale_after_s",
     "ready_timeout_s", "geofence_circle_m", "geofence_polygon_m", "geofence_margin_m",
@@ -138,6 +153,8 @@ class BridgeConfig:
     feedback_tau_s: float | None = None
     #: the feedback's leash, vehicle m; None: the feedback kind's (FEEDBACK_LEASH_M)
     feedback_leash_m: float | None = None
+    #: pose: the heading's time constant, wall s; None: FEEDBACK_HEADING_TAU_S
+    feedback_heading_tau_s: float | None = None
     #: "" (the profile's), "velocity" or "track"
     command: str = ""
     #: track: wall seconds of look-ahead on the robot's predicted path
@@ -182,6 +199,15 @@ class BridgeConfig:
         return feedback_filter(self.feedback_kind, self.feedback_tau_s, None)[0]
 
     @property
+    def feedback_heading_tau(self) -> float | None:
+        """``pose``: the heading's time constant, wall s (as given, else
+        :data:`FEEDBACK_HEADING_TAU_S`); None for any other kind (no heading taken)."""
+        if self.feedback_kind != "pose":
+            return None
+        return FEEDBACK_HEADING_TAU_S if self.feedback_heading_tau_s is None else \
+            self.feedback_heading_tau_s
+
+    @property
     def feedback_leash(self) -> float:
         """The feedback's leash, vehicle m (inf: none): as given, else its kind's default."""
         return feedback_filter(self.feedback_kind, None, self.feedback_leash_m)[1]
@@ -191,6 +217,7 @@ class BridgeConfig:
         out = dict(self.__dict__)
         out["command"], out["feedback"] = self.command_mode, self.feedback_kind or False
         out["feedback_tau_s"], out["reverse"] = self.feedback_tau, self.reverses
+        out["feedback_heading_tau_s"] = self.feedback_heading_tau
         leash = self.feedback_leash
         out["feedback_leash_m"] = leash if math.isfinite(leash) else None
         for k in ("geofence_circle_m", "geofence_polygon_m"):
@@ -237,6 +264,7 @@ def _one(t: Table, n: int) -> BridgeConfig:
                         if "feedback_tau_s" in t else None),
         feedback_leash_m=(t.number("feedback_leash_m", 1.0, positive=True)
                           if "feedback_leash_m" in t else None),
+        feedback_heading_tau_s=_heading_tau(t),
         command=t.string("command", "", choices=COMMAND_MODES),
         lookahead_s=t.number("lookahead_s", 1.0, positive=True, hi=5.0),
         reverse=t.boolean("reverse", False) if "reverse" in t else None,
@@ -252,6 +280,23 @@ def _one(t: Table, n: int) -> BridgeConfig:
         geofence_margin_m=t.number("geofence_margin_m", 0.0, nonneg=True),
         geofence_lookahead_s=t.number("geofence_lookahead_s", 2.0, nonneg=True),
     )
+
+
+def _heading_tau(t: Table) -> float | None:
+    """``feedback_heading_tau_s``: only where the heading is fed back (``pose``)."""
+    if "feedback_heading_tau_s" not in t:
+        return None
+    tau = t.number("feedback_heading_tau_s", FEEDBACK_HEADING_TAU_S, nonneg=True,
+                   hi=FEEDBACK_HEADING_TAU_MAX_S)
+    kind = _feedback(t)
+    if kind == "default":
+        kind = PROFILE_DEFAULTS[t.string("profile", "ardupilot-rover",
+                                         choices=BRIDGE_PROFILES)][1]
+    if kind != "pose":
+        raise t.error("feedback_heading_tau_s", f"applies to feedback = \"pose\" (the "
+                      f"measured heading), and this table's feedback is "
+                      f"{kind or 'off'}: remove it, or set feedback = \"pose\"")
+    return tau
 
 
 def _feedback(t: Table) -> str:
