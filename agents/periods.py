@@ -136,9 +136,7 @@ class PeriodLoop:
         (:meth:`_round_samples`). What it leaves (a period that is not ok, none compiled)
         goes period by period."""
         core = self.core
-        n = 0
-        while core.k + n < self.K and self.gate.open((core.k + n) * core.period):
-            n += 1
+        n = self.gate.opens(core.k, core.period, self.K)
         if n < 2:  # one period: as cheap on its own
             return []
         t0 = time.perf_counter()

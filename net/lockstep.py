@@ -187,6 +187,19 @@ class Gate:
         """May the period starting at ``t`` be integrated?"""
         return self.t >= t - TIME_EPS
 
+    def opens(self, k: int, period: float, end: int) -> int:
+        """How many periods from ``k`` on (``t_m = m period``, ``m < end``) the gate opens:
+        as many as :meth:`open` is true for one after the other, found from the grant's
+        time instead of asking each (a round of 26 periods asked 27 times)."""
+        if k >= end or not self.open(k * period):
+            return 0
+        m = min(end - 1, max(k, math.floor((self.t + TIME_EPS) / period)))
+        while m + 1 < end and self.open((m + 1) * period):  # the floor's rounding, either way
+            m += 1
+        while not self.open(m * period):
+            m -= 1
+        return m - k + 1
+
 
 @dataclass
 class LockstepRun:

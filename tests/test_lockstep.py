@@ -11,6 +11,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from nhfleet.net.config.runtime import GilbertElliott, NetworkConfig, Outage, load_runtime
 from nhfleet.net.config.scenario import load_scenario
 from nhfleet.net.lockstep import Gate, GrantLedger, LinkModel, links_of, simulate_lockstep
@@ -98,6 +100,26 @@ def test_gate_never_goes_back() -> None:
     assert g.open(0.02) and g.open(0.04) and not g.open(0.06)
     g.grant(0.02)  # an old grant changes nothing
     assert g.t == 0.04
+
+
+def _opens_one_by_one(g: Gate, k: int, period: float, end: int) -> int:
+    n = 0
+    while k + n < end and g.open((k + n) * period):
+        n += 1
+    return n
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.integers(0, 2000), st.integers(0, 3000), st.sampled_from([0.02, 0.01, 0.05, 0.1,
+                                                                    1 / 3, 0.007]),
+       st.integers(1, 3000), st.sampled_from([0.0, 1e-9, -1e-9, 5e-10, -5e-10, 1e-6]))
+def test_the_periods_a_grant_opens_are_those_open_says_one_by_one(
+        k: int, m: int, period: float, end: int, nudge: float) -> None:
+    """Gate.opens counts from the grant's time what asking each period counts."""
+    g = Gate()
+    assert g.opens(k, period, end) == 0  # no grant yet
+    g.grant(m * period + nudge)
+    assert g.opens(k, period, end) == _opens_one_by_one(g, k, period, end)
 
 
 def test_links_are_indexed_receiver_first() -> None:
