@@ -396,7 +396,9 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
             self.running = False
             self._quiet_until_the_end()
             self._status("done", detail=f"{self.K} periods{resumed}")
-            if self.stopped_by is None and not self.stop.is_set():
+            # lockstep waited for the stop already (above): no second wait of as long
+            if self.rc.clock == "realtime" and self.stopped_by is None \
+                    and not self.stop.is_set():
                 try:  # hold the session (and the last puts) until the emulator ends the run
                     self._wait(lambda: False, END_WAIT_S, "stop")
                 except TimeoutError:
