@@ -61,6 +61,7 @@ from nhfleet.net.config.bridge import (
     BridgeConfig,
     bridge_of,
     feedback_filter,
+    feedback_heading_filter,
 )
 from nhfleet.net.config.runtime import RuntimeConfig, add_run_arguments, resolve_run
 from nhfleet.net.config.scenario import Scenario
@@ -496,12 +497,10 @@ def _heading_tau(args: argparse.Namespace, table: BridgeConfig | None, kind: str
                  ) -> float | None:
     """``pose``: the heading's time constant (wall s): the flag, else the robot's
     ``[[bridge]]`` table, else :data:`FEEDBACK_HEADING_TAU_S`. None for ``position``."""
-    if kind != "pose":
-        return None
     tau = getattr(args, "feedback_heading_tau", None)
     if tau is None and table is not None:
         tau = table.feedback_heading_tau_s
-    return FEEDBACK_HEADING_TAU_S if tau is None else float(tau)
+    return feedback_heading_filter(kind, None if tau is None else float(tau))
 
 
 def main(argv: list[str] | None = None, scenario: Scenario | None = None) -> int:

@@ -58,6 +58,7 @@ from nhfleet.net.config.fields import Table, config_error
 
 __all__ = ["BRIDGE_KEYS", "BRIDGE_PROFILES", "COMMAND_MODES", "FEEDBACK_KINDS",
            "FEEDBACK_TAU_S", "FEEDBACK_LEASH_M", "feedback_filter", "FEEDBACK_TAU_MAX_S",
+           "feedback_heading_filter",
            "FEEDBACK_HEADING_TAU_S", "FEEDBACK_HEADING_TAU_MAX_S",
            "HEADING_GAIN_MAX",
            "PROFILE_DEFAULTS",
@@ -115,6 +116,14 @@ def feedback_filter(kind: str, tau_s: float | None, leash_m: float | None
     tau = FEEDBACK_TAU_S.get(kind, 0.0) if tau_s is None else tau_s
     leash = FEEDBACK_LEASH_M.get(kind, math.inf) if leash_m is None else leash_m
     return tau, leash
+
+
+def feedback_heading_filter(kind: str, tau_s: float | None) -> float | None:
+    """A feedback's heading time constant (wall s): for ``pose``, ``tau_s`` as given, else
+    :data:`FEEDBACK_HEADING_TAU_S`; None for any other kind (no heading taken)."""
+    if kind != "pose":
+        return None
+    return FEEDBACK_HEADING_TAU_S if tau_s is None else tau_s
 
 
 #: The largest ``heading_gain_per_s``, 1/s: beyond it the heading loop would outrun the
@@ -202,10 +211,7 @@ class BridgeConfig:
     def feedback_heading_tau(self) -> float | None:
         """``pose``: the heading's time constant, wall s (as given, else
         :data:`FEEDBACK_HEADING_TAU_S`); None for any other kind (no heading taken)."""
-        if self.feedback_kind != "pose":
-            return None
-        return FEEDBACK_HEADING_TAU_S if self.feedback_heading_tau_s is None else \
-            self.feedback_heading_tau_s
+        return feedback_heading_filter(self.feedback_kind, self.feedback_heading_tau_s)
 
     @property
     def feedback_leash(self) -> float:
@@ -256,7 +262,7 @@ def _one(t: Table, n: int) -> BridgeConfig:
         if p.shape[0] < 3:
             raise t.error("geofence_polygon_m", "needs at least 3 [north, east] vertices")
         polygon = tuple((float(a), float(b)) for a, b in p)
-    return BridgeConfig(
+    cfg = BridgeConfig(
         robot=robot, mavlink=mavlink, profile=prof, rate_hz=rate,
         arm=t.boolean("arm", False), signing_key=t.string("signing_key", ""),
         feedback=_feedback(t),
@@ -264,7 +270,9 @@ def _one(t: Table, n: int) -> BridgeConfig:
                         if "feedback_tau_s" in t else None),
         feedback_leash_m=(t.number("feedback_leash_m", 1.0, positive=True)
                           if "feedback_leash_m" in t else None),
-        feedback_heading_tau_s=_heading_tau(t),
+        feedback_heading_tau_s=(t.number("feedback_heading_tau_s", FEEDBACK_HEADING_TAU_S,
+                                         nonneg=True, hi=FEEDBACK_HEADING_TAU_MAX_S)
+                                if "feedback_heading_tau_s" in t else None),
         command=t.string("command", "", choices=COMMAND_MODES),
         lookahead_s=t.number("lookahead_s", 1.0, positive=True, hi=5.0),
         reverse=t.boolean("reverse", False) if "reverse" in t else None,
@@ -280,23 +288,11 @@ def _one(t: Table, n: int) -> BridgeConfig:
         geofence_margin_m=t.number("geofence_margin_m", 0.0, nonneg=True),
         geofence_lookahead_s=t.number("geofence_lookahead_s", 2.0, nonneg=True),
     )
-
-
-def _heading_tau(t: Table) -> float | None:
-    """``feedback_heading_tau_s``: only where the heading is fed back (``pose``)."""
-    if "feedback_heading_tau_s" not in t:
-        return None
-    tau = t.number("feedback_heading_tau_s", FEEDBACK_HEADING_TAU_S, nonneg=True,
-                   hi=FEEDBACK_HEADING_TAU_MAX_S)
-    kind = _feedback(t)
-    if kind == "default":
-        kind = PROFILE_DEFAULTS[t.string("profile", "ardupilot-rover",
-                                         choices=BRIDGE_PROFILES)][1]
-    if kind != "pose":
+    if cfg.feedback_heading_tau_s is not None and cfg.feedback_kind != "pose":
         raise t.error("feedback_heading_tau_s", f"applies to feedback = \"pose\" (the "
                       f"measured heading), and this table's feedback is "
-                      f"{kind or 'off'}: remove it, or set feedback = \"pose\"")
-    return tau
+                      f"{cfg.feedback_kind or 'off'}: remove it, or set feedback = \"pose\"")
+    return cfg
 
 
 def _feedback(t: Table) -> str:
