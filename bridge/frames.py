@@ -45,6 +45,7 @@ __all__ = [
     "theta_of_yaw_ned",
     "wrap_pi",
     "heading_hold",
+    "position_hold",
     "PoseAnchor",
     "lead",
 ]
@@ -242,6 +243,41 @@ def heading_hold(v: BodyVelocity, theta_robot: float, theta_vehicle: float, gain
         return v
     return BodyVelocity(v.forward, v.left,
                         v.yaw_rate + gain * wrap_pi(theta_robot - theta_vehicle))
+
+
+def position_hold(v: BodyVelocity, robot_xy: tuple[float, float],
+                  vehicle: tuple[float, float, float], gain: float, scale: float
+                  ) -> BodyVelocity:
+    """``v`` plus ``gain`` times the vehicle's position error against its robot: the
+    position loop that a base whose autopilot follows a *velocity* leaves open.
+
+    Streamed alone, a velocity is integrated by the vehicle with its own errors (its lag,
+    its clamped moments), and nothing brings the vehicle back: the error stays until the
+    agent's feedback draws the *robot* to the vehicle, which disturbs the fleet's
+    consensus (PX4-like bases, Case 1: z3's spread 2.2-2.4x the unbridged run's). Held
+    with a gain, the vehicle closes on its robot by itself (error decaying as
+    ``exp(-gain t)``), and the feedback has little left to correct.
+
+    Parameters
+    ----------
+    v : BodyVelocity
+        The command, vehicle m/s in the body frame it is sent in.
+    robot_xy : (x, y)
+        The robot's simulated position, simulated m.
+    vehicle : (x, y, theta)
+        The vehicle's measured pose in the simulation's frame (:class:`PoseAnchor`): the
+        correction is expressed in its body frame, as the setpoint is turned by its yaw.
+    gain : float
+        1/s (wall); 0: ``v`` unchanged.
+    scale : float
+        Vehicle metres per simulated metre.
+    """
+    if gain <= 0.0:
+        return v
+    k = gain * scale
+    ex, ey = k * (robot_xy[0] - vehicle[0]), k * (robot_xy[1] - vehicle[1])
+    c, s = math.cos(vehicle[2]), math.sin(vehicle[2])
+    return BodyVelocity(v.forward + c * ex + s * ey, v.left - s * ex + c * ey, v.yaw_rate)
 
 
 def flu_to_frd(v: BodyVelocity) -> tuple[float, float, float]:

@@ -26,6 +26,7 @@ from nhfleet.net.config.bridge import (
     HEADING_GAIN_MAX,
     BridgeConfig,
     bridge_of,
+    position_gain_error,
 )
 from nhfleet.net.config.runtime import RuntimeConfig, add_run_arguments, resolve_run
 from nhfleet.net.config.scenario import Scenario
@@ -104,6 +105,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--heading-gain", type=flags.nonneg, default=None, metavar="PER_S",
                         help="velocity: add PER_S x (the robot's heading - the vehicle's) to "
                         "the yaw rate sent, holding the robot's heading (default 0: off)")
+    parser.add_argument("--position-gain", type=flags.nonneg, default=None, metavar="PER_S",
+                        help="velocity on a base that moves sideways (px4): add PER_S x (the "
+                        "robot's position - the vehicle's) to the velocity sent, holding the "
+                        "robot's position (default 0: off)")
     parser.add_argument("--tlog", default=None, metavar="FILE",
                         help="the .tlog of all MAVLink traffic (default: DIR/bridge-<I>.tlog "
                         "with --out DIR, else runs/bridge-<I>-<UTC time>.tlog; said at start)")
@@ -129,6 +134,7 @@ def options_of(args: argparse.Namespace, scenario: Scenario) -> BridgeOptions:
                        ("stale_after", "stale_after_s"), ("ready_timeout", "ready_timeout_s"),
                        ("lookahead", "lookahead_s"), ("lead", "lead_s"),
                        ("heading_gain", "heading_gain_per_s"),
+                       ("position_gain", "position_gain_per_s"),
                        ("signing_key", "signing_key"), ("geofence_margin", "geofence_margin_m")):
         value = getattr(args, flag, None)
         if value is not None:
@@ -233,10 +239,14 @@ def _check(cfg: BridgeConfig) -> None:
                           f"{cfg.rate_hz:g}")
     if not (math.isfinite(cfg.lead_s) and 0.0 <= cfg.lead_s <= 1.0):
         raise ConfigError(f"--lead must be 0..1 s, got {cfg.lead_s!r}")
-    if not (math.isfinite(cfg.heading_gain_per_s)
-            and 0.0 <= cfg.heading_gain_per_s <= HEADING_GAIN_MAX):
-        raise ConfigError(f"--heading-gain must be 0..{HEADING_GAIN_MAX:g} per s, got "
-                          f"{cfg.heading_gain_per_s!r}")
+    for name, flag in (("heading_gain_per_s", "--heading-gain"),
+                       ("position_gain_per_s", "--position-gain")):
+        value = getattr(cfg, name)
+        if not (math.isfinite(value) and 0.0 <= value <= HEADING_GAIN_MAX):
+            raise ConfigError(f"{flag} must be 0..{HEADING_GAIN_MAX:g} per s, got {value!r}")
+    bad = position_gain_error(cfg)
+    if bad is not None:
+        raise ConfigError(f"--position-gain (or position_gain_per_s): {bad}")
     if cfg.rate_hz > 50.0:
         raise ConfigError(f"--rate must be at most 50 Hz, got {cfg.rate_hz:g}")
 

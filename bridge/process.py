@@ -46,6 +46,7 @@ from nhfleet.bridge.frames import (
     clamp,
     heading_hold,
     lead,
+    position_hold,
     scaled,
 )
 from nhfleet.bridge.mav import Link
@@ -124,6 +125,9 @@ class Bridge:
         pose = self.driver.sim_pose  # the vehicle's measured pose, once anchored
         if cfg.heading_gain_per_s > 0 and pose is not None:
             cmd = heading_hold(cmd, float(state.q[2]), pose[2], cfg.heading_gain_per_s)
+        if cfg.position_gain_per_s > 0 and pose is not None:
+            cmd = position_hold(cmd, (float(state.q[0]), float(state.q[1])), pose,
+                                cfg.position_gain_per_s, cfg.scale_m_per_m)
         return cmd, clamp(cmd, cfg.max_speed_m_s, cfg.max_yaw_rate_rad_s,
                           self.opts.profile.lateral)
 

@@ -73,6 +73,7 @@ FIELDS: dict[tuple[str, str], str] = {
     ("bridge", "geofence_lookahead_s"): "nonneg", ("bridge", "lookahead_s"): "lookahead",
     ("bridge", "lead_s"): "nonneg", ("bridge", "feedback_tau_s"): "nonneg",
     ("bridge", "heading_gain_per_s"): "nonneg", ("bridge", "feedback_heading_tau_s"): "nonneg",
+    ("bridge", "position_gain_per_s"): "nonneg",
     ("bridge", "feedback_leash_m"): "positive", ("bridge", "reverse"): "boolean",
 }
 
@@ -259,7 +260,8 @@ FLAGS: list[tuple[str, str, str]] = [
         ("--rate", "positive"), ("--scale", "positive"), ("--max-speed", "positive"),
         ("--max-yaw-rate", "positive"), ("--stale-after", "positive"),
         ("--ready-timeout", "positive"), ("--geofence-margin", "nonneg"),
-        ("--lookahead", "positive"), ("--lead", "nonneg"), ("--heading-gain", "nonneg"))],
+        ("--lookahead", "positive"), ("--lead", "nonneg"), ("--heading-gain", "nonneg"),
+        ("--position-gain", "nonneg"))],
     *[(f"{c} {CASE1}", f, k) for c in ("emulator", "recorder --out {tmp}/rec", "agent --robot 1",
                                        "bridge --robot 1", "compose --out {tmp}/c.json")
       for f, k in (("--time-scale", "positive"), ("--period", "positive"),

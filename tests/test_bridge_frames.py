@@ -20,6 +20,7 @@ from nhfleet.bridge.frames import (
     flu_to_frd,
     frd_to_ned,
     heading_hold,
+    position_hold,
     scaled,
     theta_of_yaw_ned,
     wrap_pi,
@@ -99,6 +100,28 @@ def test_heading_hold_turns_the_vehicle_toward_its_robots_heading() -> None:
     # pi - 0.1 against -pi + 0.1: 0.2 rad the short way (clockwise), not 2 pi - 0.2
     across = heading_hold(v, math.pi - 0.1, -math.pi + 0.1, 1.0)
     assert across.yaw_rate == pytest.approx(0.3 - 0.2)
+
+
+@settings(max_examples=200, deadline=None)
+@given(theta=st.floats(-10.0, 10.0), ex=st.floats(-3.0, 3.0), ey=st.floats(-3.0, 3.0),
+       gain=st.floats(0.1, 20.0), scale=st.floats(0.1, 10.0))
+def test_position_hold_adds_the_error_in_the_world_frame(theta, ex, ey, gain, scale) -> None:
+    """Turned into the world by the vehicle's heading (as the setpoint is, by its yaw), the
+    correction is ``gain x scale x (robot - vehicle)``: vehicle m/s toward the robot, whatever
+    the heading; the yaw rate is untouched, and gain 0 sends ``v`` as it is."""
+    v = BodyVelocity(0.4, -0.2, 0.3)
+    robot, vehicle = (1.0 + ex, -2.0 + ey), (1.0, -2.0, theta)
+    out = position_hold(v, robot, vehicle, gain, scale)
+    c, s = math.cos(theta), math.sin(theta)
+
+    def world(b: BodyVelocity) -> tuple[float, float]:
+        return c * b.forward - s * b.left, s * b.forward + c * b.left
+
+    (wx, wy), (vx, vy) = world(out), world(v)
+    assert wx - vx == pytest.approx(gain * scale * ex, abs=1e-9)
+    assert wy - vy == pytest.approx(gain * scale * ey, abs=1e-9)
+    assert out.yaw_rate == v.yaw_rate
+    assert position_hold(v, robot, vehicle, 0.0, scale) == v
 
 
 def test_clamp_stats_time_weighted() -> None:
@@ -199,6 +222,11 @@ def test_bridge_table_loads_with_defaults() -> None:
     ({"profile": "px4", "feedback": "position", "feedback_heading_tau_s": 10.0},
      'feedback is position: remove it, or set feedback = "pose"'),
     ({"feedback": "pose", "feedback_heading_tau_s": 301.0}, "feedback_heading_tau_s: must be"),
+    ({"command": "velocity", "position_gain_per_s": 1.0},
+     "position_gain_per_s: needs a vehicle that moves sideways"),
+    ({"profile": "px4", "command": "track", "position_gain_per_s": 1.0},
+     "follows the robot's position already: remove it"),
+    ({"profile": "px4", "position_gain_per_s": 21.0}, "position_gain_per_s: must be"),
 ])
 def test_bridge_table_errors_name_the_field_and_the_fix(fields, needle) -> None:
     with pytest.raises(ConfigError) as exc:

@@ -15,6 +15,7 @@ robot; ``nhfleet bridge CONFIG --robot I`` reads the same table, its flags overr
     reverse = true                     # track: drive backwards to a point behind (Rover)
     lead_s = 0.0                       # velocity: lead for the vehicle's own lag, s
     heading_gain_per_s = 0.0           # velocity: hold the robot's heading, 1/s (0: off)
+    position_gain_per_s = 0.0          # velocity, px4: hold the robot's position, 1/s
     feedback = false                   # true, "pose" or "position": measured pose -> agent
     feedback_tau_s = 6.0               # feedback: the correction's time constant, wall s
     feedback_leash_m = 1.0             # feedback: farthest a robot runs from its vehicle, m
@@ -44,7 +45,11 @@ the law does not run on the lag (default per feedback kind: :data:`FEEDBACK_TAU_
 ``feedback_leash_m`` (vehicle metres): beyond it the error is taken at once, so a robot never
 runs farther than that from its vehicle (default per kind: :data:`FEEDBACK_LEASH_M`);
 ``feedback_heading_tau_s`` (``pose`` only): the measured heading draws the agent's with this
-time constant of its own (default :data:`FEEDBACK_HEADING_TAU_S`).
+time constant of its own (default :data:`FEEDBACK_HEADING_TAU_S`). ``position_gain_per_s``
+(``velocity`` on a base that moves sideways, ``px4``): the velocity sent is corrected by this
+gain times the vehicle's position error against its robot
+(:func:`nhfleet.bridge.frames.position_hold`), so the vehicle closes on its robot by itself
+instead of the feedback drawing the robot to it.
 """
 
 from __future__ import annotations
@@ -62,7 +67,8 @@ __all__ = ["BRIDGE_KEYS", "BRIDGE_PROFILES", "COMMAND_MODES", "FEEDBACK_KINDS",
            "FEEDBACK_HEADING_TAU_S", "FEEDBACK_HEADING_TAU_MAX_S",
            "HEADING_GAIN_MAX",
            "PROFILE_DEFAULTS",
-           "REVERSES", "BridgeConfig", "parse_bridges", "load_bridges", "bridge_of", "link_error"]
+           "REVERSES", "LATERAL", "position_gain_error", "BridgeConfig", "parse_bridges",
+           "load_bridges", "bridge_of", "link_error"]
 
 #: The profiles a bridge knows (``nhfleet.bridge.profiles``; repeated here: config imports no
 #: bridge).
@@ -83,6 +89,8 @@ PROFILE_DEFAULTS: dict[str, tuple[str, str]] = {
 #: reverses on a velocity + yaw-rate setpoint (type_mask 1511, the bridge's; the notes);
 #: PX4's holonomic bases take ``velocity``, and ``track`` on them forward only by default.
 REVERSES: dict[str, bool] = {"ardupilot-rover": True, "px4": False}
+#: Per profile: whether its vehicle follows a lateral velocity (a holonomic base).
+LATERAL: dict[str, bool] = {"ardupilot-rover": False, "px4": True}
 #: Per feedback kind, the default ``feedback_tau_s`` (wall s) and ``feedback_leash_m``
 #: (vehicle m). ``position`` (a Rover in ``track``): the vehicle follows its robot a second
 #: or so late (its speed lag, its turns, the yaw rate it lacks at low speed); several times
@@ -126,8 +134,8 @@ def feedback_heading_filter(kind: str, tau_s: float | None) -> float | None:
     return FEEDBACK_HEADING_TAU_S if tau_s is None else tau_s
 
 
-#: The largest ``heading_gain_per_s``, 1/s: beyond it the heading loop would outrun the
-#: telemetry it closes on (20 Hz).
+#: The largest ``heading_gain_per_s`` and ``position_gain_per_s``, 1/s: beyond it the loop
+#: would outrun the telemetry it closes on (20 Hz).
 HEADING_GAIN_MAX = 20.0
 #: The longest ``feedback_tau_s``: beyond it a vehicle's pose would hardly draw its robot.
 FEEDBACK_TAU_MAX_S = 30.0
@@ -139,7 +147,8 @@ NET_LINKS: tuple[str, ...] = ("tcp", "tcpin", "udp", "udpin", "udpout", "udpbcas
 BRIDGE_KEYS: set[str] = {
     "robot", "mavlink", "profile", "rate_hz", "arm", "signing_key", "feedback",
     "feedback_tau_s", "feedback_leash_m", "feedback_heading_tau_s", "command", "reverse",
-    "lookahead_s", "lead_s", "heading_gain_per_s", "scale_m_per_m", "max_speed_m_s",
+    "lookahead_s", "lead_s", "heading_gain_per_s", "position_gain_per_s", "scale_m_per_m",
+    "max_speed_m_s",
     "max_yaw_rate_rad_s", "stale_after_s",
     "ready_timeout_s", "geofence_circle_m", "geofence_polygon_m", "geofence_margin_m",
     "geofence_lookahead_s",
@@ -175,6 +184,10 @@ class BridgeConfig:
     #: velocity: the yaw rate corrected by this gain times the heading error of the
     #: vehicle against its robot, 1/s (0: rates only; nhfleet.bridge.frames.heading_hold)
     heading_gain_per_s: float = 0.0
+    #: velocity, a base that moves sideways: the velocity corrected by this gain times the
+    #: vehicle's position error against its robot, 1/s (0: off;
+    #: nhfleet.bridge.frames.position_hold)
+    position_gain_per_s: float = 0.0
     scale_m_per_m: float = 1.0
     max_speed_m_s: float = 1.0
     max_yaw_rate_rad_s: float = 1.0
@@ -279,6 +292,8 @@ def _one(t: Table, n: int) -> BridgeConfig:
         lead_s=t.number("lead_s", 0.0, nonneg=True, hi=1.0),
         heading_gain_per_s=t.number("heading_gain_per_s", 0.0, nonneg=True,
                                     hi=HEADING_GAIN_MAX),
+        position_gain_per_s=t.number("position_gain_per_s", 0.0, nonneg=True,
+                                     hi=HEADING_GAIN_MAX),
         scale_m_per_m=t.number("scale_m_per_m", 1.0, positive=True),
         max_speed_m_s=t.number("max_speed_m_s", 1.0, positive=True),
         max_yaw_rate_rad_s=t.number("max_yaw_rate_rad_s", 1.0, positive=True),
@@ -292,7 +307,26 @@ def _one(t: Table, n: int) -> BridgeConfig:
         raise t.error("feedback_heading_tau_s", f"applies to feedback = \"pose\" (the "
                       f"measured heading), and this table's feedback is "
                       f"{cfg.feedback_kind or 'off'}: remove it, or set feedback = \"pose\"")
+    bad = position_gain_error(cfg)
+    if bad is not None:
+        raise t.error("position_gain_per_s", bad)
     return cfg
+
+
+def position_gain_error(cfg: BridgeConfig) -> str | None:
+    """Why ``cfg``'s ``position_gain_per_s`` cannot apply (None: fine): it corrects a
+    velocity command in any direction, so it needs ``command = "velocity"`` on a profile
+    whose vehicle follows a lateral velocity."""
+    if cfg.position_gain_per_s <= 0.0:
+        return None
+    if cfg.command_mode != "velocity":
+        return (f"applies to command = \"velocity\"; this bridge's command is "
+                f"{cfg.command_mode}, which follows the robot's position already: remove it")
+    if not LATERAL[cfg.profile]:
+        return (f"needs a vehicle that moves sideways (px4), and {cfg.profile} does not: "
+                "remove it, or use command = \"track\" (it follows the robot's position by "
+                "speed and yaw rate)")
+    return None
 
 
 def _feedback(t: Table) -> str:
