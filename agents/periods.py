@@ -72,7 +72,10 @@ class PeriodLoop:
                 # mailbox's wake): a round of 100 robots takes ~50-70 ms, and a shorter
                 # first wait woke every robot once more a round for nothing (N = 100,
                 # tau = 0.5 s: 7.8x -> 8.0-8.6x real time)
-                self._pump(POLL_MAX_S if lockstep else POLL_FIRST_S)
+                self._pump(POLL_MAX_S if lockstep else POLL_FIRST_S)  # drains too
+            else:
+                for item in self.mail.drain():
+                    self._handle(item)
             if not self.gate.open(t_k):
                 # lockstep: however slow the fleet's slowest robot makes a round, the
                 # bundle comes while the emulator is there (1,000 robots on two cores: a
@@ -80,8 +83,8 @@ class PeriodLoop:
                 self._wait(lambda t=t_k: self.gate.open(t) or self._own_clock(t),
                            self.rc.start_timeout_s, f"the bundle of t = {t_k:.4f} s",
                            alive=self._emulator_alive if lockstep else None)
-            for item in self.mail.drain():
-                self._handle(item)
+                for item in self.mail.drain():
+                    self._handle(item)
             self.wait_s += time.perf_counter() - t0
             self.cpu_phase_s["take"] += time.thread_time() - c0
             self._integrate_open()

@@ -125,6 +125,8 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
             foh_horizon=2.0 * rc.period_s + 2.0 * rc.network.jitter_s,
         )
         self.K = rc.steps(scenario.duration)
+        #: this robot's inbox key: a lockstep grant is taken on it before any other reading
+        self._inbox = self.keys.inbox(robot)
         self.mail = Mailbox()
         # a stop (SIGTERM, SIGINT) ends a wait for mail at once: the waits need no short
         # timeout to see it (PeriodLoop: a lockstep agent wakes only for its grant)
@@ -193,14 +195,15 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
             self.malformed(f"{mail.key}: handling failed: {type(exc).__name__}: {exc}")
 
     def _handle_one(self, key: str, payload: bytes) -> None:
+        if key == self._inbox and self.running and self.rc.clock == "lockstep" \
+                and self._take_grant(payload):
+            return  # the usual message of a period, without reading its key's parts
         parsed = parse_robot_key(self.rc.prefix, key)
         if parsed is None or parsed[0] != self.robot:
             self.malformed(f"{key}: not one of this robot's keys")
             return
         _, what, sub = parsed
         if what == "inbox" and sub is None:
-            if self.running and self.rc.clock == "lockstep" and self._take_grant(payload):
-                return
             bundle = read_bundle(payload, self.robot)
             if isinstance(bundle, WireError):
                 self.malformed(f"{key}: {bundle}")
@@ -265,7 +268,7 @@ class Agent(PeriodLoop, Reporting, Rejoining, VehicleFeedback):
             if self.last_states is not None:
                 self.state_pub.put(self.last_states)
             return True
-        self.core.deliver_rows(got[2])
+        self.core.deliver_rows(got[2], checked=True)  # every sender a link (unknown = 0)
         self.gate.grant(t)
         return True
 

@@ -333,13 +333,15 @@ class SampledAgent:
             self._compiled.params[cstep.P_DEGREE] = self.degree
         return True
 
-    def deliver_rows(self, rows: Array) -> None:
+    def deliver_rows(self, rows: Array, checked: bool = False) -> None:
         """Hand a block of deliveries to the links: rows of
         :data:`~nhfleet.agents.held.DELIVERY_ROW` columns (:func:`nhfleet.net.wire.bundle_rows`),
         each sender's link index the one of ``list(self.links)`` (every sender an
         in-neighbour), in the order they came. The next :meth:`step_round_block` takes
         them as they are (~100 a round without an object each); whatever reads the links
         first takes them row by row (:meth:`flush_rows`): the same samples, numbered alike.
+        ``checked``: the caller has made every row's link index one of the links
+        (:func:`nhfleet.net.wire.bundle_rows` with no unknown sender); not looked at again.
 
         Raises
         ------
@@ -349,7 +351,7 @@ class SampledAgent:
         if not len(rows):
             return
         links = rows[:, 0]
-        if not (links.min() >= 0 and links.max() < len(self.links)):
+        if not checked and not (links.min() >= 0 and links.max() < len(self.links)):
             raise ValueError(f"robot {self.robot}: deliveries of link indices outside "
                              f"0..{len(self.links) - 1} (senders not in-neighbours)")
         self._rows.append(rows)
