@@ -139,8 +139,11 @@ class PeriodLoop:
         (:meth:`_round_samples`). What it leaves (a period that is not ok, none compiled)
         goes period by period."""
         core = self.core
-        n = self.gate.opens(core.k, core.period, self.K)
-        if n < 2:  # one period: as cheap on its own
+        k, h = core.k, core.period
+        if not self.gate.open((k + 1) * h):
+            return []  # one period at most (no delay: every grant), without counting them
+        n = self.gate.opens(k, h, self.K)
+        if n < 2:  # one period: as cheap on its own (the compiled round's set-up costs more)
             return []
         t0 = time.perf_counter()
         got = core.step_round_block(n)
