@@ -173,6 +173,10 @@ static int head(Rd *r, int fields, int64_t version, const char *kind, int64_t ro
 }
 
 /* one delivery into row (the link column set by the caller) */
+/* the largest |integer| a float64 row holds exactly: a seq beyond it is left to the general
+ * reading (which keeps it an int), never rounded into a row */
+#define EXACT_INT ((int64_t)1 << 53)
+
 static int delivery(Rd *r, double *row, int64_t *sender)
 {
     const unsigned char *b;
@@ -201,7 +205,7 @@ static int delivery(Rd *r, double *row, int64_t *sender)
             return -1;
         --rest;
     }
-    if (rest != 0)
+    if (rest != 0 || seq > EXACT_INT || seq < -EXACT_INT)
         return -1;
     row[3] = (double)seq;
     return 0;
@@ -473,7 +477,8 @@ static int sample(Rd *r, double *row, int64_t robot, int64_t *seq)
     int saturated, last;
     Py_ssize_t ns;
     if (take(r, 1, &b) < 0 || b[0] != 0x8f || key(r, "robot") || integer(r, &rb)
-        || rb != robot || key(r, "seq") || integer(r, seq) || *seq < 0 || key(r, "t")
+        || rb != robot || key(r, "seq") || integer(r, seq) || *seq < 0 || *seq > EXACT_INT
+        || key(r, "t")
         || float64(r, row + 1) || key(r, "z") || vec5(r, row + S_Z) || key(r, "q")
         || vec5(r, row + S_Q) || key(r, "zdot") || vec5(r, row + S_ZDOT) || key(r, "u")
         || vecn(r, 3, row + 17) || key(r, "nu") || vecn(r, 3, row + 20)

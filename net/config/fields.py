@@ -186,11 +186,29 @@ class Table:
             value = self.data[key]
             if is_real(value):
                 return np.full(n, float(value))
+            self._robots_fit(key, n, 1)
             return self.matrix(key, (n,))
         arr = np.asarray(self.data[key], dtype=object)
         if arr.ndim == 1 and len(arr) == width and all(is_real(x) for x in arr):
             return np.tile(np.asarray(arr, dtype=float), (n, 1))
+        self._robots_fit(key, n, 2, width)
         return self.matrix(key, (n, width))
+
+    def _robots_fit(self, key: str, n: int, ndim: int, width: int | None = None) -> None:
+        """A per-robot array of the right rank whose robot count is not the fleet's: said
+        as such (the fleet's size comes from ``[graph]``, and a change there is what
+        usually leaves a per-robot list of another length)."""
+        try:
+            arr = np.asarray(self.data[key], dtype=float)
+        except (TypeError, ValueError):
+            return  # not rectangular numbers: matrix() says so
+        if arr.ndim != ndim or (width is not None and arr.shape[1] != width) \
+                or arr.shape[0] == n:
+            return
+        one = "one number" if width is None else f"one row of {width}"
+        raise self.error(key, f"has {arr.shape[0]} entries for a fleet of {n} robot"
+                         f"{'s' if n != 1 else ''} (its size from [graph]): give {n}, one "
+                         f"per robot, or {one} for all")
 
     def endpoints(self, key: str, default: tuple[str, ...]) -> tuple[str, ...]:
         """Zenoh endpoints: a string or a non-empty list of ``proto/address`` strings."""
