@@ -104,11 +104,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "lag compensated (default 0: off)")
     parser.add_argument("--heading-gain", type=flags.nonneg, default=None, metavar="PER_S",
                         help="velocity: add PER_S x (the robot's heading - the vehicle's) to "
-                        "the yaw rate sent, holding the robot's heading (default 0: off)")
+                        "the yaw rate sent, holding the robot's heading (default: the "
+                        "profile's, px4 2, ardupilot-rover 0; 0: off)")
     parser.add_argument("--position-gain", type=flags.nonneg, default=None, metavar="PER_S",
                         help="velocity on a base that moves sideways (px4): add PER_S x (the "
                         "robot's position - the vehicle's) to the velocity sent, holding the "
-                        "robot's position (default 0: off)")
+                        "robot's position (default: the profile's, px4 2; 0: off)")
     parser.add_argument("--tlog", default=None, metavar="FILE",
                         help="the .tlog of all MAVLink traffic (default: DIR/bridge-<I>.tlog "
                         "with --out DIR, else runs/bridge-<I>-<UTC time>.tlog; said at start)")
@@ -242,7 +243,7 @@ def _check(cfg: BridgeConfig) -> None:
     for name, flag in (("heading_gain_per_s", "--heading-gain"),
                        ("position_gain_per_s", "--position-gain")):
         value = getattr(cfg, name)
-        if not (math.isfinite(value) and 0.0 <= value <= HEADING_GAIN_MAX):
+        if value is not None and not (math.isfinite(value) and 0.0 <= value <= HEADING_GAIN_MAX):
             raise ConfigError(f"{flag} must be 0..{HEADING_GAIN_MAX:g} per s, got {value!r}")
     bad = position_gain_error(cfg)
     if bad is not None:

@@ -123,11 +123,11 @@ class Bridge:
             if t - t0 >= 0.5 * LEAD_WINDOW_S:
                 cmd = lead(cmd, then, t - t0, cfg.lead_s)
         pose = self.driver.sim_pose  # the vehicle's measured pose, once anchored
-        if cfg.heading_gain_per_s > 0 and pose is not None:
-            cmd = heading_hold(cmd, float(state.q[2]), pose[2], cfg.heading_gain_per_s)
-        if cfg.position_gain_per_s > 0 and pose is not None:
+        if cfg.heading_gain > 0 and pose is not None:
+            cmd = heading_hold(cmd, float(state.q[2]), pose[2], cfg.heading_gain)
+        if cfg.position_gain > 0 and pose is not None:
             cmd = position_hold(cmd, (float(state.q[0]), float(state.q[1])), pose,
-                                cfg.position_gain_per_s, cfg.scale_m_per_m)
+                                cfg.position_gain, cfg.scale_m_per_m)
         return cmd, clamp(cmd, cfg.max_speed_m_s, cfg.max_yaw_rate_rad_s,
                           self.opts.profile.lateral)
 

@@ -28,7 +28,7 @@ from nhfleet.bridge.frames import (
 )
 from nhfleet.bridge.profiles import ARDUPILOT_ROVER, PX4, profile
 from nhfleet.bridge.safety import EstopLatch, Geofence, Watchdog
-from nhfleet.net.config.bridge import FEEDBACK_HEADING_TAU_S, parse_bridges
+from nhfleet.net.config.bridge import FEEDBACK_HEADING_TAU_S, HOLD_GAIN_PER_S, parse_bridges
 from nhfleet.net.config.scenario import parse_scenario
 
 angles = st.floats(-6.0, 6.0)
@@ -248,6 +248,26 @@ def test_the_heading_time_constant_of_pose_feedback() -> None:
     rover = one(feedback=True)
     assert rover.feedback_kind == "position" and rover.feedback_heading_tau is None
     assert rover.to_json()["feedback_heading_tau_s"] is None
+
+
+def test_the_hold_gains_default_to_the_profiles() -> None:
+    """px4 under ``velocity``: heading and position held at 2 per s unless given; ``track``
+    and the Rover hold nothing by default (a Rover cannot hold a position sideways); the
+    summary's table holds the gains in force."""
+    def one(**fields):
+        sc = parse_scenario(_with_bridge(**fields), "b.toml")
+        return parse_bridges(sc.raw["bridge"], "b.toml", sc.n)[0]
+
+    px4 = one(profile="px4")
+    assert (px4.heading_gain, px4.position_gain) == (HOLD_GAIN_PER_S["px4"],) * 2 == (2.0, 2.0)
+    assert px4.to_json()["heading_gain_per_s"] == px4.to_json()["position_gain_per_s"] == 2.0
+    mine = one(profile="px4", heading_gain_per_s=0.5, position_gain_per_s=0.0)
+    assert (mine.heading_gain, mine.position_gain) == (0.5, 0.0)
+    track = one(profile="px4", command="track")
+    assert (track.heading_gain, track.position_gain) == (0.0, 0.0)
+    rover = one(command="velocity")
+    assert (rover.heading_gain, rover.position_gain) == (0.0, 0.0)
+    assert one(command="velocity", heading_gain_per_s=1.0).heading_gain == 1.0
 
 
 def test_a_plain_bridge_table_and_a_robot_twice_are_refused() -> None:

@@ -14,8 +14,9 @@ robot; ``nhfleet bridge CONFIG --robot I`` reads the same table, its flags overr
     lookahead_s = 1.0                  # track: look-ahead on the robot's path, wall s
     reverse = true                     # track: drive backwards to a point behind (Rover)
     lead_s = 0.0                       # velocity: lead for the vehicle's own lag, s
-    heading_gain_per_s = 0.0           # velocity: hold the robot's heading, 1/s (0: off)
-    position_gain_per_s = 0.0          # velocity, px4: hold the robot's position, 1/s
+    heading_gain_per_s = 2.0           # velocity: hold the robot's heading, 1/s (0: off)
+    position_gain_per_s = 2.0          # velocity, px4: hold the robot's position, 1/s
+                                       # (both: px4 2, ardupilot-rover 0, see below)
     feedback = false                   # true, "pose" or "position": measured pose -> agent
     feedback_tau_s = 6.0               # feedback: the correction's time constant, wall s
     feedback_leash_m = 1.0             # feedback: farthest a robot runs from its vehicle, m
@@ -49,7 +50,11 @@ time constant of its own (default :data:`FEEDBACK_HEADING_TAU_S`). ``position_ga
 (``velocity`` on a base that moves sideways, ``px4``): the velocity sent is corrected by this
 gain times the vehicle's position error against its robot
 (:func:`nhfleet.bridge.frames.position_hold`), so the vehicle closes on its robot by itself
-instead of the feedback drawing the robot to it.
+instead of the feedback drawing the robot to it; ``heading_gain_per_s`` does the same for
+the heading (:func:`nhfleet.bridge.frames.heading_hold`). Both default to the profile's
+(:data:`HOLD_GAIN_PER_S`: px4 2 per s under ``velocity``, else 0): a base that follows a
+velocity and a yaw rate leaves both loops open, and its pose fed back then draws the robots
+to wherever each vehicle's own errors took it.
 """
 
 from __future__ import annotations
@@ -67,8 +72,8 @@ __all__ = ["BRIDGE_KEYS", "BRIDGE_PROFILES", "COMMAND_MODES", "FEEDBACK_KINDS",
            "FEEDBACK_HEADING_TAU_S", "FEEDBACK_HEADING_TAU_MAX_S",
            "HEADING_GAIN_MAX",
            "PROFILE_DEFAULTS",
-           "REVERSES", "LATERAL", "position_gain_error", "BridgeConfig", "parse_bridges",
-           "load_bridges", "bridge_of", "link_error"]
+           "REVERSES", "LATERAL", "HOLD_GAIN_PER_S", "position_gain_error", "BridgeConfig",
+           "parse_bridges", "load_bridges", "bridge_of", "link_error"]
 
 #: The profiles a bridge knows (``nhfleet.bridge.profiles``; repeated here: config imports no
 #: bridge).
@@ -91,6 +96,13 @@ PROFILE_DEFAULTS: dict[str, tuple[str, str]] = {
 REVERSES: dict[str, bool] = {"ardupilot-rover": True, "px4": False}
 #: Per profile: whether its vehicle follows a lateral velocity (a holonomic base).
 LATERAL: dict[str, bool] = {"ardupilot-rover": False, "px4": True}
+#: Per profile, under ``command = "velocity"``: the default ``heading_gain_per_s`` and
+#: ``position_gain_per_s``, 1/s. PX4-like holonomic bases, Case 1 with every robot bridged
+#: and the pose fed back (docs/bridge.md): z1's spread 7x the unbridged run's without the
+#: heading hold, z3's 2.2-2.7x without the position hold; with both at 2, every z within 2x
+#: (z1 1.5-1.7x, z3 0.9-1.0x). A Rover cannot hold a position sideways (``track`` is its
+#: mode), so nothing there.
+HOLD_GAIN_PER_S: dict[str, float] = {"ardupilot-rover": 0.0, "px4": 2.0}
 #: Per feedback kind, the default ``feedback_tau_s`` (wall s) and ``feedback_leash_m``
 #: (vehicle m). ``position`` (a Rover in ``track``): the vehicle follows its robot a second
 #: or so late (its speed lag, its turns, the yaw rate it lacks at low speed); several times
@@ -182,12 +194,13 @@ class BridgeConfig:
     #: velocity: a first-order lead of this many s (the vehicle's own velocity lag)
     lead_s: float = 0.0
     #: velocity: the yaw rate corrected by this gain times the heading error of the
-    #: vehicle against its robot, 1/s (0: rates only; nhfleet.bridge.frames.heading_hold)
-    heading_gain_per_s: float = 0.0
+    #: vehicle against its robot, 1/s (0: rates only; nhfleet.bridge.frames.heading_hold);
+    #: None: the profile's (HOLD_GAIN_PER_S)
+    heading_gain_per_s: float | None = None
     #: velocity, a base that moves sideways: the velocity corrected by this gain times the
     #: vehicle's position error against its robot, 1/s (0: off;
-    #: nhfleet.bridge.frames.position_hold)
-    position_gain_per_s: float = 0.0
+    #: nhfleet.bridge.frames.position_hold); None: the profile's (HOLD_GAIN_PER_S)
+    position_gain_per_s: float | None = None
     scale_m_per_m: float = 1.0
     max_speed_m_s: float = 1.0
     max_yaw_rate_rad_s: float = 1.0
@@ -216,6 +229,24 @@ class BridgeConfig:
         return REVERSES[self.profile] if self.reverse is None else self.reverse
 
     @property
+    def heading_gain(self) -> float:
+        """``velocity``: the heading hold's gain, 1/s, as given, else the profile's
+        (:data:`HOLD_GAIN_PER_S`); 0 under ``track`` (pure pursuit steers by itself)."""
+        if self.command_mode != "velocity":
+            return 0.0
+        given = self.heading_gain_per_s
+        return HOLD_GAIN_PER_S[self.profile] if given is None else given
+
+    @property
+    def position_gain(self) -> float:
+        """``velocity`` on a base that moves sideways: the position hold's gain, 1/s, as
+        given, else the profile's (:data:`HOLD_GAIN_PER_S`); 0 otherwise."""
+        if self.command_mode != "velocity" or not LATERAL[self.profile]:
+            return 0.0
+        given = self.position_gain_per_s
+        return HOLD_GAIN_PER_S[self.profile] if given is None else given
+
+    @property
     def feedback_tau(self) -> float:
         """The feedback's time constant, wall s: as given, else its kind's default."""
         return feedback_filter(self.feedback_kind, self.feedback_tau_s, None)[0]
@@ -237,6 +268,8 @@ class BridgeConfig:
         out["command"], out["feedback"] = self.command_mode, self.feedback_kind or False
         out["feedback_tau_s"], out["reverse"] = self.feedback_tau, self.reverses
         out["feedback_heading_tau_s"] = self.feedback_heading_tau
+        out["heading_gain_per_s"], out["position_gain_per_s"] = \
+            self.heading_gain, self.position_gain
         leash = self.feedback_leash
         out["feedback_leash_m"] = leash if math.isfinite(leash) else None
         for k in ("geofence_circle_m", "geofence_polygon_m"):
@@ -290,10 +323,12 @@ def _one(t: Table, n: int) -> BridgeConfig:
         lookahead_s=t.number("lookahead_s", 1.0, positive=True, hi=5.0),
         reverse=t.boolean("reverse", False) if "reverse" in t else None,
         lead_s=t.number("lead_s", 0.0, nonneg=True, hi=1.0),
-        heading_gain_per_s=t.number("heading_gain_per_s", 0.0, nonneg=True,
-                                    hi=HEADING_GAIN_MAX),
-        position_gain_per_s=t.number("position_gain_per_s", 0.0, nonneg=True,
-                                     hi=HEADING_GAIN_MAX),
+        heading_gain_per_s=(t.number("heading_gain_per_s", 0.0, nonneg=True,
+                                     hi=HEADING_GAIN_MAX)
+                            if "heading_gain_per_s" in t else None),
+        position_gain_per_s=(t.number("position_gain_per_s", 0.0, nonneg=True,
+                                      hi=HEADING_GAIN_MAX)
+                             if "position_gain_per_s" in t else None),
         scale_m_per_m=t.number("scale_m_per_m", 1.0, positive=True),
         max_speed_m_s=t.number("max_speed_m_s", 1.0, positive=True),
         max_yaw_rate_rad_s=t.number("max_yaw_rate_rad_s", 1.0, positive=True),
@@ -317,8 +352,8 @@ def position_gain_error(cfg: BridgeConfig) -> str | None:
     """Why ``cfg``'s ``position_gain_per_s`` cannot apply (None: fine): it corrects a
     velocity command in any direction, so it needs ``command = "velocity"`` on a profile
     whose vehicle follows a lateral velocity."""
-    if cfg.position_gain_per_s <= 0.0:
-        return None
+    if cfg.position_gain_per_s is None or cfg.position_gain_per_s <= 0.0:
+        return None  # the profile's default never needs refusing (0 where it cannot apply)
     if cfg.command_mode != "velocity":
         return (f"applies to command = \"velocity\"; this bridge's command is "
                 f"{cfg.command_mode}, which follows the robot's position already: remove it")
