@@ -252,8 +252,11 @@ def test_px4_streams_before_offboard_local_ned_lateral_honoured(fleet, tmp_path)
     fwd, left, yaw = closed_form(q, nu)
     with Vehicle(_port(), PX4, ekf_delay_s=0.5, yaw0=0.7) as v:
         fleet.command(q, nu)
+        # the robot's own velocity and yaw rate as they are: the px4 profile's heading and
+        # position holds off (the fleet here is one fixed state the vehicle drives away from)
         proc = start_bridge(fleet, v, tmp_path, "--profile", "px4", "--arm", "--rate", "5",
-                            "--max-speed", "2", "--max-yaw-rate", "1")
+                            "--max-speed", "2", "--max-yaw-rate", "1", "--heading-gain", "0",
+                            "--position-gain", "0")
         try:
             wait_for(lambda: v.mode == PX4_OFFBOARD and v.armed, 20, "offboard, armed", proc)
             time.sleep(2.0)
