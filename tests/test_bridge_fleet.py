@@ -54,9 +54,9 @@ KINDS = {
              "scale_m_per_m": 6.0, "max_yaw_rate_rad_s": 0.5}, 0.25),
     # the PX4-like base follows its velocity with a 0.3 s lag (yaw rate 0.2 s): led by 0.25 s;
     # the profile's defaults otherwise: its heading held to its robot's (2 per s: z1 0.007
-    # instead of 0.03), the robot's heading drawn to its vehicle's over 30 s (z1
-    # 0.0016-0.0018), and its position held to its robot's (2 per s: z3 0.034-0.039 instead
-    # of 0.086-0.10)
+    # instead of 0.03), the robot's heading drawn to its vehicle's over 60 s (z1
+    # 0.0013-0.0014; 0.0015-0.0018 over 30 s), and its position held to its robot's (2 per
+    # s: z3 0.034-0.039 instead of 0.086-0.10)
     PX4: ({"profile": "px4", "command": "velocity", "feedback": "pose", "lead_s": 0.25,
            "scale_m_per_m": 0.5, "max_yaw_rate_rad_s": 1.0}, 1.0),
 }
@@ -169,7 +169,8 @@ def test_case1_on_holonomic_bases_converges_as_unbridged(runs) -> None:
     """The issue's bound, every z's spread at most twice the unbridged run's, on the PX4-like
     bases: the bridge holds each robot's heading and position (``heading_gain_per_s``,
     ``position_gain_per_s``, the px4 profile's 2 per s) and the heading is fed back over
-    30 s. Measured: z1 1.5-1.7x, z3 0.9-1.0x, the rest below 1x; without the position hold
+    60 s. Measured: z1 1.3-1.4x (1.5-1.8x over 30 s), z3 0.9-1.0x, the rest below 1x;
+    without the position hold
     z3 was 2.2-2.7x (the vehicle integrated its velocity with its own errors and the
     feedback drew the robot to it; see docs/bridge.md).
     On the Rovers it is measured, not asserted: z3 1.7-4.2x in three runs on this shared

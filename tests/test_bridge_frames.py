@@ -235,14 +235,14 @@ def test_bridge_table_errors_name_the_field_and_the_fix(fields, needle) -> None:
 
 
 def test_the_heading_time_constant_of_pose_feedback() -> None:
-    """``pose``: 30 s unless given (the position's 3 s); no heading taken otherwise."""
+    """``pose``: 60 s unless given (the position's 3 s); no heading taken otherwise."""
     def one(**fields):
         sc = parse_scenario(_with_bridge(**fields), "b.toml")
         return parse_bridges(sc.raw["bridge"], "b.toml", sc.n)[0]
 
     px4 = one(profile="px4", feedback=True)
     assert px4.feedback_kind == "pose" and px4.feedback_heading_tau == FEEDBACK_HEADING_TAU_S
-    assert px4.feedback_tau == 3.0 and px4.to_json()["feedback_heading_tau_s"] == 30.0
+    assert px4.feedback_tau == 3.0 and px4.to_json()["feedback_heading_tau_s"] == 60.0
     assert one(profile="px4", feedback=True,
                feedback_heading_tau_s=0.0).feedback_heading_tau == 0.0
     rover = one(feedback=True)

@@ -22,7 +22,7 @@ robot; ``nhfleet bridge CONFIG --robot I`` reads the same table, its flags overr
     feedback_leash_m = 1.0             # feedback: farthest a robot runs from its vehicle, m
                                        # (both: per feedback kind, position 6 s 1 m, pose 3 s
                                        # 0.05 m)
-    feedback_heading_tau_s = 30.0      # feedback = "pose": the heading's time constant, s
+    feedback_heading_tau_s = 60.0      # feedback = "pose": the heading's time constant, s
     scale_m_per_m = 1.0                # vehicle metres per simulated metre
     max_speed_m_s = 1.0                # clamp of |velocity| sent
     max_yaw_rate_rad_s = 1.0           # clamp of |yaw rate| sent
@@ -117,15 +117,16 @@ HOLD_GAIN_PER_S: dict[str, float] = {"ardupilot-rover": 0.0, "px4": 2.0}
 #: 0.07 (unbridged 0.001), with 3 s and a leash of 0.05 m 0.014, the path within 0.1 m.
 FEEDBACK_TAU_S: dict[str, float] = {"position": 6.0, "pose": 3.0}
 FEEDBACK_LEASH_M: dict[str, float] = {"position": 1.0, "pose": 0.05}
-#: The default ``feedback_heading_tau_s`` of ``pose``, wall s: ten times the position's. The
+#: The default ``feedback_heading_tau_s`` of ``pose``, wall s: twenty times the position's. The
 #: vehicle's heading error against its robot (its yaw loop's lag, the phase of its own
 #: setpoint stream, its telemetry's) differs from vehicle to vehicle by a few milliradians
 #: as the fleet turns; drawn in with the position's 3 s, each robot's heading took its
 #: vehicle's error and z1's spread was 5-9x the unbridged run's (PX4-like bases, Case 1,
-#: heading held by the bridge at 2 per s); with 30 s, 1.2-1.7x. The bridge's heading hold
-#: (``heading_gain_per_s``) turns the vehicle to its robot meanwhile: the inner loop fast,
-#: the outer slow.
-FEEDBACK_HEADING_TAU_S = 30.0
+#: heading held by the bridge at 2 per s); with 30 s, 1.2-1.8x; with 60 s (and the position
+#: held too, ``position_gain_per_s``), 1.3-1.4x, and 1.2x with 120 s (z2..z5 and the paths
+#: alike: the twelfth session). The bridge's heading hold (``heading_gain_per_s``) turns the
+#: vehicle to its robot meanwhile: the inner loop fast, the outer slow.
+FEEDBACK_HEADING_TAU_S = 60.0
 
 
 def feedback_filter(kind: str, tau_s: float | None, leash_m: float | None
