@@ -23,6 +23,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from nhfleet.net.config.bridge import LATERAL
+
 __all__ = ["Profile", "PROFILES", "ARDUPILOT_ROVER", "PX4", "profile",
            "MAV_FRAME_LOCAL_NED", "MAV_FRAME_BODY_NED", "MASK_VELOCITY_YAW_RATE",
            "MASK_VELOCITY3_YAW_RATE", "EKF_POS_HORIZ_ABS", "EKF_CONST_POS_MODE",
@@ -105,10 +107,12 @@ class Profile:
 
 ARDUPILOT_ROVER = Profile(
     name="ardupilot-rover", frame=MAV_FRAME_BODY_NED, type_mask=MASK_VELOCITY_YAW_RATE,
-    lateral=False, drive_mode=(1.0, 15.0, 0.0), hold_mode=(1.0, 4.0, 0.0), prestream_s=0.0,
-    min_rate_hz=0.0, needs_attitude=False, uses_ekf_report=True, initialising_mode=16)
+    lateral=LATERAL["ardupilot-rover"], drive_mode=(1.0, 15.0, 0.0), hold_mode=(1.0, 4.0, 0.0),
+    prestream_s=0.0, min_rate_hz=0.0, needs_attitude=False, uses_ekf_report=True,
+    initialising_mode=16)
 PX4 = Profile(
-    name="px4", frame=MAV_FRAME_LOCAL_NED, type_mask=MASK_VELOCITY3_YAW_RATE, lateral=True,
+    name="px4", frame=MAV_FRAME_LOCAL_NED, type_mask=MASK_VELOCITY3_YAW_RATE,
+    lateral=LATERAL["px4"],
     drive_mode=(1.0, 6.0, 0.0), hold_mode=(1.0, 4.0, 3.0), prestream_s=1.5, min_rate_hz=2.0,
     needs_attitude=True, uses_ekf_report=False, initialising_mode=None)
 #: Every profile by name.

@@ -172,11 +172,11 @@ static int head(Rd *r, int fields, int64_t version, const char *kind, int64_t ro
     return 0;
 }
 
-/* one delivery into row (the link column set by the caller) */
 /* the largest |integer| a float64 row holds exactly: a seq beyond it is left to the general
  * reading (which keeps it an int), never rounded into a row */
 #define EXACT_INT ((int64_t)1 << 53)
 
+/* one delivery into row (the link column set by the caller) */
 static int delivery(Rd *r, double *row, int64_t *sender)
 {
     const unsigned char *b;
