@@ -82,7 +82,9 @@ class PeriodLoop:
                 # round took over a minute, and robots gave up on a live fleet)
                 self._wait(lambda t=t_k: self.gate.open(t) or self._own_clock(t),
                            self.rc.start_timeout_s, f"the bundle of t = {t_k:.4f} s",
-                           alive=self._emulator_alive if lockstep else None)  # pumps drain
+                           alive=self._emulator_alive if lockstep else None)
+                for item in self.mail.drain():
+                    self._handle(item)
             self.wait_s += time.perf_counter() - t0
             self.cpu_phase_s["take"] += time.thread_time() - c0
             self._integrate_open()
