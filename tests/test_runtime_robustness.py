@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from nhfleet.net.config.runtime import load_runtime, with_duration
 from nhfleet.net.config.scenario import load_scenario
-from nhfleet.net.wire import Keys, encode
+from nhfleet.net.wire import Keys, Status, encode
 from runtime_helpers import (
     CONFIGS,
     REPO,
@@ -37,6 +37,7 @@ from runtime_helpers import (
 
 from nhfleet.launcher import _final_lines, _late_warning, _Progress
 from nhfleet.recorder import Recording
+from nhfleet.recorder.process import STATS_TIMEOUT_S, EndWatch
 from nhfleet.runfiles import read_summary, read_trajectory, to_json, write_run
 
 PREFIX = "nhtest/unit"
@@ -400,6 +401,69 @@ def test_an_emulator_restart_keeps_the_earlier_processs_counts_in_the_summary():
     plain, _ = _recording()
     plain.handle(keys, keys.emulator_stats, stats(5.0, False, 100, first, []))
     assert plain.all_netstats() == plain.netstats
+
+
+def _final_stats(lost: list[dict]) -> bytes:
+    return msgpack.packb({"v": 2, "kind": "netstats", "final": True, "wall_s": 3.0,
+                          "t": 0.2, "totals": {"sent": 1}, "lost_robots": lost})
+
+
+def _closing(i: int, state: str = "done", **extra) -> bytes:
+    return Status(state=state, t=0.2, extra=extra).to_wire()
+
+
+def _rec_without(missing: int) -> Recording:
+    """The run above with every survivor's closing status in but ``missing``'s."""
+    rec, keys = _recording()
+    _fill(rec, keys, skip={(3, k) for k in range(5, rec.K + 1)})
+    rec.handle(keys, keys.emulator_stats, _final_stats([{"robot": 3, "t_last_sample_s": 0.08}]))
+    for i in (1, 2, 4):
+        if i != missing:
+            rec.handle(keys, keys.status(i), _closing(i))
+    return rec
+
+
+def test_with_a_robot_lost_the_recording_waits_for_the_survivors_closing_statuses():
+    """Lockstep, ``drop``: a survivor sends its closing status (with the links it dropped)
+    on the emulator's stop, which comes with the final statistics. The recording is over
+    once those statuses are in, not at the final statistics (a kill -9 in CI: the summary
+    held a survivor's status from before its drop), and at most EndWatch.wait s later
+    when a survivor never sends one."""
+    rec, keys = _recording()
+    _fill(rec, keys, skip={(3, k) for k in range(5, rec.K + 1)})
+    rec.handle(keys, keys.emulator_stats, _final_stats([{"robot": 3, "t_last_sample_s": 0.08}]))
+    end = EndWatch()
+    assert end.verdict(rec, True, 100.0) is None  # no survivor's closing status yet
+    rec.handle(keys, keys.status(1), _closing(1, dropped_links=[3]))
+    rec.handle(keys, keys.status(2), _closing(2))
+    assert end.verdict(rec, True, 100.5) is None  # robot 4's still to come
+    rec.handle(keys, keys.status(4), _closing(4))
+    complete, why = end.verdict(rec, True, 100.6)
+    assert not complete and "lost: robot 3 after t = 0.08 s" in why
+    assert rec.agent_status["1"]["dropped_links"] == [3]
+    # a survivor that never sends its closing status: the recording ends all the same
+    late = EndWatch()
+    assert late.verdict(_rec_without(4), True, 200.0) is None
+    assert late.verdict(_rec_without(4), True, 200.0 + EndWatch.wait(rec) + 0.1) is not None
+
+
+def test_every_sample_in_the_recording_waits_for_the_closing_statuses_boundedly():
+    rec, keys = _recording()
+    _fill(rec, keys)
+    end = EndWatch()
+    assert end.verdict(rec, False, 10.0) is None  # no final statistics yet
+    rec.handle(keys, keys.emulator_stats, _final_stats([]))
+    assert end.verdict(rec, True, 10.1) is None
+    for i in range(1, 5):
+        rec.handle(keys, keys.status(i), _closing(i))
+    assert end.verdict(rec, True, 10.2) == (
+        True, "every robot's last sample and the final network statistics")
+    # no final statistics at all: over STATS_TIMEOUT_S after the last sample
+    other, _ = _recording()
+    _fill(other, keys)
+    watch = EndWatch()
+    assert watch.verdict(other, False, 0.0) is None
+    assert watch.verdict(other, False, STATS_TIMEOUT_S + 0.1)[0] is True
 
 
 def test_note_link_states_an_outage_seen_and_one_between_two_looks() -> None:

@@ -17,6 +17,7 @@ methods); the process around it is :mod:`nhfleet.recorder.process`.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -409,10 +410,12 @@ class Recording(Journaled):
         """The emulator's statistics over the whole run (:func:`merged_netstats`)."""
         return merged_netstats(self.netstats_before, self.netstats)
 
-    def agents_done(self) -> bool:
-        """Every robot has sent a final status (done, stopped or error)."""
+    def agents_done(self, skip: Iterable[int] = ()) -> bool:
+        """Every robot (but those in ``skip``) has sent a final status (done, stopped or
+        error)."""
+        gone = set(skip)
         return all(self.agent_status.get(str(i), {}).get("state") in ("done", "stopped", "error")
-                   for i in range(1, self.n + 1))
+                   for i in range(1, self.n + 1) if i not in gone)
 
     def lost_robots(self) -> list[dict[str, Any]]:
         """The emulator's record of the robots it declared lost (its final statistics)."""

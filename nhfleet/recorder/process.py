@@ -34,7 +34,8 @@ from nhfleet.net.wire import Keys, Status
 from nhfleet.recorder.collector import Recording
 from nhfleet.recorder.journal import DB_NAME
 
-__all__ = ["record", "add_arguments", "run", "main", "PROGRESS_INTERVAL_S", "STATS_TIMEOUT_S"]
+__all__ = ["record", "EndWatch", "add_arguments", "run", "main", "PROGRESS_INTERVAL_S",
+           "STATS_TIMEOUT_S"]
 
 #: Wall seconds between the recorder's progress reports on ``<prefix>/recorder/status``.
 PROGRESS_INTERVAL_S = 0.5
@@ -167,12 +168,60 @@ def _ask_for_lost_records(rec: Recording, keys: Keys, session: zenoh.Session) ->
         outage["samples_from_emulator"] = int(outage.get("samples_from_emulator") or 0) + got
 
 
+class EndWatch:
+    """When the recording of a run is over, from what has come in (no I/O).
+
+    Over once every robot's last sample (or, with robots lost, every survivor's) and the
+    emulator's final statistics are in, and then every robot's closing status (a lost one
+    excepted) and every bridge's final one, or at most :attr:`wait` s later: a lockstep
+    robot sends its closing status (with the links it dropped) on the emulator's stop,
+    which comes with the final statistics, and a bridge its own once its vehicle is held.
+    """
+
+    def __init__(self) -> None:
+        #: wall time every robot's last sample was in; every survivor's, with robots lost
+        self.last_in_at: float | None = None
+        self.survivors_at: float | None = None
+
+    @staticmethod
+    def wait(rec: Recording) -> float:
+        """How long the closing statuses are waited for, s: a bridge's comes a few seconds
+        after its robot's last sample (its vehicle braked, then in HOLD); a dead bridge or
+        agent never sends one."""
+        return BRIDGE_FINAL_WAIT_S if rec.bridges.expected else 2.0
+
+    def verdict(self, rec: Recording, final_stats: bool, now: float
+                ) -> tuple[bool, str] | None:
+        """``(complete, why)`` once the run is over, else None."""
+        if rec.last_in and self.last_in_at is None:
+            self.last_in_at = now
+        if rec.last_in and final_stats and ((rec.agents_done() and rec.bridges.done())
+                                            or now - self.last_in_at > self.wait(rec)):
+            return True, "every robot's last sample and the final network statistics"
+        if self.last_in_at is not None and now - self.last_in_at > STATS_TIMEOUT_S:
+            return True, ("every robot's last sample; no final network statistics from the "
+                          "emulator")
+        lost = rec.lost_robots() if final_stats else []
+        if not (lost and rec.survivors_in(lost)):
+            return None
+        if self.survivors_at is None:
+            self.survivors_at = now
+        gone = [r["robot"] for r in lost]
+        if (rec.agents_done(skip=gone) and rec.bridges.done()) \
+                or now - self.survivors_at > self.wait(rec):
+            names = ", ".join(f"robot {r['robot']} after t = {r.get('t_last_sample_s')} s"
+                              for r in lost)
+            return False, (f"every other robot's last sample and the final network "
+                           f"statistics; lost: {names}")
+        return None
+
+
 def _record_until_done(rec: Recording, keys: Keys, mail: Mailbox, session: zenoh.Session,
                        rc: RuntimeConfig, stop: StopFlag) -> tuple[bool, str]:
     """File messages until the run is over; return (complete, why it ended)."""
     idle_limit = rc.start_timeout_s + 5.0
     last_msg = time.time()
-    last_in_at: float | None = None
+    end = EndWatch()
     next_progress = time.time()
 
     def file(key: str, payload: bytes) -> None:
@@ -227,24 +276,11 @@ def _record_until_done(rec: Recording, keys: Keys, mail: Mailbox, session: zenoh
             status = Status(state=report.pop("state"), t=report.pop("t"), extra=report)
             session.put(keys.recorder_status, status.to_wire(), **put_options())
             next_progress = now + PROGRESS_INTERVAL_S
-        if rec.last_in and last_in_at is None:
-            last_in_at = now
-        # a bridge's final status (its vehicle braked and in HOLD) comes a few seconds after
-        # the robot's last sample: wait for it, boundedly (a dead bridge never sends one)
-        wait = BRIDGE_FINAL_WAIT_S if rec.bridges.expected else 2.0
-        if rec.last_in and final_stats and ((rec.agents_done() and rec.bridges.done())
-                                            or now - last_in_at > wait):
-            return True, "every robot's last sample and the final network statistics"
-        if last_in_at is not None and now - last_in_at > STATS_TIMEOUT_S:
-            return True, ("every robot's last sample; no final network statistics from the "
-                          "emulator")
-        lost = rec.lost_robots()
-        if final_stats and lost and rec.survivors_in(lost):
-            names = ", ".join(f"robot {r['robot']} after t = {r.get('t_last_sample_s')} s"
-                              for r in lost)
-            return False, (f"every other robot's last sample and the final network "
-                           f"statistics; lost: {names}")
-        if final_stats and not rec.last_in and now - last_msg > 2.0:
+        over = end.verdict(rec, bool(final_stats), now)
+        if over is not None:
+            return over
+        if final_stats and not rec.last_in and end.survivors_at is None \
+                and now - last_msg > 2.0:
             return False, "the emulator ended the run before the last samples"
         if stop.is_set():
             for more in mail.drain():
