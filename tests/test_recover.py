@@ -47,8 +47,10 @@ from nhfleet.recorder import DB_NAME, FLUSH_INTERVAL_S, Recording
 from nhfleet.runfiles import read_summary, read_trajectory, to_json
 
 CASE1 = CONFIGS / "paper-case1-eq22.toml"
-#: Simulated seconds of the runs that are killed half-way.
-LONG_S = 120.0
+#: Simulated seconds of the runs that are killed 3 s into their samples: long enough that a
+#: fast hour cannot finish one first (Case 1 in lockstep has run at up to 36x real time
+#: here, and 120 s once ended before the kill in CI: its summary was there to find).
+LONG_S = 600.0
 #: Figures of summary.json that a recovery must reproduce exactly.
 FIGURES = ("scenario", "source", "config", "t_end_s", "samples", "final_spread",
            "final_abs_max", "consensus", "singular_margin", "peak_abs_nu", "producer",
@@ -125,7 +127,7 @@ class _Observer:
 
 
 def _long_run(tmp_path: Path, tag: str) -> tuple[subprocess.Popen[str], Path, int, str]:
-    """A 120 s lockstep run of Case 1 (a minute of wall time at least), started."""
+    """A :data:`LONG_S` lockstep run of Case 1 (15 s of wall time at least), started."""
     cfg = write_config(tmp_path, "paper-case1-eq22", scenario={"duration_s": LONG_S})
     port, prefix = free_port(), unique_prefix(tag)
     out = tmp_path / "run"
