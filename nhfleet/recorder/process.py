@@ -173,7 +173,7 @@ class EndWatch:
 
     Over once every robot's last sample (or, with robots lost, every survivor's) and the
     emulator's final statistics are in, and then every robot's closing status (a lost one
-    excepted) and every bridge's final one, or at most :attr:`wait` s later: a lockstep
+    excepted) and every bridge's final one, or at most :meth:`wait` s later: a lockstep
     robot sends its closing status (with the links it dropped) on the emulator's stop,
     which comes with the final statistics, and a bridge its own once its vehicle is held.
     """
