@@ -436,7 +436,9 @@ def test_an_unusable_database_is_one_line_naming_it(tmp_path, damage):
 def test_ps_shows_each_process_role_robot_and_prefix(tmp_path):
     port, prefix = free_port(), unique_prefix("title")
     endpoint = f"tcp/127.0.0.1:{port}"
-    cmd = fleet_command(CASE1, tmp_path / "run", port, prefix, "--progress-interval", "0.2")
+    # a run that lasts while /proc is read (30 s of Case 1 take under a second at its fastest)
+    cmd = fleet_command(CASE1, tmp_path / "run", port, prefix, "--duration", str(LONG_S),
+                        "--progress-interval", "0.2")
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
     try:

@@ -35,13 +35,19 @@ from runtime_helpers import (
 
 from nhfleet.runfiles import read_summary, read_trajectory
 
+#: Simulated seconds of a run interrupted under way: Case 1 in lockstep runs at up to 36x
+#: real time here, and the interrupt comes a fraction of a second into its samples.
+INTERRUPTED_S = 300.0
+
 
 @pytest.mark.fleet
 def test_ctrl_c_stops_everything_and_flushes_the_recording(tmp_path):
     port, prefix = free_port(), unique_prefix("ctrlc")
     out = tmp_path / "run"
+    # long enough that no hour finishes it before the Ctrl-C (30 s of Case 1 take under a
+    # second in lockstep at its fastest here)
     cmd = fleet_command(CONFIGS / "paper-case1-eq22.toml", out, port, prefix,
-                        "--progress-interval", "0.2")
+                        "--duration", str(INTERRUPTED_S), "--progress-interval", "0.2")
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
     try:
@@ -72,10 +78,10 @@ def test_ctrl_c_stops_everything_and_flushes_the_recording(tmp_path):
     assert not rec["complete"]
     assert 4 * 50 < rec["samples_received"] < rec["samples_expected"]
     assert rec["missing_samples"] == rec["samples_expected"] - rec["samples_received"]
-    # the samples not taken are reported as gaps: one range per robot, up to seq 1500
+    # the samples not taken are reported as gaps: one range per robot, up to the last seq
     assert set(rec["gaps"]) == {"1", "2", "3", "4"}
     for ranges in rec["gaps"].values():
-        assert ranges[-1][1] == 1500
+        assert ranges[-1][1] == round(INTERRUPTED_S / 0.02)
     tr = read_trajectory(out)
     got = tr["received"]
     assert got[0].all() and not got[-1].any()

@@ -322,8 +322,9 @@ def test_junk_kinds_and_odd_statistics_do_not_stop_a_run(tmp_path):
 def test_sigterm_stops_the_fleet_in_order_and_writes_the_recording(tmp_path):
     port, prefix = free_port(), unique_prefix("sigterm")
     out = tmp_path / "run"
+    # 300 s: no hour finishes it before the SIGTERM (Case 1 in lockstep runs at up to 36x)
     cmd = fleet_command(CONFIGS / "paper-case1-eq22.toml", out, port, prefix,
-                        "--progress-interval", "0.2")
+                        "--duration", "300", "--progress-interval", "0.2")
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
     try:
@@ -355,7 +356,7 @@ def test_sigterm_stops_the_fleet_in_order_and_writes_the_recording(tmp_path):
     assert set(rec["gaps"]) == {"1", "2", "3", "4"}
     # in order: the emulator was stopped before the recorder, which got its final statistics
     assert s["network"] is not None and s["network"]["final"]
-    assert s["t_end_s"] < 30.0 and all(v is not None for v in s["final_spread"].values())
+    assert s["t_end_s"] < 300.0 and all(v is not None for v in s["final_spread"].values())
     assert read_trajectory(out)["received"][0].all()
 
 
