@@ -173,9 +173,10 @@ def test_case1_on_holonomic_bases_converges_as_unbridged(runs) -> None:
     without the position hold
     z3 was 2.2-2.7x (the vehicle integrated its velocity with its own errors and the
     feedback drew the robot to it; see docs/bridge.md).
-    On the Rovers it is measured, not asserted: z3 0.73-2.29x over eleven runs on a quiet
-    machine and 1.7-5.7x under load (the rest within 2x; docs/bridge.md says why), a bound
-    met by chance would make a flaky test; the converged test above holds for both."""
+    On the Rovers it is measured, not asserted: z3 0.73-3.6x over fourteen runs on a quiet
+    machine and 1.7-5.7x under load (z5 2.12x once, the rest within 2x; docs/bridge.md says
+    why), a bound met by chance would make a flaky test; the converged test above holds for
+    both."""
     kind, _out, _s, _v, spread, spread_alone, _rms = runs
     if kind == ROVER:
         pytest.skip(f"Rover: measured, not asserted: {np.round(spread / spread_alone, 2)} "
