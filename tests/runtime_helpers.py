@@ -27,6 +27,7 @@ __all__ = [
     "REPO",
     "CONFIGS",
     "NHFLEET",
+    "INTERRUPTED_S",
     "free_port",
     "unique_prefix",
     "write_config",
@@ -42,6 +43,10 @@ REPO = Path(__file__).resolve().parents[1]
 #: The ``nhfleet`` console command of this interpreter's environment.
 NHFLEET = [sys.executable, "-c", "import sys; from nhfleet.cli import main; sys.exit(main())"]
 CONFIGS = REPO / "configs"
+#: Simulated seconds of a Case 1 run that a test interrupts once it is under way: long
+#: enough that no hour finishes it first (in lockstep it has run at up to 36x real time
+#: here, and the interrupt comes a fraction of a second into its samples).
+INTERRUPTED_S = 300.0
 
 
 def free_port() -> int:

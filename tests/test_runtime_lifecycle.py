@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 from runtime_helpers import (
     CONFIGS,
+    INTERRUPTED_S,
     NHFLEET,
     REPO,
     fleet_command,
@@ -35,17 +36,11 @@ from runtime_helpers import (
 
 from nhfleet.runfiles import read_summary, read_trajectory
 
-#: Simulated seconds of a run interrupted under way: Case 1 in lockstep runs at up to 36x
-#: real time here, and the interrupt comes a fraction of a second into its samples.
-INTERRUPTED_S = 300.0
-
 
 @pytest.mark.fleet
 def test_ctrl_c_stops_everything_and_flushes_the_recording(tmp_path):
     port, prefix = free_port(), unique_prefix("ctrlc")
     out = tmp_path / "run"
-    # long enough that no hour finishes it before the Ctrl-C (30 s of Case 1 take under a
-    # second in lockstep at its fastest here)
     cmd = fleet_command(CONFIGS / "paper-case1-eq22.toml", out, port, prefix,
                         "--duration", str(INTERRUPTED_S), "--progress-interval", "0.2")
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,

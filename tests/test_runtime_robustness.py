@@ -24,6 +24,7 @@ from nhfleet.net.config.scenario import load_scenario
 from nhfleet.net.wire import Keys, Status, encode
 from runtime_helpers import (
     CONFIGS,
+    INTERRUPTED_S,
     REPO,
     fleet_command,
     free_port,
@@ -322,9 +323,8 @@ def test_junk_kinds_and_odd_statistics_do_not_stop_a_run(tmp_path):
 def test_sigterm_stops_the_fleet_in_order_and_writes_the_recording(tmp_path):
     port, prefix = free_port(), unique_prefix("sigterm")
     out = tmp_path / "run"
-    # 300 s: no hour finishes it before the SIGTERM (Case 1 in lockstep runs at up to 36x)
     cmd = fleet_command(CONFIGS / "paper-case1-eq22.toml", out, port, prefix,
-                        "--duration", "300", "--progress-interval", "0.2")
+                        "--duration", str(INTERRUPTED_S), "--progress-interval", "0.2")
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
     try:
@@ -356,7 +356,7 @@ def test_sigterm_stops_the_fleet_in_order_and_writes_the_recording(tmp_path):
     assert set(rec["gaps"]) == {"1", "2", "3", "4"}
     # in order: the emulator was stopped before the recorder, which got its final statistics
     assert s["network"] is not None and s["network"]["final"]
-    assert s["t_end_s"] < 300.0 and all(v is not None for v in s["final_spread"].values())
+    assert s["t_end_s"] < INTERRUPTED_S and all(v is not None for v in s["final_spread"].values())
     assert read_trajectory(out)["received"][0].all()
 
 
@@ -409,19 +409,17 @@ def _final_stats(lost: list[dict]) -> bytes:
                           "t": 0.2, "totals": {"sent": 1}, "lost_robots": lost})
 
 
-def _closing(i: int, state: str = "done", **extra) -> bytes:
-    return Status(state=state, t=0.2, extra=extra).to_wire()
+def _closing(**extra) -> bytes:
+    return Status(state="done", t=0.2, extra=extra).to_wire()
 
 
-def _rec_without(missing: int) -> Recording:
-    """The run above with every survivor's closing status in but ``missing``'s."""
+def _robot_3_lost() -> tuple[Recording, Keys]:
+    """A run whose robot 3 stopped after sample 4 and was declared lost; every survivor's
+    last sample and the final statistics in, no closing status yet."""
     rec, keys = _recording()
     _fill(rec, keys, skip={(3, k) for k in range(5, rec.K + 1)})
     rec.handle(keys, keys.emulator_stats, _final_stats([{"robot": 3, "t_last_sample_s": 0.08}]))
-    for i in (1, 2, 4):
-        if i != missing:
-            rec.handle(keys, keys.status(i), _closing(i))
-    return rec
+    return rec, keys
 
 
 def test_with_a_robot_lost_the_recording_waits_for_the_survivors_closing_statuses():
@@ -430,22 +428,23 @@ def test_with_a_robot_lost_the_recording_waits_for_the_survivors_closing_statuse
     once those statuses are in, not at the final statistics (a kill -9 in CI: the summary
     held a survivor's status from before its drop), and at most EndWatch.wait s later
     when a survivor never sends one."""
-    rec, keys = _recording()
-    _fill(rec, keys, skip={(3, k) for k in range(5, rec.K + 1)})
-    rec.handle(keys, keys.emulator_stats, _final_stats([{"robot": 3, "t_last_sample_s": 0.08}]))
+    rec, keys = _robot_3_lost()
     end = EndWatch()
     assert end.verdict(rec, True, 100.0) is None  # no survivor's closing status yet
-    rec.handle(keys, keys.status(1), _closing(1, dropped_links=[3]))
-    rec.handle(keys, keys.status(2), _closing(2))
+    rec.handle(keys, keys.status(1), _closing(dropped_links=[3]))
+    rec.handle(keys, keys.status(2), _closing())
     assert end.verdict(rec, True, 100.5) is None  # robot 4's still to come
-    rec.handle(keys, keys.status(4), _closing(4))
+    rec.handle(keys, keys.status(4), _closing())
     complete, why = end.verdict(rec, True, 100.6)
     assert not complete and "lost: robot 3 after t = 0.08 s" in why
     assert rec.agent_status["1"]["dropped_links"] == [3]
-    # a survivor that never sends its closing status: the recording ends all the same
+    # a survivor (robot 4) that never sends its closing status: the recording ends all the same
+    rec, keys = _robot_3_lost()
+    for i in (1, 2):
+        rec.handle(keys, keys.status(i), _closing())
     late = EndWatch()
-    assert late.verdict(_rec_without(4), True, 200.0) is None
-    assert late.verdict(_rec_without(4), True, 200.0 + EndWatch.wait(rec) + 0.1) is not None
+    assert late.verdict(rec, True, 200.0) is None
+    assert late.verdict(rec, True, 200.0 + EndWatch.wait(rec) + 0.1) is not None
 
 
 def test_every_sample_in_the_recording_waits_for_the_closing_statuses_boundedly():
@@ -456,7 +455,7 @@ def test_every_sample_in_the_recording_waits_for_the_closing_statuses_boundedly(
     rec.handle(keys, keys.emulator_stats, _final_stats([]))
     assert end.verdict(rec, True, 10.1) is None
     for i in range(1, 5):
-        rec.handle(keys, keys.status(i), _closing(i))
+        rec.handle(keys, keys.status(i), _closing())
     assert end.verdict(rec, True, 10.2) == (
         True, "every robot's last sample and the final network statistics")
     # no final statistics at all: over STATS_TIMEOUT_S after the last sample

@@ -179,9 +179,8 @@ class EndWatch:
     """
 
     def __init__(self) -> None:
-        #: wall time every robot's last sample was in; every survivor's, with robots lost
-        self.last_in_at: float | None = None
-        self.survivors_at: float | None = None
+        #: wall time every robot's last sample was in (with robots lost, every survivor's)
+        self.in_at: float | None = None
 
     @staticmethod
     def wait(rec: Recording) -> float:
@@ -193,26 +192,22 @@ class EndWatch:
     def verdict(self, rec: Recording, final_stats: bool, now: float
                 ) -> tuple[bool, str] | None:
         """``(complete, why)`` once the run is over, else None."""
-        if rec.last_in and self.last_in_at is None:
-            self.last_in_at = now
-        if rec.last_in and final_stats and ((rec.agents_done() and rec.bridges.done())
-                                            or now - self.last_in_at > self.wait(rec)):
-            return True, "every robot's last sample and the final network statistics"
-        if self.last_in_at is not None and now - self.last_in_at > STATS_TIMEOUT_S:
-            return True, ("every robot's last sample; no final network statistics from the "
-                          "emulator")
-        lost = rec.lost_robots() if final_stats else []
-        if not (lost and rec.survivors_in(lost)):
+        lost = rec.lost_robots() if final_stats and not rec.last_in else []
+        if self.in_at is None and (rec.last_in or (lost and rec.survivors_in(lost))):
+            self.in_at = now
+        if self.in_at is None:
             return None
-        if self.survivors_at is None:
-            self.survivors_at = now
-        gone = [r["robot"] for r in lost]
-        if (rec.agents_done(skip=gone) and rec.bridges.done()) \
-                or now - self.survivors_at > self.wait(rec):
+        if final_stats and ((rec.agents_done(skip=[r["robot"] for r in lost])
+                             and rec.bridges.done()) or now - self.in_at > self.wait(rec)):
+            if not lost:
+                return True, "every robot's last sample and the final network statistics"
             names = ", ".join(f"robot {r['robot']} after t = {r.get('t_last_sample_s')} s"
                               for r in lost)
             return False, (f"every other robot's last sample and the final network "
                            f"statistics; lost: {names}")
+        if rec.last_in and now - self.in_at > STATS_TIMEOUT_S:
+            return True, ("every robot's last sample; no final network statistics from the "
+                          "emulator")
         return None
 
 
@@ -279,8 +274,7 @@ def _record_until_done(rec: Recording, keys: Keys, mail: Mailbox, session: zenoh
         over = end.verdict(rec, bool(final_stats), now)
         if over is not None:
             return over
-        if final_stats and not rec.last_in and end.survivors_at is None \
-                and now - last_msg > 2.0:
+        if final_stats and not rec.last_in and end.in_at is None and now - last_msg > 2.0:
             return False, "the emulator ended the run before the last samples"
         if stop.is_set():
             for more in mail.drain():
